@@ -1,0 +1,1 @@
+"""radp_bench: MetaWorld benchmark environments, data collection, CLI, metrics and plots."""

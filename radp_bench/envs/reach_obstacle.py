@@ -1,0 +1,257 @@
+"""MetaWorld ``reach-v3`` with an unseen spherical obstacle, as a gymnasium environment.
+
+- **Action** (3,): the absolute target position of the end-effector (MetaWorld's ``tcp_center``) in metres, in
+  the world frame. It is converted exactly to MetaWorld's delta action: the mocap target moves by
+  ``clip((target + offset - mocap) / action_scale, -1, 1) * action_scale`` per step, where ``offset`` is the
+  current mocap-to-tcp offset (the hand's orientation is fixed), so the end-effector moves at most
+  ``action_scale / dt = 0.8`` m/s along each axis (:data:`EE_MAX_SPEED`).
+- **Observation** (6,): ``[tcp xyz, goal xyz]`` in metres. The obstacle is NOT observed; guides read it from
+  ``info["obstacle"]`` or :meth:`ReachObstacleEnv.obstacle_state`.
+- **Obstacle** ``"none" | "static" | "dynamic"``: a sphere (default radius 0.05 m) centred on the scripted
+  expert's nominal path from the start to the goal (at 35-65 % of its arc length, up to 2 cm lateral jitter),
+  so the demonstrated motion runs straight into it. A dynamic obstacle moves at ``obstacle_speed`` m/s on a
+  straight line perpendicular to the path, timed to pass through the crossing point exactly when the
+  expert's end-effector would: it intercepts an arm that ignores it. It does not collide physically; it is
+  drawn in renders.
+- **Episode**: terminated on success (tcp within 0.05 m of the goal, MetaWorld's criterion), truncated at
+  ``max_episode_steps`` (500, MetaWorld's ``max_path_length``; stepping beyond raises ``RuntimeError`` here
+  instead of MetaWorld's bare ``ValueError``).
+
+Seeding: ``reset(seed=s)`` gives the same goal and obstacle for the same ``s`` in any instance (MetaWorld's
+own ``reset(seed=...)`` ignores the seed; we seed its goal sampler with ``env.seed(s)``).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["ReachObstacleEnv", "ObstacleState", "OBSTACLE_KINDS", "EE_MAX_SPEED", "expert_path"]
+
+OBSTACLE_KINDS = ("none", "static", "dynamic")
+#: maximum end-effector speed along one axis (m/s): action_scale (0.01 m) per step of dt = 0.0125 s
+EE_MAX_SPEED = 0.8
+#: the scripted expert's proportional gain (metaworld.policies.SawyerReachV3Policy)
+_EXPERT_GAIN = 5.0
+
+
+@dataclass
+class ObstacleState:
+    """center (3,) metres, radius metres, velocity (3,) m/s, at the current step."""
+
+    center: np.ndarray
+    radius: float
+    velocity: np.ndarray
+
+
+def expert_path(start: np.ndarray, goal: np.ndarray, n_steps: int = 300, tol: float = 1e-3) -> np.ndarray:
+    """The scripted reach expert's nominal (kinematic) path (T, 3): ``p += 0.01 * clip(5 (goal - p), -1, 1)``."""
+    pts = [np.asarray(start, dtype=np.float64)]
+    for _ in range(n_steps):
+        p = pts[-1]
+        if np.linalg.norm(goal - p) < tol:
+            break
+        pts.append(p + 0.01 * np.clip(_EXPERT_GAIN * (goal - p), -1.0, 1.0))
+    return np.stack(pts)
+
+
+def _make_metaworld(seed: int):
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+    env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE["reach-v3-goal-observable"](seed=seed)
+    env._freeze_rand_vec = False
+    env.seeded_rand_vec = True
+    return env
+
+
+class ReachObstacleEnv(gym.Env):
+    """Reach with an unseen obstacle. See the module docstring for spaces, obstacle and episode rules.
+
+    Args:
+        obstacle: ``"none"``, ``"static"`` or ``"dynamic"``.
+        obstacle_speed: m/s of a dynamic obstacle (>= 0); also see :attr:`normalized_speed`.
+        obstacle_radius: sphere radius in metres (0 < r <= 0.2).
+        seed: seed of the first ``reset`` when it is called without one.
+        max_episode_steps: truncation limit (<= 500).
+        render_mode: ``None`` or ``"rgb_array"`` (MuJoCo offscreen; set ``MUJOCO_GL=osmesa`` on a CPU).
+        render_size: (height, width) of rendered frames.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
+
+    def __init__(
+        self,
+        obstacle: str = "none",
+        obstacle_speed: float = 0.3,
+        obstacle_radius: float = 0.05,
+        seed: int | None = None,
+        max_episode_steps: int = 500,
+        render_mode: str | None = None,
+        render_size: tuple[int, int] = (480, 480),
+    ):
+        if obstacle not in OBSTACLE_KINDS:
+            raise ValueError(f"obstacle must be one of {OBSTACLE_KINDS}, got {obstacle!r}")
+        if not (math.isfinite(obstacle_speed) and obstacle_speed >= 0):
+            raise ValueError(f"obstacle_speed must be a finite speed >= 0 in m/s, got {obstacle_speed}")
+        if not (0 < obstacle_radius <= 0.2):
+            raise ValueError(f"obstacle_radius must be in (0, 0.2] metres, got {obstacle_radius}")
+        if not 1 <= max_episode_steps <= 500:
+            raise ValueError(f"max_episode_steps must be in [1, 500], got {max_episode_steps}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.kind = obstacle
+        self.obstacle_speed = float(obstacle_speed)
+        self.obstacle_radius = float(obstacle_radius)
+        self.max_episode_steps = max_episode_steps
+        self.render_mode = render_mode
+        self.render_size = render_size
+        self._mw = _make_metaworld(0 if seed is None else seed)
+        self._mw.max_path_length = 500
+        self.dt = float(self._mw.dt)
+        self.action_scale = float(self._mw.action_scale)
+        self._next_seed = 0 if seed is None else int(seed)
+        low = np.asarray(self._mw.mocap_low, dtype=np.float64)
+        high = np.asarray(self._mw.mocap_high, dtype=np.float64)
+        # tcp targets: the mocap box shifted by the (fixed-orientation) hand-to-tcp offset (~4.5 cm in z)
+        self._offset_nominal = np.array([0.0, 0.0, 0.045])
+        self.action_space = gym.spaces.Box((low - self._offset_nominal).astype(np.float32),
+                                           (high - self._offset_nominal).astype(np.float32), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (6,), dtype=np.float64)
+        self._renderer = None
+        self._steps = 0
+        self._obs_center = np.zeros(3)
+        self._obs_vel = np.zeros(3)
+        self.episode_seed: int | None = None
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def normalized_speed(self) -> float:
+        """obstacle_speed as a fraction of the end-effector's maximum per-axis speed (0.8 m/s)."""
+        return self.obstacle_speed / EE_MAX_SPEED
+
+    @property
+    def tcp(self) -> np.ndarray:
+        return np.asarray(self._mw.tcp_center, dtype=np.float64).copy()
+
+    @property
+    def goal(self) -> np.ndarray:
+        return np.asarray(self._mw._target_pos, dtype=np.float64).copy()
+
+    @property
+    def mujoco_env(self):
+        """The wrapped MetaWorld environment (model, data, ...)."""
+        return self._mw
+
+    def obstacle_state(self) -> ObstacleState | None:
+        """The obstacle now (None when ``obstacle="none"``)."""
+        if self.kind == "none":
+            return None
+        return ObstacleState(self._obs_center.copy(), self.obstacle_radius, self._obs_vel.copy())
+
+    # ------------------------------------------------------------------ gym API
+    def _obs(self) -> np.ndarray:
+        return np.concatenate([self.tcp, self.goal])
+
+    def _info(self) -> dict:
+        tcp = self.tcp
+        d_goal = float(np.linalg.norm(tcp - self.goal))
+        info = {"success": d_goal <= 0.05, "goal_distance": d_goal, "steps": self._steps,
+                "episode_seed": self.episode_seed}
+        ob = self.obstacle_state()
+        if ob is not None:
+            d = float(np.linalg.norm(tcp - ob.center))
+            info.update(obstacle={"center": ob.center, "radius": ob.radius, "velocity": ob.velocity},
+                        clearance=d - ob.radius, collision=d < ob.radius)
+        else:
+            info.update(obstacle=None, clearance=math.inf, collision=False)
+        return info
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        s = self._next_seed if seed is None else int(seed)
+        self._next_seed = s + 1
+        self.episode_seed = s
+        self._mw.seed(s)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self._mw.reset()
+        self._steps = 0
+        self._place_obstacle(np.random.default_rng([s, 7919]))
+        return self._obs(), self._info()
+
+    def _place_obstacle(self, rng: np.random.Generator) -> None:
+        self._obs_vel = np.zeros(3)
+        start, goal = self.tcp, self.goal
+        path = expert_path(start, goal)
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        arc = np.concatenate([[0.0], np.cumsum(seg)])
+        frac = rng.uniform(0.35, 0.65)
+        i = int(np.searchsorted(arc, frac * arc[-1]))
+        i = min(max(i, 1), len(path) - 1)
+        point = path[i]
+        tangent = path[i] - path[i - 1]
+        tangent /= max(np.linalg.norm(tangent), 1e-9)
+        perp = _random_perpendicular(tangent, rng)
+        self._obs_center = point + perp * rng.uniform(0.0, 0.02)
+        if self.kind == "dynamic" and self.obstacle_speed > 0:
+            direction = _random_perpendicular(tangent, rng)
+            t_cross = i * self.dt  # the expert reaches the crossing point after i steps
+            self._obs_vel = direction * self.obstacle_speed
+            self._obs_center = self._obs_center - self._obs_vel * t_cross
+
+    def step(self, action):
+        if self._steps >= self.max_episode_steps:
+            raise RuntimeError("episode is over (truncated); call reset()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (3,):
+            raise ValueError(f"action must be a (3,) end-effector target in metres, got shape {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action contains NaN or inf: {a}")
+        a = np.clip(a, self.action_space.low, self.action_space.high)
+        mw = self._mw
+        offset = np.asarray(mw.data.mocap_pos[0]) - self.tcp  # current mocap-to-tcp offset
+        delta = np.clip((a + offset - mw.data.mocap_pos[0]) / self.action_scale, -1.0, 1.0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            mw.step(np.concatenate([delta, [0.0]]).astype(np.float32))
+        self._steps += 1
+        self._obs_center = self._obs_center + self._obs_vel * self.dt
+        info = self._info()
+        terminated = bool(info["success"])
+        truncated = self._steps >= self.max_episode_steps and not terminated
+        return self._obs(), 0.0 if not terminated else 1.0, terminated, truncated, info
+
+    # ------------------------------------------------------------------ rendering
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        import mujoco
+
+        mw = self._mw
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(mw.model, *self.render_size)
+        r = self._renderer
+        r.update_scene(mw.data, camera="corner")
+        ob = self.obstacle_state()
+        if ob is not None and r.scene.ngeom < r.scene.maxgeom:
+            g = r.scene.geoms[r.scene.ngeom]
+            mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_SPHERE, np.array([ob.radius, 0, 0]), ob.center,
+                                np.eye(3).ravel(), np.array([0.1, 0.8, 0.2, 0.6], dtype=np.float32))
+            r.scene.ngeom += 1
+        return np.flipud(r.render()).copy()  # the corner camera renders upside down
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def _random_perpendicular(t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    v -= v.dot(t) * t
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])

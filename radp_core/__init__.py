@@ -1,0 +1,16 @@
+"""radp_core: RA-DP's noise schedule, network, training, action-queue sampler and the DP baselines."""
+
+from radp_core.baselines import DiffusionPolicySampler
+from radp_core.network import ConditionalUnet1D, UNetConfig
+from radp_core.normalizer import MinMaxNormalizer
+from radp_core.policy import Policy, PolicyConfig
+from radp_core.queue import QueueSampler
+from radp_core.sampling import SAMPLERS, make_sampler
+from radp_core.schedule import NoiseSchedule, ScheduleConfig
+from radp_core.training import SequenceDataset, TrainConfig, train
+
+__all__ = [
+    "ConditionalUnet1D", "DiffusionPolicySampler", "MinMaxNormalizer", "NoiseSchedule", "Policy",
+    "PolicyConfig", "QueueSampler", "SAMPLERS", "ScheduleConfig", "SequenceDataset", "TrainConfig",
+    "UNetConfig", "make_sampler", "train",
+]

@@ -1,0 +1,70 @@
+"""Diffusion Policy (DP) and Guided-DP behind the sampler interface (the paper's baselines).
+
+DP (Chi et al., 2023) predicts a whole sequence with H DDIM steps from pure noise, all actions sharing one
+level (K, K - tau, ..., tau -> clean), executes the first ``action_horizon`` actions open-loop and then
+replans. Guided-DP applies the same guidance as RA-DP at every one of those H DDIM steps.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from radp_core.policy import Policy
+from radp_core.sampling import BaseSampler, Guide
+from radp_guide.step import GuidanceStepConfig
+
+__all__ = ["DiffusionPolicySampler"]
+
+
+class DiffusionPolicySampler(BaseSampler):
+    """DP / Guided-DP: replan every ``action_horizon`` ticks with H (guided) DDIM steps.
+
+    Args:
+        policy: a policy (normally trained with ``noise_levels="shared"``).
+        guide: None for DP, a cost callable for Guided-DP.
+        step: guidance step configuration.
+        action_horizon: Ha, actions executed per plan, 1 <= Ha <= H.
+        seed: noise generator seed.
+    """
+
+    def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
+                 action_horizon: int = 8, seed: int = 0):
+        super().__init__(policy, guide=guide, step=step, seed=seed)
+        if not isinstance(action_horizon, int) or not 1 <= action_horizon <= self.H:
+            raise ValueError(f"action_horizon must be an int in [1, H={self.H}], got {action_horizon!r}")
+        self.action_horizon = action_horizon
+        self._plan: torch.Tensor | None = None  # (B, Ha, D) normalised
+        self._next = 0
+        self._coef: list[tuple[torch.Tensor, ...]] = []
+
+    def reset(self, obs: torch.Tensor) -> None:
+        """Start an episode: obs (B, Do) environment units. Planning happens at the first ``step``."""
+        obs = self._start(obs)
+        B, H, tau = obs.shape[0], self.H, self.tau
+        like = torch.empty(0)
+        self._coef = []
+        for m in range(H, 0, -1):
+            k = torch.full((B, H), m * tau, dtype=torch.long)
+            c0, c1 = self.policy.noise.ddim_coefficients(k, k - tau, like)
+            self._coef.append((k, c0, c1))
+        self._plan = None
+        self._next = 0
+
+    def plan(self) -> torch.Tensor:
+        """H (guided) DDIM steps from pure noise on the current history -> (B, H, D) normalised actions."""
+        x = self._noise(self.batch_size, self.H, self.D)
+        for k, c0, c1 in self._coef:
+            x = self._denoise(x, k, c0, c1)
+        return x
+
+    def step(self, obs: torch.Tensor) -> torch.Tensor:
+        """One control tick: obs (B, Do) -> action (B, D) environment units; replans every Ha ticks."""
+        if not self._coef:
+            raise RuntimeError("call reset(obs) before step(obs)")
+        self._push(obs)
+        if self._plan is None or self._next >= self.action_horizon:
+            self._plan = self.plan()[:, : self.action_horizon]
+            self._next = 0
+        a = self._plan[:, self._next]
+        self._next += 1
+        return self._emit(a)

@@ -1,0 +1,166 @@
+"""Conv1D conditional U-Net with one diffusion-step embedding per action (RA-DP, Section III-B).
+
+Diffusion Policy's temporal U-Net (Chi et al., 2023) conditions every residual block on one global vector
+(observation features and one diffusion step). RA-DP gives every action its own noise level, so here the
+step embedding is a sequence ``(B, E, H)`` that travels through the U-Net beside the feature map: each down
+block downsamples it with a strided convolution and each up block upsamples it with a transposed
+convolution, so at every resolution each temporal position is FiLM-modulated by the embedding of its own
+noise level. Observations enter as a global FiLM condition, as in DP.
+
+Shapes: ``x`` (B, H, D) noisy normalised actions, ``levels`` (B, H) integer noise levels, ``obs`` (B, N, Do)
+normalised observation history; the output is (B, H, D).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+__all__ = ["UNetConfig", "ConditionalUnet1D"]
+
+
+@dataclass
+class UNetConfig:
+    """Network dimensions.
+
+    Attributes:
+        down_dims: channels at each U-Net resolution; the horizon is halved between consecutive entries, so
+            H must be divisible by ``2 ** (len(down_dims) - 1)``.
+        kernel_size: temporal convolution kernel (odd).
+        n_groups: GroupNorm groups; must divide every entry of ``down_dims``.
+        step_embed_dim: E, width of the per-action diffusion-step embedding.
+        cond_dim: width of the observation feature vector fed to FiLM.
+    """
+
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 64
+    cond_dim: int = 128
+
+    def __post_init__(self) -> None:
+        self.down_dims = tuple(int(d) for d in self.down_dims)
+        if not self.down_dims or any(d <= 0 for d in self.down_dims):
+            raise ValueError(f"down_dims must be a non-empty tuple of positive ints, got {self.down_dims}")
+        if self.kernel_size < 1 or self.kernel_size % 2 == 0:
+            raise ValueError(f"kernel_size must be a positive odd int, got {self.kernel_size}")
+        if self.n_groups < 1 or any(d % self.n_groups for d in self.down_dims):
+            raise ValueError(f"n_groups={self.n_groups} must divide every entry of down_dims={self.down_dims}")
+        for name in ("step_embed_dim", "cond_dim"):
+            v = getattr(self, name)
+            if v < 2 or v % 2:
+                raise ValueError(f"{name} must be an even int >= 2, got {v}")
+
+    def check_horizon(self, horizon: int) -> None:
+        f = 2 ** (len(self.down_dims) - 1)
+        if horizon % f:
+            raise ValueError(f"horizon H={horizon} must be divisible by 2**(len(down_dims)-1) = {f}")
+
+
+def sinusoidal_embedding(levels: torch.Tensor, dim: int) -> torch.Tensor:
+    """(...,) levels -> (..., dim) sinusoidal features (float32)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=levels.device) / max(half - 1, 1))
+    ang = levels.float().unsqueeze(-1) * freqs
+    return torch.cat([ang.sin(), ang.cos()], dim=-1)
+
+
+class _ConvBlock(nn.Sequential):
+    def __init__(self, cin: int, cout: int, k: int, groups: int):
+        super().__init__(nn.Conv1d(cin, cout, k, padding=k // 2), nn.GroupNorm(groups, cout), nn.Mish())
+
+
+class _ResBlock(nn.Module):
+    """Residual block FiLM-modulated by the global condition and the per-position step embedding."""
+
+    def __init__(self, cin: int, cout: int, cond_dim: int, step_dim: int, k: int, groups: int):
+        super().__init__()
+        self.block1 = _ConvBlock(cin, cout, k, groups)
+        self.block2 = _ConvBlock(cout, cout, k, groups)
+        self.film_cond = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
+        self.film_step = nn.Sequential(nn.Mish(), nn.Conv1d(step_dim, 2 * cout, 1))
+        self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+        h = self.block1(x)
+        film = self.film_cond(cond).unsqueeze(-1) + self.film_step(step)  # (B, 2C, T)
+        scale, bias = film.chunk(2, dim=1)
+        h = self.block2(h * (1 + scale) + bias)
+        return h + self.residual(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """Temporal U-Net predicting an action sequence from noisy actions, per-action levels and observations.
+
+    Args:
+        action_dim: D.
+        obs_dim: Do, one observation.
+        n_obs_steps: N, observations in the history (flattened into the global condition).
+        config: :class:`UNetConfig`.
+    """
+
+    def __init__(self, action_dim: int, obs_dim: int, n_obs_steps: int, config: UNetConfig):
+        super().__init__()
+        self.config = config
+        E, C = config.step_embed_dim, config.cond_dim
+        k, g = config.kernel_size, config.n_groups
+        self.step_mlp = nn.Sequential(nn.Linear(E, 2 * E), nn.Mish(), nn.Linear(2 * E, E))
+        self.obs_mlp = nn.Sequential(nn.Linear(obs_dim * n_obs_steps, 2 * C), nn.Mish(), nn.Linear(2 * C, C))
+        dims = (action_dim, *config.down_dims)
+        n = len(config.down_dims)
+        self.down = nn.ModuleList()
+        self.step_down = nn.ModuleList()
+        for i in range(n):
+            last = i == n - 1
+            self.down.append(
+                nn.ModuleList(
+                    [
+                        _ResBlock(dims[i], dims[i + 1], C, E, k, g),
+                        _ResBlock(dims[i + 1], dims[i + 1], C, E, k, g),
+                        nn.Conv1d(dims[i + 1], dims[i + 1], 3, 2, 1) if not last else nn.Identity(),
+                    ]
+                )
+            )
+            self.step_down.append(nn.Conv1d(E, E, 3, 2, 1) if not last else nn.Identity())
+        mid = config.down_dims[-1]
+        self.mid = nn.ModuleList([_ResBlock(mid, mid, C, E, k, g), _ResBlock(mid, mid, C, E, k, g)])
+        self.up = nn.ModuleList()
+        self.step_up = nn.ModuleList()
+        rev = list(reversed(config.down_dims))
+        for i in range(n - 1):
+            cin, cout = rev[i], rev[i + 1]
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        _ResBlock(2 * cin, cout, C, E, k, g),
+                        _ResBlock(cout, cout, C, E, k, g),
+                        nn.ConvTranspose1d(cout, cout, 4, 2, 1),
+                    ]
+                )
+            )
+            self.step_up.append(nn.ConvTranspose1d(E, E, 4, 2, 1))
+        d0 = config.down_dims[0]
+        self.final = nn.Sequential(_ConvBlock(d0, d0, k, g), nn.Conv1d(d0, action_dim, 1))
+
+    def forward(self, x: torch.Tensor, levels: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """x: (B, H, D); levels: (B, H) ints; obs: (B, N, Do) -> (B, H, D)."""
+        cond = self.obs_mlp(obs.flatten(1))
+        step = self.step_mlp(sinusoidal_embedding(levels, self.config.step_embed_dim)).transpose(1, 2)
+        h = x.transpose(1, 2)  # (B, D, H)
+        skips = []
+        for (res1, res2, downsample), step_down in zip(self.down, self.step_down, strict=True):
+            h = res2(res1(h, cond, step), cond, step)
+            skips.append(h)
+            h = downsample(h)
+            step = step_down(step)
+        for block in self.mid:
+            h = block(h, cond, step)
+        for (res1, res2, upsample), step_up in zip(self.up, self.step_up, strict=True):
+            h = torch.cat([h, skips.pop()], dim=1)
+            h = res2(res1(h, cond, step), cond, step)
+            h = upsample(h)
+            step = step_up(step)
+        return self.final(h).transpose(1, 2)

@@ -1,0 +1,256 @@
+"""The policy: network + noise schedule + normalisers, and its safetensors checkpoint format.
+
+A checkpoint is a folder with two files:
+
+- ``config.json``: ``{"format": "radp-policy", "version": 1, "policy": {...}, "unet": {...},
+  "schedule": {...}}``, plain JSON of the three config dataclasses. No class or module name is ever read
+  from it; the classes are fixed here.
+- ``model.safetensors``: the network weights under ``model.*`` and the normaliser statistics under
+  ``obs_normalizer.*`` / ``action_normalizer.*`` (float32).
+
+Loading is strict: a missing, unexpected or mis-shaped tensor raises ``ValueError`` naming it before any
+weight is copied, and nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from radp_core.network import ConditionalUnet1D, UNetConfig
+from radp_core.normalizer import MinMaxNormalizer
+from radp_core.schedule import NoiseSchedule, ScheduleConfig
+
+__all__ = ["PolicyConfig", "Policy", "CONFIG_NAME", "WEIGHTS_NAME"]
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+_FORMAT = "radp-policy"
+_VERSION = 1
+
+
+@dataclass
+class PolicyConfig:
+    """What the policy predicts and how it was trained.
+
+    Attributes:
+        obs_dim: Do, features of one observation (environment units).
+        action_dim: D, features of one action (environment units).
+        horizon: H, actions per predicted sequence (= queue length = DDIM steps).
+        n_obs_steps: N, observations in the conditioning history.
+        noise_levels: ``"mixed"`` (RA-DP: per-action levels, independent with probability ``mix_ratio``,
+            otherwise the queue's staircase tau, 2 tau, ..., K) or ``"shared"`` (DP: one level per sequence).
+        mix_ratio: probability of independent per-action levels in a ``"mixed"`` batch (paper's best: 0.6).
+        prediction: ``"sample"`` (the network predicts clean actions x0, paper Eq. 3) or ``"epsilon"``
+            (the standard DDPM noise prediction, converted to x0 for sampling and guidance).
+        action_low, action_high: bounds (D,) of every executed action in environment units; empty means the
+            range of the training actions.
+        task: free-form name of the task the policy was trained on (checked by benchmarks).
+    """
+
+    obs_dim: int = 4
+    action_dim: int = 2
+    horizon: int = 16
+    n_obs_steps: int = 2
+    noise_levels: str = "mixed"
+    mix_ratio: float = 0.6
+    prediction: str = "sample"
+    action_low: tuple[float, ...] = field(default_factory=tuple)
+    action_high: tuple[float, ...] = field(default_factory=tuple)
+    task: str = ""
+
+    def __post_init__(self) -> None:
+        for name in ("obs_dim", "action_dim", "horizon", "n_obs_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        if self.noise_levels not in ("mixed", "shared"):
+            raise ValueError(f"noise_levels must be 'mixed' (RA-DP) or 'shared' (DP), got {self.noise_levels!r}")
+        if not 0.0 <= self.mix_ratio <= 1.0:
+            raise ValueError(f"mix_ratio must be a probability in [0, 1], got {self.mix_ratio}")
+        if self.prediction not in ("sample", "epsilon"):
+            raise ValueError(f"prediction must be 'sample' or 'epsilon', got {self.prediction!r}")
+        self.action_low = tuple(float(v) for v in self.action_low)
+        self.action_high = tuple(float(v) for v in self.action_high)
+        for name in ("action_low", "action_high"):
+            v = getattr(self, name)
+            if v and len(v) != self.action_dim:
+                raise ValueError(f"{name} must have action_dim={self.action_dim} entries, got {len(v)}")
+            if any(not math.isfinite(x) for x in v):
+                raise ValueError(f"{name} must be finite, got {v}")
+        if bool(self.action_low) != bool(self.action_high):
+            raise ValueError("give both action_low and action_high, or neither")
+        if self.action_low and any(lo > hi for lo, hi in zip(self.action_low, self.action_high, strict=True)):
+            raise ValueError(f"action_low {self.action_low} must be <= action_high {self.action_high}")
+
+
+def _check_dims(policy: PolicyConfig, unet: UNetConfig, schedule: ScheduleConfig) -> int:
+    tau = schedule.check_horizon(policy.horizon)
+    unet.check_horizon(policy.horizon)
+    return tau
+
+
+def _config_from_dict(cls, d: dict, what: str):
+    if not isinstance(d, dict):
+        raise ValueError(f"config.json field {what!r} must be an object, got {type(d).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(f"config.json field {what!r} has unknown keys {sorted(unknown)}")
+    return cls(**d)
+
+
+class Policy(nn.Module):
+    """A trained (or to-be-trained) diffusion policy.
+
+    Args:
+        config: :class:`PolicyConfig`; unet: :class:`UNetConfig`; schedule: :class:`ScheduleConfig`.
+
+    Attributes:
+        model: the :class:`ConditionalUnet1D`.
+        noise: the :class:`NoiseSchedule`.
+        obs_normalizer, action_normalizer: :class:`MinMaxNormalizer` on (Do,) and (D,).
+        tau: K / H, the level gap between queue slots.
+    """
+
+    def __init__(
+        self,
+        config: PolicyConfig,
+        unet: UNetConfig | None = None,
+        schedule: ScheduleConfig | None = None,
+    ):
+        super().__init__()
+        self.config = config
+        self.unet_config = unet or UNetConfig()
+        self.schedule_config = schedule or ScheduleConfig()
+        self.tau = _check_dims(config, self.unet_config, self.schedule_config)
+        self.noise = NoiseSchedule(self.schedule_config)
+        self.model = ConditionalUnet1D(config.action_dim, config.obs_dim, config.n_obs_steps, self.unet_config)
+        self.obs_normalizer = MinMaxNormalizer(config.obs_dim)
+        self.action_normalizer = MinMaxNormalizer(config.action_dim)
+
+    # ------------------------------------------------------------------ shapes and units
+    @property
+    def K(self) -> int:
+        return self.schedule_config.num_train_steps
+
+    def action_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(D,), (D,) bounds of executed actions in environment units."""
+        if self.config.action_low:
+            lo = torch.tensor(self.config.action_low)
+            hi = torch.tensor(self.config.action_high)
+            return lo, hi
+        return self.action_normalizer.low.clone(), self.action_normalizer.high.clone()
+
+    def check_obs(self, obs: torch.Tensor, name: str = "obs") -> torch.Tensor:
+        """Validate one observation per environment: (B, Do) finite, environment units; returns float32."""
+        obs = torch.as_tensor(obs, dtype=torch.float32)
+        Do = self.config.obs_dim
+        if obs.ndim != 2 or obs.shape[1] != Do:
+            raise ValueError(
+                f"{name} must have shape (B, obs_dim={Do}) in environment units, got {tuple(obs.shape)}"
+                + (" (add a batch dimension: obs[None])" if obs.ndim == 1 and obs.shape[0] == Do else "")
+            )
+        if not torch.isfinite(obs).all():
+            bad = (~torch.isfinite(obs)).nonzero()[:4].tolist()
+            raise ValueError(f"{name} contains NaN or inf at (env, feature) indices {bad}")
+        return obs
+
+    # ------------------------------------------------------------------ network
+    def predict_x0(self, x: torch.Tensor, levels: torch.Tensor, obs_n: torch.Tensor) -> torch.Tensor:
+        """Predicted clean actions.
+
+        Args:
+            x: (B, H, D) noisy normalised actions; levels: (B, H) ints; obs_n: (B, N, Do) normalised history.
+
+        Returns:
+            (B, H, D) clean normalised actions (clipped when the schedule says so).
+        """
+        out = self.model(x, levels, obs_n)
+        if self.config.prediction == "epsilon":
+            out = self.noise.epsilon_to_sample(x, out, levels)
+        return self.noise.clip(out)
+
+    # ------------------------------------------------------------------ checkpoints
+    def _config_dict(self) -> dict:
+        return {
+            "format": _FORMAT,
+            "version": _VERSION,
+            "policy": dataclasses.asdict(self.config),
+            "unet": dataclasses.asdict(self.unet_config),
+            "schedule": dataclasses.asdict(self.schedule_config),
+        }
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``config.json`` and ``model.safetensors`` into ``directory`` (created); returns the path."""
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        (d / CONFIG_NAME).write_text(json.dumps(self._config_dict(), indent=2) + "\n")
+        tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in self.state_dict().items()}
+        save_file(tensors, str(d / WEIGHTS_NAME), metadata={"format": _FORMAT})
+        return d
+
+    @classmethod
+    def read_config(cls, directory: str | Path) -> tuple[PolicyConfig, UNetConfig, ScheduleConfig]:
+        """Parse and validate a checkpoint's ``config.json`` without touching the weights."""
+        d = Path(directory)
+        if not d.is_dir():
+            raise ValueError(f"checkpoint directory {str(d)!r} does not exist")
+        path = d / CONFIG_NAME
+        if not path.is_file():
+            raise ValueError(f"checkpoint {str(d)!r} has no {CONFIG_NAME}")
+        try:
+            raw = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path} is not valid JSON: {e}") from None
+        if not isinstance(raw, dict) or raw.get("format") != _FORMAT:
+            raise ValueError(f"{path} is not a radp policy config (missing 'format': '{_FORMAT}')")
+        if raw.get("version") != _VERSION:
+            raise ValueError(f"{path} has version {raw.get('version')!r}; this radp reads version {_VERSION}")
+        try:
+            pc = _config_from_dict(PolicyConfig, raw.get("policy"), "policy")
+            uc = _config_from_dict(UNetConfig, raw.get("unet"), "unet")
+            sc = _config_from_dict(ScheduleConfig, raw.get("schedule"), "schedule")
+        except TypeError as e:
+            raise ValueError(f"{path}: {e}") from None
+        return pc, uc, sc
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu") -> Policy:
+        """Load a checkpoint folder strictly; raises ``ValueError`` on any mismatch or corrupt file."""
+        d = Path(directory)
+        pc, uc, sc = cls.read_config(d)
+        wpath = d / WEIGHTS_NAME
+        if not wpath.is_file():
+            pickled = [p.name for p in d.iterdir() if p.suffix in (".bin", ".pt", ".pth", ".ckpt", ".pkl")]
+            hint = f" (found {pickled}: pickled checkpoints are never loaded)" if pickled else ""
+            raise ValueError(f"checkpoint {str(d)!r} has no {WEIGHTS_NAME}{hint}")
+        try:
+            tensors = load_file(str(wpath), device=str(map_location))
+        except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+            raise ValueError(
+                f"{wpath} is not a readable safetensors file (truncated, pickled or corrupt): {e}"
+            ) from None
+        policy = cls(pc, uc, sc)
+        expected = policy.state_dict()
+        missing = sorted(set(expected) - set(tensors))
+        extra = sorted(set(tensors) - set(expected))
+        if missing or extra:
+            raise ValueError(f"{wpath}: missing tensors {missing[:8]}, unexpected tensors {extra[:8]}")
+        for k, v in expected.items():
+            if tuple(tensors[k].shape) != tuple(v.shape):
+                raise ValueError(
+                    f"{wpath}: tensor {k!r} has shape {tuple(tensors[k].shape)}, expected {tuple(v.shape)}"
+                )
+            if not torch.isfinite(tensors[k]).all():
+                raise ValueError(f"{wpath}: tensor {k!r} contains NaN or inf")
+        policy.load_state_dict(tensors, strict=True)
+        return policy.to(map_location).eval()

@@ -1,0 +1,73 @@
+"""The RA-DP action-queue sampler (paper Section III-C, Algorithm 1).
+
+The queue holds H noisy actions at monotonically increasing levels ``k = [tau, 2 tau, ..., H tau = K]``.
+
+- ``reset(obs)``: a DDIM run from pure noise with uniform levels K, K - tau, ..., tau; slot h keeps action h of
+  the intermediate at level (h + 1) tau (slot H - 1 keeps the pure noise itself), so the queue is filled after
+  H - 1 network calls.
+- ``step(obs)``: ONE network call on the queue conditioned on the latest observations, ONE DDIM step from
+  ``k`` to ``k - tau`` (line 2-3), the guidance correction when a guide is set (line 4-5), then the now-clean
+  first action is popped and returned in environment units, and fresh noise is appended at level K (line 7).
+
+With no guide, ``step`` runs under ``torch.inference_mode`` (no autograd at all). The levels of the queue
+never change, so the DDIM coefficients are computed once per ``reset``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from radp_core.policy import Policy
+from radp_core.sampling import BaseSampler, Guide
+from radp_guide.step import GuidanceStepConfig
+
+__all__ = ["QueueSampler"]
+
+
+class QueueSampler(BaseSampler):
+    """RA-DP: one denoising step and one executed action per control tick, batched over B environments.
+
+    Args:
+        policy: a policy trained with ``noise_levels="mixed"`` (a DP-trained policy runs but was never trained
+            on staircase levels).
+        guide: optional cost callable on (B, H, D) environment-unit trajectories.
+        step: guidance step configuration; seed: noise generator seed.
+
+    Attributes:
+        queue: (B, H, D) noisy normalised actions after the latest ``reset``/``step``.
+        levels: (B, H) the queue's levels ``tau * (1..H)``.
+    """
+
+    def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
+                 seed: int = 0):
+        super().__init__(policy, guide=guide, step=step, seed=seed)
+        self.queue: torch.Tensor | None = None
+        self.levels: torch.Tensor | None = None
+
+    @torch.no_grad()
+    def reset(self, obs: torch.Tensor) -> None:
+        """Start an episode: obs (B, Do) environment units; fills the queue (H - 1 network calls)."""
+        obs = self._start(obs)
+        B, H, D, tau = obs.shape[0], self.H, self.D, self.tau
+        noise = self.policy.noise
+        x = self._noise(B, H, D)
+        queue = torch.empty(B, H, D)
+        queue[:, H - 1] = x[:, H - 1]
+        for m in range(H, 1, -1):  # level m*tau -> (m-1)*tau
+            k = torch.full((B, H), m * tau, dtype=torch.long)
+            x0 = self._x0(x, k)
+            x = noise.ddim_step(x, x0, k, k - tau)
+            queue[:, m - 2] = x[:, m - 2]
+        self.queue = queue
+        self.levels = (tau * torch.arange(1, H + 1, dtype=torch.long)).expand(B, H).contiguous()
+        self._c0, self._c1 = noise.ddim_coefficients(self.levels, self.levels - tau, queue)
+
+    def step(self, obs: torch.Tensor) -> torch.Tensor:
+        """One control tick: obs (B, Do) environment units -> action (B, D) environment units."""
+        if self.queue is None:
+            raise RuntimeError("call reset(obs) before step(obs)")
+        self._push(obs)
+        new = self._denoise(self.queue, self.levels, self._c0, self._c1)
+        action = self._emit(new[:, 0])
+        self.queue = torch.cat([new[:, 1:], self._noise(new.shape[0], 1, self.D)], dim=1)
+        return action

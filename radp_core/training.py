@@ -1,0 +1,305 @@
+"""Training with per-action noise levels (RA-DP, Section III-B) or one shared level (DP).
+
+Per batch, noise levels ``k`` (B, H) in 1..K are drawn by :func:`sample_levels`:
+
+- ``"mixed"`` (RA-DP): with probability ``mix_ratio`` a sequence gets independent levels per action,
+  otherwise the staircase ``tau, 2 tau, ..., K`` that the queue sampler feeds the network at every tick.
+- ``"shared"`` (DP): one level per sequence, the standard DDPM objective.
+
+Loss: MSE on the network's target, x0 for ``prediction="sample"`` (paper Eq. 3) or eps for ``"epsilon"``.
+Optimiser AdamW, linear warm-up then cosine decay, EMA of the weights (the EMA is what gets saved), seeded.
+
+Distributed: run the same script under ``torchrun --nproc_per_node N``; :func:`train` picks up
+``WORLD_SIZE``/``RANK`` from the environment, initialises ``gloo`` (CPU) or ``nccl`` (CUDA), wraps the network
+in DistributedDataParallel and gives each rank its own data stream; rank 0 logs and writes checkpoints.
+
+Outputs in ``out_dir``: ``metrics.csv`` (step, loss, lr, seconds), ``policy/`` (EMA weights,
+:meth:`Policy.from_pretrained` format) and ``train_state/`` (``state.safetensors`` + ``state.json``: raw and
+EMA weights, optimiser and LR-scheduler state, step, RNG), which ``resume=True`` continues from.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from safetensors.torch import load_file, save_file
+from torch.nn.parallel import DistributedDataParallel
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from tqdm.auto import tqdm
+
+from radp_core.policy import Policy
+
+__all__ = ["TrainConfig", "SequenceDataset", "sample_levels", "train"]
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings.
+
+    Attributes:
+        steps: optimiser steps (total, across a resume).
+        batch_size: sequences per step and per rank.
+        lr: peak learning rate; weight_decay: AdamW weight decay.
+        warmup_steps: linear warm-up steps before the cosine decay to 0.
+        ema_decay: EMA decay per step (saved weights are the EMA).
+        grad_clip: max gradient norm.
+        seed: seeds weights, data order and noise.
+        log_every: steps between metrics rows; checkpoint_every: steps between checkpoints (0 = only at end).
+        out_dir: output folder; resume: continue from ``out_dir/train_state`` if it exists.
+        device: ``"cpu"``, ``"cuda"`` or ``"auto"``.
+        progress: show a tqdm progress bar (rank 0).
+    """
+
+    steps: int = 3000
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-6
+    warmup_steps: int = 100
+    ema_decay: float = 0.995
+    grad_clip: float = 1.0
+    seed: int = 0
+    log_every: int = 50
+    checkpoint_every: int = 1000
+    out_dir: str = "runs/train"
+    resume: bool = False
+    device: str = "auto"
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.warmup_steps < 0 or self.checkpoint_every < 0:
+            raise ValueError("warmup_steps and checkpoint_every must be >= 0")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr must be a positive finite number, got {self.lr}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.device not in ("cpu", "cuda", "auto"):
+            raise ValueError(f"device must be 'cpu', 'cuda' or 'auto', got {self.device!r}")
+
+
+class SequenceDataset:
+    """Training windows cut from episodes.
+
+    Args:
+        obs: (T, Do) observations of all episodes concatenated (environment units).
+        actions: (T, D) actions, ``actions[t]`` taken after ``obs[t]`` (environment units).
+        episode_ends: (E,) exclusive end index of each episode in the concatenation (increasing, last = T).
+        horizon: H; n_obs_steps: N.
+
+    Sample t gives observations ``obs[t-N+1 .. t]`` and actions ``actions[t .. t+H-1]``, both padded by
+    repeating the first/last element of the episode.
+    """
+
+    def __init__(self, obs, actions, episode_ends, horizon: int, n_obs_steps: int):
+        obs = np.asarray(obs, dtype=np.float32)
+        actions = np.asarray(actions, dtype=np.float32)
+        ends = np.asarray(episode_ends, dtype=np.int64)
+        if obs.ndim != 2 or actions.ndim != 2 or obs.shape[0] != actions.shape[0]:
+            raise ValueError(
+                f"obs must be (T, Do) and actions (T, D) with the same T; got {obs.shape} and {actions.shape}"
+            )
+        if ends.ndim != 1 or ends.size == 0 or ends[-1] != obs.shape[0] or np.any(np.diff(ends) <= 0) or ends[0] <= 0:
+            raise ValueError(f"episode_ends must be increasing positive ends with the last = T={obs.shape[0]}")
+        if not (np.isfinite(obs).all() and np.isfinite(actions).all()):
+            raise ValueError("dataset obs/actions contain NaN or inf")
+        starts = np.concatenate([[0], ends[:-1]])
+        t = np.arange(obs.shape[0])
+        ep = np.searchsorted(ends, t, side="right")
+        s, e = starts[ep], ends[ep]
+        self.obs_idx = np.clip(t[:, None] + np.arange(-n_obs_steps + 1, 1)[None], s[:, None], None)
+        self.act_idx = np.clip(t[:, None] + np.arange(horizon)[None], None, e[:, None] - 1)
+        self.obs = torch.from_numpy(obs)
+        self.actions = torch.from_numpy(actions)
+
+    def __len__(self) -> int:
+        return self.obs_idx.shape[0]
+
+    def batch(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """idx (B,) -> obs (B, N, Do), actions (B, H, D)."""
+        i = idx.numpy()
+        return self.obs[self.obs_idx[i]], self.actions[self.act_idx[i]]
+
+
+def sample_levels(
+    B: int, H: int, K: int, mode: str, mix_ratio: float, generator: torch.Generator
+) -> torch.Tensor:
+    """Training noise levels (B, H) in 1..K; see the module docstring for the modes."""
+    if K % H:
+        raise ValueError(f"K={K} must be a multiple of H={H}")
+    if mode == "shared":
+        return torch.randint(1, K + 1, (B, 1), generator=generator).expand(B, H).contiguous()
+    if mode != "mixed":
+        raise ValueError(f"mode must be 'mixed' or 'shared', got {mode!r}")
+    indep = torch.randint(1, K + 1, (B, H), generator=generator)
+    stair = (K // H) * torch.arange(1, H + 1).expand(B, H)
+    pick = torch.rand(B, 1, generator=generator) < mix_ratio
+    return torch.where(pick, indep, stair)
+
+
+def _dist_info() -> tuple[int, int]:
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+def _lr_lambda(warmup: int, total: int):
+    def f(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = (step - warmup) / max(1, total - warmup)
+        return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+    return f
+
+
+def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    sd = opt.state_dict()
+    tensors, meta = {}, {"param_groups": sd["param_groups"], "state": {}}
+    for pid, st in sd["state"].items():
+        meta["state"][str(pid)] = []
+        for name, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"opt.{pid}.{name}"] = v.contiguous()
+                meta["state"][str(pid)].append(name)
+    return tensors, meta
+
+
+def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
+    state = {int(pid): {n: tensors[f"opt.{pid}.{n}"] for n in names} for pid, names in meta["state"].items()}
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def _save_state(path: Path, step: int, model, ema, opt, sched, gen: torch.Generator) -> None:
+    path.mkdir(parents=True, exist_ok=True)
+    tensors = {f"model.{k}": v.contiguous() for k, v in model.state_dict().items()}
+    tensors.update({f"ema.{k}": v.contiguous() for k, v in ema.module.state_dict().items()})
+    opt_t, opt_meta = _flatten_optimizer(opt)
+    tensors.update(opt_t)
+    tensors["rng.data"] = gen.get_state()
+    tensors["rng.torch"] = torch.get_rng_state()
+    tmp = path / "state.safetensors.tmp"
+    save_file(tensors, str(tmp))
+    os.replace(tmp, path / "state.safetensors")
+    (path / "state.json").write_text(
+        json.dumps({"step": step, "optimizer": opt_meta, "scheduler": sched.state_dict(),
+                    "ema_n_averaged": int(ema.n_averaged)})
+    )
+
+
+def _load_state(path: Path, model, ema, opt, sched, gen: torch.Generator) -> int:
+    tensors = load_file(str(path / "state.safetensors"))
+    meta = json.loads((path / "state.json").read_text())
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=True)
+    ema.module.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}, strict=True)
+    ema.n_averaged.fill_(meta["ema_n_averaged"])
+    opt.load_state_dict(_unflatten_optimizer(tensors, meta["optimizer"]))
+    sched.load_state_dict(meta["scheduler"])
+    gen.set_state(tensors["rng.data"])
+    torch.set_rng_state(tensors["rng.torch"])
+    return int(meta["step"])
+
+
+def train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Policy:
+    """Fit ``policy`` (normalisers included) on ``dataset``; returns the policy holding the EMA weights.
+
+    Runs unchanged under ``torchrun`` (DistributedDataParallel). Every rank returns the same weights.
+    """
+    rank, world = _dist_info()
+    device = torch.device("cuda" if config.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if config.device == "auto" else config.device))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    if device.type == "cuda" and world > 1:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    pc = policy.config
+    if dataset.obs.shape[1] != pc.obs_dim or dataset.actions.shape[1] != pc.action_dim:
+        raise ValueError(
+            f"dataset has obs_dim {dataset.obs.shape[1]} / action_dim {dataset.actions.shape[1]}, "
+            f"policy expects {pc.obs_dim} / {pc.action_dim}"
+        )
+    torch.manual_seed(config.seed)
+    policy.obs_normalizer.fit(dataset.obs)
+    policy.action_normalizer.fit(dataset.actions)
+    policy.to(device).train()
+    policy.model.requires_grad_(True)
+    model = policy.model
+    net = DistributedDataParallel(model) if world > 1 else model
+    ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay), use_buffers=True)
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config.warmup_steps, config.steps))
+    gen = torch.Generator().manual_seed(config.seed * 1009 + rank)
+    out = Path(config.out_dir)
+    start = 0
+    if config.resume and (out / "train_state" / "state.json").is_file():
+        start = _load_state(out / "train_state", model, ema, opt, sched, gen)
+    H, K = pc.horizon, policy.K
+    obs_n = policy.obs_normalizer
+    act_n = policy.action_normalizer
+    writer = None
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        fresh = start == 0 or not (out / "metrics.csv").exists()
+        f = open(out / "metrics.csv", "w" if fresh else "a", newline="")  # noqa: SIM115
+        writer = csv.writer(f)
+        if fresh:
+            writer.writerow(["step", "loss", "lr", "seconds"])
+    bar = tqdm(total=config.steps, initial=start, desc="train", disable=rank != 0 or not config.progress,
+               dynamic_ncols=True)
+    t0 = time.perf_counter()
+    running = 0.0
+    for step in range(start, config.steps):
+        idx = torch.randint(0, len(dataset), (config.batch_size,), generator=gen)
+        o, a = dataset.batch(idx)
+        o, x0 = obs_n.normalize(o.to(device)), act_n.normalize(a.to(device))
+        k = sample_levels(config.batch_size, H, K, pc.noise_levels, pc.mix_ratio, gen).to(device)
+        eps = torch.randn(x0.shape, generator=gen).to(device)
+        xk = policy.noise.add_noise(x0, k, eps)
+        pred = net(xk, k, o)
+        target = x0 if pc.prediction == "sample" else eps
+        loss = torch.nn.functional.mse_loss(pred, target)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        opt.step()
+        sched.step()
+        ema.update_parameters(model)
+        running += loss.item()
+        bar.update(1)
+        done = step + 1
+        if writer is not None and (done % config.log_every == 0 or done == config.steps):
+            n = config.log_every if done % config.log_every == 0 else done % config.log_every
+            writer.writerow([done, f"{running / n:.6f}", f"{sched.get_last_lr()[0]:.3e}",
+                             f"{time.perf_counter() - t0:.1f}"])
+            bar.set_postfix(loss=f"{running / n:.4f}")
+            running = 0.0
+        if rank == 0 and config.checkpoint_every and done % config.checkpoint_every == 0 and done < config.steps:
+            _save_state(out / "train_state", done, model, ema, opt, sched, gen)
+            _export(policy, ema, out / "policy")
+    bar.close()
+    if writer is not None:
+        f.close()
+    if rank == 0:
+        _save_state(out / "train_state", config.steps, model, ema, opt, sched, gen)
+    model.load_state_dict(ema.module.state_dict())
+    policy.eval()
+    if rank == 0:
+        policy.save_pretrained(out / "policy")
+    if world > 1:
+        dist.barrier()
+    return policy
+
+
+def _export(policy: Policy, ema: AveragedModel, path: Path) -> None:
+    raw = {k: v.clone() for k, v in policy.model.state_dict().items()}
+    policy.model.load_state_dict(ema.module.state_dict())
+    policy.save_pretrained(path)
+    policy.model.load_state_dict(raw)

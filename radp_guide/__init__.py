@@ -1,0 +1,33 @@
+"""radp_guide: composable differentiable guidance constraints and the guidance step.
+
+Depends on torch (and pytorch-kinematics / python-fcl for the arm); never imports radp_core or radp_bench.
+"""
+
+from radp_guide.step import GuidanceStepConfig, StepResult, guidance_step
+from radp_guide.terms import (
+    AccelLimit,
+    Repel,
+    Scaled,
+    SpeedLimit,
+    Spheres,
+    Sum,
+    Term,
+    Through,
+    Waypoint,
+    WorkspaceBox,
+)
+
+
+def __getattr__(name):  # FK pulls in pytorch-kinematics and MetaWorld's assets: import it on first use
+    if name in ("ForwardKinematics", "JointCollision", "sawyer_chain"):
+        from radp_guide import kinematics
+
+        return getattr(kinematics, name)
+    raise AttributeError(name)
+
+
+__all__ = [
+    "AccelLimit", "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "Repel", "Scaled", "Spheres",
+    "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Waypoint", "WorkspaceBox", "guidance_step",
+    "sawyer_chain",
+]

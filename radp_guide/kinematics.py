@@ -1,0 +1,168 @@
+"""Forward kinematics (pytorch-kinematics) and joint-space collision guidance for the Sawyer arm.
+
+The Sawyer chain is built at run time from MetaWorld's own assets: a robot-only MJCF that includes
+MetaWorld's ``basic_scene.xml``, ``xyz_base_dependencies.xml`` and ``xyz_base.xml`` (the arm on its
+pedestal, no task objects, whose free joints pytorch-kinematics cannot parse). Only the XML text is built;
+nothing is written into the installed package. Joints ``right_j0 .. right_j6`` (radians); the chain ends at
+``right_hand``. Frames are in MetaWorld's world frame (metres).
+
+Sphere approximation of the arm (:data:`SAWYER_SEGMENTS`): the arm is covered by the segments between
+consecutive frame origins ``right_l0 -> right_l1 -> ... -> right_l6 -> right_hand``; each segment is a
+capsule of the listed radius (used exactly by the fcl checks in :mod:`radp_guide.collision`) and, for
+guidance, ``spheres_per_segment`` spheres of that radius evenly spaced along it (end points included).
+The radii are conservative estimates of the link shells (5 to 8 cm).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import os
+
+import torch
+
+from radp_guide.terms import Spheres, Term, _dist
+
+__all__ = [
+    "SAWYER_JOINTS", "SAWYER_FRAMES", "SAWYER_SEGMENTS", "sawyer_mjcf", "sawyer_chain", "ForwardKinematics",
+    "JointCollision",
+]
+
+SAWYER_JOINTS = tuple(f"right_j{i}" for i in range(7))
+SAWYER_FRAMES = (*(f"right_l{i}" for i in range(7)), "right_hand")
+#: (from frame, to frame, capsule radius in metres)
+SAWYER_SEGMENTS = (
+    ("right_l0", "right_l1", 0.08),
+    ("right_l1", "right_l2", 0.07),
+    ("right_l2", "right_l3", 0.07),
+    ("right_l3", "right_l4", 0.06),
+    ("right_l4", "right_l5", 0.06),
+    ("right_l5", "right_l6", 0.05),
+    ("right_l6", "right_hand", 0.05),
+)
+
+_ROBOT_ONLY = """<mujoco>
+  <include file="../scene/basic_scene.xml"/>
+  <include file="../objects/assets/xyz_base_dependencies.xml"/>
+  <worldbody><include file="../objects/assets/xyz_base.xml"/></worldbody>
+</mujoco>"""
+
+
+def sawyer_mjcf() -> tuple[str, str]:
+    """(robot-only MJCF text, the folder its relative includes resolve from: MetaWorld's assets/sawyer_xyz)."""
+    try:
+        import metaworld
+    except ImportError as e:  # pragma: no cover - metaworld is a dependency of the project
+        raise ImportError("the Sawyer model is built from MetaWorld's assets: pip install metaworld") from e
+    return _ROBOT_ONLY, os.path.join(os.path.dirname(metaworld.__file__), "assets", "sawyer_xyz")
+
+
+@functools.lru_cache(maxsize=4)
+def _chain(dtype: torch.dtype):
+    import pytorch_kinematics as pk
+
+    xml, folder = sawyer_mjcf()
+    with contextlib.chdir(folder):  # MuJoCo resolves <include> relative to the working directory here
+        chain = pk.build_serial_chain_from_mjcf(xml, "right_hand")
+    return chain.to(dtype=dtype)
+
+
+def sawyer_chain(dtype: torch.dtype = torch.float32):
+    """The Sawyer arm as a ``pytorch_kinematics.SerialChain`` (cached per dtype)."""
+    return _chain(dtype)
+
+
+class ForwardKinematics:
+    """Batched FK: joint trajectories (B, H, J) radians -> frame positions in metres.
+
+    Args:
+        chain: a pytorch-kinematics serial chain (default: :func:`sawyer_chain` in float32).
+        link: frame name for ``__call__`` (default the chain's end, ``right_hand``).
+
+    ``__call__(q)`` returns (B, H, 3) positions of ``link``; :meth:`positions` returns (B, H, F, 3) for
+    several frames. (B, H) is flattened to (B*H,) for one batched FK call, then reshaped back.
+    """
+
+    def __init__(self, chain=None, link: str = "right_hand"):
+        self.chain = chain if chain is not None else sawyer_chain()
+        self.joints = tuple(self.chain.get_joint_parameter_names())
+        self.in_dim = len(self.joints)
+        self.link = link
+        names = set(self.chain.get_frame_names(exclude_fixed=False))
+        if link not in names:
+            raise ValueError(f"link {link!r} is not a frame of the chain; frames: {sorted(names)}")
+
+    def _check(self, q: torch.Tensor) -> None:
+        if q.ndim != 3 or q.shape[-1] != self.in_dim:
+            raise ValueError(f"joint trajectory must have shape (B, H, {self.in_dim}) in radians, got {tuple(q.shape)}")
+
+    def positions(self, q: torch.Tensor, frames: tuple[str, ...]) -> torch.Tensor:
+        """q (B, H, J) radians -> (B, H, F, 3) metres for the named frames."""
+        self._check(q)
+        B, H, J = q.shape
+        chain = self.chain
+        if chain.dtype != q.dtype or chain.device != str(q.device) and chain.device != q.device:
+            chain = chain.to(dtype=q.dtype, device=q.device)
+        tf = chain.forward_kinematics(q.reshape(B * H, J), end_only=False)
+        missing = [f for f in frames if f not in tf]
+        if missing:
+            raise ValueError(f"frames {missing} not in the chain's FK output {sorted(tf)}")
+        pos = torch.stack([tf[f].get_matrix()[:, :3, 3] for f in frames], dim=1)
+        return pos.reshape(B, H, len(frames), 3)
+
+    def __call__(self, q: torch.Tensor) -> torch.Tensor:
+        return self.positions(q, (self.link,))[:, :, 0]
+
+
+def segment_spheres(points: torch.Tensor, n: int) -> torch.Tensor:
+    """points (..., S+1, 3) segment end points -> (..., S*n, 3) sphere centres evenly spaced on each segment."""
+    t = torch.linspace(0.0, 1.0, n, dtype=points.dtype, device=points.device).view(n, 1)
+    a, b = points[..., :-1, :].unsqueeze(-2), points[..., 1:, :].unsqueeze(-2)  # (..., S, 1, 3)
+    return (a + (b - a) * t).flatten(-3, -2)
+
+
+class JointCollision(Term):
+    """Keep the whole arm clear of obstacle spheres, for joint-space trajectories (B, H, 7) radians.
+
+    FK maps each configuration to the arm's collision spheres (see the module docstring), and each pair
+    (arm sphere i, obstacle j) costs ``omega * (relu(margin - s_ij) / margin)^2`` with the signed distance
+    ``s_ij = ||p_i - c_j|| - r_i - R_j`` (metres). Slots ``centers``, ``radii``, ``velocities`` update the
+    obstacles.
+
+    Args:
+        obstacles: :class:`~radp_guide.terms.Spheres`; fk: :class:`ForwardKinematics` (Sawyer by default);
+        margin: metres; omega: weight; spheres_per_segment: >= 2; segments: (from, to, radius) triples.
+    """
+
+    slots = ("centers", "radii", "velocities")
+
+    def __init__(self, obstacles: Spheres, fk: ForwardKinematics | None = None, margin: float = 0.05,
+                 omega: float = 1.0, spheres_per_segment: int = 3, segments=SAWYER_SEGMENTS, name: str | None = None):
+        super().__init__(name)
+        if not isinstance(obstacles, Spheres):
+            raise ValueError(f"JointCollision needs a Spheres obstacle set, got {type(obstacles).__name__}")
+        if spheres_per_segment < 2:
+            raise ValueError(f"spheres_per_segment must be >= 2, got {spheres_per_segment}")
+        if not margin > 0:
+            raise ValueError(f"margin must be > 0 metres, got {margin}")
+        self.obstacles, self.margin, self.omega = obstacles, float(margin), float(omega)
+        self.fk = fk or ForwardKinematics()
+        self.dim = self.fk.in_dim
+        self.frames = (segments[0][0], *(s[1] for s in segments))
+        self.n = spheres_per_segment
+        self.link_radii = torch.tensor([s[2] for s in segments]).repeat_interleave(spheres_per_segment)
+
+    def _set(self, key, value):
+        self.obstacles.set(**{key: value})
+
+    def arm_spheres(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """q (B, H, J) -> centres (B, H, S, 3) metres and radii (S,) metres of the arm's spheres."""
+        pts = self.fk.positions(q, self.frames)
+        return segment_spheres(pts, self.n), self.link_radii.to(q)
+
+    def _cost(self, traj):
+        B, H, _ = traj.shape
+        p, r = self.arm_spheres(traj)  # (B, H, S, 3), (S,)
+        c, R = self.obstacles.predicted(H, traj)  # (b, H, M, 3), (b, 1, M)
+        s = _dist(p.unsqueeze(3), c.unsqueeze(2)) - r.view(1, 1, -1, 1) - R.unsqueeze(2)
+        return self.omega * (torch.relu(self.margin - s) / self.margin).pow(2).sum((-1, -2))

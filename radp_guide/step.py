@@ -1,0 +1,115 @@
+"""The guidance step: the one place where a cost and its gradient become a correction.
+
+Given, per batch element b, the guidance cost ``f_b`` (a scalar >= 0) and its gradient ``g_b`` with respect to
+the noisy action queue, the correction subtracted from the queue after the DDIM step is
+
+- ``rule="polyak"`` (Shen et al., 2024): ``delta_b = eta * f_b / ||g_b||^2 * g_b``. For a locally linear cost
+  this is the step that would bring ``f_b`` to zero; its norm is ``eta * f_b / ||g_b||``.
+- ``rule="literal"`` (RA-DP's Algorithm 1, line 5): ``delta_b = eta * g_b / ||g_b||^2``, norm ``eta / ||g_b||``.
+
+Properties worth knowing (tested in ``tests/test_guidance_step.py``):
+
+- The literal step grows without bound as ``||g|| -> 0``: far from every obstacle the gradient of a smooth cost
+  vanishes and the literal step explodes. It must not be used without ``max_norm``.
+- With a cost whose tail never reaches zero, e.g. the paper's sigmoid repulsion ``omega * sigmoid(-lambda *
+  (d^2 - r^2))``, far away ``||g|| ~ 2 lambda d f``, so the Polyak step has norm ``~ eta / (2 lambda d)``: it
+  does *not* vanish with distance and pushes the trajectory on every tick. Costs with compact support (zero
+  beyond a margin, such as ``Repel(form="metric")``) give ``f = 0`` and therefore no step at all away from
+  obstacles, so they are the default. For tail costs set ``min_cost`` (the cost below which no step is made).
+
+Safeguards of both rules, each per batch element (one environment's gradient never scales another's):
+no step when ``f <= min_cost``, when ``f`` or ``g`` is non-finite, or when ``||g|| <= min_grad_norm``; the
+step norm is capped at ``max_norm``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+
+__all__ = ["GuidanceStepConfig", "StepResult", "guidance_step", "SKIP_REASONS"]
+
+#: codes of :attr:`StepResult.reason`
+SKIP_REASONS = {0: "applied", 1: "zero cost", 2: "non-finite cost or gradient", 3: "gradient too small"}
+
+
+@dataclass
+class GuidanceStepConfig:
+    """Step-size rule.
+
+    Attributes:
+        eta: step size (dimensionless for Polyak; squared queue units for the literal rule).
+        rule: ``"polyak"`` or ``"literal"``.
+        max_norm: cap on ``||delta_b||`` per batch element, in the queue's (normalised) units; ``inf`` disables.
+        min_grad_norm: no step when ``||g_b||`` is at or below this.
+        min_cost: no step when ``f_b`` is at or below this (0 for compact-support costs).
+    """
+
+    eta: float = 1.0
+    rule: str = "polyak"
+    max_norm: float = 1.0
+    min_grad_norm: float = 1e-8
+    min_cost: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.eta) and self.eta >= 0):
+            raise ValueError(f"eta must be a finite number >= 0, got {self.eta}")
+        if self.rule not in ("polyak", "literal"):
+            raise ValueError(f"rule must be 'polyak' or 'literal', got {self.rule!r}")
+        if not self.max_norm > 0:
+            raise ValueError(f"max_norm must be > 0 (queue units; inf disables the cap), got {self.max_norm}")
+        if not (self.min_grad_norm >= 0 and self.min_cost >= 0):
+            raise ValueError("min_grad_norm and min_cost must be >= 0")
+
+
+class StepResult(NamedTuple):
+    """delta: like ``grad``, to subtract; applied: (B,) bool; reason: (B,) int codes (:data:`SKIP_REASONS`)."""
+
+    delta: torch.Tensor
+    applied: torch.Tensor
+    reason: torch.Tensor
+
+
+def guidance_step(cost: torch.Tensor, grad: torch.Tensor, config: GuidanceStepConfig) -> StepResult:
+    """Turn per-element costs and gradients into a correction.
+
+    Args:
+        cost: (B,) guidance cost per batch element.
+        grad: (B, ...) gradient of ``cost[b]`` with respect to element b of the queue.
+        config: :class:`GuidanceStepConfig`.
+
+    Returns:
+        :class:`StepResult`; ``delta`` is zero (and finite) wherever no step is made.
+    """
+    if cost.ndim != 1 or grad.shape[0] != cost.shape[0]:
+        raise ValueError(f"cost must be (B,) and grad (B, ...); got {tuple(cost.shape)} and {tuple(grad.shape)}")
+    B = cost.shape[0]
+    g = grad.reshape(B, -1)
+    finite = torch.isfinite(cost) & torch.isfinite(g).all(dim=1)
+    g = torch.where(finite.unsqueeze(1), g, torch.zeros_like(g))
+    f = torch.where(finite, cost, torch.zeros_like(cost))
+    # ||g|| computed after scaling by max |g| so that huge finite gradients neither overflow nor lose the direction
+    gmax = g.abs().amax(dim=1)
+    safe_max = torch.where(gmax > 0, gmax, torch.ones_like(gmax))
+    gs = g / safe_max.unsqueeze(1)
+    gs_norm = gs.norm(dim=1)
+    gnorm = gs_norm * gmax  # may be inf for gradients beyond the dtype's range: the step size is then 0
+    has_cost = f > config.min_cost
+    big_enough = gnorm > config.min_grad_norm
+    applied = finite & has_cost & big_enough
+    unit = gs / torch.where(applied, gs_norm, torch.ones_like(gs_norm)).unsqueeze(1)
+    safe_gn = torch.where(applied, gnorm, torch.ones_like(gnorm))
+    if config.rule == "polyak":
+        size = config.eta * f / safe_gn
+    else:
+        size = config.eta / safe_gn
+    size = torch.where(applied, size.clamp(max=config.max_norm), torch.zeros_like(size))
+    delta = (unit * size.unsqueeze(1)).reshape(grad.shape)
+    reason = torch.zeros(B, dtype=torch.long, device=cost.device)
+    reason = torch.where(~big_enough & finite, torch.full_like(reason, 3), reason)
+    reason = torch.where(~has_cost & finite, torch.full_like(reason, 1), reason)
+    reason = torch.where(~finite, torch.full_like(reason, 2), reason)
+    return StepResult(delta, applied, reason)

@@ -1,0 +1,39 @@
+import numpy as np
+import pytest
+
+from radp_guide.collision import arm_clearance, capsule_sphere, point_clearance, sphere_sphere
+
+
+def _seg_dist(p0, p1, c):
+    d = p1 - p0
+    t = np.clip(np.dot(c - p0, d) / np.dot(d, d), 0, 1)
+    return np.linalg.norm(p0 + t * d - c)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_fcl_matches_analytic_sphere_and_capsule_distances(seed):
+    rng = np.random.default_rng(seed)
+    c1, c2 = rng.normal(size=3), rng.normal(size=3) + 2
+    r1, r2 = 0.1, 0.2
+    res = sphere_sphere(c1, r1, c2, r2)
+    assert not res.collision and res.error == ""
+    assert res.distance == pytest.approx(np.linalg.norm(c1 - c2) - r1 - r2, abs=1e-6)
+    p0, p1 = rng.normal(size=3), rng.normal(size=3)
+    c = rng.normal(size=3) * 3 + 3
+    res = capsule_sphere(p0, p1, 0.05, c, 0.1)
+    assert res.distance == pytest.approx(_seg_dist(p0, p1, c) - 0.15, abs=1e-6)
+
+
+def test_collisions_and_arm_clearance():
+    assert sphere_sphere([0, 0, 0], 0.1, [0.15, 0, 0], 0.1).collision
+    pts = np.array([[0, 0, 0], [0, 0, 1.0], [1.0, 0, 1.0]])
+    res = arm_clearance(pts, [0.05, 0.05], np.array([[0.5, 0, 1.3], [3, 3, 3]]), [0.1, 0.1])
+    assert res.pair == (1, 0) and res.distance == pytest.approx(0.3 - 0.15, abs=1e-6)
+    assert point_clearance([0, 0, 0], [[0, 0, 0.04]], [0.05]).collision
+
+
+def test_failures_are_reported_not_raised():
+    res = sphere_sphere([0, 0, 0], -1.0, [1, 0, 0], 0.1)  # fcl rejects or misbehaves: never raises
+    assert res.error or np.isfinite(res.distance)
+    res = arm_clearance(np.zeros((1, 3)), [0.1], [[0, 0, 0]], [float("nan")])
+    assert isinstance(res.distance, float)

@@ -1,0 +1,182 @@
+import pytest
+import torch
+from conftest import tiny_policy
+
+from radp_core import DiffusionPolicySampler, QueueSampler, make_sampler
+from radp_guide.step import GuidanceStepConfig
+
+
+def _policy(**kw):
+    p = tiny_policy(action_low=(-0.5, -0.5), action_high=(0.5, 0.5), **kw)
+    p.obs_normalizer.fit(torch.rand(100, 4) * 2 - 1)
+    p.action_normalizer.fit(torch.rand(100, 2) * 2 - 1)
+    return p
+
+
+class CountingNet(torch.nn.Module):
+    """Wraps the network to record calls and whether autograd was active."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net, self.calls, self.grad_modes = net, 0, []
+
+    def forward(self, *a):
+        self.calls += 1
+        self.grad_modes.append(torch.is_grad_enabled() and not torch.is_inference_mode_enabled())
+        return self.net(*a)
+
+
+def _obs(B=3):
+    return torch.rand(B, 4, generator=torch.Generator().manual_seed(B)) * 2 - 1
+
+
+class IdentityDenoiser(torch.nn.Module):
+    """x0 = x: a denoiser whose Jacobian is the identity, so guidance effects are easy to predict."""
+
+    def forward(self, x, levels, obs):
+        return x * 1.0
+
+
+@pytest.mark.parametrize("name", ["radp", "dp"])
+def test_actions_are_finite_inside_bounds_and_seeded(name):
+    p = _policy()
+    outs = []
+    for _ in range(2):
+        s = make_sampler(name, p, seed=7)
+        obs = _obs()
+        s.reset(obs)
+        outs.append(torch.stack([s.step(obs) for _ in range(20)]))
+    assert outs[0].shape == (20, 3, 2)
+    assert torch.equal(outs[0], outs[1])
+    assert torch.isfinite(outs[0]).all() and outs[0].abs().max() <= 0.5
+
+
+def test_queue_reset_levels_and_one_network_call_per_tick_without_autograd():
+    p = _policy()
+    p.model = CountingNet(p.model)
+    s = QueueSampler(p)
+    obs = _obs()
+    s.reset(obs)
+    assert p.model.calls == p.config.horizon - 1
+    assert s.levels.tolist()[0] == [4 * (h + 1) for h in range(8)]
+    p.model.calls, p.model.grad_modes = 0, []
+    for _ in range(5):
+        s.step(obs)
+    assert p.model.calls == 5 and not any(p.model.grad_modes)
+    assert s.queue.shape == (3, 8, 2)
+
+
+def test_queue_shifts_and_appends_fresh_noise():
+    p = _policy()
+    s = QueueSampler(p, seed=3)
+    obs = _obs(1)
+    s.reset(obs)
+    before = s.queue.clone()
+    s.step(obs)
+    # the new slot H-1 is fresh noise, not any of the old entries
+    assert not torch.isclose(s.queue[:, -1], before).all(-1).any()
+
+
+def test_dp_replans_every_action_horizon_with_h_calls():
+    p = _policy()
+    p.model = CountingNet(p.model)
+    s = DiffusionPolicySampler(p, action_horizon=4)
+    obs = _obs()
+    s.reset(obs)
+    for _ in range(8):
+        s.step(obs)
+    assert p.model.calls == 2 * 8  # two plans of H=8 DDIM steps
+
+
+def test_bad_inputs_raise_clear_errors():
+    p = _policy()
+    s = QueueSampler(p)
+    with pytest.raises(RuntimeError, match="reset"):
+        s.step(_obs())
+    with pytest.raises(ValueError, match=r"obs must have shape \(B, obs_dim=4\)"):
+        s.reset(torch.zeros(3, 5))
+    with pytest.raises(ValueError, match="batch dimension"):
+        s.reset(torch.zeros(4))
+    bad = _obs()
+    bad[1, 2] = float("nan")
+    with pytest.raises(ValueError, match="NaN or inf"):
+        s.reset(bad)
+    s.reset(_obs())
+    with pytest.raises(ValueError, match="batch size"):
+        s.step(_obs(2))
+    with pytest.raises(ValueError, match="action_horizon"):
+        DiffusionPolicySampler(p, action_horizon=9)
+    with pytest.raises(ValueError, match="unknown sampler"):
+        make_sampler("ddpm", p)
+    with pytest.raises(ValueError, match="needs a guide"):
+        make_sampler("guided-dp", p)
+
+
+def _run(s, n=6):
+    obs = _obs()
+    s.reset(obs)
+    return torch.stack([s.step(obs) for _ in range(n)])
+
+
+@pytest.mark.parametrize("name", ["radp", "guided-dp"])
+def test_guidance_moves_actions_towards_lower_cost(name):
+    p = _policy()
+    p.model = IdentityDenoiser()
+    target = torch.tensor([0.4, -0.4])
+
+    def guide(traj):  # pull every action towards target
+        return (traj - target).pow(2).sum((-1, -2))
+
+    free = _run(make_sampler("radp" if name == "radp" else "dp", p, seed=1))
+    guided_s = make_sampler(name, p, guide=guide, step=GuidanceStepConfig(eta=1.0, max_norm=10.0), seed=1)
+    guided = _run(guided_s)
+    d_free = (free - target).norm(dim=-1).mean()
+    d_guided = (guided - target).norm(dim=-1).mean()
+    assert d_guided < 0.85 * d_free
+    assert guided_s.stats.guided > 0
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf_grad", "zero", "raises", "wrong_shape"])
+@pytest.mark.parametrize("name", ["radp", "guided-dp"])
+def test_bad_guides_fall_back_to_unguided_update(name, bad):
+    p = _policy()
+
+    def guide(traj):
+        if bad == "nan":
+            return traj.sum((-1, -2)) * float("nan")
+        if bad == "inf_grad":
+            return (traj.sum((-1, -2)) * 1e30) ** 20
+        if bad == "zero":
+            return 0 * traj.sum((-1, -2))
+        if bad == "raises":
+            raise RuntimeError("guide bug")
+        return traj.sum()
+
+    base = _run(make_sampler("radp" if name == "radp" else "dp", p, seed=2))
+    s = make_sampler(name, p, guide=guide, seed=2)
+    with pytest.warns(RuntimeWarning) if bad in ("raises", "wrong_shape") else _nullcontext():
+        out = _run(s)
+    assert torch.isfinite(out).all() and out.abs().max() <= 0.5
+    torch.testing.assert_close(out, base)  # the unguided update, exactly
+    assert s.stats.guided == 0 and sum(s.stats.skipped.values()) > 0
+
+
+def test_guide_receives_levels_when_it_asks_for_them():
+    p = _policy()
+    seen = []
+
+    def guide(traj, levels):
+        seen.append(levels.clone())
+        return traj.pow(2).sum((-1, -2))
+
+    s = QueueSampler(p, guide=guide)
+    _run(s, 2)
+    assert seen and seen[0][0].tolist() == [4 * (h + 1) for h in range(8)]
+
+
+class _nullcontext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False

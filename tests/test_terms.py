@@ -1,0 +1,249 @@
+"""Guidance terms: gradients (gradcheck, sympy references), algebra properties, data slots, bad input."""
+
+import math
+
+import numpy as np
+import pytest
+import sympy as sp
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from radp_guide import AccelLimit, Repel, SpeedLimit, Spheres, Sum, Waypoint, WorkspaceBox
+
+D64 = torch.float64
+
+
+def _traj(B=2, H=5, seed=0, scale=0.1):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(B, H, 3, generator=g, dtype=D64) * scale).requires_grad_(True)
+
+
+def _terms():
+    sph = Spheres(torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.05, 0.0]], dtype=D64), torch.tensor([0.05, 0.04]),
+                  velocities=torch.tensor([[0.1, 0.0, 0.0], [0.0, 0.0, 0.0]]), dt=0.1)
+    return {
+        "repel_metric": Repel(sph, form="metric", margin=0.2),
+        "repel_sigmoid": Repel(sph, form="sigmoid"),
+        "waypoint_any": Waypoint(torch.tensor([[0.05, 0.0, 0.02]], dtype=D64), tol=0.01),
+        "waypoint_steps": Waypoint(torch.tensor([[0.05, 0.0, 0.02], [0.0, 0.1, 0.0]], dtype=D64), steps=[1, 3]),
+        "speed": SpeedLimit(v_max=0.3, dt=0.1, current=torch.zeros(3)),
+        "accel": AccelLimit(a_max=2.0, dt=0.1, current=torch.zeros(3), previous=torch.zeros(3)),
+        "box": WorkspaceBox([-0.05, -0.05, -0.05], [0.05, 0.05, 0.05]),
+    }
+
+
+@pytest.mark.parametrize("name", list(_terms()))
+def test_gradcheck_each_term(name):
+    term = _terms()[name]
+    x = _traj()
+    assert torch.autograd.gradcheck(lambda t: term.per_step(t), (x,), eps=1e-6, atol=1e-5)
+    assert term(x).shape == (2,) and term.per_step(x).shape == (2, 5)
+
+
+def test_gradcheck_sums_and_scaled_sums():
+    t = _terms()
+    guide = t["repel_metric"] + 0.5 * t["waypoint_any"] + t["speed"] * 2.0 + sum([t["box"], t["accel"]])
+    x = _traj()
+    assert torch.autograd.gradcheck(lambda y: guide(y), (x,), eps=1e-6, atol=1e-5)
+
+
+# ---------------------------------------------------------------------- sympy references
+def _sympy_grad(expr_fn, x_np):
+    """Symbolic gradient of a scalar expression of a (H, 3) trajectory, evaluated at x_np."""
+    H = x_np.shape[0]
+    X = sp.Matrix(H, 3, lambda i, j: sp.Symbol(f"x_{i}_{j}", real=True))
+    f = expr_fn(X)
+    grad = [sp.diff(f, X[i, j]) for i in range(H) for j in range(3)]
+    fn = sp.lambdify(list(X), [f, *grad], "math")
+    out = fn(*x_np.reshape(-1).tolist())
+    return out[0], np.array(out[1:]).reshape(H, 3)
+
+
+def _check_against_sympy(term, expr_fn, seed):
+    x = _traj(B=1, H=4, seed=seed)
+    cost = term(x)
+    (g,) = torch.autograd.grad(cost.sum(), x)
+    f_ref, g_ref = _sympy_grad(expr_fn, x.detach()[0].numpy())
+    assert math.isclose(float(cost.detach()), f_ref, rel_tol=1e-9, abs_tol=1e-12)
+    np.testing.assert_allclose(g[0].numpy(), g_ref, rtol=1e-7, atol=1e-10)
+
+
+def _norm(v, eps=1e-6):
+    return sp.sqrt(sum(c**2 for c in v) + eps**2)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_repel_metric_matches_sympy(seed):
+    c, r, m = [0.02, -0.01, 0.0], 0.05, 0.3
+    term = Repel(Spheres(torch.tensor([c], dtype=D64), torch.tensor([r], dtype=D64)), form="metric", margin=m)
+
+    def expr(X):
+        out = 0
+        for i in range(X.rows):
+            s = _norm([X[i, j] - c[j] for j in range(3)]) - r
+            out += sp.Max(0, m - s) ** 2 / m**2
+        return out
+
+    _check_against_sympy(term, expr, seed)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_repel_sigmoid_matches_sympy(seed):
+    c, r, lam, om = [0.02, -0.01, 0.0], 0.05, 50.0, 100.0
+    term = Repel(Spheres(torch.tensor([c], dtype=D64), torch.tensor([r], dtype=D64)), form="sigmoid")
+
+    def expr(X):
+        out = 0
+        for i in range(X.rows):
+            d2 = sum((X[i, j] - c[j]) ** 2 for j in range(3))
+            out += om / (1 + sp.exp(lam * (d2 - r**2)))
+        return out
+
+    _check_against_sympy(term, expr, seed)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_waypoint_softmin_matches_sympy(seed):
+    p, tol, T, s = [0.05, 0.0, 0.02], 0.01, 1.0, 0.01
+    term = Waypoint(torch.tensor([p], dtype=D64), tol=tol, temperature=T, scale=s)
+
+    def expr(X):
+        c = [sp.Max(0, _norm([X[i, j] - p[j] for j in range(3)]) - tol) ** 2 / s**2 for i in range(X.rows)]
+        w = [sp.exp(-ci / T) for ci in c]
+        return sum(wi * ci for wi, ci in zip(w, c, strict=True)) / sum(w)
+
+    _check_against_sympy(term, expr, seed)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_speed_limit_matches_sympy(seed):
+    vmax, dt, cur = 0.3, 0.1, [0.01, 0.0, -0.02]
+    term = SpeedLimit(v_max=vmax, dt=dt, current=torch.tensor(cur, dtype=D64))
+
+    def expr(X):
+        prev = cur
+        out = 0
+        for i in range(X.rows):
+            v = _norm([X[i, j] - prev[j] for j in range(3)]) / dt
+            out += sp.Max(0, v - vmax) ** 2 / vmax**2
+            prev = [X[i, j] for j in range(3)]
+        return out
+
+    _check_against_sympy(term, expr, seed)
+
+
+# ---------------------------------------------------------------------- algebra properties
+floats = st.floats(min_value=-3.0, max_value=3.0, allow_nan=False)
+
+
+@settings(max_examples=25, deadline=None)
+@given(a=floats, b=floats, seed=st.integers(0, 1000))
+def test_linearity_of_values_and_gradients(a, b, seed):
+    t = _terms()
+    A, B = t["repel_metric"], t["waypoint_any"]
+    x = _traj(seed=seed)
+    lhs = (a * A + b * B)(x)
+    rhs = a * A(x) + b * B(x)
+    torch.testing.assert_close(lhs, rhs)
+    (gl,) = torch.autograd.grad(lhs.sum(), x)
+    (ga,) = torch.autograd.grad(A(x).sum(), x)
+    (gb,) = torch.autograd.grad(B(x).sum(), x)
+    scale = float((a * ga).abs().max() + (b * gb).abs().max()) + 1.0
+    torch.testing.assert_close(gl, a * ga + b * gb, rtol=1e-10, atol=1e-10 * scale)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 1000))
+def test_associativity_sum_builtin_and_flattening(seed):
+    t = _terms()
+    A, B, C = t["speed"], t["box"], t["waypoint_any"]
+    x = _traj(seed=seed)
+    torch.testing.assert_close(((A + B) + C)(x), (A + (B + C))(x))
+    torch.testing.assert_close(sum([A, B, C])(x), (A + B + C)(x))
+    assert len((A + B + C).terms) == 3 and isinstance(sum([A, B]), Sum)
+    # breakdown names each leaf and sums to the total
+    bd = (A + 2.0 * B + C).breakdown(x)
+    assert set(bd) == {"speed_limit", "workspace_box", "waypoint"}
+    torch.testing.assert_close(sum(bd.values()), (A + 2.0 * B + C)(x))
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 1000))
+def test_batch_equals_per_item_loop(seed):
+    guide = sum(_terms().values())
+    x = _traj(B=4, seed=seed).detach()
+    batched = guide(x)
+    looped = torch.cat([guide(x[i : i + 1]) for i in range(4)])
+    torch.testing.assert_close(batched, looped)
+
+
+@settings(max_examples=10, deadline=None)
+@given(cx=floats, cy=floats, seed=st.integers(0, 1000))
+def test_update_equals_rebuilding(cx, cy, seed):
+    new_c = torch.tensor([[cx * 0.05, cy * 0.05, 0.0]], dtype=D64)
+    repel = Repel(Spheres(torch.zeros(1, 3, dtype=D64), torch.tensor([0.05])), margin=0.2)
+    guide = repel + SpeedLimit(0.3, 0.1)
+    guide.update(centers=new_c, current=torch.full((3,), 0.01))
+    rebuilt = Repel(Spheres(new_c, torch.tensor([0.05])), margin=0.2) + SpeedLimit(
+        0.3, 0.1, current=torch.full((3,), 0.01)
+    )
+    x = _traj(seed=seed)
+    torch.testing.assert_close(guide(x), rebuilt(x))
+
+
+def test_weights_tensor_and_noise_level_callable():
+    t = _terms()["box"]
+    x = _traj(H=4)
+    w = torch.tensor([1.0, 0.0, 0.0, 2.0])
+    torch.testing.assert_close((w * t).per_step(x), t.per_step(x) * w)
+    levels = torch.tensor([[4, 8, 12, 16]] * 2)
+    anneal = t * (lambda k: 1.0 / k.to(D64))
+    torch.testing.assert_close(anneal.per_step(x, levels), t.per_step(x) / levels)
+    with pytest.raises(ValueError, match="levels"):
+        anneal(x)
+    with pytest.raises(ValueError, match="broadcast"):
+        (torch.ones(7) * t)(x)
+
+
+def test_dynamic_obstacle_is_extrapolated_along_the_horizon():
+    sph = Spheres(torch.zeros(1, 3), torch.tensor([0.05]), velocities=torch.tensor([[1.0, 0.0, 0.0]]), dt=0.1)
+    term = Repel(sph, margin=0.01)
+    H = 4
+    # a trajectory that sits exactly where the obstacle will be at each step is penalised at every step
+    traj = torch.stack([torch.tensor([0.1 * (h + 1), 0.0, 0.0]) for h in range(H)]).unsqueeze(0)
+    assert (term.per_step(traj) > 0).all()
+    assert (term.per_step(torch.zeros(1, H, 3))[0, 1:] == 0).all()
+
+
+@pytest.mark.parametrize("make,match", [
+    (lambda: Spheres(torch.zeros(1, 3), torch.tensor([-0.1])), "radii must be > 0"),
+    (lambda: Spheres(torch.zeros(1, 3), torch.tensor([0.0])), "radii must be > 0"),
+    (lambda: Spheres(torch.tensor([[float("nan"), 0, 0]]), torch.tensor([0.1])), "centers contains NaN"),
+    (lambda: Spheres(torch.tensor([[float("inf"), 0, 0]]), torch.tensor([0.1])), "centers contains NaN or inf"),
+    (lambda: Spheres(torch.zeros(1, 3), torch.tensor([50.0])), "millimetres"),
+    (lambda: Spheres(torch.zeros(1, 2), torch.tensor([0.1])), r"\(M, 3\)"),
+    (lambda: Waypoint(torch.zeros(1, 2)), r"\(P, 3\)"),
+    (lambda: SpeedLimit(v_max=0.0, dt=0.1), "v_max must be"),
+    (lambda: SpeedLimit(v_max=1.0, dt=-0.1), "dt must be"),
+    (lambda: AccelLimit(a_max=1.0, dt=0.0), "dt must be"),
+    (lambda: 0.5 * Repel(Spheres(torch.zeros(1, 3), torch.tensor([0.1]))) * float("nan"), "weight contains NaN"),
+    (lambda: WorkspaceBox([0, 0, 0], [0, 1, 1]), "lo < hi"),
+])
+def test_bad_construction_raises(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_bad_trajectories_and_updates_raise():
+    repel = Repel(Spheres(torch.zeros(1, 3), torch.tensor([0.1])))
+    with pytest.raises(ValueError, match=r"D=3"):
+        repel(torch.zeros(1, 4, 2))
+    with pytest.raises(ValueError, match=r"\(B, H, D\)"):
+        repel(torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="available slots"):
+        repel.update(waypoints=torch.zeros(1, 3))
+    with pytest.raises(ValueError, match="velocities must have the shape"):
+        repel.update(velocities=torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="different trajectory dimensions"):
+        repel + SpeedLimit(1.0, 0.1, dim=7)
