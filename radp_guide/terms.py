@@ -223,8 +223,9 @@ class Scaled(Term):
         super().__init__(name or term.name)
         if isinstance(term, Scaled) and not callable(term.weight) and not callable(weight):
             weight, term = _mul_weights(weight, term.weight), term.term
-        if not callable(weight):
-            weight = _as_tensor(weight, "weight")
+        if not callable(weight):  # python numbers are kept in float64 and cast to the costs' dtype on use
+            weight = _as_tensor(weight if torch.is_tensor(weight) else torch.tensor(weight, dtype=torch.float64),
+                                "weight")
         self.term, self.weight, self.dim = term, weight, term.dim
 
     def _w(self, like: torch.Tensor, levels: torch.Tensor | None) -> torch.Tensor:
@@ -261,7 +262,10 @@ class Scaled(Term):
 
 
 def _mul_weights(a, b):
-    return _as_tensor(a, "weight") * _as_tensor(b, "weight")
+    def t(w):
+        return w if torch.is_tensor(w) else torch.tensor(w, dtype=torch.float64)
+
+    return _as_tensor(t(a), "weight") * _as_tensor(t(b), "weight")
 
 
 def _per_step_breakdown(term: Term, traj, levels) -> dict[str, torch.Tensor]:
