@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -70,7 +70,11 @@ class EvalArgs:
     """environments simulated in lock-step (the samplers are batched)"""
     out: Path = Path("runs/eval.json")
     threads: int = 0
-    extra: dict[str, float] = field(default_factory=dict)
+    tune_etas: tuple[float, ...] = ()
+    """if given, pick eta (and the Repel form) per guided method by success on validation seeds first"""
+    tune_forms: tuple[str, ...] = ("metric",)
+    val_episodes: int = 20
+    """validation seeds 0 .. val_episodes-1 (disjoint from the test seeds)"""
 
 
 def collect_cmd(args: CollectArgs) -> None:
@@ -99,6 +103,7 @@ def train_cmd(args: TrainArgs) -> None:
         prediction="sample" if args.method == "radp" else "epsilon",
         action_low=tuple(space.low.tolist()), action_high=tuple(space.high.tolist()), task="reach-v3",
     )
+    torch.manual_seed(args.seed)  # the initial weights
     policy = Policy(pc, UNetConfig(down_dims=args.down_dims), ScheduleConfig(num_train_steps=args.num_train_steps))
     ds = SequenceDataset(obs, act, ends, args.horizon, args.n_obs_steps)
     tc = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,

@@ -141,7 +141,8 @@ class ConditionalUnet1D(nn.Module):
                     ]
                 )
             )
-            self.step_up.append(nn.ConvTranspose1d(E, E, 4, 2, 1))
+            # the step embedding only needs upsampling if another FiLM-ed block follows (the final conv has none)
+            self.step_up.append(nn.ConvTranspose1d(E, E, 4, 2, 1) if i < n - 2 else nn.Identity())
         d0 = config.down_dims[0]
         self.final = nn.Sequential(_ConvBlock(d0, d0, k, g), nn.Conv1d(d0, action_dim, 1))
 

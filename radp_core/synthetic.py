@@ -13,7 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["PointReachConfig", "PointReach", "expert_action", "collect_point_reach"]
+__all__ = [
+    "PointReachConfig", "PointReach", "expert_action", "collect_point_reach", "point_reach_policy", "train_point_reach",
+    "rollout", "expert_rollout",
+]
 
 
 @dataclass
@@ -75,3 +78,48 @@ def collect_point_reach(n_episodes: int, seed: int = 0, cfg: PointReachConfig | 
     act_t = torch.stack(act, 1).reshape(-1, 2).numpy()
     ends = np.arange(1, n_episodes + 1) * cfg.episode_len
     return obs_t, act_t, ends
+
+
+def point_reach_policy(horizon: int = 8, K: int = 32, noise_levels: str = "mixed"):
+    """A small policy sized for the point task (trains in well under a minute on 2 CPU cores)."""
+    from radp_core.network import UNetConfig
+    from radp_core.policy import Policy, PolicyConfig
+    from radp_core.schedule import ScheduleConfig
+
+    pc = PolicyConfig(obs_dim=4, action_dim=2, horizon=horizon, n_obs_steps=2, noise_levels=noise_levels,
+                      prediction="sample", action_low=(-1.5, -1.5), action_high=(1.5, 1.5), task="point-reach")
+    uc = UNetConfig(down_dims=(32, 64), step_embed_dim=32, cond_dim=64, kernel_size=3)
+    return Policy(pc, uc, ScheduleConfig(num_train_steps=K))
+
+
+def train_point_reach(out_dir: str, steps: int = 1000, seed: int = 0, n_episodes: int = 500, progress: bool = True):
+    """Collect expert demos and train an RA-DP policy on them; returns the trained policy (EMA weights)."""
+    from radp_core.training import SequenceDataset, TrainConfig, train
+
+    obs, act, ends = collect_point_reach(n_episodes, seed=seed)
+    policy = point_reach_policy()
+    ds = SequenceDataset(obs, act, ends, policy.config.horizon, policy.config.n_obs_steps)
+    cfg = TrainConfig(steps=steps, batch_size=128, lr=2e-3, warmup_steps=50, seed=seed, out_dir=out_dir,
+                      checkpoint_every=0, progress=progress)
+    return train(policy, ds, cfg)
+
+
+def rollout(sampler, env: PointReach, seed: int, steps: int | None = None) -> torch.Tensor:
+    """Run ``sampler`` on ``env`` from ``reset(seed)``; returns positions (T+1, B, 2)."""
+    obs = env.reset(seed)
+    sampler.reset(obs)
+    traj = [env.p.clone()]
+    for _ in range(steps or env.cfg.episode_len):
+        obs = env.step(sampler.step(obs))
+        traj.append(env.p.clone())
+    return torch.stack(traj)
+
+
+def expert_rollout(env: PointReach, seed: int, steps: int | None = None) -> torch.Tensor:
+    """The expert's positions (T+1, B, 2) from ``reset(seed)``."""
+    obs = env.reset(seed)
+    traj = [env.p.clone()]
+    for _ in range(steps or env.cfg.episode_len):
+        obs = env.step(expert_action(obs, env.cfg))
+        traj.append(env.p.clone())
+    return torch.stack(traj)
