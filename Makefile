@@ -6,6 +6,9 @@ STAMP := $(VENV)/.installed
 .PHONY: install demo test lint bench clean
 
 $(STAMP): pyproject.toml
+	# MuJoCo offscreen rendering on a CPU needs OSMesa (Debian's libosmesa6)
+	ls /usr/lib/*/libOSMesa.so.8 >/dev/null 2>&1 || (apt-get update -qq && apt-get install -y -qq libosmesa6) \
+		|| echo "warning: could not install libosmesa6; rendering tests will fail"
 	test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
 	# torch first, pinned, so pip takes the CPU wheel on disk instead of a multi-GB CUDA build.
 	$(BIN)/pip install -q torch==2.13.0
@@ -19,7 +22,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -x --durations=10
+	MUJOCO_GL=$${MUJOCO_GL:-osmesa} $(BIN)/python -m pytest -q --durations=10
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/replan_rate.py --json out.json

@@ -402,9 +402,11 @@ class Waypoint(Term):
     Args:
         points: (P, D) or (B, P, D) in the trajectory's units (slot ``points``).
         steps: optional (P,) horizon indices; tol: metres; temperature: dimensionless; scale: metres.
+
+    Slot ``active``: (P,) or (B, P) bool mask; an inactive point (e.g. one already passed) costs nothing.
     """
 
-    slots = ("points",)
+    slots = ("points", "active")
 
     def __init__(self, points, steps=None, tol: float = 0.01, temperature: float = 1.0, scale: float = 0.01,
                  dim: int = 3, name: str | None = None):
@@ -416,6 +418,7 @@ class Waypoint(Term):
         self.temperature = _positive(temperature, "temperature", "dimensionless")
         self.scale = _positive(scale, "scale", "metres")
         self.points = None
+        self.active = None
         self._set("points", points)
         if steps is not None:
             s = torch.as_tensor(steps, dtype=torch.long).reshape(-1)
@@ -425,6 +428,13 @@ class Waypoint(Term):
         self.steps = steps
 
     def _set(self, key, value):
+        if key == "active":
+            a = torch.as_tensor(value, dtype=torch.bool)
+            if a.shape[-1] != self.points.shape[-2] or a.ndim not in (1, 2):
+                raise ValueError(f"active must be a (P,) or (B, P) mask with P={self.points.shape[-2]}, "
+                                 f"got {tuple(a.shape)}")
+            self.active = a
+            return
         p = _as_tensor(value, "points")
         if p.ndim == 1:
             p = p.unsqueeze(0)
@@ -441,6 +451,8 @@ class Waypoint(Term):
         p = p.unsqueeze(0) if p.ndim == 2 else p  # (b, P, D)
         d = _dist(traj.unsqueeze(1), p.unsqueeze(2))  # (B, P, H)
         c = (torch.relu(d - self.tol) / self.scale).pow(2)
+        if self.active is not None:
+            c = c * self.active.to(device=traj.device).unsqueeze(-1)
         if self.steps is not None:
             if (self.steps >= H).any():
                 raise ValueError(f"{self.name}: steps {self.steps.tolist()} outside the horizon H={H}")

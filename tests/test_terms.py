@@ -247,3 +247,15 @@ def test_bad_trajectories_and_updates_raise():
         repel.update(velocities=torch.zeros(2, 3))
     with pytest.raises(ValueError, match="different trajectory dimensions"):
         repel + SpeedLimit(1.0, 0.1, dim=7)
+
+
+def test_waypoint_active_mask_switches_points_off():
+    wp = Waypoint(torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=D64))
+    x = torch.zeros(1, 3, 3, dtype=D64)
+    both = wp(x)
+    wp.update(active=torch.tensor([True, False]))
+    one = wp(x)
+    wp.update(active=torch.tensor([False, False]))
+    assert float(one) < float(both) and float(wp(x)) == 0.0
+    with pytest.raises(ValueError, match="mask"):
+        wp.update(active=torch.ones(3, dtype=torch.bool))

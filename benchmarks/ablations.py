@@ -1,0 +1,152 @@
+"""Ablations for docs/results.md: guidance step size (paper Fig. 5), obstacle speed (Fig. 6), one rendered rollout.
+
+    python benchmarks/ablations.py --what eta   --out docs/img     # trajectories for several eta, one moving obstacle
+    python benchmarks/ablations.py --what speed --out docs/img     # success / collision steps vs obstacle speed
+    python benchmarks/ablations.py --what gif   --out docs/img     # an RA-DP rollout, MuJoCo offscreen (MUJOCO_GL=osmesa)
+
+Each writes PNG/GIF files and a JSON of the numbers next to them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from radp_bench.envs import EE_MAX_SPEED, ReachObstacleEnv
+from radp_bench.evaluate import make_obstacle_guide, run_episodes, summarize
+from radp_core import Policy, make_sampler
+from radp_guide import GuidanceStepConfig
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str) -> dict:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 5))
+    numbers = {}
+    for i, eta in enumerate(etas):
+        method = "radp" if eta > 0 else "radp-unguided"
+        r = run_episodes(method, policy, [seed], "dynamic", speed, eta=eta, form=form, batch=1, record=True)[0]
+        tr = np.array(r.trajectory)
+        ax.plot(tr[:, 0], tr[:, 1], color=f"C{i}", label=f"eta={eta}: {'success' if r.success else r.failure}")
+        if i == 0:
+            ax.plot(tr[:, 3], tr[:, 4], "k:", label="obstacle centre")
+            hit = int(np.argmin(np.linalg.norm(tr[:, :3] - tr[:, 3:6], axis=1)))
+            ax.add_patch(plt.Circle((tr[hit, 3], tr[hit, 4]), 0.05, color="k", alpha=0.15))
+        numbers[str(eta)] = {"success": r.success, "failure": r.failure, "collision_steps": r.collision_steps,
+                             "min_clearance_m": r.min_clearance, "steps": r.steps}
+    env = ReachObstacleEnv("dynamic", obstacle_speed=speed)
+    obs, _ = env.reset(seed=seed)
+    ax.plot(*obs[3:5], "r*", ms=14, label="goal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(f"RA-DP, moving obstacle {speed} m/s (seed {seed}): guidance step size")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "eta_ablation.png", dpi=120)
+    return numbers
+
+
+def speed_ablation(policies, out: Path, speeds, episodes: int, seed: int, settings: dict) -> dict:
+    plt = _plt()
+    numbers = {}
+    seeds = list(range(seed, seed + episodes))
+    for m, pol in policies.items():
+        numbers[m] = []
+        for v in speeds:
+            s = summarize(run_episodes(m, pol, seeds, "dynamic", v, eta=settings[m]["eta"], form=settings[m]["form"],
+                                       batch=episodes, arm_check=False))
+            s["speed"], s["normalized_speed"] = v, v / EE_MAX_SPEED
+            numbers[m].append(s)
+            print(f"[speed] {m} {v} m/s: success {s['success']:.2f} collision steps {s['mean_collision_steps']:.2f}",
+                  flush=True)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for m, rows in numbers.items():
+        x = [r["normalized_speed"] for r in rows]
+        axes[0].errorbar(x, [r["success"] for r in rows],
+                         yerr=np.array([[r["success"] - r["success_ci95"][0], r["success_ci95"][1] - r["success"]]
+                                        for r in rows]).T, marker="o", capsize=3, label=m)
+        axes[1].plot(x, [r["mean_collision_steps"] for r in rows], marker="o", label=m)
+    axes[0].set_ylabel("success rate (95% Wilson)")
+    axes[1].set_ylabel("mean collision steps per episode")
+    for ax in axes:
+        ax.set_xlabel("obstacle speed / end-effector max speed (0.8 m/s)")
+        ax.legend()
+    fig.suptitle(f"Moving obstacle, {episodes} episodes per point (seeds {seed}..{seed + episodes - 1})")
+    fig.tight_layout()
+    fig.savefig(out / "speed_ablation.png", dpi=120)
+    return numbers
+
+
+def gif(policy, out: Path, seed: int, speed: float, eta: float, form: str) -> dict:
+    import imageio.v2 as imageio
+
+    env = ReachObstacleEnv("dynamic", obstacle_speed=speed, render_mode="rgb_array", render_size=(240, 240))
+    obs, _ = env.reset(seed=seed)
+    guide = make_obstacle_guide(1, env.dt, form)
+    sampler = make_sampler("radp", policy, guide=guide, step=GuidanceStepConfig(eta=eta))
+    o = torch.tensor(obs, dtype=torch.float32).view(1, -1)
+    sampler.reset(o)
+    frames, info, collisions = [env.render()], {}, 0
+    for t in range(env.max_episode_steps):
+        ob = env.obstacle_state()
+        guide.update(centers=torch.tensor(ob.center).view(1, 1, 3).float(),
+                     velocities=torch.tensor(ob.velocity).view(1, 1, 3).float())
+        obs, _, term, trunc, info = env.step(sampler.step(o)[0].numpy())
+        o = torch.tensor(obs, dtype=torch.float32).view(1, -1)
+        collisions += int(info["collision"])
+        if t % 2 == 0:
+            frames.append(env.render())
+        if term or trunc:
+            break
+    frames.append(env.render())
+    env.close()
+    imageio.mimsave(out / "rollout.gif", frames, duration=0.05, loop=0)
+    return {"seed": seed, "speed": speed, "steps": info.get("steps"), "success": bool(info.get("success")),
+            "collision_steps": collisions}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--what", choices=["eta", "speed", "gif"], required=True)
+    ap.add_argument("--radp-checkpoint", default="checkpoints/reach-v3-radp")
+    ap.add_argument("--dp-checkpoint", default="checkpoints/reach-v3-dp")
+    ap.add_argument("--out", default="docs/img")
+    ap.add_argument("--seed", type=int, default=20_000)
+    ap.add_argument("--speed", type=float, default=0.3)
+    ap.add_argument("--etas", type=float, nargs="+", default=[0.0, 0.25, 0.5, 1.0, 2.0])
+    ap.add_argument("--speeds", type=float, nargs="+", default=[0.05, 0.1, 0.2, 0.3, 0.5, 0.8])
+    ap.add_argument("--episodes", type=int, default=30)
+    ap.add_argument("--eta-radp", type=float, default=1.0)
+    ap.add_argument("--eta-dp", type=float, default=1.0)
+    ap.add_argument("--form", default="metric")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    radp = Policy.from_pretrained(args.radp_checkpoint)
+    if args.what == "eta":
+        res = eta_ablation(radp, out, args.seed, args.speed, args.etas, args.form)
+    elif args.what == "speed":
+        dp = Policy.from_pretrained(args.dp_checkpoint)
+        settings = {"radp": {"eta": args.eta_radp, "form": args.form}, "guided-dp": {"eta": args.eta_dp, "form": args.form}}
+        res = speed_ablation({"radp": radp, "guided-dp": dp}, out, args.speeds, args.episodes, args.seed, settings)
+    else:
+        res = gif(radp, out, args.seed, args.speed, args.eta_radp, args.form)
+    (out / f"{args.what}_ablation.json").write_text(json.dumps(res, indent=1, default=float) + "\n")
+    print(json.dumps(res, indent=1, default=float)[:2000])
+
+
+if __name__ == "__main__":
+    main()

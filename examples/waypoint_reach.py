@@ -1,0 +1,117 @@
+"""Reach the goal through a user-given waypoint while a sphere moves across the path, with one line of guidance.
+
+The RA-DP policy in ``checkpoints/reach-v3-radp`` was trained on obstacle-free demonstrations only; the
+waypoint, the moving obstacle and the speed limit are all imposed at run time::
+
+    guide = Repel(obstacle) + Waypoint(point) + 0.5 * SpeedLimit(v_max, dt)
+
+Run: ``python examples/waypoint_reach.py [--seed 3] [--out runs/waypoint_reach.png]`` (``make demo``).
+Prints success, closest approach to the waypoint, minimum clearance to the obstacle and tick latency, and
+writes a plot of the trajectory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from radp_bench.envs import ReachObstacleEnv
+from radp_core import Policy, QueueSampler
+from radp_guide import GuidanceStepConfig, Repel, SpeedLimit, Spheres, Waypoint
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", default="checkpoints/reach-v3-radp")
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--speed", type=float, default=0.2, help="obstacle speed, m/s")
+    ap.add_argument("--v-max", type=float, default=0.5, help="speed limit, m/s")
+    ap.add_argument("--offset", type=float, default=0.08, help="waypoint offset from the straight path, metres")
+    ap.add_argument("--eta", type=float, default=1.0)
+    ap.add_argument("--out", default="runs/waypoint_reach.png")
+    args = ap.parse_args()
+
+    policy = Policy.from_pretrained(args.checkpoint)
+    env = ReachObstacleEnv("dynamic", obstacle_speed=args.speed)
+    obs, info = env.reset(seed=args.seed)
+    start, goal = obs[:3].copy(), obs[3:].copy()
+    # a waypoint off the straight path: the midpoint, lifted by `offset` perpendicular to the path
+    path = goal - start
+    up = np.cross(path, np.cross([0.0, 0.0, 1.0], path))
+    up /= np.linalg.norm(up)
+    point = (start + goal) / 2 + args.offset * up
+
+    ob = info["obstacle"]
+    obstacle = Spheres(torch.tensor(ob["center"]).view(1, 3).float(), torch.tensor([ob["radius"]]).float(),
+                       velocities=torch.tensor(ob["velocity"]).view(1, 3).float(), dt=env.dt)
+    waypoint = Waypoint(torch.tensor(point).view(1, 3).float(), tol=0.01)
+    guide = Repel(obstacle) + waypoint + 0.5 * SpeedLimit(v_max=args.v_max, dt=env.dt)
+    sampler = QueueSampler(policy, guide=guide, step=GuidanceStepConfig(eta=args.eta), seed=0)
+
+    o = torch.tensor(obs, dtype=torch.float32).view(1, -1)
+    sampler.reset(o)
+    tcps, centers, ticks = [start], [ob["center"].copy()], []
+    closest, clearance, collisions, done = np.inf, np.inf, 0, False
+    for _ in range(env.max_episode_steps):
+        ob = env.obstacle_state()
+        guide.update(centers=torch.tensor(ob.center).view(1, 3).float(),
+                     velocities=torch.tensor(ob.velocity).view(1, 3).float(),
+                     current=torch.tensor(obs[:3]).float())
+        t0 = time.perf_counter()
+        action = sampler.step(o)
+        ticks.append((time.perf_counter() - t0) * 1e3)
+        obs, _, term, trunc, info = env.step(action[0].numpy())
+        o = torch.tensor(obs, dtype=torch.float32).view(1, -1)
+        tcps.append(obs[:3].copy())
+        centers.append(info["obstacle"]["center"].copy())
+        d_wp = float(np.linalg.norm(obs[:3] - point))
+        closest = min(closest, d_wp)
+        if d_wp < 0.02:
+            waypoint.update(active=torch.tensor([False]))  # passed: stop pulling back towards it
+        clearance = min(clearance, info["clearance"])
+        collisions += int(info["collision"])
+        if term or trunc:
+            done = term
+            break
+    success = done and collisions == 0 and closest < 0.03
+    print(f"success: {success} (goal reached {done}, collision steps {collisions}, "
+          f"waypoint {'passed' if closest < 0.03 else 'missed'})")
+    print(f"closest approach to the waypoint: {closest * 100:.1f} cm")
+    print(f"minimum clearance to the obstacle surface: {clearance * 100:.1f} cm")
+    print(f"tick latency: median {np.median(ticks):.2f} ms, p95 {np.percentile(ticks, 95):.2f} ms "
+          f"over {len(ticks)} ticks; guidance applied on {sampler.stats.guided} ticks")
+    _plot(np.array(tcps), np.array(centers), point, goal, env.obstacle_radius, Path(args.out))
+    print(f"plot: {args.out}")
+
+
+def _plot(tcps, centers, point, goal, radius, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
+    for ax, (i, j), labels in zip(axes, [(0, 1), (1, 2)], [("x (m)", "y (m)"), ("y (m)", "z (m)")], strict=True):
+        ax.plot(tcps[:, i], tcps[:, j], "-", color="C0", label="end-effector")
+        ax.plot(centers[:, i], centers[:, j], ":", color="C2", label="obstacle centre")
+        closest = int(np.argmin(np.linalg.norm(tcps[:, None] - centers[None], axis=-1).min(1)))
+        ax.add_patch(plt.Circle((centers[closest, i], centers[closest, j]), radius, color="C2", alpha=0.3))
+        ax.plot(*point[[i, j]], "k*", ms=12, label="waypoint")
+        ax.plot(*goal[[i, j]], "ro", label="goal")
+        ax.plot(*tcps[0, [i, j]], "bs", label="start")
+        ax.set_xlabel(labels[0])
+        ax.set_ylabel(labels[1])
+        ax.set_aspect("equal", adjustable="datalim")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("RA-DP: Repel(obstacle) + Waypoint(point) + 0.5 * SpeedLimit(v)")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+
+
+if __name__ == "__main__":
+    main()
