@@ -2,7 +2,7 @@
 
     python benchmarks/ablations.py --what eta   --out docs/img     # trajectories for several eta, one moving obstacle
     python benchmarks/ablations.py --what speed --out docs/img     # success / collision steps vs obstacle speed
-    python benchmarks/ablations.py --what gif   --out docs/img     # an RA-DP rollout, MuJoCo offscreen (MUJOCO_GL=osmesa)
+    MUJOCO_GL=osmesa python benchmarks/ablations.py --what gif --out docs/img  # one RA-DP rollout, rendered
 
 Each writes PNG/GIF files and a JSON of the numbers next to them.
 """
@@ -140,7 +140,8 @@ def main() -> None:
         res = eta_ablation(radp, out, args.seed, args.speed, args.etas, args.form)
     elif args.what == "speed":
         dp = Policy.from_pretrained(args.dp_checkpoint)
-        settings = {"radp": {"eta": args.eta_radp, "form": args.form}, "guided-dp": {"eta": args.eta_dp, "form": args.form}}
+        settings = {"radp": {"eta": args.eta_radp, "form": args.form},
+                    "guided-dp": {"eta": args.eta_dp, "form": args.form}}
         res = speed_ablation({"radp": radp, "guided-dp": dp}, out, args.speeds, args.episodes, args.seed, settings)
     else:
         res = gif(radp, out, args.seed, args.speed, args.eta_radp, args.form)
