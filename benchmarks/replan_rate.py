@@ -87,11 +87,11 @@ def main() -> None:
 
     def net_fwd():
         with torch.inference_mode():
-            policy.predict_x0(x, levels, hist)
+            policy.model(x, levels, hist)
 
     def net_fwd_bwd():
         xg = x.clone().requires_grad_(True)
-        out = policy.predict_x0(xg, levels, hist)
+        out = policy.model(xg, levels, hist)
         torch.autograd.grad(out.sum(), xg)
 
     radp = QueueSampler(policy, seed=0)

@@ -37,6 +37,10 @@ class MinMaxNormalizer(nn.Module):
         self.high.copy_(flat.max(0).values)
         return self
 
+    def affine(self, like: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(scale, offset), each (F,): ``data = normalised * scale + offset`` (constant dims: scale 1)."""
+        return self._scale_offset(self.low if like is None else like)
+
     def _scale_offset(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         low, high = self.low.to(like), self.high.to(like)
         rng = high - low

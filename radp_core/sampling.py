@@ -83,13 +83,16 @@ class BaseSampler:
         self.K, self.tau = policy.K, policy.tau
         lo, hi = policy.action_bounds()
         self._lo, self._hi = lo, hi
+        # the normalisers are fixed while sampling: precompute their affine maps once (hot path)
+        self._obs_scale, self._obs_offset = policy.obs_normalizer.affine()
+        self._act_scale, self._act_offset = policy.action_normalizer.affine()
         self._hist: torch.Tensor | None = None  # (B, N, Do) normalised observations
         self._last_action: torch.Tensor | None = None
 
     # ------------------------------------------------------------------ observations
     def _start(self, obs: torch.Tensor) -> torch.Tensor:
         obs = self.policy.check_obs(obs)
-        o = self.policy.obs_normalizer.normalize(obs)
+        o = (obs - self._obs_offset) / self._obs_scale
         self._hist = o.unsqueeze(1).expand(-1, self.N, -1).contiguous()
         self._last_action = None
         return obs
@@ -100,7 +103,7 @@ class BaseSampler:
         obs = self.policy.check_obs(obs)
         if obs.shape[0] != self._hist.shape[0]:
             raise ValueError(f"obs has batch size {obs.shape[0]} but reset() was called with {self._hist.shape[0]}")
-        o = self.policy.obs_normalizer.normalize(obs)
+        o = (obs - self._obs_offset) / self._obs_scale
         self._hist = torch.cat([self._hist[:, 1:], o.unsqueeze(1)], dim=1)
 
     @property
@@ -128,7 +131,7 @@ class BaseSampler:
         with torch.enable_grad():
             x0 = self.policy.predict_x0(xg, levels, self._hist)
             try:
-                traj = self.policy.action_normalizer.unnormalize(x0)
+                traj = x0 * self._act_scale + self._act_offset
                 cost = self.guide(traj, levels=levels) if self._guide_takes_levels else self.guide(traj)
                 cost = torch.as_tensor(cost)
                 if cost.shape != (x.shape[0],):
@@ -147,8 +150,9 @@ class BaseSampler:
         res = guidance_step(cost, grad, self.step_config)
         n_applied = int(res.applied.sum())
         self.stats.guided += n_applied
-        for code in res.reason[~res.applied].tolist():
-            self.stats.skipped[SKIP_REASONS[code]] += 1
+        if n_applied < x.shape[0]:
+            for code in res.reason[~res.applied].tolist():
+                self.stats.skipped[SKIP_REASONS[code]] += 1
         return x0.detach(), (res.delta if n_applied else None)
 
     def _denoise(self, x: torch.Tensor, levels: torch.Tensor, c0: torch.Tensor, c1: torch.Tensor) -> torch.Tensor:
@@ -162,13 +166,13 @@ class BaseSampler:
     # ------------------------------------------------------------------ output
     def _emit(self, a_norm: torch.Tensor) -> torch.Tensor:
         """(B, D) normalised -> (B, D) environment units, finite and inside the action bounds."""
-        a = self.policy.action_normalizer.unnormalize(a_norm)
-        bad = ~torch.isfinite(a)
-        if bad.any():
+        a = torch.addcmul(self._act_offset, a_norm, self._act_scale)
+        if not bool(torch.isfinite(a).all()):  # never expected; repaired, counted, never emitted
+            bad = ~torch.isfinite(a)
             self.stats.repaired_actions += int(bad.sum())
             fallback = self._last_action if self._last_action is not None else (self._lo + self._hi) / 2
             a = torch.where(bad, fallback.expand_as(a), a)
-        a = torch.minimum(torch.maximum(a, self._lo), self._hi)
+        a = torch.clamp(a, self._lo, self._hi)
         self._last_action = a
         self.stats.ticks += 1
         return a

@@ -88,28 +88,18 @@ def guidance_step(cost: torch.Tensor, grad: torch.Tensor, config: GuidanceStepCo
         raise ValueError(f"cost must be (B,) and grad (B, ...); got {tuple(cost.shape)} and {tuple(grad.shape)}")
     B = cost.shape[0]
     g = grad.reshape(B, -1)
-    finite = torch.isfinite(cost) & torch.isfinite(g).all(dim=1)
-    g = torch.where(finite.unsqueeze(1), g, torch.zeros_like(g))
-    f = torch.where(finite, cost, torch.zeros_like(cost))
-    # ||g|| computed after scaling by max |g| so that huge finite gradients neither overflow nor lose the direction
+    # ||g|| after scaling by max |g|: huge finite gradients neither overflow nor lose their direction; any NaN or
+    # inf entry makes gnorm NaN, so one finiteness test covers cost, gradient and overflow
     gmax = g.abs().amax(dim=1)
-    safe_max = torch.where(gmax > 0, gmax, torch.ones_like(gmax))
-    gs = g / safe_max.unsqueeze(1)
+    gs = g / gmax.clamp_min(torch.finfo(g.dtype).tiny).unsqueeze(1)
     gs_norm = gs.norm(dim=1)
-    gnorm = gs_norm * gmax  # may be inf for gradients beyond the dtype's range: the step size is then 0
-    has_cost = f > config.min_cost
-    big_enough = gnorm > config.min_grad_norm
-    applied = finite & has_cost & big_enough
-    unit = gs / torch.where(applied, gs_norm, torch.ones_like(gs_norm)).unsqueeze(1)
-    safe_gn = torch.where(applied, gnorm, torch.ones_like(gnorm))
-    if config.rule == "polyak":
-        size = config.eta * f / safe_gn
-    else:
-        size = config.eta / safe_gn
-    size = torch.where(applied, size.clamp(max=config.max_norm), torch.zeros_like(size))
-    delta = (unit * size.unsqueeze(1)).reshape(grad.shape)
-    reason = torch.zeros(B, dtype=torch.long, device=cost.device)
-    reason = torch.where(~big_enough & finite, torch.full_like(reason, 3), reason)
-    reason = torch.where(~has_cost & finite, torch.full_like(reason, 1), reason)
-    reason = torch.where(~finite, torch.full_like(reason, 2), reason)
+    gnorm = gs_norm * gmax
+    finite = torch.isfinite(cost) & torch.isfinite(gnorm)
+    has_cost = cost > config.min_cost
+    applied = finite & has_cost & (gnorm > config.min_grad_norm)
+    size = (config.eta * cost / gnorm) if config.rule == "polyak" else (config.eta / gnorm)
+    size = size.clamp(max=config.max_norm)
+    delta = torch.where(applied.unsqueeze(1), gs * (size / gs_norm).unsqueeze(1), torch.zeros_like(g))
+    delta = delta.reshape(grad.shape)
+    reason = torch.where(~finite, 2, torch.where(~has_cost, 1, torch.where(applied, 0, 3)))
     return StepResult(delta, applied, reason)

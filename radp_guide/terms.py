@@ -331,8 +331,11 @@ class Spheres:
         c, v = self.centers.to(like), self.velocities.to(like)
         if c.ndim == 2:
             c, v = c.unsqueeze(0), v.unsqueeze(0)
-        t = self.dt * torch.arange(1, H + 1, dtype=like.dtype, device=like.device)
-        centers = c.unsqueeze(1) + v.unsqueeze(1) * t.view(1, H, 1, 1)
+        key = (H, like.dtype, like.device)
+        if getattr(self, "_t_key", None) != key:  # the horizon's time offsets, cached (hot path)
+            self._t_key = key
+            self._t = (self.dt * torch.arange(1, H + 1, dtype=like.dtype, device=like.device)).view(1, H, 1, 1)
+        centers = c.unsqueeze(1) + v.unsqueeze(1) * self._t
         r = self.radii.to(like)
         r = r.unsqueeze(0) if r.ndim == 1 else r
         return centers, r.unsqueeze(1)
