@@ -21,7 +21,7 @@ import torch
 from radp_bench.data import expert_target
 from radp_bench.envs.reach_obstacle import ReachObstacleEnv
 from radp_core import Policy, make_sampler
-from radp_guide import GuidanceStepConfig, Repel, Spheres
+from radp_guide import GuidanceStepConfig, Repel, RepelSwept, Spheres
 from radp_guide.collision import arm_clearance
 from radp_guide.kinematics import SAWYER_FRAMES, SAWYER_SEGMENTS
 
@@ -75,9 +75,13 @@ def _arm_points(env: ReachObstacleEnv) -> np.ndarray:
     return np.stack([data.body(n).xpos for n in SAWYER_FRAMES])
 
 
-def make_obstacle_guide(B: int, dt: float, form: str = "metric", margin: float = 0.05) -> Repel:
-    """Sphere repulsion for B environments; update with ``guide.update(centers=(B,1,3), velocities=...)``."""
-    return Repel(Spheres(torch.zeros(B, 1, 3), torch.full((B, 1), 0.05), dt=dt), form=form, margin=margin)
+def make_obstacle_guide(B: int, dt: float, form: str = "metric", margin: float = 0.05, swept: bool = False):
+    """Sphere repulsion for B environments; update with ``guide.update(centers=(B,1,3), velocities=...)``.
+
+    ``swept=True`` adds :class:`~radp_guide.terms.RepelSwept` on the segments from the next action."""
+    sph = Spheres(torch.zeros(B, 1, 3), torch.full((B, 1), 0.05), dt=dt)
+    guide = Repel(sph, form=form, margin=margin)
+    return guide + RepelSwept(sph, form=form, margin=margin) if swept else guide
 
 
 def run_episodes(
@@ -93,6 +97,9 @@ def run_episodes(
     record: bool = False,
     arm_check: bool = True,
     sampler_seed: int = 0,
+    gradient: str = "network",
+    max_norm: float = 1.0,
+    swept: bool = False,
 ) -> list[EpisodeResult]:
     """Run ``len(seeds)`` episodes in batches of ``batch``; see the module docstring for the metrics."""
     if method not in METHODS:
@@ -102,11 +109,12 @@ def run_episodes(
     out: list[EpisodeResult] = []
     for i in range(0, len(seeds), batch):
         out += _run_batch(method, policy, seeds[i : i + batch], obstacle, obstacle_speed, eta, form, margin, record,
-                          arm_check, sampler_seed)
+                          arm_check, sampler_seed, gradient, max_norm, swept)
     return out
 
 
-def _run_batch(method, policy, seeds, obstacle, speed, eta, form, margin, record, arm_check, sampler_seed):
+def _run_batch(method, policy, seeds, obstacle, speed, eta, form, margin, record, arm_check, sampler_seed, gradient,
+               max_norm, swept):
     B = len(seeds)
     envs = [ReachObstacleEnv(obstacle, obstacle_speed=speed) for _ in range(B)]
     if policy is not None:
@@ -114,12 +122,12 @@ def _run_batch(method, policy, seeds, obstacle, speed, eta, form, margin, record
     res = [EpisodeResult(method, obstacle, s) for s in seeds]
     obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds, strict=True)])
     guided = method in ("radp", "guided-dp") and obstacle != "none"
-    guide = make_obstacle_guide(B, envs[0].dt, form, margin) if guided else None
+    guide = make_obstacle_guide(B, envs[0].dt, form, margin, swept) if guided else None
     sampler = None
     if method != "expert":
         name = {"radp": "radp", "radp-unguided": "radp", "guided-dp": "guided-dp" if guided else "dp", "dp": "dp"}
-        sampler = make_sampler(name[method], policy, guide=guide, step=GuidanceStepConfig(eta=eta),
-                               seed=sampler_seed)
+        sampler = make_sampler(name[method], policy, guide=guide, step=GuidanceStepConfig(eta=eta, max_norm=max_norm),
+                               seed=sampler_seed, gradient=gradient)
     active = np.ones(B, dtype=bool)
     prev = np.stack([env.tcp for env in envs])
     ticks: list[float] = []

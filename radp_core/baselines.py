@@ -28,8 +28,8 @@ class DiffusionPolicySampler(BaseSampler):
     """
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
-                 action_horizon: int = 8, seed: int = 0):
-        super().__init__(policy, guide=guide, step=step, seed=seed)
+                 action_horizon: int = 8, seed: int = 0, gradient: str = "network"):
+        super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient)
         if not isinstance(action_horizon, int) or not 1 <= action_horizon <= self.H:
             raise ValueError(f"action_horizon must be an int in [1, H={self.H}], got {action_horizon!r}")
         self.action_horizon = action_horizon

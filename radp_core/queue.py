@@ -39,8 +39,8 @@ class QueueSampler(BaseSampler):
     """
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
-                 seed: int = 0):
-        super().__init__(policy, guide=guide, step=step, seed=seed)
+                 seed: int = 0, gradient: str = "network"):
+        super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient)
         self.queue: torch.Tensor | None = None
         self.levels: torch.Tensor | None = None
 

@@ -62,6 +62,9 @@ class BaseSampler:
         guide: optional cost callable, see the module docstring.
         step: :class:`~radp_guide.step.GuidanceStepConfig` (eta, rule, cap).
         seed: seed of the sampler's own noise generator (same seed + same observations = same actions).
+        gradient: ``"network"`` (the paper: the cost's gradient w.r.t. the noisy queue, back-propagated through
+            the network) or ``"x0"`` (the gradient w.r.t. the predicted clean actions, no backward pass through
+            the network; the correction on x0 is carried into the DDIM update with its coefficient ``c0``).
     """
 
     def __init__(
@@ -70,7 +73,11 @@ class BaseSampler:
         guide: Guide | None = None,
         step: GuidanceStepConfig | None = None,
         seed: int = 0,
+        gradient: str = "network",
     ):
+        if gradient not in ("network", "x0"):
+            raise ValueError(f"gradient must be 'network' (through the network, the paper) or 'x0', got {gradient!r}")
+        self.gradient = gradient
         self.policy = policy.eval()
         self.policy.requires_grad_(False)
         self.guide = guide
@@ -127,9 +134,16 @@ class BaseSampler:
             delta: (B, H, D) correction to subtract from the DDIM update, or None if nothing was applied.
         """
         self.stats.network_calls += 1
-        xg = x.detach().requires_grad_(True)
+        if self.gradient == "network":
+            xg = x.detach().requires_grad_(True)
+            with torch.enable_grad():
+                x0 = self.policy.predict_x0(xg, levels, self._hist)
+        else:
+            with torch.inference_mode():
+                x0 = self.policy.predict_x0(x, levels, self._hist)
+            x0 = x0.clone().requires_grad_(True)  # leave inference mode: the cost's graph starts at x0
+            xg = x0
         with torch.enable_grad():
-            x0 = self.policy.predict_x0(xg, levels, self._hist)
             try:
                 traj = x0 * self._act_scale + self._act_offset
                 cost = self.guide(traj, levels=levels) if self._guide_takes_levels else self.guide(traj)
@@ -161,7 +175,9 @@ class BaseSampler:
             return c0 * self._x0(x, levels) + c1 * x
         x0, delta = self._x0_guided(x, levels)
         out = c0 * x0 + c1 * x
-        return out if delta is None else out - delta
+        if delta is None:
+            return out
+        return out - delta if self.gradient == "network" else out - c0 * delta
 
     # ------------------------------------------------------------------ output
     def _emit(self, a_norm: torch.Tensor) -> torch.Tensor:
@@ -201,6 +217,7 @@ def make_sampler(
     step: GuidanceStepConfig | None = None,
     action_horizon: int = 8,
     seed: int = 0,
+    gradient: str = "network",
 ) -> BaseSampler:
     """Build a sampler by name: ``"radp"`` (queue, guided when ``guide`` is given), ``"dp"`` (unguided
     baseline, ``guide`` ignored) or ``"guided-dp"`` (DP with guidance at every DDIM step)."""
@@ -208,11 +225,12 @@ def make_sampler(
     from radp_core.queue import QueueSampler
 
     if name == "radp":
-        return QueueSampler(policy, guide=guide, step=step, seed=seed)
+        return QueueSampler(policy, guide=guide, step=step, seed=seed, gradient=gradient)
     if name == "dp":
         return DiffusionPolicySampler(policy, guide=None, action_horizon=action_horizon, seed=seed)
     if name == "guided-dp":
         if guide is None:
             raise ValueError("sampler 'guided-dp' needs a guide")
-        return DiffusionPolicySampler(policy, guide=guide, step=step, action_horizon=action_horizon, seed=seed)
+        return DiffusionPolicySampler(policy, guide=guide, step=step, action_horizon=action_horizon, seed=seed,
+                                      gradient=gradient)
     raise ValueError(f"unknown sampler {name!r}; choose one of {SAMPLERS}")

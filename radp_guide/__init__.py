@@ -7,6 +7,7 @@ from radp_guide.step import GuidanceStepConfig, StepResult, guidance_step
 from radp_guide.terms import (
     AccelLimit,
     Repel,
+    RepelSwept,
     Scaled,
     SpeedLimit,
     Spheres,
@@ -27,7 +28,7 @@ def __getattr__(name):  # FK pulls in pytorch-kinematics and MetaWorld's assets:
 
 
 __all__ = [
-    "AccelLimit", "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "Repel", "Scaled", "Spheres",
-    "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Waypoint", "WorkspaceBox", "guidance_step",
+    "AccelLimit", "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "Repel", "RepelSwept", "Scaled",
+    "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Waypoint", "WorkspaceBox", "guidance_step",
     "sawyer_chain",
 ]

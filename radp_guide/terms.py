@@ -34,7 +34,7 @@ from collections.abc import Callable, Iterable
 import torch
 
 __all__ = [
-    "Term", "Sum", "Scaled", "Spheres", "Repel", "Waypoint", "SpeedLimit", "AccelLimit", "WorkspaceBox",
+    "Term", "Sum", "Scaled", "Spheres", "Repel", "RepelSwept", "Waypoint", "SpeedLimit", "AccelLimit", "WorkspaceBox",
     "Through", "Weight",
 ]
 
@@ -383,7 +383,10 @@ class Repel(Term):
         centers, radii = self.spheres.predicted(H, traj)
         if centers.shape[0] not in (1, B):
             raise ValueError(f"{self.name}: obstacles are given for {centers.shape[0]} environments, traj for {B}")
-        x = traj.unsqueeze(2)  # (B, H, 1, 3)
+        return self._sphere_cost(traj.unsqueeze(2), centers, radii)
+
+    def _sphere_cost(self, x: torch.Tensor, centers: torch.Tensor, radii: torch.Tensor) -> torch.Tensor:
+        """x (..., 1, 3) against centres (..., M, 3), radii broadcastable to (..., M) -> (...) summed over M."""
         if self.form == "metric":
             s = _dist(x, centers) - radii
             cost = (torch.relu(self.margin - s) / self.margin).pow(2)
@@ -391,6 +394,32 @@ class Repel(Term):
             d2 = (x - centers).pow(2).sum(-1)
             cost = torch.sigmoid(-self.lam * (d2 - radii.pow(2)))
         return self.omega * cost.sum(-1)
+
+
+class RepelSwept(Repel):
+    """Repulsion of the straight segments from the first action to every later one: ``Repel`` evaluated at
+    ``samples`` points ``(1 - t) x_0 + t x_h``, t in (0, 1], charged at step h.
+
+    A point-wise repulsion pushes each action radially away from the sphere, which for a path heading straight
+    at an obstacle is straight back: the classic potential-field deadlock. The gradient of this swept cost
+    with respect to ``x_0`` is perpendicular to the segments that cross the sphere, so it steers the next
+    action sideways, around the obstacle. Same forms, arguments and slots as :class:`Repel`.
+    """
+
+    def __init__(self, spheres: Spheres, samples: int = 8, **kw):
+        super().__init__(spheres, **kw)
+        if samples < 1:
+            raise ValueError(f"samples must be >= 1, got {samples}")
+        self.samples = int(samples)
+
+    def _cost(self, traj):
+        B, H, D = traj.shape
+        t = torch.linspace(1.0 / self.samples, 1.0, self.samples, dtype=traj.dtype, device=traj.device)
+        x0 = traj[:, :1].unsqueeze(2)  # (B, 1, 1, 3)
+        pts = x0 + (traj.unsqueeze(2) - x0) * t.view(1, 1, -1, 1)  # (B, H, S, 3)
+        centers, radii = self.spheres.predicted(H, traj)  # obstacle at step h for the segment to x_h
+        cost = self._sphere_cost(pts.unsqueeze(3), centers.unsqueeze(2), radii.unsqueeze(2))  # (B, H, S)
+        return cost.mean(-1)
 
 
 class Waypoint(Term):

@@ -110,6 +110,8 @@ def test_bad_inputs_raise_clear_errors():
         make_sampler("ddpm", p)
     with pytest.raises(ValueError, match="needs a guide"):
         make_sampler("guided-dp", p)
+    with pytest.raises(ValueError, match="gradient must be"):
+        QueueSampler(p, gradient="score")
 
 
 def _run(s, n=6):
@@ -118,8 +120,9 @@ def _run(s, n=6):
     return torch.stack([s.step(obs) for _ in range(n)])
 
 
+@pytest.mark.parametrize("gradient", ["network", "x0"])
 @pytest.mark.parametrize("name", ["radp", "guided-dp"])
-def test_guidance_moves_actions_towards_lower_cost(name):
+def test_guidance_moves_actions_towards_lower_cost(name, gradient):
     p = _policy()
     p.model = IdentityDenoiser()
     target = torch.tensor([0.4, -0.4])
@@ -128,7 +131,8 @@ def test_guidance_moves_actions_towards_lower_cost(name):
         return (traj - target).pow(2).sum((-1, -2))
 
     free = _run(make_sampler("radp" if name == "radp" else "dp", p, seed=1))
-    guided_s = make_sampler(name, p, guide=guide, step=GuidanceStepConfig(eta=1.0, max_norm=10.0), seed=1)
+    guided_s = make_sampler(name, p, guide=guide, step=GuidanceStepConfig(eta=1.0, max_norm=10.0), seed=1,
+                            gradient=gradient)
     guided = _run(guided_s)
     d_free = (free - target).norm(dim=-1).mean()
     d_guided = (guided - target).norm(dim=-1).mean()

@@ -9,7 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from radp_guide import AccelLimit, Repel, SpeedLimit, Spheres, Sum, Waypoint, WorkspaceBox
+from radp_guide import AccelLimit, Repel, RepelSwept, SpeedLimit, Spheres, Sum, Waypoint, WorkspaceBox
 
 D64 = torch.float64
 
@@ -25,6 +25,7 @@ def _terms():
     return {
         "repel_metric": Repel(sph, form="metric", margin=0.2),
         "repel_sigmoid": Repel(sph, form="sigmoid"),
+        "repel_swept": RepelSwept(sph, margin=0.2, samples=4),
         "waypoint_any": Waypoint(torch.tensor([[0.05, 0.0, 0.02]], dtype=D64), tol=0.01),
         "waypoint_steps": Waypoint(torch.tensor([[0.05, 0.0, 0.02], [0.0, 0.1, 0.0]], dtype=D64), steps=[1, 3]),
         "speed": SpeedLimit(v_max=0.3, dt=0.1, current=torch.zeros(3)),
@@ -247,6 +248,17 @@ def test_bad_trajectories_and_updates_raise():
         repel.update(velocities=torch.zeros(2, 3))
     with pytest.raises(ValueError, match="different trajectory dimensions"):
         repel + SpeedLimit(1.0, 0.1, dim=7)
+
+
+def test_swept_repulsion_pushes_the_first_action_sideways():
+    """A path heading straight through a sphere: the swept cost's gradient on x_0 has a sideways component."""
+    sph = Spheres(torch.tensor([[0.2, 0.01, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64))
+    traj = torch.stack([torch.tensor([0.02 * h, 0.0, 0.0], dtype=D64) for h in range(16)]).unsqueeze(0)
+    traj.requires_grad_(True)
+    (g_swept,) = torch.autograd.grad(RepelSwept(sph, margin=0.05)(traj).sum(), traj)
+    assert abs(float(g_swept[0, 0, 1])) > 1e-3  # sideways (y) component on the first action
+    with pytest.raises(ValueError, match="samples"):
+        RepelSwept(sph, samples=0)
 
 
 def test_waypoint_active_mask_switches_points_off():
