@@ -31,20 +31,25 @@ def _plt():
     return plt
 
 
-def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str) -> dict:
+def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str, caps=(1.0,)) -> dict:
+    """One RA-DP rollout per (eta, step cap) against the same moving obstacle."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 5))
     numbers = {}
-    for i, eta in enumerate(etas):
+    settings = [(0.0, caps[0])] if 0.0 in etas else []  # the unguided run once
+    settings += [(eta, cap) for cap in caps for eta in etas if eta > 0]
+    for i, (eta, cap) in enumerate(settings):
         method = "radp" if eta > 0 else "radp-unguided"
-        r = run_episodes(method, policy, [seed], "dynamic", speed, eta=eta, form=form, batch=1, record=True)[0]
+        r = run_episodes(method, policy, [seed], "dynamic", speed, eta=eta, form=form, batch=1, record=True,
+                         max_norm=cap)[0]
         tr = np.array(r.trajectory)
-        ax.plot(tr[:, 0], tr[:, 1], color=f"C{i}", label=f"eta={eta}: {'success' if r.success else r.failure}")
+        label = "unguided" if eta == 0 else f"eta={eta}" + (f", cap={cap}" if len(caps) > 1 else "")
+        ax.plot(tr[:, 0], tr[:, 1], color=f"C{i}", label=f"{label}: {'success' if r.success else r.failure}")
         if i == 0:
             ax.plot(tr[:, 3], tr[:, 4], "k:", label="obstacle centre")
             hit = int(np.argmin(np.linalg.norm(tr[:, :3] - tr[:, 3:6], axis=1)))
             ax.add_patch(plt.Circle((tr[hit, 3], tr[hit, 4]), 0.05, color="k", alpha=0.15))
-        numbers[str(eta)] = {"success": r.success, "failure": r.failure, "collision_steps": r.collision_steps,
+        numbers[label] = {"success": r.success, "failure": r.failure, "collision_steps": r.collision_steps,
                              "min_clearance_m": r.min_clearance, "steps": r.steps}
     env = ReachObstacleEnv("dynamic", obstacle_speed=speed)
     obs, _ = env.reset(seed=seed)
@@ -52,7 +57,7 @@ def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str) ->
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(f"RA-DP, moving obstacle {speed} m/s (seed {seed}): guidance step size")
+    ax.set_title(f"RA-DP, moving obstacle {speed} m/s (seed {seed}): guidance step size", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "eta_ablation.png", dpi=120)
@@ -127,6 +132,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=20_000)
     ap.add_argument("--speed", type=float, default=0.3)
     ap.add_argument("--etas", type=float, nargs="+", default=[0.0, 0.25, 0.5, 1.0, 2.0])
+    ap.add_argument("--caps", type=float, nargs="+", default=[1.0], help="guidance step caps (max_norm) to vary")
     ap.add_argument("--speeds", type=float, nargs="+", default=[0.05, 0.1, 0.2, 0.3, 0.5, 0.8])
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--eta-radp", type=float, default=1.0)
@@ -137,7 +143,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     radp = Policy.from_pretrained(args.radp_checkpoint)
     if args.what == "eta":
-        res = eta_ablation(radp, out, args.seed, args.speed, args.etas, args.form)
+        res = eta_ablation(radp, out, args.seed, args.speed, args.etas, args.form, args.caps)
     elif args.what == "speed":
         dp = Policy.from_pretrained(args.dp_checkpoint)
         settings = {"radp": {"eta": args.eta_radp, "form": args.form},

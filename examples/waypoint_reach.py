@@ -32,6 +32,9 @@ def main() -> None:
     ap.add_argument("--v-max", type=float, default=0.5, help="speed limit, m/s")
     ap.add_argument("--offset", type=float, default=0.08, help="waypoint offset from the straight path, metres")
     ap.add_argument("--eta", type=float, default=1.0)
+    ap.add_argument("--gradient", choices=["network", "x0"], default="network",
+                    help="guidance gradient through the network (the paper) or w.r.t. the clean actions")
+    ap.add_argument("--reach", type=float, default=0.03, help="the waypoint counts as passed within this, metres")
     ap.add_argument("--out", default="runs/waypoint_reach.png")
     args = ap.parse_args()
 
@@ -48,9 +51,10 @@ def main() -> None:
     ob = info["obstacle"]
     obstacle = Spheres(torch.tensor(ob["center"]).view(1, 3).float(), torch.tensor([ob["radius"]]).float(),
                        velocities=torch.tensor(ob["velocity"]).view(1, 3).float(), dt=env.dt)
-    waypoint = Waypoint(torch.tensor(point).view(1, 3).float(), tol=0.01)
+    waypoint = Waypoint(torch.tensor(point).view(1, 3).float(), tol=args.reach / 2)
     guide = Repel(obstacle) + waypoint + 0.5 * SpeedLimit(v_max=args.v_max, dt=env.dt)
-    sampler = QueueSampler(policy, guide=guide, step=GuidanceStepConfig(eta=args.eta), seed=0)
+    sampler = QueueSampler(policy, guide=guide, step=GuidanceStepConfig(eta=args.eta), seed=0,
+                           gradient=args.gradient)
 
     o = torch.tensor(obs, dtype=torch.float32).view(1, -1)
     sampler.reset(o)
@@ -70,16 +74,17 @@ def main() -> None:
         centers.append(info["obstacle"]["center"].copy())
         d_wp = float(np.linalg.norm(obs[:3] - point))
         closest = min(closest, d_wp)
-        if d_wp < 0.02:
+        if d_wp < args.reach:
             waypoint.update(active=torch.tensor([False]))  # passed: stop pulling back towards it
         clearance = min(clearance, info["clearance"])
         collisions += int(info["collision"])
         if term or trunc:
             done = term
             break
-    success = done and collisions == 0 and closest < 0.03
+    passed = closest < args.reach
+    success = done and collisions == 0 and passed
     print(f"success: {success} (goal reached {done}, collision steps {collisions}, "
-          f"waypoint {'passed' if closest < 0.03 else 'missed'})")
+          f"waypoint {'passed' if passed else 'missed'})")
     print(f"closest approach to the waypoint: {closest * 100:.1f} cm")
     print(f"minimum clearance to the obstacle surface: {clearance * 100:.1f} cm")
     print(f"tick latency: median {np.median(ticks):.2f} ms, p95 {np.percentile(ticks, 95):.2f} ms "
@@ -98,7 +103,8 @@ def _plot(tcps, centers, point, goal, radius, out: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
     for ax, (i, j), labels in zip(axes, [(0, 1), (1, 2)], [("x (m)", "y (m)"), ("y (m)", "z (m)")], strict=True):
         ax.plot(tcps[:, i], tcps[:, j], "-", color="C0", label="end-effector")
-        ax.plot(centers[:, i], centers[:, j], ":", color="C2", label="obstacle centre")
+        near = np.linalg.norm(centers - tcps, axis=1) < 0.25  # the obstacle's path while it is near the arm
+        ax.plot(centers[near, i], centers[near, j], ":", color="C2", label="obstacle centre (near the arm)")
         closest = int(np.argmin(np.linalg.norm(tcps[:, None] - centers[None], axis=-1).min(1)))
         ax.add_patch(plt.Circle((centers[closest, i], centers[closest, j]), radius, color="C2", alpha=0.3))
         ax.plot(*point[[i, j]], "k*", ms=12, label="waypoint")

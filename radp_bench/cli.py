@@ -34,6 +34,8 @@ class TrainArgs:
     """radp: mixed per-action levels + x0 loss; dp: one shared level + the standard eps loss"""
     out: Path = Path("runs/reach-v3-radp")
     """output folder (metrics.csv, train_state/, policy/)"""
+    prediction: Literal["auto", "sample", "epsilon"] = "auto"
+    """network target; auto: x0 (sample) for radp as in the paper, eps for dp"""
     export: Path | None = None
     """also copy the final policy here (e.g. checkpoints/reach-v3-radp)"""
     horizon: int = 16
@@ -100,7 +102,7 @@ def train_cmd(args: TrainArgs) -> None:
     pc = PolicyConfig(
         obs_dim=obs.shape[1], action_dim=act.shape[1], horizon=args.horizon, n_obs_steps=args.n_obs_steps,
         noise_levels="mixed" if args.method == "radp" else "shared",
-        prediction="sample" if args.method == "radp" else "epsilon",
+        prediction=args.prediction if args.prediction != "auto" else ("sample" if args.method == "radp" else "epsilon"),
         action_low=tuple(space.low.tolist()), action_high=tuple(space.high.tolist()), task="reach-v3",
     )
     torch.manual_seed(args.seed)  # the initial weights

@@ -397,29 +397,24 @@ class Repel(Term):
 
 
 class RepelSwept(Repel):
-    """Repulsion of the straight segments from the first action to every later one: ``Repel`` evaluated at
-    ``samples`` points ``(1 - t) x_0 + t x_h``, t in (0, 1], charged at step h.
+    """Repulsion of the straight segments from the first action to every later one.
 
-    A point-wise repulsion pushes each action radially away from the sphere, which for a path heading straight
-    at an obstacle is straight back: the classic potential-field deadlock. The gradient of this swept cost
-    with respect to ``x_0`` is perpendicular to the segments that cross the sphere, so it steers the next
+    At step h the cost is :class:`Repel`'s cost at the point of the segment ``[x_0, x_h]`` closest to each
+    sphere's centre (``t* = clip((c - x_0).(x_h - x_0) / ||x_h - x_0||^2, 0, 1)``). A point-wise repulsion pushes
+    each action radially away from the sphere, which for a path heading straight at an obstacle is straight
+    back: the classic potential-field deadlock. The gradient of the segment's clearance with respect to
+    ``x_0`` is perpendicular to the segment wherever its closest point is interior, so it steers the next
     action sideways, around the obstacle. Same forms, arguments and slots as :class:`Repel`.
     """
 
-    def __init__(self, spheres: Spheres, samples: int = 8, **kw):
-        super().__init__(spheres, **kw)
-        if samples < 1:
-            raise ValueError(f"samples must be >= 1, got {samples}")
-        self.samples = int(samples)
-
     def _cost(self, traj):
-        B, H, D = traj.shape
-        t = torch.linspace(1.0 / self.samples, 1.0, self.samples, dtype=traj.dtype, device=traj.device)
+        B, H, _ = traj.shape
+        centers, radii = self.spheres.predicted(H, traj)  # (b, H, M, 3), (b, 1, M)
         x0 = traj[:, :1].unsqueeze(2)  # (B, 1, 1, 3)
-        pts = x0 + (traj.unsqueeze(2) - x0) * t.view(1, 1, -1, 1)  # (B, H, S, 3)
-        centers, radii = self.spheres.predicted(H, traj)  # obstacle at step h for the segment to x_h
-        cost = self._sphere_cost(pts.unsqueeze(3), centers.unsqueeze(2), radii.unsqueeze(2))  # (B, H, S)
-        return cost.mean(-1)
+        seg = traj.unsqueeze(2) - x0  # (B, H, 1, 3)
+        t = ((centers - x0) * seg).sum(-1, keepdim=True) / (seg.pow(2).sum(-1, keepdim=True) + _EPS**2)
+        closest = x0 + t.clamp(0.0, 1.0) * seg  # (B, H, M, 3): one closest point per sphere
+        return self._sphere_cost(closest, centers, radii)
 
 
 class Waypoint(Term):

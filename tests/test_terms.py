@@ -25,7 +25,7 @@ def _terms():
     return {
         "repel_metric": Repel(sph, form="metric", margin=0.2),
         "repel_sigmoid": Repel(sph, form="sigmoid"),
-        "repel_swept": RepelSwept(sph, margin=0.2, samples=4),
+        "repel_swept": RepelSwept(sph, margin=0.2),
         "waypoint_any": Waypoint(torch.tensor([[0.05, 0.0, 0.02]], dtype=D64), tol=0.01),
         "waypoint_steps": Waypoint(torch.tensor([[0.05, 0.0, 0.02], [0.0, 0.1, 0.0]], dtype=D64), steps=[1, 3]),
         "speed": SpeedLimit(v_max=0.3, dt=0.1, current=torch.zeros(3)),
@@ -257,8 +257,7 @@ def test_swept_repulsion_pushes_the_first_action_sideways():
     traj.requires_grad_(True)
     (g_swept,) = torch.autograd.grad(RepelSwept(sph, margin=0.05)(traj).sum(), traj)
     assert abs(float(g_swept[0, 0, 1])) > 1e-3  # sideways (y) component on the first action
-    with pytest.raises(ValueError, match="samples"):
-        RepelSwept(sph, samples=0)
+    assert abs(float(g_swept[0, 0, 1])) > abs(float(g_swept[0, 0, 0]))  # more sideways than backwards
 
 
 def test_waypoint_active_mask_switches_points_off():
