@@ -5,7 +5,7 @@ waypoint, the moving obstacle and the speed limit are all imposed at run time::
 
     guide = Repel(obstacle) + Waypoint(point) + 0.5 * SpeedLimit(v_max, dt)
 
-Run: ``python examples/waypoint_reach.py [--seed 3] [--out runs/waypoint_reach.png]`` (``make demo``).
+Run: ``python examples/waypoint_reach.py [--seed 5] [--out runs/waypoint_reach.png]`` (``make demo``).
 Prints success, closest approach to the waypoint, minimum clearance to the obstacle and tick latency, and
 writes a plot of the trajectory.
 """
@@ -27,10 +27,10 @@ from radp_guide import GuidanceStepConfig, Repel, SpeedLimit, Spheres, Waypoint
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", default="checkpoints/reach-v3-radp")
-    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--speed", type=float, default=0.2, help="obstacle speed, m/s")
     ap.add_argument("--v-max", type=float, default=0.5, help="speed limit, m/s")
-    ap.add_argument("--offset", type=float, default=0.08, help="waypoint offset from the straight path, metres")
+    ap.add_argument("--offset", type=float, default=0.05, help="waypoint offset from the straight path, metres")
     ap.add_argument("--eta", type=float, default=1.0)
     ap.add_argument("--gradient", choices=["network", "x0"], default="network",
                     help="guidance gradient through the network (the paper) or w.r.t. the clean actions")
@@ -105,7 +105,7 @@ def _plot(tcps, centers, point, goal, radius, out: Path) -> None:
         ax.plot(tcps[:, i], tcps[:, j], "-", color="C0", label="end-effector")
         near = np.linalg.norm(centers - tcps, axis=1) < 0.25  # the obstacle's path while it is near the arm
         ax.plot(centers[near, i], centers[near, j], ":", color="C2", label="obstacle centre (near the arm)")
-        closest = int(np.argmin(np.linalg.norm(tcps[:, None] - centers[None], axis=-1).min(1)))
+        closest = int(np.argmin(np.linalg.norm(tcps - centers, axis=1)))  # the obstacle at its closest approach
         ax.add_patch(plt.Circle((centers[closest, i], centers[closest, j]), radius, color="C2", alpha=0.3))
         ax.plot(*point[[i, j]], "k*", ms=12, label="waypoint")
         ax.plot(*goal[[i, j]], "ro", label="goal")

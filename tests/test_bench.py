@@ -35,7 +35,7 @@ def test_cli_help():
         assert out.returncode == 0 and "usage" in out.stdout
 
 
-@pytest.mark.parametrize("name", ["reach-v3-radp", "reach-v3-dp"])
+@pytest.mark.parametrize("name", ["reach-v3-radp", "reach-v3-radp-x0", "reach-v3-dp"])
 def test_shipped_checkpoints_load_and_fit_the_env(name):
     d = ROOT / "checkpoints" / name
     policy = Policy.from_pretrained(d)
@@ -43,7 +43,7 @@ def test_shipped_checkpoints_load_and_fit_the_env(name):
     assert policy.config.task == "reach-v3"
     assert sum(f.stat().st_size for f in d.iterdir()) < 20 * 2**20
     assert json.loads((d / "config.json").read_text())["policy"]["noise_levels"] == (
-        "mixed" if name.endswith("radp") else "shared")
+        "shared" if name.endswith("-dp") else "mixed")
 
 
 def test_checkpoint_for_another_task_is_rejected():
