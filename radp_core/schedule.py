@@ -108,7 +108,18 @@ class NoiseSchedule:
         self.config = config
         self.K = config.num_train_steps
         alphas = 1.0 - _betas(config)
-        self.alpha_bar = torch.cat([torch.ones(1, dtype=torch.float64), torch.cumprod(alphas, 0)])
+        self._alpha_bar = torch.cat([torch.ones(1, dtype=torch.float64), torch.cumprod(alphas, 0)])
+        self._tables: dict = {}
+
+    @property
+    def alpha_bar(self) -> torch.Tensor:
+        """(K + 1,) float64, ``alpha_bar[0] = 1``."""
+        return self._alpha_bar
+
+    @alpha_bar.setter
+    def alpha_bar(self, value: torch.Tensor) -> None:
+        self._alpha_bar = value
+        self._tables = {}
 
     # ------------------------------------------------------------------ helpers
     def _check_levels(self, k: torch.Tensor, name: str) -> None:
@@ -117,7 +128,10 @@ class NoiseSchedule:
 
     def _abar(self, k: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         """alpha_bar at levels k (..., H) -> (..., H, 1) in like's dtype; levels < 0 count as clean."""
-        table = self.alpha_bar.to(device=like.device, dtype=like.dtype)
+        key = (like.device, like.dtype)
+        table = self._tables.get(key)
+        if table is None:  # cast the float64 table once per dtype/device (the sampler's hot path)
+            table = self._tables[key] = self.alpha_bar.to(device=like.device, dtype=like.dtype)
         return table[k.long().clamp(0, self.K)].unsqueeze(-1)
 
     # ------------------------------------------------------------------ forward process
