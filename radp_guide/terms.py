@@ -198,14 +198,8 @@ class Sum(Term):
         return torch.stack([t.per_step(traj, levels) for t in self.terms]).sum(0)
 
     def breakdown(self, traj, levels=None):
-        out: dict[str, torch.Tensor] = {}
-        for t in self.terms:
-            for k, v in t.breakdown(traj, levels).items():
-                key, i = k, 1
-                while key in out:
-                    key, i = f"{k}_{i}", i + 1
-                out[key] = v
-        return out
+        self._check(traj)
+        return {k: v.sum(-1) for k, v in _per_step_breakdown(self, traj, levels).items()}
 
     def leaves(self):
         return [leaf for t in self.terms for leaf in t.leaves()]
@@ -247,11 +241,7 @@ class Scaled(Term):
         return self._w(c, levels) * c
 
     def breakdown(self, traj, levels=None):
-        # weighted leaf contributions: recompute each leaf's per-step cost and apply this weight
-        out = {}
-        for k, v in _per_step_breakdown(self.term, traj, levels).items():
-            out[k] = (self._w(v, levels) * v).sum(-1)
-        return out
+        return {k: v.sum(-1) for k, v in _per_step_breakdown(self, traj, levels).items()}
 
     def leaves(self):
         return self.term.leaves()
