@@ -46,6 +46,7 @@ class EpisodeResult:
     goal_reached: bool = False
     steps: int = 0
     tick_ms: float = 0.0
+    tick_ms_mean: float = 0.0
     trajectory: list = field(default_factory=list)
 
 
@@ -190,6 +191,7 @@ def _run_batch(method, policy, seeds, obstacle, speed, eta, form, margin, record
         r.success = r.goal_reached and r.collision_steps == 0
         r.failure = "" if r.success else ("collision" if r.collision_steps else "goal missed")
         r.tick_ms = float(np.median(ticks)) if ticks else 0.0
+        r.tick_ms_mean = float(np.mean(ticks)) if ticks else 0.0  # includes DP's replans
     return res
 
 
