@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from radp_bench.envs import EE_MAX_SPEED, ReachObstacleEnv
-from radp_bench.evaluate import make_obstacle_guide, run_episodes, summarize
+from radp_bench.evaluate import GUIDE_KINDS, make_obstacle_guide, run_episodes, summarize, update_obstacle_guide
 from radp_core import Policy, make_sampler
 from radp_guide import GuidanceStepConfig
 
@@ -31,7 +31,8 @@ def _plt():
     return plt
 
 
-def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str, caps=(1.0,)) -> dict:
+def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str, caps=(1.0,),
+                 guide_kind: str = "point+sight") -> dict:
     """One RA-DP rollout per (eta, step cap) against the same moving obstacle."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 5))
@@ -41,7 +42,7 @@ def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str, ca
     for i, (eta, cap) in enumerate(settings):
         method = "radp" if eta > 0 else "radp-unguided"
         r = run_episodes(method, policy, [seed], "dynamic", speed, eta=eta, form=form, batch=1, record=True,
-                         max_norm=cap)[0]
+                         max_norm=cap, guide_kind=guide_kind)[0]
         tr = np.array(r.trajectory)
         label = "unguided" if eta == 0 else f"eta={eta}" + (f", cap={cap}" if len(caps) > 1 else "")
         ax.plot(tr[:, 0], tr[:, 1], color=f"C{i}", label=f"{label}: {'success' if r.success else r.failure}")
@@ -72,7 +73,7 @@ def speed_ablation(policies, out: Path, speeds, episodes: int, seed: int, settin
         numbers[m] = []
         for v in speeds:
             s = summarize(run_episodes(m, pol, seeds, "dynamic", v, eta=settings[m]["eta"], form=settings[m]["form"],
-                                       batch=episodes, arm_check=False))
+                                       batch=episodes, arm_check=False, guide_kind=settings[m]["guide"]))
             s["speed"], s["normalized_speed"] = v, v / EE_MAX_SPEED
             numbers[m].append(s)
             print(f"[speed] {m} {v} m/s: success {s['success']:.2f} collision steps {s['mean_collision_steps']:.2f}",
@@ -95,20 +96,18 @@ def speed_ablation(policies, out: Path, speeds, episodes: int, seed: int, settin
     return numbers
 
 
-def gif(policy, out: Path, seed: int, speed: float, eta: float, form: str) -> dict:
+def gif(policy, out: Path, seed: int, speed: float, eta: float, form: str, guide_kind: str = "point+sight") -> dict:
     import imageio.v2 as imageio
 
     env = ReachObstacleEnv("dynamic", obstacle_speed=speed, render_mode="rgb_array", render_size=(240, 240))
     obs, _ = env.reset(seed=seed)
-    guide = make_obstacle_guide(1, env.dt, form)
+    guide = make_obstacle_guide(1, env.dt, form, kind=guide_kind, level_weight=policy.noise.signal_rate)
     sampler = make_sampler("radp", policy, guide=guide, step=GuidanceStepConfig(eta=eta))
     o = torch.tensor(obs, dtype=torch.float32).view(1, -1)
     sampler.reset(o)
     frames, info, collisions = [env.render()], {}, 0
     for t in range(env.max_episode_steps):
-        ob = env.obstacle_state()
-        guide.update(centers=torch.tensor(ob.center).view(1, 1, 3).float(),
-                     velocities=torch.tensor(ob.velocity).view(1, 1, 3).float())
+        update_obstacle_guide(guide, guide_kind, [env], obs.reshape(1, -1))
         obs, _, term, trunc, info = env.step(sampler.step(o)[0].numpy())
         o = torch.tensor(obs, dtype=torch.float32).view(1, -1)
         collisions += int(info["collision"])
@@ -138,19 +137,21 @@ def main() -> None:
     ap.add_argument("--eta-radp", type=float, default=1.0)
     ap.add_argument("--eta-dp", type=float, default=1.0)
     ap.add_argument("--form", default="metric")
+    ap.add_argument("--guide", default="point+sight", choices=GUIDE_KINDS,
+                    help="obstacle guide (see radp_bench.evaluate.make_obstacle_guide)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     radp = Policy.from_pretrained(args.radp_checkpoint)
     if args.what == "eta":
-        res = eta_ablation(radp, out, args.seed, args.speed, args.etas, args.form, args.caps)
+        res = eta_ablation(radp, out, args.seed, args.speed, args.etas, args.form, args.caps, args.guide)
     elif args.what == "speed":
         dp = Policy.from_pretrained(args.dp_checkpoint)
-        settings = {"radp": {"eta": args.eta_radp, "form": args.form},
-                    "guided-dp": {"eta": args.eta_dp, "form": args.form}}
+        settings = {"radp": {"eta": args.eta_radp, "form": args.form, "guide": args.guide},
+                    "guided-dp": {"eta": args.eta_dp, "form": args.form, "guide": args.guide}}
         res = speed_ablation({"radp": radp, "guided-dp": dp}, out, args.speeds, args.episodes, args.seed, settings)
     else:
-        res = gif(radp, out, args.seed, args.speed, args.eta_radp, args.form)
+        res = gif(radp, out, args.seed, args.speed, args.eta_radp, args.form, args.guide)
     (out / f"{args.what}_ablation.json").write_text(json.dumps(res, indent=1, default=float) + "\n")
     print(json.dumps(res, indent=1, default=float)[:2000])
 

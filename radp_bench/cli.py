@@ -68,6 +68,10 @@ class EvalArgs:
     eta_radp: float = 1.0
     eta_dp: float = 1.0
     repel_form: Literal["metric", "sigmoid"] = "metric"
+    guide: Literal["point", "point+sight", "path", "point+swept"] = "point+sight"
+    """obstacle guide, see radp_bench.evaluate.make_obstacle_guide (the same for every method)"""
+    level_weight: Literal["signal", "none"] = "signal"
+    """weight each action's guidance cost by sqrt(alpha_bar) of its noise level (uniform, so inert, for DP)"""
     batch: int = 50
     """environments simulated in lock-step (the samplers are batched)"""
     out: Path = Path("runs/eval.json")
@@ -75,6 +79,8 @@ class EvalArgs:
     tune_etas: tuple[float, ...] = ()
     """if given, pick eta (and the Repel form) per guided method by success on validation seeds first"""
     tune_forms: tuple[str, ...] = ("metric",)
+    tune_guides: tuple[str, ...] = ()
+    """if given with tune_etas, the guide kind is tuned too (else --guide is used)"""
     val_episodes: int = 20
     """validation seeds 0 .. val_episodes-1 (disjoint from the test seeds)"""
 

@@ -19,13 +19,16 @@ import numpy as np
 import torch
 
 from radp_bench.data import expert_target
-from radp_bench.envs.reach_obstacle import ReachObstacleEnv
+from radp_bench.envs.reach_obstacle import EE_MAX_SPEED, ReachObstacleEnv
 from radp_core import Policy, make_sampler
-from radp_guide import GuidanceStepConfig, Repel, RepelSwept, Spheres
+from radp_guide import GuidanceStepConfig, Repel, RepelPath, RepelSwept, Spheres
 from radp_guide.collision import arm_clearance
 from radp_guide.kinematics import SAWYER_FRAMES, SAWYER_SEGMENTS
 
-__all__ = ["EpisodeResult", "run_episodes", "summarize", "wilson", "METHODS", "check_policy_for_env"]
+__all__ = [
+    "EpisodeResult", "run_episodes", "make_obstacle_guide", "update_obstacle_guide", "GUIDE_KINDS", "summarize",
+    "wilson", "METHODS", "check_policy_for_env",
+]
 
 METHODS = ("radp", "radp-unguided", "guided-dp", "dp", "expert")
 _ARM_RADII = [s[2] for s in SAWYER_SEGMENTS]
@@ -76,13 +79,45 @@ def _arm_points(env: ReachObstacleEnv) -> np.ndarray:
     return np.stack([data.body(n).xpos for n in SAWYER_FRAMES])
 
 
-def make_obstacle_guide(B: int, dt: float, form: str = "metric", margin: float = 0.05, swept: bool = False):
+GUIDE_KINDS = ("point", "path", "point+swept", "point+sight")
+
+
+def make_obstacle_guide(B: int, dt: float, form: str = "metric", margin: float = 0.05, kind: str = "point+sight",
+                        level_weight=None):
     """Sphere repulsion for B environments; update with ``guide.update(centers=(B,1,3), velocities=...)``.
 
-    ``swept=True`` adds :class:`~radp_guide.terms.RepelSwept` on the segments from the next action."""
+    ``kind``: ``"point"`` = :class:`~radp_guide.terms.Repel` on the planned targets; ``"point+sight"`` (the
+    default) adds :class:`~radp_guide.terms.RepelSwept` with ``anchor`` = the goal (slot ``anchor=(B, 3)``):
+    the segments from every planned target to the goal must clear the sphere too, moving along with it at the
+    end-effector's speed; ``"path"`` = :class:`~radp_guide.terms.RepelPath` on the polyline from the current
+    tcp through the targets (slot ``current=(B, 3)``); ``"point+swept"`` adds the fan of
+    :class:`~radp_guide.terms.RepelSwept` segments from the next target. :func:`update_obstacle_guide` fills
+    the slots. ``level_weight``: optional callable (B, H) noise levels -> (B, H) weights multiplying the cost
+    (the benchmark uses ``policy.noise.signal_rate``)."""
+    if kind not in GUIDE_KINDS:
+        raise ValueError(f"guide kind must be one of {GUIDE_KINDS}, got {kind!r}")
     sph = Spheres(torch.zeros(B, 1, 3), torch.full((B, 1), 0.05), dt=dt)
-    guide = Repel(sph, form=form, margin=margin)
-    return guide + RepelSwept(sph, form=form, margin=margin) if swept else guide
+    if kind == "path":
+        guide = RepelPath(sph, form=form, margin=margin, current=torch.zeros(B, 3))
+    else:
+        guide = Repel(sph, form=form, margin=margin)
+    if kind == "point+swept":
+        guide = guide + RepelSwept(sph, form=form, margin=margin)
+    elif kind == "point+sight":
+        guide = guide + RepelSwept(sph, form=form, margin=margin, anchor=torch.zeros(B, 3), anchor_speed=EE_MAX_SPEED)
+    return guide if level_weight is None else guide * level_weight
+
+
+def update_obstacle_guide(guide, kind: str, envs: list[ReachObstacleEnv], obs: np.ndarray) -> None:
+    """Write the obstacles of ``envs`` (and, per ``kind``, the tcp or the goal from obs (B, 6)) into the guide."""
+    B = len(envs)
+    states = [env.obstacle_state() for env in envs]
+    guide.update(centers=torch.tensor(np.stack([s.center for s in states]), dtype=torch.float32).view(B, 1, 3),
+                 velocities=torch.tensor(np.stack([s.velocity for s in states]), dtype=torch.float32).view(B, 1, 3))
+    if kind == "path":
+        guide.update(current=torch.as_tensor(obs[:, :3], dtype=torch.float32))
+    elif kind == "point+sight":
+        guide.update(anchor=torch.as_tensor(obs[:, 3:6], dtype=torch.float32))
 
 
 def run_episodes(
@@ -100,9 +135,16 @@ def run_episodes(
     sampler_seed: int = 0,
     gradient: str = "network",
     max_norm: float = 1.0,
-    swept: bool = False,
+    guide_kind: str = "point+sight",
+    level_weight: str = "signal",
 ) -> list[EpisodeResult]:
-    """Run ``len(seeds)`` episodes in batches of ``batch``; see the module docstring for the metrics."""
+    """Run ``len(seeds)`` episodes in batches of ``batch``; see the module docstring for the metrics.
+
+    The guide is :func:`make_obstacle_guide` of ``guide_kind``, ``form`` and ``margin`` (m), weighted by
+    ``policy.noise.signal_rate`` of each action's noise level when ``level_weight="signal"`` (``"none"``:
+    unweighted); ``eta`` and ``max_norm`` set the Polyak step."""
+    if level_weight not in ("signal", "none"):
+        raise ValueError(f"level_weight must be 'signal' or 'none', got {level_weight!r}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if method != "expert" and policy is None:
@@ -110,12 +152,12 @@ def run_episodes(
     out: list[EpisodeResult] = []
     for i in range(0, len(seeds), batch):
         out += _run_batch(method, policy, seeds[i : i + batch], obstacle, obstacle_speed, eta, form, margin, record,
-                          arm_check, sampler_seed, gradient, max_norm, swept)
+                          arm_check, sampler_seed, gradient, max_norm, guide_kind, level_weight)
     return out
 
 
 def _run_batch(method, policy, seeds, obstacle, speed, eta, form, margin, record, arm_check, sampler_seed, gradient,
-               max_norm, swept):
+               max_norm, guide_kind, level_weight):
     B = len(seeds)
     envs = [ReachObstacleEnv(obstacle, obstacle_speed=speed) for _ in range(B)]
     if policy is not None:
@@ -123,7 +165,8 @@ def _run_batch(method, policy, seeds, obstacle, speed, eta, form, margin, record
     res = [EpisodeResult(method, obstacle, s) for s in seeds]
     obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds, strict=True)])
     guided = method in ("radp", "guided-dp") and obstacle != "none"
-    guide = make_obstacle_guide(B, envs[0].dt, form, margin, swept) if guided else None
+    weight = policy.noise.signal_rate if (level_weight == "signal" and policy is not None) else None
+    guide = make_obstacle_guide(B, envs[0].dt, form, margin, guide_kind, weight) if guided else None
     sampler = None
     if method != "expert":
         name = {"radp": "radp", "radp-unguided": "radp", "guided-dp": "guided-dp" if guided else "dp", "dp": "dp"}
@@ -141,10 +184,7 @@ def _run_batch(method, policy, seeds, obstacle, speed, eta, form, margin, record
         return res
     for _t in range(envs[0].max_episode_steps):
         if guide is not None:
-            states = [env.obstacle_state() for env in envs]
-            guide.update(centers=torch.tensor(np.stack([s.center for s in states]), dtype=torch.float32).view(B, 1, 3),
-                         velocities=torch.tensor(np.stack([s.velocity for s in states]),
-                                                 dtype=torch.float32).view(B, 1, 3))
+            update_obstacle_guide(guide, guide_kind, envs, obs)
         t0 = time.perf_counter()
         try:
             if sampler is None:
@@ -240,36 +280,43 @@ def run_eval_cli(args) -> dict:
             policies[m] = None
         else:
             raise ValueError(f"unknown method {m!r}; choose from {METHODS}")
-    settings = {m: {"eta": args.eta_radp if m.startswith("radp") else args.eta_dp, "form": args.repel_form}
-                for m in args.methods}
+    settings = {m: {"eta": args.eta_radp if m.startswith("radp") else args.eta_dp, "form": args.repel_form,
+                    "guide": args.guide} for m in args.methods}
     tuning = {}
     etas = tuple(args.tune_etas)
+    guides = tuple(args.tune_guides) or (args.guide,)
     if etas:
         val_seeds = list(range(args.val_episodes))
         for m in args.methods:
             if m not in ("radp", "guided-dp"):
                 continue
             scores = {}
-            for form in args.tune_forms:
-                for eta in etas:
-                    s = [summarize(run_episodes(m, policies[m], val_seeds, kind, args.obstacle_speed, eta, form,
-                                                batch=args.batch, arm_check=False))["success"]
-                         for kind in ("static", "dynamic")]
-                    scores[f"{form}/eta={eta}"] = s
-                    print(f"[tune] {m} {form} eta={eta}: static {s[0]:.2f} dynamic {s[1]:.2f}", flush=True)
-            best = max(scores, key=lambda k: (sum(scores[k]), -float(k.split("=")[1])))
-            form, eta = best.split("/eta=")
-            settings[m] = {"eta": float(eta), "form": form}
+            for kind_g in guides:
+                for form in args.tune_forms:
+                    for eta in etas:
+                        s = [summarize(run_episodes(m, policies[m], val_seeds, kind, args.obstacle_speed, eta, form,
+                                                    batch=args.batch, arm_check=False, guide_kind=kind_g,
+                                                    level_weight=args.level_weight))["success"]
+                             for kind in ("static", "dynamic")]
+                        scores[f"{kind_g}/{form}/eta={eta}"] = s
+                        print(f"[tune] {m} {kind_g} {form} eta={eta}: static {s[0]:.2f} dynamic {s[1]:.2f}", flush=True)
+            # best summed success; ties go to the smaller eta, then to the earlier guide/form in the grid
+            order = {k: i for i, k in enumerate(scores)}
+            best = max(scores, key=lambda k: (sum(scores[k]), -float(k.split("=")[1]), -order[k]))
+            kind_g, form, eta = best.split("/")
+            settings[m] = {"eta": float(eta.split("=")[1]), "form": form, "guide": kind_g}
             tuning[m] = {"validation_seeds": [0, args.val_episodes - 1], "scores_static_dynamic": scores,
                          "chosen": settings[m]}
     test_seeds = list(range(args.seed, args.seed + args.episodes))
     summary: dict = {"test_seeds": [args.seed, args.seed + args.episodes - 1], "obstacle_speed": args.obstacle_speed,
+                     "level_weight": args.level_weight,
                      "settings": settings, "tuning": tuning, "results": {}}
     episodes = []
     for m in args.methods:
         for kind in args.obstacles:
             rs = run_episodes(m, policies[m], test_seeds, kind, args.obstacle_speed, settings[m]["eta"],
-                              settings[m]["form"], batch=args.batch)
+                              settings[m]["form"], batch=args.batch, guide_kind=settings[m]["guide"],
+                              level_weight=args.level_weight)
             summary["results"][f"{m}/{kind}"] = summarize(rs)
             s = summary["results"][f"{m}/{kind}"]
             print(f"[test] {m:<14}{kind:<9} success {s['success']:.2f} {s['success_ci95']} "

@@ -134,6 +134,16 @@ class NoiseSchedule:
             table = self._tables[key] = self.alpha_bar.to(device=like.device, dtype=like.dtype)
         return table[k.long().clamp(0, self.K)].unsqueeze(-1)
 
+    def signal_rate(self, levels: torch.Tensor) -> torch.Tensor:
+        """``sqrt(alpha_bar[levels])``, the weight of the clean signal in a noisy sample: (B, H) ints -> (B, H).
+
+        As a guidance weight, ``guide * policy.noise.signal_rate`` trusts the cost of an action in proportion to
+        how much of it is signal: in RA-DP's queue the executed end counts fully and the nearly pure noise at the
+        tail hardly at all. (It is uniform over DP's shared level, so it changes no Polyak step there.)
+        """
+        self._check_levels(levels, "levels")
+        return self._abar(levels, torch.empty((), dtype=torch.get_default_dtype())).squeeze(-1).sqrt()
+
     # ------------------------------------------------------------------ forward process
     def add_noise(self, x0: torch.Tensor, k: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
         """Noise clean actions to per-action levels.

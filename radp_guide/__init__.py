@@ -7,6 +7,7 @@ from radp_guide.step import GuidanceStepConfig, StepResult, guidance_step
 from radp_guide.terms import (
     AccelLimit,
     Repel,
+    RepelPath,
     RepelSwept,
     Scaled,
     SpeedLimit,
@@ -28,7 +29,7 @@ def __getattr__(name):  # FK pulls in pytorch-kinematics and MetaWorld's assets:
 
 
 __all__ = [
-    "AccelLimit", "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "Repel", "RepelSwept", "Scaled",
-    "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Waypoint", "WorkspaceBox", "guidance_step",
-    "sawyer_chain",
+    "AccelLimit", "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "Repel", "RepelPath", "RepelSwept",
+    "Scaled", "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Waypoint", "WorkspaceBox",
+    "guidance_step", "sawyer_chain",
 ]

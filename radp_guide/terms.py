@@ -34,8 +34,8 @@ from collections.abc import Callable, Iterable
 import torch
 
 __all__ = [
-    "Term", "Sum", "Scaled", "Spheres", "Repel", "RepelSwept", "Waypoint", "SpeedLimit", "AccelLimit", "WorkspaceBox",
-    "Through", "Weight",
+    "Term", "Sum", "Scaled", "Spheres", "Repel", "RepelPath", "RepelSwept", "Waypoint", "SpeedLimit", "AccelLimit",
+    "WorkspaceBox", "Through", "Weight",
 ]
 
 Weight = float | torch.Tensor | Callable[[torch.Tensor], torch.Tensor]
@@ -387,24 +387,94 @@ class Repel(Term):
 
 
 class RepelSwept(Repel):
-    """Repulsion of the straight segments from the first action to every later one.
+    """Repulsion of straight segments swept from the trajectory: a continuous (swept-volume) clearance cost.
 
-    At step h the cost is :class:`Repel`'s cost at the point of the segment ``[x_0, x_h]`` closest to each
-    sphere's centre (``t* = clip((c - x_0).(x_h - x_0) / ||x_h - x_0||^2, 0, 1)``). A point-wise repulsion pushes
-    each action radially away from the sphere, which for a path heading straight at an obstacle is straight
-    back: the classic potential-field deadlock. The gradient of the segment's clearance with respect to
-    ``x_0`` is perpendicular to the segment wherever its closest point is interior, so it steers the next
-    action sideways, around the obstacle. Same forms, arguments and slots as :class:`Repel`.
+    At step h the cost is :class:`Repel`'s cost at the point of a segment ``[a, x_h]`` closest to each sphere's
+    centre (``t* = clip((c - a).(x_h - a) / ||x_h - a||^2, 0, 1)``), where the other end ``a`` is
+
+    - ``anchor=None``: the first action ``x_0`` (the fan of segments from the next action to every later one);
+    - ``anchor`` given ((3,) or (B, 3) metres, slot ``anchor``): that fixed point, e.g. the goal. The segment
+      from a planned point to the goal is the motion a goal-reaching policy makes from there; the cost says
+      "keep the line of sight to the goal clear of the obstacle". With ``anchor_speed`` (m/s) the segment is
+      travelled at that speed from step h on, and a moving sphere moves on meanwhile: the clearance is the
+      closest approach of the two constant-velocity motions (the segment seen from the sphere's frame). Without
+      it the sphere is frozen at its step-h position, which overstates a sphere that is about to cross and
+      leave the line.
+
+    A point-wise repulsion pushes each action radially away from the sphere, which for a path heading straight
+    at an obstacle is straight back: the classic potential-field deadlock. The gradient of a segment's clearance
+    is perpendicular to the segment wherever its closest point is interior, so it steers sideways, around the
+    obstacle. Same forms and arguments as :class:`Repel`; slots ``centers``, ``radii``, ``velocities``,
+    ``anchor``.
     """
+
+    slots = ("centers", "radii", "velocities", "anchor")
+
+    def __init__(self, spheres: Spheres, form: str = "metric", margin: float = 0.05, omega: float | None = None,
+                 lam: float = 50.0, anchor=None, anchor_speed: float | None = None, name: str | None = None):
+        super().__init__(spheres, form=form, margin=margin, omega=omega, lam=lam, name=name)
+        self.anchor_speed = None if anchor_speed is None else _positive(anchor_speed, "anchor_speed", "m/s")
+        self.anchor = None
+        if anchor is not None:
+            self._set("anchor", anchor)
+
+    def _set(self, key, value):
+        if key not in ("anchor", "current"):
+            return super()._set(key, value)
+        v = _as_tensor(value, key)
+        if v.shape[-1] != 3 or v.ndim not in (1, 2):
+            raise ValueError(f"{key} must have shape (3,) or (B, 3) in metres, got {tuple(v.shape)}")
+        setattr(self, key, v)
+
+    def _segment_cost(self, a: torch.Tensor, b: torch.Tensor, centers: torch.Tensor, radii: torch.Tensor):
+        """Segments a (B, H, 1, 3) -> b (B, H, 1, 3) against spheres -> (B, H)."""
+        seg = b - a
+        t = ((centers - a) * seg).sum(-1, keepdim=True) / (seg.pow(2).sum(-1, keepdim=True) + _EPS**2)
+        return self._sphere_cost(a + t.clamp(0.0, 1.0) * seg, centers, radii)
 
     def _cost(self, traj):
         B, H, _ = traj.shape
         centers, radii = self.spheres.predicted(H, traj)  # (b, H, M, 3), (b, 1, M)
-        x0 = traj[:, :1].unsqueeze(2)  # (B, 1, 1, 3)
-        seg = traj.unsqueeze(2) - x0  # (B, H, 1, 3)
-        t = ((centers - x0) * seg).sum(-1, keepdim=True) / (seg.pow(2).sum(-1, keepdim=True) + _EPS**2)
-        closest = x0 + t.clamp(0.0, 1.0) * seg  # (B, H, M, 3): one closest point per sphere
-        return self._sphere_cost(closest, centers, radii)
+        if self.anchor is None:
+            a = traj[:, :1].unsqueeze(2)  # (B, 1, 1, 3)
+            return self._segment_cost(a.expand(B, H, 1, 3), traj.unsqueeze(2), centers, radii)
+        x = traj.unsqueeze(2)  # (B, H, 1, 3)
+        end = self.anchor.to(traj).expand(B, 3).view(B, 1, 1, 3)
+        if self.anchor_speed is not None:
+            # in the frame of each sphere: the sphere has moved by v * (travel time) when the anchor is reached
+            v = self.spheres.velocities.to(traj)
+            v = (v.unsqueeze(0) if v.ndim == 2 else v).unsqueeze(1)  # (b, 1, M, 3)
+            travel = _dist(end, x).unsqueeze(-1) / self.anchor_speed  # (B, H, 1, 1) seconds
+            end = end - v * travel  # (B, H, M, 3)
+        return self._segment_cost(x, end, centers, radii)
+
+
+class RepelPath(RepelSwept):
+    """Repulsion of the path itself: the polyline ``current -> x_0 -> x_1 -> ... -> x_{H-1}``.
+
+    At step h the cost is :class:`Repel`'s cost at the point of the segment ``[x_{h-1}, x_h]`` closest to each
+    sphere's centre, with ``x_{-1}`` the slot ``current`` ((3,) or (B, 3) metres, the position now; if unset
+    the first segment is the point ``x_0``). Point-wise repulsion only sees the waypoints: when consecutive
+    targets are centimetres apart the straight motion between them can cut through a sphere that no waypoint
+    touches. Same forms and arguments as :class:`Repel`; slots ``centers``, ``radii``, ``velocities``,
+    ``current``.
+    """
+
+    slots = ("centers", "radii", "velocities", "current")
+
+    def __init__(self, spheres: Spheres, form: str = "metric", margin: float = 0.05, omega: float | None = None,
+                 lam: float = 50.0, current=None, name: str | None = None):
+        super().__init__(spheres, form=form, margin=margin, omega=omega, lam=lam, name=name)
+        self.current = None
+        if current is not None:
+            self._set("current", current)
+
+    def _cost(self, traj):
+        B, H, _ = traj.shape
+        centers, radii = self.spheres.predicted(H, traj)
+        start = traj[:, :1] if self.current is None else self.current.to(traj).expand(B, 3).unsqueeze(1)
+        a = torch.cat([start, traj[:, :-1]], dim=1).unsqueeze(2)  # (B, H, 1, 3) segment starts
+        return self._segment_cost(a, traj.unsqueeze(2), centers, radii)
 
 
 class Waypoint(Term):
@@ -514,21 +584,40 @@ class _Differences(Term):
 class SpeedLimit(_Differences):
     """Penalise finite-difference speed above ``v_max``.
 
-    ``v_h = ||x_h - x_{h-1}|| / dt`` with ``x_{-1}`` the slot ``current`` (the state now; if unset the first
-    step is free), cost ``(relu(v_h - v_max) / v_max)^2``.
+    With ``x_{-1}`` the slot ``current`` (the state now; if unset the first step is free):
+
+    - ``per_axis=False``: the Euclidean speed ``v_h = ||x_h - x_{h-1}|| / dt``, cost ``(relu(v_h - v_max) /
+      v_max)^2``.
+    - ``per_axis=True``: a box limit, each coordinate separately (joint velocity limits, or an end-effector
+      whose controller clips each axis): ``sum_d (relu(|x_hd - x_{h-1,d}| / dt - v_max_d) / v_max_d)^2`` with
+      ``v_max`` a scalar or (D,) per-axis limits.
 
     Args:
-        v_max: units/s (> 0); dt: seconds per step (> 0); dim: D; current: optional (D,) or (B, D).
+        v_max: units/s (> 0), scalar or, with ``per_axis``, (D,); dt: seconds per step (> 0); dim: D;
+        current: optional (D,) or (B, D); per_axis: see above.
     """
 
-    def __init__(self, v_max: float, dt: float, dim: int = 3, current=None, name: str | None = None):
+    def __init__(self, v_max, dt: float, dim: int = 3, current=None, per_axis: bool = False,
+                 name: str | None = None):
         super().__init__(dim, name)
-        self.v_max = _positive(v_max, "v_max", "trajectory units per second")
+        self.per_axis = bool(per_axis)
+        if self.per_axis and not isinstance(v_max, (int, float)):
+            vm = torch.as_tensor(v_max, dtype=torch.float64).reshape(-1)  # cast to the trajectory's dtype in use
+            if vm.shape != (self.dim,) or not (torch.isfinite(vm).all() and (vm > 0).all()):
+                raise ValueError(f"v_max must be > 0 trajectory units per second, a scalar or ({self.dim},) per "
+                                 f"axis, got {vm.tolist()}")
+            self.v_max = vm
+        else:
+            self.v_max = _positive(v_max, "v_max", "trajectory units per second")
         self.dt = _positive(dt, "dt", "seconds per step")
         self.current = self._state(current, "current")
 
     def _cost(self, traj):
         x = self._prepend(traj, self.current)
+        if self.per_axis:
+            vm = self.v_max.to(traj) if isinstance(self.v_max, torch.Tensor) else self.v_max
+            v = (x[:, 1:] - x[:, :-1]).abs() / self.dt
+            return (torch.relu(v - vm) / vm).pow(2).sum(-1)
         v = _dist(x[:, 1:], x[:, :-1]) / self.dt
         return (torch.relu(v - self.v_max) / self.v_max).pow(2)
 

@@ -10,7 +10,16 @@ from conftest import tiny_policy
 
 from radp_bench.data import collect_demos, load_demos
 from radp_bench.envs import ReachObstacleEnv
-from radp_bench.evaluate import check_policy_for_env, run_episodes, summarize, wilson
+from radp_bench.envs.reach_obstacle import expert_path
+from radp_bench.evaluate import (
+    GUIDE_KINDS,
+    check_policy_for_env,
+    make_obstacle_guide,
+    run_episodes,
+    summarize,
+    update_obstacle_guide,
+    wilson,
+)
 from radp_core import Policy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,3 +87,36 @@ def test_wilson_interval():
     lo, hi = wilson(90, 100)
     assert 0.82 < lo < 0.83 and 0.94 < hi < 0.95
     assert wilson(0, 10)[0] == 0.0 and wilson(10, 10)[1] == 1.0
+
+
+@pytest.mark.parametrize("kind", GUIDE_KINDS)
+def test_obstacle_guides_charge_the_expert_path_and_not_a_free_one(kind):
+    envs = [ReachObstacleEnv("static") for _ in range(2)]
+    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, [0, 1], strict=True)])
+    guide = make_obstacle_guide(2, envs[0].dt, kind=kind)
+    update_obstacle_guide(guide, kind, envs, obs)
+    # the expert's next 16 targets run into the sphere once they are within its margin
+    paths = [expert_path(env.tcp, env.goal) for env in envs]
+    i = [int(np.argmin(np.linalg.norm(p - env.obstacle_state().center, axis=1))) for p, env in zip(paths, envs,
+                                                                                                    strict=True)]
+    into = torch.tensor(np.stack([p[j - 8 : j + 8] for p, j in zip(paths, i, strict=True)]), dtype=torch.float32)
+    cost = guide(into)
+    assert cost.shape == (2,) and bool((cost > 0).all()) and bool(torch.isfinite(cost).all())
+    far = into + torch.tensor([0.0, 0.0, 0.3])  # 30 cm above, and above the goal: nothing to avoid
+    if kind == "point+sight":
+        update_obstacle_guide(guide, kind, envs, obs + np.array([0, 0, 0, 0, 0, 0.3]))
+    if kind == "path":
+        update_obstacle_guide(guide, kind, envs, obs + np.array([0, 0, 0.3, 0, 0, 0]))
+    assert float(guide(far).abs().max()) == 0.0
+    with pytest.raises(ValueError, match="guide kind"):
+        make_obstacle_guide(2, 0.0125, kind="magnet")
+
+
+def test_shipped_radp_avoids_a_static_obstacle_it_never_saw():
+    """The shipped RA-DP checkpoint with the default guide: unguided it collides, guided it gets around."""
+    policy = Policy.from_pretrained(ROOT / "checkpoints" / "reach-v3-radp")
+    seeds = [20, 21, 22, 23]
+    unguided = summarize(run_episodes("radp-unguided", policy, seeds, "static", batch=4, arm_check=False))
+    guided = summarize(run_episodes("radp", policy, seeds, "static", eta=0.5, batch=4, arm_check=False))
+    assert unguided["collided_episodes"] == 1.0
+    assert guided["success"] >= 0.75 and guided["mean_min_clearance_m"] > 0

@@ -184,3 +184,23 @@ class _nullcontext:
 
     def __exit__(self, *a):
         return False
+
+
+def test_signal_rate_weight_is_inert_for_guided_dp_but_reweights_the_queue():
+    """Weighting the cost by sqrt(alpha_bar(level)): DP's shared level makes it a constant factor, which the
+    Polyak step ignores; RA-DP's staircase of levels makes it shift the correction to the executed end."""
+    p = _policy()
+    p.model = IdentityDenoiser()
+    target = torch.tensor([0.4, -0.4])
+
+    def wp(traj):
+        return (traj - target).pow(2).sum((-1, -2))
+
+    def weighted(traj, levels):
+        return ((traj - target).pow(2).sum(-1) * p.noise.signal_rate(levels)).sum(-1)
+
+    step = GuidanceStepConfig(eta=0.5, max_norm=10.0)
+    for name, same in (("guided-dp", True), ("radp", False)):
+        a = _run(make_sampler(name, p, guide=wp, step=step, seed=2), n=6)
+        b = _run(make_sampler(name, p, guide=weighted, step=step, seed=2), n=6)
+        assert torch.allclose(a, b, atol=1e-5) == same, name

@@ -85,3 +85,14 @@ def test_config_validation():
     with pytest.raises(ValueError, match="integer tensor"):
         NoiseSchedule(ScheduleConfig()).add_noise(torch.zeros(1, 2, 1), torch.zeros(1, 2), torch.zeros(1, 2, 1))
     assert ScheduleConfig(num_train_steps=64).check_horizon(16) == 4
+
+
+def test_signal_rate_is_sqrt_alpha_bar_of_each_level():
+    s = NoiseSchedule(ScheduleConfig(num_train_steps=16))
+    k = torch.tensor([[0, 1, 8, 16]])
+    w = s.signal_rate(k)
+    assert w.shape == (1, 4) and w.dtype == torch.get_default_dtype()
+    assert torch.allclose(w.double(), s.alpha_bar[k].sqrt(), atol=1e-7) and float(w[0, 0]) == 1.0
+    assert bool((w[0, 1:] < w[0, :-1]).all())  # less signal at every higher level
+    with pytest.raises(ValueError, match="integer tensor"):
+        s.signal_rate(torch.tensor([0.5]))

@@ -9,7 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from radp_guide import AccelLimit, Repel, RepelSwept, SpeedLimit, Spheres, Sum, Waypoint, WorkspaceBox
+from radp_guide import AccelLimit, Repel, RepelPath, RepelSwept, SpeedLimit, Spheres, Sum, Waypoint, WorkspaceBox
 
 D64 = torch.float64
 
@@ -26,9 +26,14 @@ def _terms():
         "repel_metric": Repel(sph, form="metric", margin=0.2),
         "repel_sigmoid": Repel(sph, form="sigmoid"),
         "repel_swept": RepelSwept(sph, margin=0.2),
+        "repel_sight": RepelSwept(sph, margin=0.2, anchor=torch.tensor([0.3, 0.02, 0.01], dtype=D64)),
+        "repel_sight_moving": RepelSwept(sph, margin=0.2, anchor=torch.tensor([0.3, 0.02, 0.01], dtype=D64),
+                                         anchor_speed=0.8),
+        "repel_path": RepelPath(sph, margin=0.2, current=torch.tensor([-0.1, 0.0, 0.0], dtype=D64)),
         "waypoint_any": Waypoint(torch.tensor([[0.05, 0.0, 0.02]], dtype=D64), tol=0.01),
         "waypoint_steps": Waypoint(torch.tensor([[0.05, 0.0, 0.02], [0.0, 0.1, 0.0]], dtype=D64), steps=[1, 3]),
         "speed": SpeedLimit(v_max=0.3, dt=0.1, current=torch.zeros(3)),
+        "speed_per_axis": SpeedLimit(v_max=[0.3, 0.2, 0.4], dt=0.1, current=torch.zeros(3), per_axis=True),
         "accel": AccelLimit(a_max=2.0, dt=0.1, current=torch.zeros(3), previous=torch.zeros(3)),
         "box": WorkspaceBox([-0.05, -0.05, -0.05], [0.05, 0.05, 0.05]),
     }
@@ -132,6 +137,34 @@ def test_speed_limit_matches_sympy(seed):
         return out
 
     _check_against_sympy(term, expr, seed)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_per_axis_speed_limit_matches_sympy(seed):
+    vmax, dt, cur = [0.3, 0.2, 0.4], 0.1, [0.01, 0.0, -0.02]
+    term = SpeedLimit(v_max=vmax, dt=dt, current=torch.tensor(cur, dtype=D64), per_axis=True)
+
+    def expr(X):
+        prev = cur
+        out = 0
+        for i in range(X.rows):
+            for j in range(3):
+                out += sp.Max(0, sp.Abs(X[i, j] - prev[j]) / dt - vmax[j]) ** 2 / vmax[j] ** 2
+            prev = [X[i, j] for j in range(3)]
+        return out
+
+    _check_against_sympy(term, expr, seed)
+
+
+def test_per_axis_speed_limit_is_a_box_not_a_ball():
+    # 1 cm along each axis in one 0.0125 s step: 0.8 m/s per axis, 1.39 m/s Euclidean
+    traj = torch.full((1, 1, 3), 0.01, dtype=D64)
+    box = SpeedLimit(v_max=0.8, dt=0.0125, current=torch.zeros(3, dtype=D64), per_axis=True)
+    ball = SpeedLimit(v_max=0.8, dt=0.0125, current=torch.zeros(3, dtype=D64))
+    assert box(traj).item() == pytest.approx(0.0, abs=1e-12)
+    assert ball(traj).item() > 0.5
+    with pytest.raises(ValueError, match="v_max"):
+        SpeedLimit(v_max=[0.3, -1.0, 0.2], dt=0.1, per_axis=True)
 
 
 # ---------------------------------------------------------------------- algebra properties
@@ -258,6 +291,68 @@ def test_swept_repulsion_pushes_the_first_action_sideways():
     (g_swept,) = torch.autograd.grad(RepelSwept(sph, margin=0.05)(traj).sum(), traj)
     assert abs(float(g_swept[0, 0, 1])) > 1e-3  # sideways (y) component on the first action
     assert abs(float(g_swept[0, 0, 1])) > abs(float(g_swept[0, 0, 0]))  # more sideways than backwards
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_line_of_sight_repulsion_matches_sympy(seed):
+    c, r, m, goal = [0.02, -0.01, 0.0], 0.05, 0.3, [0.3, 0.05, -0.02]
+    term = RepelSwept(Spheres(torch.tensor([c], dtype=D64), torch.tensor([r], dtype=D64)), margin=m,
+                      anchor=torch.tensor(goal, dtype=D64))
+
+    def expr(X):
+        out = 0
+        for i in range(X.rows):
+            x = [X[i, j] for j in range(3)]
+            seg = [goal[j] - x[j] for j in range(3)]
+            t = sum((c[j] - x[j]) * seg[j] for j in range(3)) / (sum(s_**2 for s_ in seg) + 1e-12)
+            t = sp.Min(1, sp.Max(0, t))
+            s = _norm([x[j] + t * seg[j] - c[j] for j in range(3)]) - r
+            out += sp.Max(0, m - s) ** 2 / m**2
+        return out
+
+    _check_against_sympy(term, expr, seed)
+
+
+def test_line_of_sight_sees_through_a_sphere_that_will_have_moved_on():
+    """Goal 0.3 m ahead, a sphere on the line moving sideways at 1 m/s: gone when the arm gets there."""
+    goal = torch.tensor([0.3, 0.0, 0.0], dtype=D64)
+    traj = torch.zeros(1, 1, 3, dtype=D64)
+    c, r = torch.tensor([[0.15, 0.0, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64)
+    v = torch.tensor([[0.0, 1.0, 0.0]], dtype=D64)
+    frozen = RepelSwept(Spheres(c, r, velocities=v), margin=0.05, anchor=goal)
+    moving = RepelSwept(Spheres(c, r, velocities=v), margin=0.05, anchor=goal, anchor_speed=0.8)
+    static = RepelSwept(Spheres(c, r), margin=0.05, anchor=goal, anchor_speed=0.8)
+    assert float(frozen(traj)) > 1.0  # the line passes through the (frozen) sphere
+    assert float(moving(traj)) == 0.0  # at 0.8 m/s the arm reaches x = 0.15 after the sphere left (y > 0.18)
+    assert float(static(traj)) == pytest.approx(float(RepelSwept(Spheres(c, r), margin=0.05, anchor=goal)(traj)))
+    with pytest.raises(ValueError, match="anchor_speed"):
+        RepelSwept(Spheres(c, r), anchor=goal, anchor_speed=0.0)
+    with pytest.raises(ValueError, match=r"anchor must have shape \(3,\) or \(B, 3\)"):
+        frozen.update(anchor=torch.zeros(2, 2))
+
+
+def test_line_of_sight_gradient_steers_sideways_from_head_on():
+    """Planned points heading straight at a sphere 1 cm off the line to the goal: the sight cost pushes them
+    sideways (away from the sphere's offset), not backwards."""
+    sph = Spheres(torch.tensor([[0.15, 0.01, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64))
+    traj = torch.stack([torch.tensor([0.01 * h, 0.0, 0.0], dtype=D64) for h in range(4)]).unsqueeze(0)
+    traj.requires_grad_(True)
+    term = RepelSwept(sph, margin=0.05, anchor=torch.tensor([0.3, 0.0, 0.0], dtype=D64))
+    (g,) = torch.autograd.grad(term(traj).sum(), traj)
+    # descent direction -g: towards -y (away from the sphere's +1 cm offset), hardly along x
+    assert float(-g[0, 0, 1]) < 0 and abs(float(g[0, 0, 1])) > 3 * abs(float(g[0, 0, 0]))
+
+
+def test_path_repulsion_charges_motion_between_points_outside_the_sphere():
+    sph = Spheres(torch.tensor([[0.0, 0.0, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64))
+    traj = torch.tensor([[[0.2, 0.0, 0.0]]], dtype=D64)  # one target 20 cm beyond the sphere
+    cur = torch.tensor([-0.2, 0.0, 0.0], dtype=D64)  # the arm is 20 cm before it: the motion crosses it
+    assert float(Repel(sph, margin=0.05)(traj)) == 0.0
+    path = RepelPath(sph, margin=0.05, current=cur)
+    assert float(path(traj)) > 1.0
+    assert float(RepelPath(sph, margin=0.05)(traj)) == 0.0  # no current state: the first segment is a point
+    with pytest.raises(ValueError, match="current must have shape"):
+        path.update(current=torch.zeros(4))
 
 
 def test_waypoint_active_mask_switches_points_off():
