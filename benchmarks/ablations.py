@@ -65,19 +65,20 @@ def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str, ca
     return numbers
 
 
-def speed_ablation(policies, out: Path, speeds, episodes: int, seed: int, settings: dict) -> dict:
+def speed_ablation(policies, out: Path, speeds, episodes: int, seed: int, settings: dict,
+                   kind: str = "dynamic") -> dict:
     plt = _plt()
     numbers = {}
     seeds = list(range(seed, seed + episodes))
     for m, pol in policies.items():
         numbers[m] = []
         for v in speeds:
-            s = summarize(run_episodes(m, pol, seeds, "dynamic", v, eta=settings[m]["eta"], form=settings[m]["form"],
+            s = summarize(run_episodes(m, pol, seeds, kind, v, eta=settings[m]["eta"], form=settings[m]["form"],
                                        batch=episodes, arm_check=False, guide_kind=settings[m]["guide"]))
             s["speed"], s["normalized_speed"] = v, v / EE_MAX_SPEED
             numbers[m].append(s)
-            print(f"[speed] {m} {v} m/s: success {s['success']:.2f} collision steps {s['mean_collision_steps']:.2f}",
-                  flush=True)
+            print(f"[speed] {kind} {m} {v} m/s: success {s['success']:.2f} "
+                  f"collision steps {s['mean_collision_steps']:.2f}", flush=True)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for m, rows in numbers.items():
         x = [r["normalized_speed"] for r in rows]
@@ -90,9 +91,10 @@ def speed_ablation(policies, out: Path, speeds, episodes: int, seed: int, settin
     for ax in axes:
         ax.set_xlabel("obstacle speed / end-effector max speed (0.8 m/s)")
         ax.legend()
-    fig.suptitle(f"Moving obstacle, {episodes} episodes per point (seeds {seed}..{seed + episodes - 1})")
+    fig.suptitle(f"{'Crossing' if kind == 'dynamic' else 'Oncoming'} obstacle, {episodes} episodes per point "
+                 f"(seeds {seed}..{seed + episodes - 1})")
     fig.tight_layout()
-    fig.savefig(out / "speed_ablation.png", dpi=120)
+    fig.savefig(out / f"speed_ablation{'' if kind == 'dynamic' else '_' + kind}.png", dpi=120)
     return numbers
 
 
@@ -137,6 +139,7 @@ def main() -> None:
     ap.add_argument("--eta-radp", type=float, default=1.0)
     ap.add_argument("--eta-dp", type=float, default=1.0)
     ap.add_argument("--form", default="metric")
+    ap.add_argument("--kind", default="dynamic", choices=["dynamic", "oncoming"], help="moving obstacle (speed)")
     ap.add_argument("--guide", default="point+sight", choices=GUIDE_KINDS,
                     help="obstacle guide (see radp_bench.evaluate.make_obstacle_guide)")
     args = ap.parse_args()
@@ -149,10 +152,12 @@ def main() -> None:
         dp = Policy.from_pretrained(args.dp_checkpoint)
         settings = {"radp": {"eta": args.eta_radp, "form": args.form, "guide": args.guide},
                     "guided-dp": {"eta": args.eta_dp, "form": args.form, "guide": args.guide}}
-        res = speed_ablation({"radp": radp, "guided-dp": dp}, out, args.speeds, args.episodes, args.seed, settings)
+        res = speed_ablation({"radp": radp, "guided-dp": dp}, out, args.speeds, args.episodes, args.seed, settings,
+                             args.kind)
     else:
         res = gif(radp, out, args.seed, args.speed, args.eta_radp, args.form, args.guide)
-    (out / f"{args.what}_ablation.json").write_text(json.dumps(res, indent=1, default=float) + "\n")
+    name = args.what if args.what != "speed" or args.kind == "dynamic" else f"speed_{args.kind}"
+    (out / f"{name}_ablation.json").write_text(json.dumps(res, indent=1, default=float) + "\n")
     print(json.dumps(res, indent=1, default=float)[:2000])
 
 

@@ -1,11 +1,27 @@
-"""Print the markdown tables of docs/results.md from a `radp eval` JSON: python benchmarks/results_table.py FILE."""
+"""Print the markdown tables of docs/results.md.
+
+    python benchmarks/results_table.py runs/eval.json               # a `radp eval` JSON
+    python benchmarks/results_table.py docs/img/speed_ablation.json  # a `benchmarks/ablations.py --what speed` JSON
+"""
 
 import json
 import sys
 
 
+def speed_table(d: dict) -> None:
+    print("| method | speed (m/s) | normalised | success | 95% CI | mean collision steps |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for m, rows in d.items():
+        for r in rows:
+            lo, hi = r["success_ci95"]
+            print(f"| {m} | {r['speed']} | {r['normalized_speed']:.3f} | {100 * r['success']:.0f}% | "
+                  f"{100 * lo:.0f}-{100 * hi:.0f}% | {r['mean_collision_steps']:.2f} |")
+
+
 def main(path: str) -> None:
     d = json.loads(open(path).read())
+    if "results" not in d:
+        return speed_table(d)
     print(f"test seeds {d['test_seeds'][0]}..{d['test_seeds'][1]}, obstacle speed {d['obstacle_speed']} m/s, "
           f"settings {json.dumps(d['settings'])}\n")
     print("| method | obstacle | episodes | success | 95% CI | fail: collision | fail: goal missed | collided (ee) "

@@ -66,7 +66,8 @@ def _expert_collides(kind, speed, seeds):
     return hits / len(seeds)
 
 
-@pytest.mark.parametrize("kind,speed", [("static", 0.0), ("dynamic", 0.2), ("dynamic", 0.6)])
+@pytest.mark.parametrize("kind,speed", [("static", 0.0), ("dynamic", 0.2), ("dynamic", 0.6), ("oncoming", 0.3),
+                                        ("oncoming", 0.8)])
 def test_obstacle_blocks_the_demonstrated_path(kind, speed):
     assert _expert_collides(kind, speed, range(10)) >= 0.8
 
@@ -85,6 +86,13 @@ def test_obstacle_free_expert_succeeds_and_dynamic_obstacle_moves():
     _, _, _, _, info = dyn.step(dyn.tcp)
     np.testing.assert_allclose(np.linalg.norm(info["obstacle"]["center"] - c0), 0.4 * dyn.dt, rtol=1e-9)
     assert dyn.normalized_speed == pytest.approx(0.4 / EE_MAX_SPEED)
+    # a crossing obstacle moves across the start->goal direction, an oncoming one against it
+    onc = ReachObstacleEnv("oncoming", obstacle_speed=0.4)
+    for env, want in ((dyn, (-0.3, 0.3)), (onc, (-1.0, -0.9))):
+        _, info = env.reset(seed=3)
+        u = (env.goal - env.tcp) / np.linalg.norm(env.goal - env.tcp)
+        cos = float(info["obstacle"]["velocity"] @ u) / 0.4
+        assert want[0] <= cos <= want[1], (env.kind, cos)
 
 
 def test_truncation_and_bad_input():

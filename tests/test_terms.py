@@ -298,18 +298,28 @@ def test_line_of_sight_repulsion_matches_sympy(seed):
     c, r, m, goal = [0.02, -0.01, 0.0], 0.05, 0.3, [0.3, 0.05, -0.02]
     term = RepelSwept(Spheres(torch.tensor([c], dtype=D64), torch.tensor([r], dtype=D64)), margin=m,
                       anchor=torch.tensor(goal, dtype=D64))
+    # sympy differentiates nested Min/Max slowly: pick each clamp's branch at the test point (the gradient is the
+    # branch's gradient there), so the reference is a smooth expression
+    x_num = _traj(B=1, H=4, seed=seed).detach()[0].numpy()
+
+    def branch_t(i):
+        seg = np.array(goal) - x_num[i]
+        t = float((np.array(c) - x_num[i]) @ seg / (seg @ seg + 1e-12))
+        return "lo" if t <= 0 else ("hi" if t >= 1 else "in")
 
     def expr(X):
         out = 0
         for i in range(X.rows):
             x = [X[i, j] for j in range(3)]
             seg = [goal[j] - x[j] for j in range(3)]
-            t = sum((c[j] - x[j]) * seg[j] for j in range(3)) / (sum(s_**2 for s_ in seg) + 1e-12)
-            t = sp.Min(1, sp.Max(0, t))
+            t = {"lo": 0, "hi": 1}.get(branch_t(i))
+            if t is None:
+                t = sum((c[j] - x[j]) * seg[j] for j in range(3)) / (sum(s_**2 for s_ in seg) + 1e-12)
             s = _norm([x[j] + t * seg[j] - c[j] for j in range(3)]) - r
             out += sp.Max(0, m - s) ** 2 / m**2
         return out
 
+    assert {branch_t(i) for i in range(4)} & {"in"}  # the interesting branch is exercised
     _check_against_sympy(term, expr, seed)
 
 

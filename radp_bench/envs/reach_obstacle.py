@@ -11,8 +11,10 @@
   expert's nominal path from the start to the goal (at 35-65 % of its arc length, up to 2 cm lateral jitter),
   so the demonstrated motion runs straight into it. A dynamic obstacle moves at ``obstacle_speed`` m/s on a
   straight line perpendicular to the path, timed to pass through the crossing point exactly when the
-  expert's end-effector would: it intercepts an arm that ignores it. It does not collide physically; it is
-  drawn in renders.
+  expert's end-effector would: it intercepts an arm that ignores it. An ``"oncoming"`` obstacle moves head-on
+  along the path, against the arm's direction of motion (a hand reaching into the workspace towards the
+  robot), timed the same way: waiting does not help, the arm has to get out of its way. It does not collide
+  physically; it is drawn in renders.
 - **Episode**: terminated on success (tcp within 0.05 m of the goal, MetaWorld's criterion), truncated at
   ``max_episode_steps`` (500, MetaWorld's ``max_path_length``; stepping beyond raises ``RuntimeError`` here
   instead of MetaWorld's bare ``ValueError``).
@@ -32,7 +34,7 @@ import numpy as np
 
 __all__ = ["ReachObstacleEnv", "ObstacleState", "OBSTACLE_KINDS", "EE_MAX_SPEED", "expert_path"]
 
-OBSTACLE_KINDS = ("none", "static", "dynamic")
+OBSTACLE_KINDS = ("none", "static", "dynamic", "oncoming")
 #: maximum end-effector speed along one axis (m/s): action_scale (0.01 m) per step of dt = 0.0125 s
 EE_MAX_SPEED = 0.8
 #: the scripted expert's proportional gain (metaworld.policies.SawyerReachV3Policy)
@@ -72,7 +74,7 @@ class ReachObstacleEnv(gym.Env):
     """Reach with an unseen obstacle. See the module docstring for spaces, obstacle and episode rules.
 
     Args:
-        obstacle: ``"none"``, ``"static"`` or ``"dynamic"``.
+        obstacle: ``"none"``, ``"static"``, ``"dynamic"`` (crossing) or ``"oncoming"`` (head-on).
         obstacle_speed: m/s of a dynamic obstacle (>= 0); also see :attr:`normalized_speed`.
         obstacle_radius: sphere radius in metres (0 < r <= 0.2).
         seed: seed of the first ``reset`` when it is called without one.
@@ -197,8 +199,8 @@ class ReachObstacleEnv(gym.Env):
         tangent /= max(np.linalg.norm(tangent), 1e-9)
         perp = _random_perpendicular(tangent, rng)
         self._obs_center = point + perp * rng.uniform(0.0, 0.02)
-        if self.kind == "dynamic" and self.obstacle_speed > 0:
-            direction = _random_perpendicular(tangent, rng)
+        if self.kind in ("dynamic", "oncoming") and self.obstacle_speed > 0:
+            direction = _random_perpendicular(tangent, rng) if self.kind == "dynamic" else -tangent
             t_cross = i * self.dt  # the expert reaches the crossing point after i steps
             self._obs_vel = direction * self.obstacle_speed
             self._obs_center = self._obs_center - self._obs_vel * t_cross
