@@ -82,10 +82,11 @@ def speed_ablation(policies, out: Path, speeds, episodes: int, seed: int, settin
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for m, rows in numbers.items():
         x = [r["normalized_speed"] for r in rows]
+        style = dict(ls="--", alpha=0.6) if m in ("expert", "radp-unguided") else {}
         axes[0].errorbar(x, [r["success"] for r in rows],
                          yerr=np.array([[r["success"] - r["success_ci95"][0], r["success_ci95"][1] - r["success"]]
-                                        for r in rows]).T, marker="o", capsize=3, label=m)
-        axes[1].plot(x, [r["mean_collision_steps"] for r in rows], marker="o", label=m)
+                                        for r in rows]).T, marker="o", capsize=3, label=m, **style)
+        axes[1].plot(x, [r["mean_collision_steps"] for r in rows], marker="o", label=m, **style)
     axes[0].set_ylabel("success rate (95% Wilson)")
     axes[1].set_ylabel("mean collision steps per episode")
     for ax in axes:
@@ -152,8 +153,9 @@ def main() -> None:
         dp = Policy.from_pretrained(args.dp_checkpoint)
         settings = {"radp": {"eta": args.eta_radp, "form": args.form, "guide": args.guide},
                     "guided-dp": {"eta": args.eta_dp, "form": args.form, "guide": args.guide}}
-        res = speed_ablation({"radp": radp, "guided-dp": dp}, out, args.speeds, args.episodes, args.seed, settings,
-                             args.kind)
+        settings["expert"] = settings["radp-unguided"] = settings["radp"]  # (no guide is used)
+        policies = {"radp": radp, "guided-dp": dp, "radp-unguided": radp, "expert": None}
+        res = speed_ablation(policies, out, args.speeds, args.episodes, args.seed, settings, args.kind)
     else:
         res = gif(radp, out, args.seed, args.speed, args.eta_radp, args.form, args.guide)
     name = args.what if args.what != "speed" or args.kind == "dynamic" else f"speed_{args.kind}"
