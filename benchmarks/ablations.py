@@ -140,10 +140,12 @@ def main() -> None:
     ap.add_argument("--eta-radp", type=float, default=1.0)
     ap.add_argument("--eta-dp", type=float, default=1.0)
     ap.add_argument("--form", default="metric")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (the docs' figures used 1)")
     ap.add_argument("--kind", default="dynamic", choices=["dynamic", "oncoming"], help="moving obstacle (speed)")
     ap.add_argument("--guide", default="point+sight", choices=GUIDE_KINDS,
                     help="obstacle guide (see radp_bench.evaluate.make_obstacle_guide)")
     args = ap.parse_args()
+    torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     radp = Policy.from_pretrained(args.radp_checkpoint)
