@@ -149,15 +149,17 @@ def run_episodes(
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if method != "expert" and policy is None:
         raise ValueError(f"method {method!r} needs a policy checkpoint")
+    opts = dict(speed=obstacle_speed, eta=eta, form=form, margin=margin, record=record, arm_check=arm_check,
+                sampler_seed=sampler_seed, gradient=gradient, max_norm=max_norm, guide_kind=guide_kind,
+                level_weight=level_weight)
     out: list[EpisodeResult] = []
     for i in range(0, len(seeds), batch):
-        out += _run_batch(method, policy, seeds[i : i + batch], obstacle, obstacle_speed, eta, form, margin, record,
-                          arm_check, sampler_seed, gradient, max_norm, guide_kind, level_weight)
+        out += _run_batch(method, policy, seeds[i : i + batch], obstacle, **opts)
     return out
 
 
-def _run_batch(method, policy, seeds, obstacle, speed, eta, form, margin, record, arm_check, sampler_seed, gradient,
-               max_norm, guide_kind, level_weight):
+def _run_batch(method, policy, seeds, obstacle, *, speed, eta, form, margin, record, arm_check, sampler_seed,
+               gradient, max_norm, guide_kind, level_weight):
     B = len(seeds)
     envs = [ReachObstacleEnv(obstacle, obstacle_speed=speed) for _ in range(B)]
     if policy is not None:

@@ -126,13 +126,16 @@ class NoiseSchedule:
         if k.dtype not in (torch.int64, torch.int32, torch.int16, torch.uint8, torch.int8):
             raise ValueError(f"{name} must be an integer tensor of noise levels, got dtype {k.dtype}")
 
+    def _table(self, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+        """alpha_bar cast to (device, dtype), once per pair (the sampler's hot path)."""
+        table = self._tables.get((device, dtype))
+        if table is None:
+            table = self._tables[(device, dtype)] = self.alpha_bar.to(device=device, dtype=dtype)
+        return table
+
     def _abar(self, k: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         """alpha_bar at levels k (..., H) -> (..., H, 1) in like's dtype; levels < 0 count as clean."""
-        key = (like.device, like.dtype)
-        table = self._tables.get(key)
-        if table is None:  # cast the float64 table once per dtype/device (the sampler's hot path)
-            table = self._tables[key] = self.alpha_bar.to(device=like.device, dtype=like.dtype)
-        return table[k.long().clamp(0, self.K)].unsqueeze(-1)
+        return self._table(like.device, like.dtype)[k.long().clamp(0, self.K)].unsqueeze(-1)
 
     def signal_rate(self, levels: torch.Tensor) -> torch.Tensor:
         """``sqrt(alpha_bar[levels])``, the weight of the clean signal in a noisy sample: (B, H) ints -> (B, H).
@@ -142,7 +145,8 @@ class NoiseSchedule:
         tail hardly at all. (It is uniform over DP's shared level, so it changes no Polyak step there.)
         """
         self._check_levels(levels, "levels")
-        return self._abar(levels, torch.empty((), dtype=torch.get_default_dtype())).squeeze(-1).sqrt()
+        table = self._table(levels.device, torch.get_default_dtype())
+        return table[levels.long().clamp(0, self.K)].sqrt()
 
     # ------------------------------------------------------------------ forward process
     def add_noise(self, x0: torch.Tensor, k: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:

@@ -409,6 +409,7 @@ class RepelSwept(Repel):
     """
 
     slots = ("centers", "radii", "velocities", "anchor")
+    _point_slots = ("anchor",)  # (3,) or (B, 3) metres, held here (the others live on the Spheres)
 
     def __init__(self, spheres: Spheres, form: str = "metric", margin: float = 0.05, omega: float | None = None,
                  lam: float = 50.0, anchor=None, anchor_speed: float | None = None, name: str | None = None):
@@ -419,7 +420,7 @@ class RepelSwept(Repel):
             self._set("anchor", anchor)
 
     def _set(self, key, value):
-        if key not in ("anchor", "current"):
+        if key not in self._point_slots:
             return super()._set(key, value)
         v = _as_tensor(value, key)
         if v.shape[-1] != 3 or v.ndim not in (1, 2):
@@ -461,6 +462,7 @@ class RepelPath(RepelSwept):
     """
 
     slots = ("centers", "radii", "velocities", "current")
+    _point_slots = ("current",)
 
     def __init__(self, spheres: Spheres, form: str = "metric", margin: float = 0.05, omega: float | None = None,
                  lam: float = 50.0, current=None, name: str | None = None):
@@ -601,8 +603,9 @@ class SpeedLimit(_Differences):
                  name: str | None = None):
         super().__init__(dim, name)
         self.per_axis = bool(per_axis)
-        if self.per_axis and not isinstance(v_max, (int, float)):
-            vm = torch.as_tensor(v_max, dtype=torch.float64).reshape(-1)  # cast to the trajectory's dtype in use
+        if self.per_axis:  # (D,) float64 limits, cast to the trajectory's dtype in use
+            vm = torch.as_tensor(v_max, dtype=torch.float64).reshape(-1)
+            vm = vm.expand(self.dim).clone() if vm.numel() == 1 else vm
             if vm.shape != (self.dim,) or not (torch.isfinite(vm).all() and (vm > 0).all()):
                 raise ValueError(f"v_max must be > 0 trajectory units per second, a scalar or ({self.dim},) per "
                                  f"axis, got {vm.tolist()}")
@@ -615,7 +618,7 @@ class SpeedLimit(_Differences):
     def _cost(self, traj):
         x = self._prepend(traj, self.current)
         if self.per_axis:
-            vm = self.v_max.to(traj) if isinstance(self.v_max, torch.Tensor) else self.v_max
+            vm = self.v_max.to(traj)
             v = (x[:, 1:] - x[:, :-1]).abs() / self.dt
             return (torch.relu(v - vm) / vm).pow(2).sum(-1)
         v = _dist(x[:, 1:], x[:, :-1]) / self.dt

@@ -162,6 +162,8 @@ def test_per_axis_speed_limit_is_a_box_not_a_ball():
     box = SpeedLimit(v_max=0.8, dt=0.0125, current=torch.zeros(3, dtype=D64), per_axis=True)
     ball = SpeedLimit(v_max=0.8, dt=0.0125, current=torch.zeros(3, dtype=D64))
     assert box(traj).item() == pytest.approx(0.0, abs=1e-12)
+    scalar_tensor = SpeedLimit(v_max=torch.tensor(0.8), dt=0.0125, current=torch.zeros(3, dtype=D64), per_axis=True)
+    assert scalar_tensor(traj).item() == pytest.approx(0.0, abs=1e-12)
     assert ball(traj).item() > 0.5
     with pytest.raises(ValueError, match="v_max"):
         SpeedLimit(v_max=[0.3, -1.0, 0.2], dt=0.1, per_axis=True)
