@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from radp_bench.envs import EE_MAX_SPEED, ReachObstacleEnv
-from radp_bench.evaluate import GUIDE_KINDS, make_obstacle_guide, run_episodes, summarize, update_obstacle_guide
-from radp_core import Policy, make_sampler
-from radp_guide import GuidanceStepConfig
+from radp_bench.envs import ReachObstacleEnv
+from radp_bench.evaluate import Method, RunConfig, run_episodes, run_method, summarize
+from radp_bench.guides import GuideSpec, ObstacleGuide
+from radp_core import Policy
 
 
 def _plt():
@@ -32,7 +32,7 @@ def _plt():
 
 
 def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str, caps=(1.0,),
-                 guide_kind: str = "point+sight") -> dict:
+                 guide_kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT) -> dict:
     """One RA-DP rollout per (eta, step cap) against the same moving obstacle."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 5))
@@ -41,8 +41,9 @@ def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str, ca
     settings += [(eta, cap) for cap in caps for eta in etas if eta > 0]
     for i, (eta, cap) in enumerate(settings):
         method = "radp" if eta > 0 else "radp-unguided"
-        r = run_episodes(method, policy, [seed], "dynamic", speed, eta=eta, form=form, batch=1, record=True,
-                         max_norm=cap, guide_kind=guide_kind)[0]
+        r = run_episodes(method, policy, [seed], RunConfig(
+            obstacle="dynamic", obstacle_speed=speed, guide=GuideSpec(kind=guide_kind, form=form), eta=eta,
+            max_norm=cap, batch=1, record=True))[0]
         tr = np.array(r.trajectory)
         label = "unguided" if eta == 0 else f"eta={eta}" + (f", cap={cap}" if len(caps) > 1 else "")
         ax.plot(tr[:, 0], tr[:, 1], color=f"C{i}", label=f"{label}: {'success' if r.success else r.failure}")
@@ -70,12 +71,14 @@ def speed_ablation(policies, out: Path, speeds, episodes: int, seed: int, settin
     plt = _plt()
     numbers = {}
     seeds = list(range(seed, seed + episodes))
+    max_speed = ReachObstacleEnv().max_speed
     for m, pol in policies.items():
         numbers[m] = []
         for v in speeds:
-            s = summarize(run_episodes(m, pol, seeds, kind, v, eta=settings[m]["eta"], form=settings[m]["form"],
-                                       batch=episodes, arm_check=False, guide_kind=settings[m]["guide"]))
-            s["speed"], s["normalized_speed"] = v, v / EE_MAX_SPEED
+            s = summarize(run_episodes(m, pol, seeds, RunConfig(
+                obstacle=kind, obstacle_speed=v, guide=GuideSpec(kind=settings[m]["guide"], form=settings[m]["form"]),
+                eta=settings[m]["eta"], batch=episodes, arm_check=False)))
+            s["speed"], s["normalized_speed"] = v, v / max_speed
             numbers[m].append(s)
             print(f"[speed] {kind} {m} {v} m/s: success {s['success']:.2f} "
                   f"collision steps {s['mean_collision_steps']:.2f}", flush=True)
@@ -99,30 +102,31 @@ def speed_ablation(policies, out: Path, speeds, episodes: int, seed: int, settin
     return numbers
 
 
-def gif(policy, out: Path, seed: int, speed: float, eta: float, form: str, guide_kind: str = "point+sight") -> dict:
+def gif(policy, out: Path, seed: int, speed: float, eta: float, form: str,
+        guide_kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT) -> dict:
+    """One guided RA-DP episode through the shared rollout loop, rendered every other step."""
     import imageio.v2 as imageio
 
-    env = ReachObstacleEnv("dynamic", obstacle_speed=speed, render_mode="rgb_array", render_size=(240, 240))
-    obs, _ = env.reset(seed=seed)
-    guide = make_obstacle_guide(1, env.dt, form, kind=guide_kind, level_weight=policy.noise.signal_rate)
-    sampler = make_sampler("radp", policy, guide=guide, step=GuidanceStepConfig(eta=eta))
-    o = torch.tensor(obs, dtype=torch.float32).view(1, -1)
-    sampler.reset(o)
-    frames, info, collisions = [env.render()], {}, 0
-    for t in range(env.max_episode_steps):
-        update_obstacle_guide(guide, guide_kind, [env], obs.reshape(1, -1))
-        obs, _, term, trunc, info = env.step(sampler.step(o)[0].numpy())
-        o = torch.tensor(obs, dtype=torch.float32).view(1, -1)
-        collisions += int(info["collision"])
-        if t % 2 == 0:
+    from radp_bench.task import get_task
+
+    task = get_task("reach-v3")
+    env = task.make_env("dynamic", obstacle_speed=speed, render_mode="rgb_array", render_size=(240, 240))
+    frames: list = []
+
+    def render(i, env, obs, info):
+        if info["steps"] % 2 == 1:  # steps 1, 3, ...: every other frame after the first
             frames.append(env.render())
-        if term or trunc:
-            break
+
+    run = RunConfig(obstacle="dynamic", obstacle_speed=speed, guide=GuideSpec(kind=guide_kind, form=form), eta=eta,
+                    batch=1)
+    env.reset(seed=seed)
+    frames.append(env.render())  # the start (rollout resets to the same seed again)
+    (r,) = run_method(task, Method.RADP, policy, [env], [seed], run, on_step=render)
     frames.append(env.render())
     env.close()
     imageio.mimsave(out / "rollout.gif", frames, duration=0.05, loop=0)
-    return {"seed": seed, "speed": speed, "steps": info.get("steps"), "success": bool(info.get("success")),
-            "collision_steps": collisions}
+    return {"seed": seed, "speed": speed, "steps": r.steps, "success": r.success,
+            "collision_steps": r.collision_steps}
 
 
 def main() -> None:
@@ -142,7 +146,7 @@ def main() -> None:
     ap.add_argument("--form", default="metric")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (the docs' figures used 1)")
     ap.add_argument("--kind", default="dynamic", choices=["dynamic", "oncoming"], help="moving obstacle (speed)")
-    ap.add_argument("--guide", default="point+sight", choices=GUIDE_KINDS,
+    ap.add_argument("--guide", default="point+sight", type=ObstacleGuide, choices=list(ObstacleGuide),
                     help="obstacle guide (see radp_bench.evaluate.make_obstacle_guide)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -156,7 +160,7 @@ def main() -> None:
         settings = {"radp": {"eta": args.eta_radp, "form": args.form, "guide": args.guide},
                     "guided-dp": {"eta": args.eta_dp, "form": args.form, "guide": args.guide}}
         settings["expert"] = settings["radp-unguided"] = settings["radp"]  # (no guide is used)
-        policies = {"radp": radp, "guided-dp": dp, "radp-unguided": radp, "expert": None}
+        policies = {Method.RADP: radp, Method.GUIDED_DP: dp, Method.RADP_UNGUIDED: radp, Method.EXPERT: None}
         res = speed_ablation(policies, out, args.speeds, args.episodes, args.seed, settings, args.kind)
     else:
         res = gif(radp, out, args.seed, args.speed, args.eta_radp, args.form, args.guide)

@@ -13,13 +13,13 @@ writes a plot of the trajectory.
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from radp_bench.envs import ReachObstacleEnv
+from radp_bench.rollout import SamplerController, rollout
+from radp_bench.task import get_task
 from radp_core import Policy, QueueSampler
 from radp_guide import GuidanceStepConfig, Repel, SpeedLimit, Spheres, Waypoint
 
@@ -39,57 +39,51 @@ def main() -> None:
     args = ap.parse_args()
 
     policy = Policy.from_pretrained(args.checkpoint)
-    env = ReachObstacleEnv("dynamic", obstacle_speed=args.speed)
-    obs, info = env.reset(seed=args.seed)
-    start, goal = obs[:3].copy(), obs[3:].copy()
+    task = get_task("reach-v3")
+    env = task.make_env("dynamic", obstacle_speed=args.speed)
+    obs, _ = env.reset(seed=args.seed)
+    start, goal = task.part(obs, "ee").copy(), task.part(obs, "goal").copy()
     # a waypoint off the straight path: the midpoint, lifted by `offset` perpendicular to the path
     path = goal - start
     up = np.cross(path, np.cross([0.0, 0.0, 1.0], path))
     up /= np.linalg.norm(up)
     point = (start + goal) / 2 + args.offset * up
 
-    ob = info["obstacle"]
-    obstacle = Spheres(torch.tensor(ob["center"]).view(1, 3).float(), torch.tensor([ob["radius"]]).float(),
-                       velocities=torch.tensor(ob["velocity"]).view(1, 3).float(), dt=env.dt)
+    scene = env.scene()
+    obstacle = Spheres(torch.tensor(scene.centers).float(), torch.tensor(scene.radii).float(),
+                       velocities=torch.tensor(scene.velocities).float(), dt=env.dt)
     waypoint = Waypoint(torch.tensor(point).view(1, 3).float(), tol=args.reach / 2)
     guide = Repel(obstacle) + waypoint + 0.5 * SpeedLimit(v_max=args.v_max, dt=env.dt)
     sampler = QueueSampler(policy, guide=guide, step=GuidanceStepConfig(eta=args.eta), seed=0,
                            gradient=args.gradient)
 
-    o = torch.tensor(obs, dtype=torch.float32).view(1, -1)
-    sampler.reset(o)
-    tcps, centers, ticks = [start], [ob["center"].copy()], []
-    closest, clearance, collisions, done = np.inf, np.inf, 0, False
-    for _ in range(env.max_episode_steps):
-        ob = env.obstacle_state()
-        guide.update(centers=torch.tensor(ob.center).view(1, 3).float(),
-                     velocities=torch.tensor(ob.velocity).view(1, 3).float(),
-                     current=torch.tensor(obs[:3]).float())
-        t0 = time.perf_counter()
-        action = sampler.step(o)
-        ticks.append((time.perf_counter() - t0) * 1e3)
-        obs, _, term, trunc, info = env.step(action[0].numpy())
-        o = torch.tensor(obs, dtype=torch.float32).view(1, -1)
-        tcps.append(obs[:3].copy())
-        centers.append(info["obstacle"]["center"].copy())
-        d_wp = float(np.linalg.norm(obs[:3] - point))
-        closest = min(closest, d_wp)
+    class Binding:  # the guide's data, refreshed before every tick by the rollout loop
+        def update(self, scenes, obs):
+            (s,) = scenes
+            guide.update(centers=torch.tensor(s.centers).float(), velocities=torch.tensor(s.velocities).float(),
+                         current=torch.tensor(task.part(obs[0], "ee")).float())
+
+    tcps, centers, closest = [start], [scene.centers[0].copy()], [np.inf]
+
+    def record(i, env, o, info):
+        tcps.append(task.part(o, "ee").copy())
+        centers.append(env.scene().centers[0].copy())
+        d_wp = float(np.linalg.norm(tcps[-1] - point))
+        closest[0] = min(closest[0], d_wp)
         if d_wp < args.reach:
             waypoint.update(active=torch.tensor([False]))  # passed: stop pulling back towards it
-        clearance = min(clearance, info["clearance"])
-        collisions += int(info["collision"])
-        if term or trunc:
-            done = term
-            break
-    passed = closest < args.reach
-    success = done and collisions == 0 and passed
-    print(f"success: {success} (goal reached {done}, collision steps {collisions}, "
+
+    (r,) = rollout(task, [env], [args.seed], SamplerController(sampler), guide=Binding(), arm_check=False,
+                   on_step=record)
+    passed = closest[0] < args.reach
+    success = r.success and passed
+    print(f"success: {success} (goal reached {r.goal_reached}, collision steps {r.collision_steps}, "
           f"waypoint {'passed' if passed else 'missed'})")
-    print(f"closest approach to the waypoint: {closest * 100:.1f} cm")
-    print(f"minimum clearance to the obstacle surface: {clearance * 100:.1f} cm")
-    print(f"tick latency: median {np.median(ticks):.2f} ms, p95 {np.percentile(ticks, 95):.2f} ms "
-          f"over {len(ticks)} ticks; guidance applied on {sampler.stats.guided} ticks")
-    _plot(np.array(tcps), np.array(centers), point, goal, env.obstacle_radius, Path(args.out))
+    print(f"closest approach to the waypoint: {closest[0] * 100:.1f} cm")
+    print(f"minimum clearance to the obstacle surface: {r.min_clearance * 100:.1f} cm")
+    print(f"tick latency: median {r.tick_ms:.2f} ms, p95 {r.tick_ms_p95:.2f} ms "
+          f"over {r.steps} ticks; guidance applied on {sampler.stats.guided} ticks")
+    _plot(np.array(tcps), np.array(centers), point, goal, float(scene.radii[0]), Path(args.out))
     print(f"plot: {args.out}")
 
 

@@ -1,21 +1,33 @@
-"""The ``radp`` command line: ``radp collect``, ``radp train``, ``radp eval`` (``radp CMD --help`` for options)."""
+"""The ``radp`` command line: ``radp collect``, ``radp train``, ``radp eval`` (``radp CMD --help`` for options).
+
+Each subcommand's flags are the fields of one dataclass (tyro): ``radp eval`` is
+:class:`radp_bench.evaluate.EvalConfig` itself, so flags and config cannot drift apart; enum options take their
+values (``--guide point+sight``).
+"""
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Literal
 
 import tyro
 
-__all__ = ["main", "CollectArgs", "TrainArgs", "EvalArgs"]
+from radp_bench.evaluate import EvalConfig
+from radp_core.training import TrainConfig
+
+__all__ = ["main", "CollectArgs", "TrainArgs", "EvalConfig"]
+
+_TRAIN_DEFAULTS = {f.name: f.default for f in fields(TrainConfig)}
 
 
 @dataclass
 class CollectArgs:
-    """Collect obstacle-free expert demonstrations of reach-v3 into a zarr dataset."""
+    """Collect obstacle-free expert demonstrations of a task into a zarr dataset."""
 
+    task: str = "reach-v3"
+    """registered task"""
     out: Path = Path("data/reach-v3.zarr")
     """output dataset folder"""
     n_episodes: int = 4000
@@ -29,66 +41,36 @@ class CollectArgs:
 class TrainArgs:
     """Train an RA-DP (per-action noise) or DP (shared noise) policy on a demonstration dataset."""
 
+    task: str = "reach-v3"
+    """registered task (its action bounds go into the checkpoint)"""
     data: Path = Path("data/reach-v3.zarr")
     method: Literal["radp", "dp"] = "radp"
-    """radp: mixed per-action levels + x0 loss; dp: one shared level + the standard eps loss"""
+    """radp: mixed per-action noise levels; dp: one shared level per sequence"""
     out: Path = Path("runs/reach-v3-radp")
     """output folder (metrics.csv, train_state/, policy/)"""
-    prediction: Literal["auto", "sample", "epsilon"] = "auto"
-    """network target; auto: x0 (sample) for radp as in the paper, eps for dp"""
+    prediction: Literal["sample", "epsilon"] = "epsilon"
+    """network target: epsilon (what the shipped checkpoints use; the paper's x0 = sample fails on static obstacles,
+    docs/results.md)"""
     export: Path | None = None
     """also copy the final policy here (e.g. checkpoints/reach-v3-radp)"""
     horizon: int = 16
     n_obs_steps: int = 2
     num_train_steps: int = 64
     down_dims: tuple[int, ...] = (64, 128, 256)
-    steps: int = 3000
-    batch_size: int = 256
-    lr: float = 1e-3
-    seed: int = 0
-    checkpoint_every: int = 500
+    steps: int = _TRAIN_DEFAULTS["steps"]
+    batch_size: int = _TRAIN_DEFAULTS["batch_size"]
+    lr: float = _TRAIN_DEFAULTS["lr"]
+    seed: int = _TRAIN_DEFAULTS["seed"]
+    checkpoint_every: int = _TRAIN_DEFAULTS["checkpoint_every"]
     resume: bool = False
     threads: int = 0
     """torch CPU threads (0 = torch's default)"""
 
 
-@dataclass
-class EvalArgs:
-    """Evaluate samplers on radp/ReachObstacle-v0 and write a JSON of per-episode and aggregate metrics."""
-
-    radp_checkpoint: Path = Path("checkpoints/reach-v3-radp")
-    dp_checkpoint: Path = Path("checkpoints/reach-v3-dp")
-    methods: tuple[str, ...] = ("radp", "guided-dp")
-    """any of radp (guided queue), guided-dp, dp (unguided), radp-unguided, expert"""
-    obstacles: tuple[str, ...] = ("none", "static", "dynamic")
-    episodes: int = 100
-    seed: int = 10_000
-    """first test seed (validation seeds used for tuning start at 0)"""
-    obstacle_speed: float = 0.3
-    eta_radp: float = 1.0
-    eta_dp: float = 1.0
-    repel_form: Literal["metric", "sigmoid"] = "metric"
-    guide: Literal["point", "point+sight", "path", "point+swept"] = "point+sight"
-    """obstacle guide, see radp_bench.evaluate.make_obstacle_guide (the same for every method)"""
-    level_weight: Literal["signal", "none"] = "signal"
-    """weight each action's guidance cost by sqrt(alpha_bar) of its noise level (uniform, so inert, for DP)"""
-    batch: int = 50
-    """environments simulated in lock-step (the samplers are batched)"""
-    out: Path = Path("runs/eval.json")
-    threads: int = 0
-    tune_etas: tuple[float, ...] = ()
-    """if given, pick eta (and the Repel form) per guided method by success on validation seeds first"""
-    tune_forms: tuple[str, ...] = ("metric",)
-    tune_guides: tuple[str, ...] = ()
-    """if given with tune_etas, the guide kind is tuned too (else --guide is used)"""
-    val_episodes: int = 20
-    """validation seeds 0 .. val_episodes-1 (disjoint from the test seeds)"""
-
-
 def collect_cmd(args: CollectArgs) -> None:
     from radp_bench.data import collect_demos
 
-    path = collect_demos(args.out, args.n_episodes, args.episode_len, args.seed)
+    path = collect_demos(args.out, args.n_episodes, args.episode_len, args.seed, task=args.task)
     print(f"wrote {args.n_episodes} demonstrations to {path}")
 
 
@@ -98,18 +80,19 @@ def train_cmd(args: TrainArgs) -> None:
     import torch
 
     from radp_bench.data import load_demos
-    from radp_bench.envs.reach_obstacle import ReachObstacleEnv
+    from radp_bench.task import get_task
     from radp_core import Policy, PolicyConfig, ScheduleConfig, SequenceDataset, TrainConfig, UNetConfig, train
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    task = get_task(args.task)
     obs, act, ends = load_demos(args.data)
-    space = ReachObstacleEnv().action_space
+    space = task.make_env().action_space
     pc = PolicyConfig(
         obs_dim=obs.shape[1], action_dim=act.shape[1], horizon=args.horizon, n_obs_steps=args.n_obs_steps,
         noise_levels="mixed" if args.method == "radp" else "shared",
-        prediction=args.prediction if args.prediction != "auto" else ("sample" if args.method == "radp" else "epsilon"),
-        action_low=tuple(space.low.tolist()), action_high=tuple(space.high.tolist()), task="reach-v3",
+        prediction=args.prediction,
+        action_low=tuple(space.low.tolist()), action_high=tuple(space.high.tolist()), task=task.name,
     )
     torch.manual_seed(args.seed)  # the initial weights
     policy = Policy(pc, UNetConfig(down_dims=args.down_dims), ScheduleConfig(num_train_steps=args.num_train_steps))
@@ -124,19 +107,23 @@ def train_cmd(args: TrainArgs) -> None:
         print(f"exported policy to {args.export}")
 
 
-def eval_cmd(args: EvalArgs) -> None:
-    from radp_bench.evaluate import run_eval_cli
+def eval_cmd(args: EvalConfig) -> None:
+    from radp_bench.evaluate import run_eval
 
-    summary = run_eval_cli(args)
+    summary = run_eval(args)
     print(json.dumps(summary, indent=2))
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = tyro.extras.subcommand_cli_from_dict(
-        {"collect": CollectArgs, "train": TrainArgs, "eval": EvalArgs}, args=argv,
-        description="radp: RA-DP on MetaWorld reach with unseen obstacles",
-    )
-    {CollectArgs: collect_cmd, TrainArgs: train_cmd, EvalArgs: eval_cmd}[type(args)](args)
+    try:
+        args = tyro.extras.subcommand_cli_from_dict(
+            {"collect": CollectArgs, "train": TrainArgs, "eval": EvalConfig}, args=argv,
+            description="radp: RA-DP on MetaWorld tasks with unseen obstacles",
+            config=(tyro.conf.EnumChoicesFromValues,),
+        )
+    except ValueError as e:  # a config's validation (__post_init__): say which option, exit 2 like argparse
+        raise SystemExit(f"radp: error: {e}") from None
+    {CollectArgs: collect_cmd, TrainArgs: train_cmd, EvalConfig: eval_cmd}[type(args)](args)
 
 
 if __name__ == "__main__":

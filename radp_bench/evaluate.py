@@ -1,56 +1,92 @@
-"""Batched evaluation of RA-DP / Guided-DP / DP / the expert on ``radp/ReachObstacle-v0``.
+"""Batched evaluation of RA-DP / Guided-DP / DP / the expert on any registered task.
 
-B environments run in lock-step so the samplers are called once per tick for all of them. Per episode:
-success (MetaWorld success with zero end-effector collision steps within 500 steps), failure reason
-(``"collision"``, ``"goal missed"``, or ``"error: ..."`` when the policy, guide or simulator raised: the
-episode is recorded as a failure and the run goes on), end-effector collision steps (tcp inside the
-sphere, as in the paper), arm collision steps (python-fcl between the arm's link capsules and the sphere),
-minimum clearances, path length, steps, and the latency of the batched policy tick.
+:func:`run_episodes` runs one method on a list of seeds through :func:`radp_bench.rollout.rollout` (see there
+for the per-episode metrics); :func:`summarize` aggregates them with Wilson intervals; :func:`run_eval` is
+``radp eval``: optional tuning on validation seeds, then the test seeds, one JSON. Its options are one
+validated dataclass, :class:`EvalConfig`, which the CLI exposes flag for flag.
 """
 
 from __future__ import annotations
 
+import json
 import math
-import time
-import warnings
 from dataclasses import asdict, dataclass, field
+from enum import StrEnum
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from radp_bench.data import expert_target
-from radp_bench.envs.reach_obstacle import EE_MAX_SPEED, ReachObstacleEnv
-from radp_core import Policy, make_sampler
-from radp_guide import GuidanceStepConfig, Repel, RepelPath, RepelSwept, Spheres
-from radp_guide.collision import arm_clearance
-from radp_guide.kinematics import SAWYER_FRAMES, SAWYER_SEGMENTS
+from radp_bench.guides import GuideSpec, LevelWeight, ObstacleGuide, RepelForm, SceneGuide
+from radp_bench.rollout import EpisodeResult, ExpertController, SamplerController, rollout
+from radp_bench.task import Task, TaskEnv, get_task
+from radp_core import Policy, SamplerName, make_sampler
+from radp_core.guidance import GradientMode
+from radp_guide import GuidanceStepConfig
 
 __all__ = [
-    "EpisodeResult", "run_episodes", "make_obstacle_guide", "update_obstacle_guide", "GUIDE_KINDS", "summarize",
-    "wilson", "METHODS", "check_policy_for_env",
+    "Method", "RunConfig", "EvalConfig", "EpisodeResult", "run_episodes", "run_method", "summarize", "wilson",
+    "run_eval",
+    "check_policy_for_env", "TUNE_OBSTACLES",
 ]
 
-METHODS = ("radp", "radp-unguided", "guided-dp", "dp", "expert")
-_ARM_RADII = [s[2] for s in SAWYER_SEGMENTS]
+#: obstacle kinds a tuning setting is scored on (summed success on validation seeds)
+TUNE_OBSTACLES = ("static", "dynamic")
 
 
-@dataclass
-class EpisodeResult:
-    method: str
-    obstacle: str
-    seed: int
-    success: bool = False
-    failure: str = ""
-    collision_steps: int = 0
-    arm_collision_steps: int = 0
-    min_clearance: float = math.inf
-    min_arm_clearance: float = math.inf
-    path_length: float = 0.0
-    goal_reached: bool = False
-    steps: int = 0
-    tick_ms: float = 0.0
-    tick_ms_mean: float = 0.0
-    trajectory: list = field(default_factory=list)
+class Method(StrEnum):
+    """What acts in an episode."""
+
+    RADP = "radp"  #: the RA-DP queue, guided where there are obstacles
+    RADP_UNGUIDED = "radp-unguided"  #: the RA-DP queue, never guided
+    GUIDED_DP = "guided-dp"  #: DP with guidance at every DDIM step where there are obstacles
+    DP = "dp"  #: DP, never guided
+    EXPERT = "expert"  #: the task's expert (sees no obstacle)
+
+    @property
+    def guided(self) -> bool:
+        return self in (Method.RADP, Method.GUIDED_DP)
+
+    @property
+    def checkpoint(self) -> str | None:
+        """Which checkpoint the method runs: ``"radp"``, ``"dp"`` or None (the expert)."""
+        return {Method.RADP: "radp", Method.RADP_UNGUIDED: "radp", Method.GUIDED_DP: "dp", Method.DP: "dp"}.get(self)
+
+    def sampler(self, guided: bool) -> SamplerName:
+        if self in (Method.RADP, Method.RADP_UNGUIDED):
+            return SamplerName.RADP
+        return SamplerName.GUIDED_DP if (self is Method.GUIDED_DP and guided) else SamplerName.DP
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """How episodes of one method are run.
+
+    Attributes:
+        obstacle: the task's obstacle kind; obstacle_speed: m/s.
+        guide: the obstacle guide (used by guided methods where there are obstacles).
+        eta, max_norm: the Polyak step (:class:`~radp_guide.step.GuidanceStepConfig`).
+        gradient: guidance gradient mode; sampler_seed: the sampler's noise seed.
+        batch: environments in lock-step; arm_check: count arm collisions (fcl); record: keep trajectories.
+    """
+
+    obstacle: str = "none"
+    obstacle_speed: float = 0.3
+    guide: GuideSpec = field(default_factory=GuideSpec)
+    eta: float = 1.0
+    max_norm: float = 1.0
+    gradient: GradientMode = "network"
+    sampler_seed: int = 0
+    batch: int = 50
+    arm_check: bool = True
+    record: bool = False
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.obstacle_speed) and self.obstacle_speed >= 0):
+            raise ValueError(f"obstacle_speed must be a finite speed >= 0 m/s, got {self.obstacle_speed}")
+        if not isinstance(self.batch, int) or self.batch < 1:
+            raise ValueError(f"batch must be an int >= 1 (environments in lock-step), got {self.batch!r}")
+        GuidanceStepConfig(eta=self.eta, max_norm=self.max_norm)  # validates both
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -64,182 +100,75 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def check_policy_for_env(policy: Policy, env: ReachObstacleEnv) -> None:
+def check_policy_for_env(policy: Policy, env: TaskEnv) -> None:
     """Raise ValueError when a checkpoint's observation/action dims do not fit the environment."""
     o, a = env.observation_space.shape[0], env.action_space.shape[0]
     if policy.config.obs_dim != o or policy.config.action_dim != a:
         raise ValueError(
             f"checkpoint (task {policy.config.task!r}) has obs_dim={policy.config.obs_dim}, "
-            f"action_dim={policy.config.action_dim}; radp/ReachObstacle-v0 needs obs_dim={o}, action_dim={a}"
+            f"action_dim={policy.config.action_dim}; the environment {type(env).__name__} needs obs_dim={o}, "
+            f"action_dim={a}"
         )
 
 
-def _arm_points(env: ReachObstacleEnv) -> np.ndarray:
-    data = env.mujoco_env.data
-    return np.stack([data.body(n).xpos for n in SAWYER_FRAMES])
+def run_episodes(method: Method | str, policy: Policy | None, seeds: list[int], config: RunConfig | None = None,
+                 task: Task | str = "reach-v3") -> list[EpisodeResult]:
+    """Run ``len(seeds)`` episodes of ``method`` in batches of ``config.batch``; see :mod:`radp_bench.rollout`.
 
-
-GUIDE_KINDS = ("point", "path", "point+swept", "point+sight")
-
-
-def make_obstacle_guide(B: int, dt: float, form: str = "metric", margin: float = 0.05, kind: str = "point+sight",
-                        level_weight=None):
-    """Sphere repulsion for B environments; update with ``guide.update(centers=(B,1,3), velocities=...)``.
-
-    ``kind``: ``"point"`` = :class:`~radp_guide.terms.Repel` on the planned targets; ``"point+sight"`` (the
-    default) adds :class:`~radp_guide.terms.RepelSwept` with ``anchor`` = the goal (slot ``anchor=(B, 3)``):
-    the segments from every planned target to the goal must clear the sphere too, moving along with it at the
-    end-effector's speed; ``"path"`` = :class:`~radp_guide.terms.RepelPath` on the polyline from the current
-    tcp through the targets (slot ``current=(B, 3)``); ``"point+swept"`` adds the fan of
-    :class:`~radp_guide.terms.RepelSwept` segments from the next target. :func:`update_obstacle_guide` fills
-    the slots. ``level_weight``: optional callable (B, H) noise levels -> (B, H) weights multiplying the cost
-    (the benchmark uses ``policy.noise.signal_rate``)."""
-    if kind not in GUIDE_KINDS:
-        raise ValueError(f"guide kind must be one of {GUIDE_KINDS}, got {kind!r}")
-    sph = Spheres(torch.zeros(B, 1, 3), torch.full((B, 1), 0.05), dt=dt)
-    if kind == "path":
-        guide = RepelPath(sph, form=form, margin=margin, current=torch.zeros(B, 3))
-    else:
-        guide = Repel(sph, form=form, margin=margin)
-    if kind == "point+swept":
-        guide = guide + RepelSwept(sph, form=form, margin=margin)
-    elif kind == "point+sight":
-        guide = guide + RepelSwept(sph, form=form, margin=margin, anchor=torch.zeros(B, 3), anchor_speed=EE_MAX_SPEED)
-    return guide if level_weight is None else guide * level_weight
-
-
-def update_obstacle_guide(guide, kind: str, envs: list[ReachObstacleEnv], obs: np.ndarray) -> None:
-    """Write the obstacles of ``envs`` (and, per ``kind``, the tcp or the goal from obs (B, 6)) into the guide."""
-    B = len(envs)
-    states = [env.obstacle_state() for env in envs]
-    guide.update(centers=torch.tensor(np.stack([s.center for s in states]), dtype=torch.float32).view(B, 1, 3),
-                 velocities=torch.tensor(np.stack([s.velocity for s in states]), dtype=torch.float32).view(B, 1, 3))
-    if kind == "path":
-        guide.update(current=torch.as_tensor(obs[:, :3], dtype=torch.float32))
-    elif kind == "point+sight":
-        guide.update(anchor=torch.as_tensor(obs[:, 3:6], dtype=torch.float32))
-
-
-def run_episodes(
-    method: str,
-    policy: Policy | None,
-    seeds: list[int],
-    obstacle: str,
-    obstacle_speed: float = 0.3,
-    eta: float = 1.0,
-    form: str = "metric",
-    margin: float = 0.05,
-    batch: int = 50,
-    record: bool = False,
-    arm_check: bool = True,
-    sampler_seed: int = 0,
-    gradient: str = "network",
-    max_norm: float = 1.0,
-    guide_kind: str = "point+sight",
-    level_weight: str = "signal",
-) -> list[EpisodeResult]:
-    """Run ``len(seeds)`` episodes in batches of ``batch``; see the module docstring for the metrics.
-
-    The guide is :func:`make_obstacle_guide` of ``guide_kind``, ``form`` and ``margin`` (m), weighted by
-    ``policy.noise.signal_rate`` of each action's noise level when ``level_weight="signal"`` (``"none"``:
-    unweighted); ``eta`` and ``max_norm`` set the Polyak step."""
-    if level_weight not in ("signal", "none"):
-        raise ValueError(f"level_weight must be 'signal' or 'none', got {level_weight!r}")
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if method != "expert" and policy is None:
-        raise ValueError(f"method {method!r} needs a policy checkpoint")
-    opts = dict(speed=obstacle_speed, eta=eta, form=form, margin=margin, record=record, arm_check=arm_check,
-                sampler_seed=sampler_seed, gradient=gradient, max_norm=max_norm, guide_kind=guide_kind,
-                level_weight=level_weight)
+    The guide is ``config.guide`` (a :class:`GuideSpec`) bound to the task's scenes, weighted by
+    ``policy.noise.signal_rate`` of each action's level when its ``level_weight`` is ``signal``."""
+    try:
+        method = Method(method)
+    except ValueError:
+        raise ValueError(f"method must be one of {[m.value for m in Method]}, got {method!r}") from None
+    config = config or RunConfig()
+    task = get_task(task) if isinstance(task, str) else task
+    task.check_obstacle(config.obstacle)
+    if method is not Method.EXPERT and policy is None:
+        raise ValueError(f"method {method.value!r} needs a policy checkpoint")
     out: list[EpisodeResult] = []
-    for i in range(0, len(seeds), batch):
-        out += _run_batch(method, policy, seeds[i : i + batch], obstacle, **opts)
+    for i in range(0, len(seeds), config.batch):
+        out += _run_batch(task, method, policy, seeds[i : i + config.batch], config)
     return out
 
 
-def _run_batch(method, policy, seeds, obstacle, *, speed, eta, form, margin, record, arm_check, sampler_seed,
-               gradient, max_norm, guide_kind, level_weight):
-    B = len(seeds)
-    envs = [ReachObstacleEnv(obstacle, obstacle_speed=speed) for _ in range(B)]
+def _run_batch(task: Task, method: Method, policy: Policy | None, seeds: list[int], cfg: RunConfig):
+    envs = [task.make_env(cfg.obstacle, obstacle_speed=cfg.obstacle_speed) for _ in seeds]
+    return run_method(task, method, policy, envs, seeds, cfg)
+
+
+def run_method(task: Task, method: Method, policy: Policy | None, envs: list[TaskEnv], seeds: list[int],
+               cfg: RunConfig, on_step=None) -> list[EpisodeResult]:
+    """One episode of ``method`` in each of ``envs`` (made by the caller, e.g. rendering), via :func:`rollout`."""
     if policy is not None:
         check_policy_for_env(policy, envs[0])
-    res = [EpisodeResult(method, obstacle, s) for s in seeds]
-    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds, strict=True)])
-    guided = method in ("radp", "guided-dp") and obstacle != "none"
-    weight = policy.noise.signal_rate if (level_weight == "signal" and policy is not None) else None
-    guide = make_obstacle_guide(B, envs[0].dt, form, margin, guide_kind, weight) if guided else None
-    sampler = None
-    if method != "expert":
-        name = {"radp": "radp", "radp-unguided": "radp", "guided-dp": "guided-dp" if guided else "dp", "dp": "dp"}
-        sampler = make_sampler(name[method], policy, guide=guide, step=GuidanceStepConfig(eta=eta, max_norm=max_norm),
-                               seed=sampler_seed, gradient=gradient)
-    active = np.ones(B, dtype=bool)
-    prev = np.stack([env.tcp for env in envs])
-    ticks: list[float] = []
-    try:
-        if sampler is not None:
-            sampler.reset(torch.as_tensor(obs, dtype=torch.float32))
-    except Exception as e:  # noqa: BLE001
-        for r in res:
-            r.failure = f"error: {type(e).__name__}: {e}"
-        return res
-    for _t in range(envs[0].max_episode_steps):
-        if guide is not None:
-            update_obstacle_guide(guide, guide_kind, envs, obs)
-        t0 = time.perf_counter()
-        try:
-            if sampler is None:
-                actions = np.stack([expert_target(o) for o in obs])
-            else:
-                actions = sampler.step(torch.as_tensor(obs, dtype=torch.float32)).numpy()
-        except Exception as e:  # noqa: BLE001 - record and move on
-            for i in np.flatnonzero(active):
-                res[i].failure = f"error: {type(e).__name__}: {e}"
-            break
-        ticks.append((time.perf_counter() - t0) * 1e3)
-        for i in np.flatnonzero(active):
-            r, env = res[i], envs[i]
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    o, _, term, trunc, info = env.step(actions[i])
-            except Exception as e:  # noqa: BLE001
-                r.failure, active[i] = f"error: {type(e).__name__}: {e}", False
-                continue
-            obs[i] = o
-            tcp = o[:3]
-            r.steps += 1
-            r.path_length += float(np.linalg.norm(tcp - prev[i]))
-            prev[i] = tcp
-            r.collision_steps += int(info["collision"])
-            r.min_clearance = min(r.min_clearance, info["clearance"])
-            if record:
-                r.trajectory.append([*tcp.tolist(), *(info["obstacle"]["center"].tolist() if info["obstacle"] else [])])
-            if arm_check and info["obstacle"] is not None:
-                ob = info["obstacle"]
-                c = arm_clearance(_arm_points(env), _ARM_RADII, ob["center"].reshape(1, 3), [ob["radius"]])
-                if not c.error:
-                    r.arm_collision_steps += int(c.collision)
-                    r.min_arm_clearance = min(r.min_arm_clearance, c.distance)
-            if term or trunc:
-                r.goal_reached = bool(info["success"])
-                active[i] = False
-        if not active.any():
-            break
-    for r in res:
-        if r.failure:
-            continue
-        r.success = r.goal_reached and r.collision_steps == 0
-        r.failure = "" if r.success else ("collision" if r.collision_steps else "goal missed")
-        r.tick_ms = float(np.median(ticks)) if ticks else 0.0
-        r.tick_ms_mean = float(np.mean(ticks)) if ticks else 0.0  # includes DP's replans
-    return res
+    guided = method.guided and cfg.obstacle != "none"
+    opts = dict(method=method.value, obstacle=cfg.obstacle, arm_check=cfg.arm_check, record=cfg.record,
+                on_step=on_step)
+    if method is Method.EXPERT:
+        return rollout(task, envs, seeds, ExpertController(task), **opts)
+    step = GuidanceStepConfig(eta=cfg.eta, max_norm=cfg.max_norm)
+    if not guided:
+        sampler = make_sampler(method.sampler(False), policy, step=step, seed=cfg.sampler_seed,
+                               gradient=cfg.gradient)
+        return rollout(task, envs, seeds, SamplerController(sampler), **opts)
+    controller = SamplerController(None)
+
+    def bind(envs, obs):  # after the reset: the scenes set the number of spheres and their radii
+        guide = SceneGuide(cfg.guide, task, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
+                           level_weight=policy.noise.signal_rate)
+        controller.sampler = make_sampler(method.sampler(True), policy, guide=guide.term, step=step,
+                                          seed=cfg.sampler_seed, gradient=cfg.gradient)
+        return guide
+
+    return rollout(task, envs, seeds, controller, guide=bind, **opts)
 
 
 def summarize(results: list[EpisodeResult]) -> dict:
-    """Aggregate metrics with 95 % Wilson intervals."""
+    """Aggregate metrics with 95 % Wilson intervals (``ValueError`` for an empty list)."""
     n = len(results)
+    if n == 0:
+        raise ValueError("summarize needs at least one episode result")
     k = sum(r.success for r in results)
     lo, hi = wilson(k, n)
 
@@ -249,13 +178,13 @@ def summarize(results: list[EpisodeResult]) -> dict:
 
     return {
         "episodes": n,
-        "success": k / n if n else float("nan"),
+        "success": k / n,
         "success_ci95": [lo, hi],
-        "collision_failures": sum(r.failure == "collision" for r in results) / max(n, 1),
-        "goal_missed_failures": sum(r.failure == "goal missed" for r in results) / max(n, 1),
-        "error_failures": sum(r.failure.startswith("error") for r in results) / max(n, 1),
-        "collided_episodes": sum(r.collision_steps > 0 for r in results) / max(n, 1),
-        "arm_collided_episodes": sum(r.arm_collision_steps > 0 for r in results) / max(n, 1),
+        "collision_failures": sum(r.failure == "collision" for r in results) / n,
+        "goal_missed_failures": sum(r.failure == "goal missed" for r in results) / n,
+        "error_failures": sum(r.failure.startswith("error") for r in results) / n,
+        "collided_episodes": sum(r.collision_steps > 0 for r in results) / n,
+        "arm_collided_episodes": sum(r.arm_collision_steps > 0 for r in results) / n,
         "mean_collision_steps": mean([r.collision_steps for r in results]),
         "mean_arm_collision_steps": mean([r.arm_collision_steps for r in results]),
         "mean_min_clearance_m": mean([r.min_clearance for r in results]),
@@ -265,66 +194,139 @@ def summarize(results: list[EpisodeResult]) -> dict:
     }
 
 
-def run_eval_cli(args) -> dict:
-    """``radp eval``: optional eta/form tuning on validation seeds, then test seeds; writes ``args.out``."""
-    import json
-    from pathlib import Path
+@dataclass
+class EvalConfig:
+    """Evaluate methods on a task and write a JSON of per-episode and aggregate metrics (``radp eval``)."""
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    policies = {}
-    for m in args.methods:
-        if m in ("radp", "radp-unguided"):
-            policies[m] = Policy.from_pretrained(args.radp_checkpoint)
-        elif m in ("guided-dp", "dp"):
-            policies[m] = Policy.from_pretrained(args.dp_checkpoint)
-        elif m == "expert":
-            policies[m] = None
-        else:
-            raise ValueError(f"unknown method {m!r}; choose from {METHODS}")
-    settings = {m: {"eta": args.eta_radp if m.startswith("radp") else args.eta_dp, "form": args.repel_form,
-                    "guide": args.guide} for m in args.methods}
+    task: str = "reach-v3"
+    """registered task (radp_bench.task.task_names())"""
+    radp_checkpoint: Path = Path("checkpoints/reach-v3-radp")
+    dp_checkpoint: Path = Path("checkpoints/reach-v3-dp")
+    methods: tuple[Method, ...] = (Method.RADP, Method.GUIDED_DP)
+    """any of radp (guided queue), guided-dp, dp (unguided), radp-unguided, expert"""
+    obstacles: tuple[str, ...] = ("none", "static", "dynamic")
+    """obstacle kinds of the task"""
+    episodes: int = 100
+    seed: int = 10_000
+    """first test seed (validation seeds used for tuning are 0 .. val_episodes-1)"""
+    obstacle_speed: float = 0.3
+    eta_radp: float = 1.0
+    eta_dp: float = 1.0
+    repel_form: RepelForm = RepelForm.METRIC
+    guide: ObstacleGuide = ObstacleGuide.POINT_SIGHT
+    """obstacle guide, see radp_bench.guides.GuideSpec (the same for every method)"""
+    level_weight: LevelWeight = LevelWeight.SIGNAL
+    """weight each action's guidance cost by sqrt(alpha_bar) of its noise level (uniform, so inert, for DP)"""
+    batch: int = 50
+    """environments simulated in lock-step (the samplers are batched)"""
+    out: Path = Path("runs/eval.json")
+    threads: int = 0
+    """torch CPU threads (0 = torch's default)"""
+    tune_etas: tuple[float, ...] = ()
+    """if given, pick eta (and the Repel form) per guided method by success on validation seeds first"""
+    tune_forms: tuple[RepelForm, ...] = (RepelForm.METRIC,)
+    tune_guides: tuple[ObstacleGuide, ...] = ()
+    """if given with tune_etas, the guide kind is tuned too (else --guide is used)"""
+    val_episodes: int = 20
+    """validation seeds 0 .. val_episodes-1 (disjoint from the test seeds)"""
+
+    def __post_init__(self) -> None:
+        task = get_task(self.task)
+        self.methods = tuple(Method(m) for m in self.methods)
+        self.repel_form, self.guide = RepelForm(self.repel_form), ObstacleGuide(self.guide)
+        self.level_weight = LevelWeight(self.level_weight)
+        self.tune_forms = tuple(RepelForm(f) for f in self.tune_forms)
+        self.tune_guides = tuple(ObstacleGuide(g) for g in self.tune_guides)
+        if not self.methods:
+            raise ValueError("--methods: give at least one method")
+        for o in self.obstacles:
+            if o not in task.obstacle_kinds:
+                raise ValueError(f"--obstacles: {o!r} is not an obstacle kind of task {self.task!r} "
+                                 f"{task.obstacle_kinds}")
+        for name in ("episodes", "batch"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"--{name} must be an int >= 1, got {v!r}")
+        if self.threads < 0:
+            raise ValueError(f"--threads must be >= 0 (0 = torch's default), got {self.threads}")
+        if not (math.isfinite(self.obstacle_speed) and self.obstacle_speed >= 0):
+            raise ValueError(f"--obstacle-speed must be a finite speed >= 0 m/s, got {self.obstacle_speed}")
+        for name in ("eta_radp", "eta_dp"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"--{name.replace('_', '-')} must be a finite step size >= 0")
+        if any(not (math.isfinite(e) and e >= 0) for e in self.tune_etas):
+            raise ValueError(f"--tune-etas must be finite step sizes >= 0, got {self.tune_etas}")
+        if self.tune_etas:
+            if self.val_episodes < 1:
+                raise ValueError(f"--val-episodes must be >= 1 when tuning, got {self.val_episodes}")
+            if self.seed < self.val_episodes:
+                raise ValueError(f"test seeds from --seed {self.seed} overlap the validation seeds "
+                                 f"0..{self.val_episodes - 1}")
+            missing = [o for o in TUNE_OBSTACLES if o not in task.obstacle_kinds]
+            if missing:
+                raise ValueError(f"tuning scores {TUNE_OBSTACLES}; task {self.task!r} lacks {missing}")
+        for m in self.methods:
+            if m.checkpoint is not None:
+                path = self.radp_checkpoint if m.checkpoint == "radp" else self.dp_checkpoint
+                Policy.read_config(path)  # a missing or broken checkpoint fails now, before any episode
+
+    def eta(self, method: Method) -> float:
+        return self.eta_radp if method.checkpoint == "radp" else self.eta_dp
+
+
+def run_eval(cfg: EvalConfig) -> dict:
+    """``radp eval``: optional eta/form/guide tuning on validation seeds, then test seeds; writes ``cfg.out``."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    task = get_task(cfg.task)
+    checkpoints = {"radp": cfg.radp_checkpoint, "dp": cfg.dp_checkpoint}
+    policies = {m: None if m.checkpoint is None else Policy.from_pretrained(checkpoints[m.checkpoint])
+                for m in cfg.methods}
+    base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, level_weight=cfg.level_weight)
+    settings = {m: (base, cfg.eta(m)) for m in cfg.methods}
     tuning = {}
-    etas = tuple(args.tune_etas)
-    guides = tuple(args.tune_guides) or (args.guide,)
-    if etas:
-        val_seeds = list(range(args.val_episodes))
-        for m in args.methods:
-            if m not in ("radp", "guided-dp"):
+    if cfg.tune_etas:
+        val_seeds = list(range(cfg.val_episodes))
+        for m in cfg.methods:
+            if not m.guided:
                 continue
-            scores = {}
-            for kind_g in guides:
-                for form in args.tune_forms:
-                    for eta in etas:
-                        s = [summarize(run_episodes(m, policies[m], val_seeds, kind, args.obstacle_speed, eta, form,
-                                                    batch=args.batch, arm_check=False, guide_kind=kind_g,
-                                                    level_weight=args.level_weight))["success"]
-                             for kind in ("static", "dynamic")]
-                        scores[f"{kind_g}/{form}/eta={eta}"] = s
-                        print(f"[tune] {m} {kind_g} {form} eta={eta}: static {s[0]:.2f} dynamic {s[1]:.2f}", flush=True)
-            # best summed success; ties go to the smaller eta, then to the earlier guide/form in the grid
-            order = {k: i for i, k in enumerate(scores)}
-            best = max(scores, key=lambda k: (sum(scores[k]), -float(k.split("=")[1]), -order[k]))
-            kind_g, form, eta = best.split("/")
-            settings[m] = {"eta": float(eta.split("=")[1]), "form": form, "guide": kind_g}
-            tuning[m] = {"validation_seeds": [0, args.val_episodes - 1], "scores_static_dynamic": scores,
-                         "chosen": settings[m]}
-    test_seeds = list(range(args.seed, args.seed + args.episodes))
-    summary: dict = {"test_seeds": [args.seed, args.seed + args.episodes - 1], "obstacle_speed": args.obstacle_speed,
-                     "level_weight": args.level_weight,
-                     "settings": settings, "tuning": tuning, "results": {}}
+            grid = []
+            for kind in cfg.tune_guides or (cfg.guide,):
+                for form in cfg.tune_forms:
+                    for eta in cfg.tune_etas:
+                        spec = GuideSpec(kind=kind, form=form, level_weight=cfg.level_weight)
+                        s = [summarize(run_episodes(m, policies[m], val_seeds, RunConfig(
+                            obstacle=o, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
+                            arm_check=False), task))["success"] for o in TUNE_OBSTACLES]
+                        grid.append({"guide": kind.value, "form": form.value, "eta": eta, "scores": s})
+                        print(f"[tune] {m.value} {kind.value} {form.value} eta={eta}: "
+                              f"{' '.join(f'{o} {v:.2f}' for o, v in zip(TUNE_OBSTACLES, s, strict=True))}",
+                              flush=True)
+            # best summed success; ties go to the smaller eta, then to the earlier setting in the grid
+            best = max(range(len(grid)), key=lambda i: (sum(grid[i]["scores"]), -grid[i]["eta"], -i))
+            g = grid[best]
+            settings[m] = (GuideSpec(kind=g["guide"], form=g["form"], level_weight=cfg.level_weight), g["eta"])
+            tuning[m.value] = {"validation_seeds": [0, cfg.val_episodes - 1], "obstacles": list(TUNE_OBSTACLES),
+                               "grid": grid, "chosen": _setting_json(*settings[m])}
+    test_seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
+    summary: dict = {"task": cfg.task, "test_seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
+                     "obstacle_speed": cfg.obstacle_speed, "level_weight": cfg.level_weight.value,
+                     "settings": {m.value: _setting_json(*settings[m]) for m in cfg.methods}, "tuning": tuning,
+                     "results": {}}
     episodes = []
-    for m in args.methods:
-        for kind in args.obstacles:
-            rs = run_episodes(m, policies[m], test_seeds, kind, args.obstacle_speed, settings[m]["eta"],
-                              settings[m]["form"], batch=args.batch, guide_kind=settings[m]["guide"],
-                              level_weight=args.level_weight)
-            summary["results"][f"{m}/{kind}"] = summarize(rs)
-            s = summary["results"][f"{m}/{kind}"]
-            print(f"[test] {m:<14}{kind:<9} success {s['success']:.2f} {s['success_ci95']} "
+    for m in cfg.methods:
+        spec, eta = settings[m]
+        for kind in cfg.obstacles:
+            rs = run_episodes(m, policies[m], test_seeds, RunConfig(
+                obstacle=kind, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch), task)
+            s = summary["results"][f"{m.value}/{kind}"] = summarize(rs)
+            print(f"[test] {m.value:<14}{kind:<9} success {s['success']:.2f} {s['success_ci95']} "
                   f"collided {s['collided_episodes']:.2f}", flush=True)
             episodes += [{k: v for k, v in asdict(r).items() if k != "trajectory"} for r in rs]
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({**summary, "episodes": episodes}, indent=1, default=float) + "\n")
+    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+    cfg.out.write_text(json.dumps({**summary, "episodes": episodes}, indent=1, default=float) + "\n")
     return summary
+
+
+def _setting_json(spec: GuideSpec, eta: float) -> dict:
+    return {"eta": eta, "form": spec.form.value, "guide": spec.kind.value}

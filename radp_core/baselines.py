@@ -9,14 +9,15 @@ from __future__ import annotations
 
 import torch
 
+from radp_core.guidance import GradientMode, Guide
 from radp_core.policy import Policy
-from radp_core.sampling import BaseSampler, Guide
+from radp_core.sampling import SamplerBase
 from radp_guide.step import GuidanceStepConfig
 
 __all__ = ["DiffusionPolicySampler"]
 
 
-class DiffusionPolicySampler(BaseSampler):
+class DiffusionPolicySampler(SamplerBase):
     """DP / Guided-DP: replan every ``action_horizon`` ticks with H (guided) DDIM steps.
 
     Args:
@@ -28,7 +29,7 @@ class DiffusionPolicySampler(BaseSampler):
     """
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
-                 action_horizon: int = 8, seed: int = 0, gradient: str = "network"):
+                 action_horizon: int = 8, seed: int = 0, gradient: GradientMode = "network"):
         super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient)
         if not isinstance(action_horizon, int) or not 1 <= action_horizon <= self.H:
             raise ValueError(f"action_horizon must be an int in [1, H={self.H}], got {action_horizon!r}")
@@ -61,10 +62,10 @@ class DiffusionPolicySampler(BaseSampler):
         """One control tick: obs (B, Do) -> action (B, D) environment units; replans every Ha ticks."""
         if not self._coef:
             raise RuntimeError("call reset(obs) before step(obs)")
-        self._push(obs)
+        self.history.push(obs)
         if self._plan is None or self._next >= self.action_horizon:
             self._plan = self.plan()[:, : self.action_horizon]
             self._next = 0
         a = self._plan[:, self._next]
         self._next += 1
-        return self._emit(a)
+        return self.output.emit(a)

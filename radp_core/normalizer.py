@@ -10,7 +10,30 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["MinMaxNormalizer"]
+__all__ = ["MinMaxNormalizer", "AffineMap"]
+
+
+class AffineMap:
+    """A fixed per-feature affine map ``data = normalised * scale + offset`` (scale, offset: (F,)).
+
+    What :meth:`MinMaxNormalizer.frozen` returns for the samplers' hot path: the statistics do not change while
+    sampling, so the map is computed once.
+    """
+
+    def __init__(self, scale: torch.Tensor, offset: torch.Tensor):
+        self.scale, self.offset = scale, offset
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., F) data units -> (..., F) normalised."""
+        return (x - self.offset) / self.scale
+
+    def unnormalize(self, y: torch.Tensor) -> torch.Tensor:
+        """(..., F) normalised -> (..., F) data units (differentiable; the guidance cost's input)."""
+        return y * self.scale + self.offset
+
+    def unnormalize_out(self, y: torch.Tensor) -> torch.Tensor:
+        """Like :meth:`unnormalize`, fused (``addcmul``; may differ from it in the last bit): executed actions."""
+        return torch.addcmul(self.offset, y, self.scale)
 
 
 class MinMaxNormalizer(nn.Module):
@@ -40,6 +63,10 @@ class MinMaxNormalizer(nn.Module):
     def affine(self, like: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(scale, offset), each (F,): ``data = normalised * scale + offset`` (constant dims: scale 1)."""
         return self._scale_offset(self.low if like is None else like)
+
+    def frozen(self) -> AffineMap:
+        """The current statistics as an :class:`AffineMap` (a snapshot: a later ``fit`` does not change it)."""
+        return AffineMap(*self.affine())
 
     def _scale_offset(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         low, high = self.low.to(like), self.high.to(like)

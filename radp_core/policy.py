@@ -165,16 +165,17 @@ class Policy(nn.Module):
         return obs
 
     # ------------------------------------------------------------------ network
-    def predict_x0(self, x: torch.Tensor, levels: torch.Tensor, obs_n: torch.Tensor) -> torch.Tensor:
+    def predict_x0(self, x: torch.Tensor, levels: torch.Tensor, obs_hist: torch.Tensor) -> torch.Tensor:
         """Predicted clean actions.
 
         Args:
-            x: (B, H, D) noisy normalised actions; levels: (B, H) ints; obs_n: (B, N, Do) normalised history.
+            x: (B, H, D) noisy normalised actions; levels: (B, H) ints;
+            obs_hist: (B, N, Do) normalised observation history.
 
         Returns:
             (B, H, D) clean normalised actions (clipped when the schedule says so).
         """
-        out = self.model(x, levels, obs_n)
+        out = self.model(x, levels, obs_hist)
         if self.config.prediction == "epsilon":
             out = self.noise.epsilon_to_sample(x, out, levels)
         return self.noise.clip(out)

@@ -17,14 +17,15 @@ from __future__ import annotations
 
 import torch
 
+from radp_core.guidance import GradientMode, Guide
 from radp_core.policy import Policy
-from radp_core.sampling import BaseSampler, Guide
+from radp_core.sampling import SamplerBase
 from radp_guide.step import GuidanceStepConfig
 
 __all__ = ["QueueSampler"]
 
 
-class QueueSampler(BaseSampler):
+class QueueSampler(SamplerBase):
     """RA-DP: one denoising step and one executed action per control tick, batched over B environments.
 
     Args:
@@ -39,7 +40,7 @@ class QueueSampler(BaseSampler):
     """
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
-                 seed: int = 0, gradient: str = "network"):
+                 seed: int = 0, gradient: GradientMode = "network"):
         super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient)
         self.queue: torch.Tensor | None = None
         self.levels: torch.Tensor | None = None
@@ -55,7 +56,7 @@ class QueueSampler(BaseSampler):
         queue[:, H - 1] = x[:, H - 1]
         for m in range(H, 1, -1):  # level m*tau -> (m-1)*tau
             k = torch.full((B, H), m * tau, dtype=torch.long)
-            x0 = self._x0(x, k)
+            x0 = self.denoiser.predict(x, k, self.history.value)
             x = noise.ddim_step(x, x0, k, k - tau)
             queue[:, m - 2] = x[:, m - 2]
         self.queue = queue
@@ -66,8 +67,8 @@ class QueueSampler(BaseSampler):
         """One control tick: obs (B, Do) environment units -> action (B, D) environment units."""
         if self.queue is None:
             raise RuntimeError("call reset(obs) before step(obs)")
-        self._push(obs)
+        self.history.push(obs)
         new = self._denoise(self.queue, self.levels, self._c0, self._c1)
-        action = self._emit(new[:, 0])
+        action = self.output.emit(new[:, 0])
         self.queue = torch.cat([new[:, 1:], self._noise(new.shape[0], 1, self.D)], dim=1)
         return action

@@ -215,7 +215,15 @@ class NoiseSchedule:
             (B, H, D) actions at levels k_prev.
         """
         c0, c1 = self.ddim_coefficients(k, k_prev, x_k)
-        return c0 * self.clip(x0) + c1 * x_k
+        return self.ddim_apply(x_k, self.clip(x0), c0, c1)
+
+    @staticmethod
+    def ddim_apply(x_k: torch.Tensor, x0: torch.Tensor, c0: torch.Tensor, c1: torch.Tensor) -> torch.Tensor:
+        """The DDIM update with precomputed coefficients: ``c0 * x0 + c1 * x_k``; (B, H, D), c0/c1 (B, H, 1).
+
+        The one implementation of the step: :meth:`ddim_step` and every sampler call it.
+        """
+        return c0 * x0 + c1 * x_k
 
     def epsilon_to_sample(self, x_k: torch.Tensor, eps: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """Clean actions implied by a noise prediction: ``(x_k - sqrt(1-abar) eps) / sqrt(abar)``; (B, H, D)."""

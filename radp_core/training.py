@@ -40,6 +40,10 @@ from radp_core.policy import Policy
 
 __all__ = ["TrainConfig", "SequenceDataset", "sample_levels", "train"]
 
+#: rank r of a run with seed s draws from generator seed ``s * _RANK_SEED_STRIDE + r`` (a prime, so the
+#: streams of different (seed, rank) pairs never coincide for fewer than that many ranks)
+_RANK_SEED_STRIDE = 1009
+
 
 @dataclass
 class TrainConfig:
@@ -236,14 +240,14 @@ def train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Poli
     ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay), use_buffers=True)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config.warmup_steps, config.steps))
-    gen = torch.Generator().manual_seed(config.seed * 1009 + rank)
+    gen = torch.Generator().manual_seed(config.seed * _RANK_SEED_STRIDE + rank)
     out = Path(config.out_dir)
     start = 0
     if config.resume and (out / "train_state" / "state.json").is_file():
         start = _load_state(out / "train_state", model, ema, opt, sched, gen)
     H, K = pc.horizon, policy.K
-    obs_n = policy.obs_normalizer
-    act_n = policy.action_normalizer
+    obs_norm = policy.obs_normalizer
+    act_norm = policy.action_normalizer
     writer = None
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
@@ -259,11 +263,11 @@ def train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Poli
     for step in range(start, config.steps):
         idx = torch.randint(0, len(dataset), (config.batch_size,), generator=gen)
         o, a = dataset.batch(idx)
-        o, x0 = obs_n.normalize(o.to(device)), act_n.normalize(a.to(device))
-        k = sample_levels(config.batch_size, H, K, pc.noise_levels, pc.mix_ratio, gen).to(device)
+        o, x0 = obs_norm.normalize(o.to(device)), act_norm.normalize(a.to(device))
+        levels = sample_levels(config.batch_size, H, K, pc.noise_levels, pc.mix_ratio, gen).to(device)
         eps = torch.randn(x0.shape, generator=gen).to(device)
-        xk = policy.noise.add_noise(x0, k, eps)
-        pred = net(xk, k, o)
+        xk = policy.noise.add_noise(x0, levels, eps)
+        pred = net(xk, levels, o)
         target = x0 if pc.prediction == "sample" else eps
         loss = torch.nn.functional.mse_loss(pred, target)
         opt.zero_grad(set_to_none=True)

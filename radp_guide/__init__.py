@@ -4,7 +4,7 @@ Depends on torch (and pytorch-kinematics / python-fcl for the arm); never import
 """
 
 from radp_guide.step import GuidanceStepConfig, StepResult, guidance_step
-from radp_guide.terms import (
+from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obstacles, motion, targets
     AccelLimit,
     Repel,
     RepelPath,

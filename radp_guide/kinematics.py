@@ -21,7 +21,8 @@ import os
 
 import torch
 
-from radp_guide.terms import Spheres, Term, _dist
+from radp_guide.algebra import Term
+from radp_guide.geometry import Spheres, dist, squared_hinge
 
 __all__ = [
     "SAWYER_JOINTS", "SAWYER_FRAMES", "SAWYER_SEGMENTS", "sawyer_mjcf", "sawyer_chain", "ForwardKinematics",
@@ -164,5 +165,5 @@ class JointCollision(Term):
         B, H, _ = traj.shape
         p, r = self.arm_spheres(traj)  # (B, H, S, 3), (S,)
         c, R = self.obstacles.predicted(H, traj)  # (b, H, M, 3), (b, 1, M)
-        s = _dist(p.unsqueeze(3), c.unsqueeze(2)) - r.view(1, 1, -1, 1) - R.unsqueeze(2)
-        return self.omega * (torch.relu(self.margin - s) / self.margin).pow(2).sum((-1, -2))
+        s = dist(p.unsqueeze(3), c.unsqueeze(2)) - r.view(1, 1, -1, 1) - R.unsqueeze(2)
+        return self.omega * squared_hinge(self.margin - s, self.margin).sum((-1, -2))

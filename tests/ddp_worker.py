@@ -4,8 +4,8 @@ import sys
 
 import torch
 from safetensors.torch import save_file
+from toy_point import collect_point_reach, point_reach_policy
 
-from radp_core.synthetic import collect_point_reach, point_reach_policy
 from radp_core.training import SequenceDataset, TrainConfig, train
 
 torch.set_num_threads(1)

@@ -11,15 +11,9 @@ from conftest import tiny_policy
 from radp_bench.data import collect_demos, load_demos
 from radp_bench.envs import ReachObstacleEnv
 from radp_bench.envs.reach_obstacle import expert_path
-from radp_bench.evaluate import (
-    GUIDE_KINDS,
-    check_policy_for_env,
-    make_obstacle_guide,
-    run_episodes,
-    summarize,
-    update_obstacle_guide,
-    wilson,
-)
+from radp_bench.evaluate import EvalConfig, RunConfig, check_policy_for_env, run_episodes, summarize, wilson
+from radp_bench.guides import GuideSpec, ObstacleGuide, SceneGuide
+from radp_bench.task import get_task
 from radp_core import Policy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,18 +62,23 @@ class _Broken(torch.nn.Module):
 def test_evaluation_records_errors_and_continues():
     policy = tiny_policy(obs_dim=6, action_dim=3)
     policy.model = _Broken()
-    rs = run_episodes("radp", policy, [0, 1], "static", batch=2)
+    rs = run_episodes("radp", policy, [0, 1], RunConfig(obstacle="static", guide=GuideSpec(level_weight="none"),
+                                                        batch=2))
     assert [r.failure for r in rs] == ["error: RuntimeError: network exploded"] * 2
     assert summarize(rs)["error_failures"] == 1.0
 
 
 def test_expert_collides_in_static_episodes_and_metrics_are_consistent():
-    rs = run_episodes("expert", None, [0, 1, 2], "static", batch=3)
+    rs = run_episodes("expert", None, [0, 1, 2], RunConfig(obstacle="static", batch=3))
     s = summarize(rs)
     assert s["collided_episodes"] == 1.0 and s["success"] == 0.0
     assert all(r.collision_steps > 0 and r.min_clearance < 0 and r.path_length > 0.1 for r in rs)
-    assert s["arm_collided_episodes"] >= 0.0 and all(np.isfinite(r.min_arm_clearance) for r in rs)
-    free = summarize(run_episodes("expert", None, [0, 1], "none", batch=2))
+    # the arm check ran on every step: the capsules end at the hand frame, 16.5 cm above the tcp that passes
+    # through the sphere, so the last capsule comes within 16.5 cm of its surface (minus the capsule's radius);
+    # arm collision steps and a negative clearance go together
+    assert all(0.0 < r.min_arm_clearance < 0.165 for r in rs)
+    assert all((r.arm_collision_steps > 0) == (r.min_arm_clearance <= 0) for r in rs)
+    free = summarize(run_episodes("expert", None, [0, 1], RunConfig(obstacle="none", batch=2)))
     assert free["success"] == 1.0
 
 
@@ -89,34 +88,70 @@ def test_wilson_interval():
     assert wilson(0, 10)[0] == 0.0 and wilson(10, 10)[1] == 1.0
 
 
-@pytest.mark.parametrize("kind", GUIDE_KINDS)
+@pytest.mark.parametrize("kind", list(ObstacleGuide))
 def test_obstacle_guides_charge_the_expert_path_and_not_a_free_one(kind):
-    envs = [ReachObstacleEnv("static") for _ in range(2)]
+    task = get_task("reach-v3")
+    envs = [task.make_env("static") for _ in range(2)]
     obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, [0, 1], strict=True)])
-    guide = make_obstacle_guide(2, envs[0].dt, kind=kind)
-    update_obstacle_guide(guide, kind, envs, obs)
+    guide = SceneGuide(GuideSpec(kind=kind, level_weight="none"), task, [e.scene() for e in envs], envs[0].dt,
+                       envs[0].max_speed)
+    guide.update([e.scene() for e in envs], obs)
     # the expert's next 16 targets run into the sphere once they are within its margin
     paths = [expert_path(env.tcp, env.goal) for env in envs]
     i = [int(np.argmin(np.linalg.norm(p - env.obstacle_state().center, axis=1))) for p, env in zip(paths, envs,
                                                                                                     strict=True)]
     into = torch.tensor(np.stack([p[j - 8 : j + 8] for p, j in zip(paths, i, strict=True)]), dtype=torch.float32)
-    cost = guide(into)
+    cost = guide.term(into)
     assert cost.shape == (2,) and bool((cost > 0).all()) and bool(torch.isfinite(cost).all())
     far = into + torch.tensor([0.0, 0.0, 0.3])  # 30 cm above, and above the goal: nothing to avoid
-    if kind == "point+sight":
-        update_obstacle_guide(guide, kind, envs, obs + np.array([0, 0, 0, 0, 0, 0.3]))
-    if kind == "path":
-        update_obstacle_guide(guide, kind, envs, obs + np.array([0, 0, 0.3, 0, 0, 0]))
-    assert float(guide(far).abs().max()) == 0.0
-    with pytest.raises(ValueError, match="guide kind"):
-        make_obstacle_guide(2, 0.0125, kind="magnet")
+    shift = {ObstacleGuide.POINT_SIGHT: [0, 0, 0, 0, 0, 0.3], ObstacleGuide.PATH: [0, 0, 0.3, 0, 0, 0]}
+    guide.update([e.scene() for e in envs], obs + np.array(shift.get(kind, [0.0] * 6)))
+    assert float(guide.term(far).abs().max()) == 0.0
+    with pytest.raises(ValueError, match="GuideSpec.kind"):
+        GuideSpec(kind="magnet")
+
+
+def test_guide_reads_radii_from_the_scene():
+    task = get_task("reach-v3")
+    envs = [task.make_env("static", obstacle_radius=r) for r in (0.03, 0.09)]
+    obs = np.stack([env.reset(seed=0)[0] for env in envs])
+    guide = SceneGuide(GuideSpec(kind="point", level_weight="none"), task, [e.scene() for e in envs], envs[0].dt,
+                       envs[0].max_speed)
+    guide.update([e.scene() for e in envs], obs)
+    (repel,) = guide.term.leaves()
+    assert repel.spheres.radii[:, 0].tolist() == pytest.approx([0.03, 0.09])
+    # a point 6 cm from the centre is clear of the 3 cm sphere's margin edge less than of the 9 cm one's inside
+    c = torch.tensor(envs[0].scene().centers[0], dtype=torch.float32)
+    p = (c + torch.tensor([0.06, 0.0, 0.0])).view(1, 1, 3).expand(2, 1, 3)
+    cost = guide.term(p)
+    assert 0 < float(cost[0]) < 1 < float(cost[1])
+
+
+def test_eval_config_validates_before_any_work(tmp_path):
+    with pytest.raises(ValueError, match="--obstacles"):
+        EvalConfig(obstacles=("static", "dynamc"))
+    with pytest.raises(ValueError, match="--episodes"):
+        EvalConfig(episodes=0)
+    with pytest.raises(ValueError, match="--batch"):
+        EvalConfig(batch=-1)
+    with pytest.raises(ValueError, match="unknown task"):
+        EvalConfig(task="no-such-task")
+    with pytest.raises(ValueError, match="overlap the validation seeds"):
+        EvalConfig(tune_etas=(1.0,), val_episodes=100, seed=50)
+    with pytest.raises(ValueError, match="does not exist"):
+        EvalConfig(radp_checkpoint=tmp_path / "nothing")
+    out = subprocess.run([sys.executable, "-m", "radp_bench.cli", "eval", "--obstacles", "static", "dynamc"],
+                         capture_output=True, text=True)
+    assert out.returncode != 0 and "--obstacles" in out.stderr
 
 
 def test_shipped_radp_avoids_a_static_obstacle_it_never_saw():
     """The shipped RA-DP checkpoint with the default guide: unguided it collides, guided it gets around."""
     policy = Policy.from_pretrained(ROOT / "checkpoints" / "reach-v3-radp")
-    seeds = [20, 21, 22, 23]
-    unguided = summarize(run_episodes("radp-unguided", policy, seeds, "static", batch=4, arm_check=False))
-    guided = summarize(run_episodes("radp", policy, seeds, "static", eta=0.5, batch=4, arm_check=False))
+    seeds = [30_000, 30_001, 30_002, 30_003]  # outside the tuning (0-99) and test (10000-10099) seeds
+    unguided = summarize(run_episodes("radp-unguided", policy, seeds, RunConfig(obstacle="static", batch=4,
+                                                                                arm_check=False)))
+    guided = summarize(run_episodes("radp", policy, seeds, RunConfig(obstacle="static", eta=0.5, batch=4,
+                                                                     arm_check=False)))
     assert unguided["collided_episodes"] == 1.0
     assert guided["success"] >= 0.75 and guided["mean_min_clearance_m"] > 0

@@ -33,7 +33,8 @@ def test_collisions_and_arm_clearance():
 
 
 def test_failures_are_reported_not_raised():
-    res = sphere_sphere([0, 0, 0], -1.0, [1, 0, 0], 0.1)  # fcl rejects or misbehaves: never raises
-    assert res.error or np.isfinite(res.distance)
-    res = arm_clearance(np.zeros((1, 3)), [0.1], [[0, 0, 0]], [float("nan")])
-    assert isinstance(res.distance, float)
+    # one frame point but one capsule radius: the capsule's second end is missing -> reported, not raised
+    res = arm_clearance(np.zeros((1, 3)), [0.1], [[0, 0, 0]], [0.05])
+    assert "IndexError" in res.error and np.isnan(res.distance) and not res.collision
+    res = arm_clearance(np.zeros((2, 3)), [0.1], [[0, 0, 0]], [0.05])  # the same query, well formed
+    assert res.error == "" and res.collision

@@ -6,7 +6,9 @@ from conftest import tiny_policy
 
 import radp_bench.envs  # noqa: F401 - registers radp/ReachObstacle-v0
 from radp_bench.data import expert_target
-from radp_bench.envs import EE_MAX_SPEED, ReachObstacleEnv
+from radp_bench.envs import ReachObstacleEnv, ReachTask
+from radp_bench.rollout import ExpertController, SamplerController, rollout
+from radp_bench.task import get_task
 from radp_core import QueueSampler
 
 
@@ -36,34 +38,21 @@ def test_same_seed_and_checkpoint_give_the_same_actions():
     policy = tiny_policy(obs_dim=6, action_dim=3, horizon=8, K=32)
     policy.obs_normalizer.fit(torch.rand(10, 6))
     policy.action_normalizer.fit(torch.rand(10, 3))
+    task = get_task("reach-v3")
     runs = []
     for _ in range(2):
-        env = ReachObstacleEnv("static")
-        obs, _ = env.reset(seed=4)
-        s = QueueSampler(policy, seed=9)
-        s.reset(torch.tensor(obs[None], dtype=torch.float32))
-        acts = []
-        for _ in range(10):
-            a = s.step(torch.tensor(obs[None], dtype=torch.float32))[0].numpy()
-            obs, *_ = env.step(a)
-            acts.append(a)
-        runs.append(np.stack(acts))
+        env = ReachTask().make_env("static", max_episode_steps=10)
+        (r,) = rollout(task, [env], [4], SamplerController(QueueSampler(policy, seed=9)), record=True, arm_check=False)
+        runs.append(np.array(r.trajectory))
+    assert runs[0].shape == (10, 6)
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
 def _expert_collides(kind, speed, seeds):
-    env = ReachObstacleEnv(kind, obstacle_speed=speed)
-    hits = 0
-    for s in seeds:
-        obs, _ = env.reset(seed=s)
-        for _ in range(120):
-            obs, _, term, _, info = env.step(expert_target(obs))
-            if info["collision"]:
-                hits += 1
-                break
-            if term:
-                break
-    return hits / len(seeds)
+    task = get_task("reach-v3")
+    envs = [task.make_env(kind, obstacle_speed=speed) for _ in seeds]
+    res = rollout(task, envs, seeds, ExpertController(task), arm_check=False)
+    return float(np.mean([r.collision_steps > 0 for r in res]))
 
 
 @pytest.mark.parametrize("kind,speed", [("static", 0.0), ("dynamic", 0.2), ("dynamic", 0.6), ("oncoming", 0.3),
@@ -85,7 +74,7 @@ def test_obstacle_free_expert_succeeds_and_dynamic_obstacle_moves():
     c0 = info["obstacle"]["center"].copy()
     _, _, _, _, info = dyn.step(dyn.tcp)
     np.testing.assert_allclose(np.linalg.norm(info["obstacle"]["center"] - c0), 0.4 * dyn.dt, rtol=1e-9)
-    assert dyn.normalized_speed == pytest.approx(0.4 / EE_MAX_SPEED)
+    assert dyn.normalized_speed == pytest.approx(0.4 / 0.8) and dyn.max_speed == pytest.approx(0.8)
     # a crossing obstacle moves across the start->goal direction, an oncoming one against it
     onc = ReachObstacleEnv("oncoming", obstacle_speed=0.4)
     for env, want in ((dyn, (-0.3, 0.3)), (onc, (-1.0, -0.9))):

@@ -68,11 +68,14 @@ def test_queue_reset_levels_and_one_network_call_per_tick_without_autograd():
 
 def test_queue_shifts_and_appends_fresh_noise():
     p = _policy()
+    p.model = IdentityDenoiser()  # x0 = clip(x): slot h becomes c0_h * clip(x_h) + c1_h * x_h
     s = QueueSampler(p, seed=3)
     obs = _obs(1)
     s.reset(obs)
     before = s.queue.clone()
     s.step(obs)
+    moved = s._c0[:, 1:] * before[:, 1:].clamp(-1, 1) + s._c1[:, 1:] * before[:, 1:]  # slots 1..H-1, updated
+    torch.testing.assert_close(s.queue[:, :-1], moved, rtol=0, atol=1e-6)  # ... and shifted forward by one
     # the new slot H-1 is fresh noise, not any of the old entries
     assert not torch.isclose(s.queue[:, -1], before).all(-1).any()
 
@@ -204,3 +207,44 @@ def test_signal_rate_weight_is_inert_for_guided_dp_but_reweights_the_queue():
         a = _run(make_sampler(name, p, guide=wp, step=step, seed=2), n=6)
         b = _run(make_sampler(name, p, guide=weighted, step=step, seed=2), n=6)
         assert torch.allclose(a, b, atol=1e-5) == same, name
+
+
+def test_gradient_modes_differ_through_a_real_network():
+    """'network' back-propagates through the network's Jacobian, 'x0' does not: with a real (non-identity)
+    network the two corrections differ, and each equals its formula computed by hand."""
+    from radp_core.denoiser import Denoiser
+    from radp_core.guidance import Guidance
+    from radp_core.sampling import SamplerStats
+
+    torch.manual_seed(0)
+    p = _policy().eval().requires_grad_(False)
+    target = torch.tensor([0.4, -0.4])
+
+    def guide(traj):
+        return (traj - target).pow(2).sum((-1, -2))
+
+    B, H, D = 2, p.config.horizon, p.config.action_dim
+    x = torch.randn(B, H, D)
+    levels = (p.tau * torch.arange(1, H + 1)).expand(B, H)
+    hist = torch.randn(B, p.config.n_obs_steps, p.config.obs_dim)
+    c0, _ = p.noise.ddim_coefficients(levels, levels - p.tau, x)
+    actions = p.action_normalizer.frozen()
+    cfg = GuidanceStepConfig(eta=0.5, max_norm=100.0)
+    deltas = {}
+    for mode in ("network", "x0"):
+        stats = SamplerStats()
+        _, deltas[mode] = Guidance(guide, cfg, mode, actions, stats).correction(Denoiser(p, stats), x, levels, hist, c0)
+    # by hand: f and its gradient w.r.t. x (through the network) and w.r.t. x0
+    xg = x.clone().requires_grad_(True)
+    with torch.enable_grad():
+        x0 = p.predict_x0(xg, levels, hist)
+        f = guide(actions.unnormalize(x0))
+        g_x, g_x0 = torch.autograd.grad(f.sum(), (xg, x0))
+
+    def polyak(g):
+        n = g.flatten(1).norm(dim=1).view(B, 1, 1)
+        return 0.5 * f.detach().view(B, 1, 1) / n**2 * g
+
+    torch.testing.assert_close(deltas["network"], polyak(g_x), rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(deltas["x0"], c0 * polyak(g_x0), rtol=1e-4, atol=1e-6)
+    assert not torch.allclose(deltas["network"], deltas["x0"], atol=1e-3)

@@ -377,3 +377,31 @@ def test_waypoint_active_mask_switches_points_off():
     assert float(one) < float(both) and float(wp(x)) == 0.0
     with pytest.raises(ValueError, match="mask"):
         wp.update(active=torch.ones(3, dtype=torch.bool))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_breakdown_names_the_leaves_whatever_the_nesting(data):
+    """Random sums / weights / identity ``through`` maps over the same leaves in the same order: the breakdown
+    always has the flat sum's keys and values."""
+    x = torch.rand(2, 5, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 0.5
+    leaves = [SpeedLimit(v_max=0.1, dt=0.1), WorkspaceBox([0.1] * 3, [0.3] * 3), WorkspaceBox([0.0] * 3, [0.2] * 3),
+              Waypoint(torch.tensor([[0.2, 0.2, 0.2]], dtype=torch.float64))]
+
+    def build(ts):
+        if len(ts) == 1:
+            t = ts[0]
+            choice = data.draw(st.sampled_from(["leaf", "scaled", "through"]))
+            return t if choice == "leaf" else (1.0 * t if choice == "scaled" else t.through(lambda q: q * 1.0))
+        cut = data.draw(st.integers(1, len(ts) - 1))
+        t = build(ts[:cut]) + build(ts[cut:])
+        wrap = data.draw(st.sampled_from(["none", "scaled", "through"]))
+        return t if wrap == "none" else (1.0 * t if wrap == "scaled" else t.through(lambda q: q * 1.0))
+
+    nested = build(leaves)
+    flat = sum(leaves)
+    bd, ref = nested.breakdown(x), flat.breakdown(x)
+    assert list(bd) == list(ref) == ["speed_limit", "workspace_box", "workspace_box_1", "waypoint"]
+    for k in ref:
+        torch.testing.assert_close(bd[k], ref[k])
+    torch.testing.assert_close(sum(bd.values()), nested(x))

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
+from toy_point import collect_point_reach, point_reach_policy
 
 from radp_core import Policy
-from radp_core.synthetic import collect_point_reach, point_reach_policy
 from radp_core.training import SequenceDataset, TrainConfig, sample_levels, train
 
 

@@ -4,9 +4,10 @@
   the world frame. It is converted exactly to MetaWorld's delta action: the mocap target moves by
   ``clip((target + offset - mocap) / action_scale, -1, 1) * action_scale`` per step, where ``offset`` is the
   current mocap-to-tcp offset (the hand's orientation is fixed), so the end-effector moves at most
-  ``action_scale / dt = 0.8`` m/s along each axis (:data:`EE_MAX_SPEED`).
+  ``action_scale / dt = 0.8`` m/s along each axis (:attr:`ReachObstacleEnv.max_speed`).
 - **Observation** (6,): ``[tcp xyz, goal xyz]`` in metres. The obstacle is NOT observed; guides read it from
-  ``info["obstacle"]`` or :meth:`ReachObstacleEnv.obstacle_state`.
+  :meth:`ReachObstacleEnv.scene` (the task interface's typed scene), ``info["obstacle"]`` or
+  :meth:`ReachObstacleEnv.obstacle_state`.
 - **Obstacle** ``"none" | "static" | "dynamic"``: a sphere (default radius 0.05 m) centred on the scripted
   expert's nominal path from the start to the goal (at 35-65 % of its arc length, up to 2 cm lateral jitter),
   so the demonstrated motion runs straight into it. A dynamic obstacle moves at ``obstacle_speed`` m/s on a
@@ -16,8 +17,8 @@
   robot), timed the same way: waiting does not help, the arm has to get out of its way. It does not collide
   physically; it is drawn in renders.
 - **Episode**: terminated on success (tcp within 0.05 m of the goal, MetaWorld's criterion), truncated at
-  ``max_episode_steps`` (500, MetaWorld's ``max_path_length``; stepping beyond raises ``RuntimeError`` here
-  instead of MetaWorld's bare ``ValueError``).
+  ``max_episode_steps`` (:data:`MAX_EPISODE_STEPS` = 500, MetaWorld's ``max_path_length``; stepping beyond
+  raises ``RuntimeError`` here instead of MetaWorld's bare ``ValueError``).
 
 Seeding: ``reset(seed=s)`` gives the same goal and obstacle for the same ``s`` in any instance (MetaWorld's
 own ``reset(seed=...)`` ignores the seed; we seed its goal sampler with ``env.seed(s)``).
@@ -32,13 +33,20 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["ReachObstacleEnv", "ObstacleState", "OBSTACLE_KINDS", "EE_MAX_SPEED", "expert_path"]
+from radp_bench.task import ArmGeometry, SphereScene, Task, register_task
+from radp_guide.kinematics import SAWYER_FRAMES, SAWYER_SEGMENTS
+
+__all__ = ["ReachObstacleEnv", "ReachTask", "ObstacleState", "OBSTACLE_KINDS", "MAX_EPISODE_STEPS", "expert_path",
+           "expert_target"]
 
 OBSTACLE_KINDS = ("none", "static", "dynamic", "oncoming")
-#: maximum end-effector speed along one axis (m/s): action_scale (0.01 m) per step of dt = 0.0125 s
-EE_MAX_SPEED = 0.8
+#: MetaWorld's ``max_path_length``: the longest episode (control steps)
+MAX_EPISODE_STEPS = 500
 #: the scripted expert's proportional gain (metaworld.policies.SawyerReachV3Policy)
 _EXPERT_GAIN = 5.0
+#: obstacle placement draws from ``default_rng([episode seed, _OBSTACLE_SALT])``: a stream apart from MetaWorld's
+_OBSTACLE_SALT = 7919
+_ARM_RADII = tuple(s[2] for s in SAWYER_SEGMENTS)
 
 
 @dataclass
@@ -78,7 +86,7 @@ class ReachObstacleEnv(gym.Env):
         obstacle_speed: m/s of a dynamic obstacle (>= 0); also see :attr:`normalized_speed`.
         obstacle_radius: sphere radius in metres (0 < r <= 0.2).
         seed: seed of the first ``reset`` when it is called without one.
-        max_episode_steps: truncation limit (<= 500).
+        max_episode_steps: truncation limit (<= :data:`MAX_EPISODE_STEPS`).
         render_mode: ``None`` or ``"rgb_array"`` (MuJoCo offscreen; set ``MUJOCO_GL=osmesa`` on a CPU).
         render_size: (height, width) of rendered frames.
     """
@@ -91,7 +99,7 @@ class ReachObstacleEnv(gym.Env):
         obstacle_speed: float = 0.3,
         obstacle_radius: float = 0.05,
         seed: int | None = None,
-        max_episode_steps: int = 500,
+        max_episode_steps: int = MAX_EPISODE_STEPS,
         render_mode: str | None = None,
         render_size: tuple[int, int] = (480, 480),
     ):
@@ -101,8 +109,8 @@ class ReachObstacleEnv(gym.Env):
             raise ValueError(f"obstacle_speed must be a finite speed >= 0 in m/s, got {obstacle_speed}")
         if not (0 < obstacle_radius <= 0.2):
             raise ValueError(f"obstacle_radius must be in (0, 0.2] metres, got {obstacle_radius}")
-        if not 1 <= max_episode_steps <= 500:
-            raise ValueError(f"max_episode_steps must be in [1, 500], got {max_episode_steps}")
+        if not 1 <= max_episode_steps <= MAX_EPISODE_STEPS:
+            raise ValueError(f"max_episode_steps must be in [1, {MAX_EPISODE_STEPS}], got {max_episode_steps}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.kind = obstacle
@@ -112,7 +120,7 @@ class ReachObstacleEnv(gym.Env):
         self.render_mode = render_mode
         self.render_size = render_size
         self._mw = _make_metaworld(0 if seed is None else seed)
-        self._mw.max_path_length = 500
+        self._mw.max_path_length = MAX_EPISODE_STEPS
         self.dt = float(self._mw.dt)
         self.action_scale = float(self._mw.action_scale)
         self._next_seed = 0 if seed is None else int(seed)
@@ -131,9 +139,14 @@ class ReachObstacleEnv(gym.Env):
 
     # ------------------------------------------------------------------ properties
     @property
+    def max_speed(self) -> float:
+        """The end-effector's maximum speed along one axis, m/s: ``action_scale / dt`` (0.01 m per 0.0125 s)."""
+        return self.action_scale / self.dt
+
+    @property
     def normalized_speed(self) -> float:
         """obstacle_speed as a fraction of the end-effector's maximum per-axis speed (0.8 m/s)."""
-        return self.obstacle_speed / EE_MAX_SPEED
+        return self.obstacle_speed / self.max_speed
 
     @property
     def tcp(self) -> np.ndarray:
@@ -153,6 +166,18 @@ class ReachObstacleEnv(gym.Env):
         if self.kind == "none":
             return None
         return ObstacleState(self._obs_center.copy(), self.obstacle_radius, self._obs_vel.copy())
+
+    def scene(self) -> SphereScene:
+        """The obstacles now, typed (M = 0 or 1 sphere)."""
+        if self.kind == "none":
+            return SphereScene.empty()
+        return SphereScene(self._obs_center.reshape(1, 3).copy(), np.array([self.obstacle_radius]),
+                           self._obs_vel.reshape(1, 3).copy())
+
+    def arm(self) -> ArmGeometry:
+        """The Sawyer arm now: frame origins ``right_l0 .. right_hand`` (8, 3) m and the 7 capsule radii."""
+        data = self._mw.data
+        return ArmGeometry(np.stack([data.body(n).xpos for n in SAWYER_FRAMES]), _ARM_RADII)
 
     # ------------------------------------------------------------------ gym API
     def _obs(self) -> np.ndarray:
@@ -182,7 +207,7 @@ class ReachObstacleEnv(gym.Env):
             warnings.simplefilter("ignore")
             self._mw.reset()
         self._steps = 0
-        self._place_obstacle(np.random.default_rng([s, 7919]))
+        self._place_obstacle(np.random.default_rng([s, _OBSTACLE_SALT]))
         return self._obs(), self._info()
 
     def _place_obstacle(self, rng: np.random.Generator) -> None:
@@ -257,3 +282,33 @@ def _random_perpendicular(t: np.ndarray, rng: np.random.Generator) -> np.ndarray
     v -= v.dot(t) * t
     n = np.linalg.norm(v)
     return v / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
+
+
+from metaworld.policies import SawyerReachV3Policy  # noqa: E402 - after the env: heavy, and only the expert needs it
+
+_EXPERT = SawyerReachV3Policy()
+
+
+def expert_target(obs: np.ndarray, action_scale: float = 0.01) -> np.ndarray:
+    """obs (6,) [tcp, goal] -> (3,) absolute tcp target from MetaWorld's scripted reach policy."""
+    mw_obs = np.zeros(39)
+    mw_obs[:3], mw_obs[-3:] = obs[:3], obs[3:6]
+    with warnings.catch_warnings():  # the policy warns that its gain saturates; the env clips, as intended
+        warnings.simplefilter("ignore")
+        delta = _EXPERT.get_action(mw_obs)[:3]
+    return obs[:3] + np.clip(delta, -1, 1) * action_scale
+
+
+@register_task
+class ReachTask(Task):
+    """MetaWorld reach-v3 with unseen spheres: :class:`ReachObstacleEnv` and MetaWorld's scripted expert."""
+
+    name = "reach-v3"
+    obstacle_kinds = OBSTACLE_KINDS
+    obs_parts = {"ee": slice(0, 3), "goal": slice(3, 6)}
+
+    def make_env(self, obstacle: str = "none", obstacle_speed: float = 0.3, **kwargs) -> ReachObstacleEnv:
+        return ReachObstacleEnv(self.check_obstacle(obstacle), obstacle_speed=obstacle_speed, **kwargs)
+
+    def expert(self, obs: np.ndarray) -> np.ndarray:
+        return np.stack([expert_target(o) for o in np.asarray(obs)])

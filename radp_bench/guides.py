@@ -1,0 +1,132 @@
+"""Obstacle guides built from a typed spec and bound to a task's scene.
+
+``GuideSpec(kind=ObstacleGuide.POINT_SIGHT)`` says which DSL expression to build; :class:`SceneGuide` builds it
+for B environments of a task and fills its slots every tick from the environments' :class:`SphereScene` (centres,
+radii, velocities: the radii come from the scene) and the task's named observation parts (``"ee"``,
+``"goal"``). Environments with fewer spheres than the largest scene in the batch are padded with spheres far
+outside any workspace, which cost exactly nothing (compact-support form) or ~0 (sigmoid form).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+import torch
+
+from radp_bench.task import SphereScene, Task
+from radp_guide import Repel, RepelPath, RepelSwept, Spheres, Term
+
+__all__ = ["ObstacleGuide", "RepelForm", "LevelWeight", "GuideSpec", "SceneGuide"]
+
+_FAR = 1e3  # metres: where padding spheres sit
+_PAD_RADIUS = 0.01
+
+
+class ObstacleGuide(StrEnum):
+    """Which obstacle expression to build (see :class:`GuideSpec`)."""
+
+    POINT = "point"
+    POINT_SIGHT = "point+sight"
+    PATH = "path"
+    POINT_SWEPT = "point+swept"
+
+
+class RepelForm(StrEnum):
+    METRIC = "metric"
+    SIGMOID = "sigmoid"
+
+
+class LevelWeight(StrEnum):
+    """``signal``: weight each action's cost by ``policy.noise.signal_rate`` of its level; ``none``: unweighted."""
+
+    SIGNAL = "signal"
+    NONE = "none"
+
+
+@dataclass(frozen=True)
+class GuideSpec:
+    """An obstacle guide.
+
+    Attributes:
+        kind: ``POINT`` = :class:`~radp_guide.obstacles.Repel` on the planned targets; ``POINT_SIGHT`` (default)
+            adds :class:`~radp_guide.obstacles.RepelSwept` with ``anchor`` = the goal: the segments from every
+            planned target to the goal must clear the spheres too, moving along with them at the end-effector's
+            maximum speed; ``PATH`` = :class:`~radp_guide.obstacles.RepelPath` on the polyline from the current
+            end-effector through the targets; ``POINT_SWEPT`` adds the fan of ``RepelSwept`` segments from the
+            next target.
+        form: the repulsion's form; margin: metres.
+        level_weight: see :class:`LevelWeight`.
+    """
+
+    kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT
+    form: RepelForm = RepelForm.METRIC
+    margin: float = 0.05
+    level_weight: LevelWeight = LevelWeight.SIGNAL
+
+    def __post_init__(self) -> None:
+        for name, enum in (("kind", ObstacleGuide), ("form", RepelForm), ("level_weight", LevelWeight)):
+            try:
+                object.__setattr__(self, name, enum(getattr(self, name)))
+            except ValueError:
+                raise ValueError(f"GuideSpec.{name} must be one of {[e.value for e in enum]}, "
+                                 f"got {getattr(self, name)!r}") from None
+        if not (np.isfinite(self.margin) and self.margin > 0):
+            raise ValueError(f"GuideSpec.margin must be > 0 metres, got {self.margin}")
+
+
+def _stack_scenes(scenes: Sequence[SphereScene], M: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(B, M, 3) centres, (B, M) radii, (B, M, 3) velocities; short scenes padded with far, still spheres."""
+    B = len(scenes)
+    c, r, v = np.full((B, M, 3), _FAR), np.full((B, M), _PAD_RADIUS), np.zeros((B, M, 3))
+    for i, s in enumerate(scenes):
+        if len(s) > M:
+            raise ValueError(f"environment {i} has {len(s)} spheres; this guide was built for at most {M}")
+        c[i, : len(s)], r[i, : len(s)], v[i, : len(s)] = s.centers, s.radii, s.velocities
+    return c, r, v
+
+
+class SceneGuide:
+    """A :class:`GuideSpec` built for B environments of ``task``; call :meth:`update` every tick.
+
+    Args:
+        spec: the guide; task: gives the observation parts; scenes: the B environments' scenes at reset (their
+        largest sphere count sets M); dt: seconds per control step; max_speed: the end-effector's max speed per
+        axis (m/s, the sight line's travel speed); level_weight: ``levels (B, H) -> (B, H)`` weights, used when
+        ``spec.level_weight`` is ``SIGNAL``.
+
+    Attributes:
+        term: the DSL expression (a :class:`~radp_guide.algebra.Term`), the samplers' ``guide``.
+    """
+
+    def __init__(self, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], dt: float, max_speed: float,
+                 level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None):
+        self.spec, self.task = spec, task
+        self.B, self.M = len(scenes), max(1, max(len(s) for s in scenes))
+        c, r, v = _stack_scenes(scenes, self.M)
+        sph = Spheres(torch.tensor(c, dtype=torch.float32), torch.tensor(r, dtype=torch.float32),
+                      torch.tensor(v, dtype=torch.float32), dt=dt)
+        kw = dict(form=spec.form.value, margin=spec.margin)
+        K = ObstacleGuide
+        term: Term = RepelPath(sph, current=torch.zeros(self.B, 3), **kw) if spec.kind is K.PATH else Repel(sph, **kw)
+        if spec.kind is K.POINT_SWEPT:
+            term = term + RepelSwept(sph, **kw)
+        elif spec.kind is K.POINT_SIGHT:
+            term = term + RepelSwept(sph, anchor=torch.zeros(self.B, 3), anchor_speed=max_speed, **kw)
+        if spec.level_weight is LevelWeight.SIGNAL:
+            if level_weight is None:
+                raise ValueError("GuideSpec.level_weight='signal' needs the policy's signal rate (level_weight=)")
+            term = term * level_weight
+        self.term = term
+
+    def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
+        """Write the scenes of the B environments and, per kind, the ee or the goal of obs (B, Do) into the slots."""
+        c, r, v = _stack_scenes(scenes, self.M)
+        self.term.update(centers=torch.tensor(c, dtype=torch.float32), radii=torch.tensor(r, dtype=torch.float32),
+                         velocities=torch.tensor(v, dtype=torch.float32))
+        if self.spec.kind is ObstacleGuide.PATH:
+            self.term.update(current=torch.as_tensor(self.task.part(obs, "ee"), dtype=torch.float32))
+        elif self.spec.kind is ObstacleGuide.POINT_SIGHT:
+            self.term.update(anchor=torch.as_tensor(self.task.part(obs, "goal"), dtype=torch.float32))

@@ -1,0 +1,181 @@
+"""The rollout loop: B environments of a task in lock-step, one controller call per tick, metrics per episode.
+
+Every evaluation, ablation, example and test that runs episodes uses :func:`rollout`::
+
+    results = rollout(task, envs, seeds, SamplerController(sampler), guide=scene_guide)
+
+Per episode (:class:`EpisodeResult`): success (goal reached with zero end-effector collision steps within the
+episode), failure reason (``"collision"``, ``"goal missed"``, or ``"error: ..."`` when the controller, guide or
+simulator raised: the episode is recorded as a failure and the run goes on), end-effector collision steps
+(inside a sphere), arm collision steps (python-fcl between the arm's capsules and the spheres), minimum
+clearances, path length, steps, and the latency of the batched controller call.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from radp_bench.task import SphereScene, Task, TaskEnv
+from radp_guide.collision import arm_clearance
+
+__all__ = ["EpisodeResult", "SceneBinding", "Controller", "SamplerController", "ExpertController", "rollout"]
+
+
+@dataclass
+class EpisodeResult:
+    method: str
+    obstacle: str
+    seed: int
+    success: bool = False
+    failure: str = ""
+    collision_steps: int = 0
+    arm_collision_steps: int = 0
+    min_clearance: float = math.inf
+    min_arm_clearance: float = math.inf
+    path_length: float = 0.0
+    goal_reached: bool = False
+    steps: int = 0
+    tick_ms: float = 0.0
+    tick_ms_mean: float = 0.0
+    tick_ms_p95: float = 0.0
+    trajectory: list = field(default_factory=list)
+
+
+class SceneBinding(Protocol):
+    """Anything that refreshes a guide's data from the scenes before each tick, e.g. :class:`SceneGuide`."""
+
+    def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None: ...
+
+
+class Controller(Protocol):
+    """Acts on a batch: ``reset(obs (B, Do))``, ``step(obs (B, Do)) -> actions (B, D)``, numpy, env units."""
+
+    def reset(self, obs: np.ndarray) -> None: ...
+
+    def step(self, obs: np.ndarray) -> np.ndarray: ...
+
+
+class SamplerController:
+    """A :class:`radp_core.sampling.Sampler` (torch, float32) as a numpy :class:`Controller`."""
+
+    def __init__(self, sampler):
+        self.sampler = sampler
+
+    def reset(self, obs: np.ndarray) -> None:
+        self.sampler.reset(torch.as_tensor(obs, dtype=torch.float32))
+
+    def step(self, obs: np.ndarray) -> np.ndarray:
+        return self.sampler.step(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+
+
+class ExpertController:
+    """The task's expert as a :class:`Controller`."""
+
+    def __init__(self, task: Task):
+        self.task = task
+
+    def reset(self, obs: np.ndarray) -> None:
+        pass
+
+    def step(self, obs: np.ndarray) -> np.ndarray:
+        return self.task.expert(obs)
+
+
+def _error(e: Exception) -> str:
+    return f"error: {type(e).__name__}: {e}"
+
+
+def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controller: Controller, *,
+            guide: SceneBinding | Callable[[Sequence[TaskEnv], np.ndarray], SceneBinding] | None = None,
+            method: str = "", obstacle: str = "", arm_check: bool = True, record: bool = False,
+            on_step: Callable[[int, TaskEnv, np.ndarray, dict], None] | None = None) -> list[EpisodeResult]:
+    """Run one episode in each of ``envs`` (reset with ``seeds``) until all end; returns their results.
+
+    Args:
+        task: the environments' task (observation parts, expert).
+        envs: B environments; seeds: B episode seeds.
+        controller: called once per tick on the (B, Do) observations of all environments.
+        guide: a :class:`SceneBinding` (e.g. :class:`~radp_bench.guides.SceneGuide`) updated from the scenes
+            before every call, or a factory ``(envs, obs) -> SceneBinding`` called after the reset.
+        method, obstacle: labels stored in the results.
+        arm_check: count arm-link collisions (python-fcl) where the env has an arm and spheres.
+        record: store ``[ee xyz, sphere centres...]`` per step in ``EpisodeResult.trajectory``.
+        on_step: ``on_step(i, env, obs_i, info)`` after environment i stepped (examples, renders).
+    """
+    B = len(envs)
+    if len(seeds) != B:
+        raise ValueError(f"need one seed per environment: {B} envs, {len(seeds)} seeds")
+    res = [EpisodeResult(method, obstacle, int(s)) for s in seeds]
+    obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds, strict=True)])
+    active = np.ones(B, dtype=bool)
+    prev = task.part(obs, "ee").copy()
+    ticks: list[float] = []
+    try:
+        if guide is not None and not hasattr(guide, "update"):
+            guide = guide(envs, obs)
+        controller.reset(obs)
+    except Exception as e:  # noqa: BLE001 - record and move on
+        for r in res:
+            r.failure = _error(e)
+        return res
+    for _t in range(max(env.max_episode_steps for env in envs)):
+        if guide is not None:
+            guide.update([env.scene() for env in envs], obs)
+        t0 = time.perf_counter()
+        try:
+            actions = controller.step(obs)
+        except Exception as e:  # noqa: BLE001 - record and move on
+            for i in np.flatnonzero(active):
+                res[i].failure = _error(e)
+            break
+        ticks.append((time.perf_counter() - t0) * 1e3)
+        for i in np.flatnonzero(active):
+            r, env = res[i], envs[i]
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    o, _, term, trunc, info = env.step(actions[i])
+            except Exception as e:  # noqa: BLE001
+                r.failure, active[i] = _error(e), False
+                continue
+            obs[i] = o
+            ee = task.part(o, "ee")
+            r.steps += 1
+            r.path_length += float(np.linalg.norm(ee - prev[i]))
+            prev[i] = ee
+            r.collision_steps += int(info["collision"])
+            r.min_clearance = min(r.min_clearance, info["clearance"])
+            scene = env.scene()
+            if record:
+                r.trajectory.append([*ee.tolist(), *scene.centers.reshape(-1).tolist()])
+            if arm_check and len(scene):
+                arm = env.arm()
+                if arm is not None:
+                    c = arm_clearance(arm.points, arm.radii, scene.centers, scene.radii.tolist())
+                    if not c.error:
+                        r.arm_collision_steps += int(c.collision)
+                        r.min_arm_clearance = min(r.min_arm_clearance, c.distance)
+            if on_step is not None:
+                on_step(i, env, o, info)
+            if term or trunc:
+                r.goal_reached = bool(info["success"])
+                active[i] = False
+        if not active.any():
+            break
+    for r in res:
+        if r.failure:
+            continue
+        r.success = r.goal_reached and r.collision_steps == 0
+        r.failure = "" if r.success else ("collision" if r.collision_steps else "goal missed")
+        r.tick_ms = float(np.median(ticks)) if ticks else 0.0
+        r.tick_ms_mean = float(np.mean(ticks)) if ticks else 0.0  # includes DP's replans
+        r.tick_ms_p95 = float(np.percentile(ticks, 95)) if ticks else 0.0
+    return res

@@ -1,0 +1,141 @@
+"""The task interface: what the rollout loop, the guides, data collection and the CLI need from a task.
+
+A task is a :class:`Task` subclass registered with :func:`register_task`. It makes gymnasium environments that
+also implement :class:`TaskEnv` (a typed :class:`SphereScene`, the arm's :class:`ArmGeometry`, ``dt`` and the
+end-effector's maximum speed), names the parts of its observation (``obs_parts``: at least ``"ee"`` and
+``"goal"``, metres) and provides an expert. Adding a task is one file with the env and the :class:`Task`,
+plus its tests; ``radp collect / train / eval --task NAME`` then work on it.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import ClassVar, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["SphereScene", "ArmGeometry", "TaskEnv", "Task", "register_task", "get_task", "task_names", "TASKS"]
+
+
+@dataclass(frozen=True)
+class SphereScene:
+    """The obstacles of one environment now: M spheres (M may be 0).
+
+    Attributes:
+        centers: (M, 3) metres; radii: (M,) metres; velocities: (M, 3) m/s.
+    """
+
+    centers: np.ndarray
+    radii: np.ndarray
+    velocities: np.ndarray
+
+    def __post_init__(self) -> None:
+        c, r, v = (np.asarray(a, dtype=np.float64) for a in (self.centers, self.radii, self.velocities))
+        if c.ndim != 2 or c.shape[1] != 3 or r.shape != (c.shape[0],) or v.shape != c.shape:
+            raise ValueError(f"a scene needs centers (M, 3) m, radii (M,) m, velocities (M, 3) m/s; got "
+                             f"{c.shape}, {r.shape}, {v.shape}")
+        object.__setattr__(self, "centers", c)
+        object.__setattr__(self, "radii", r)
+        object.__setattr__(self, "velocities", v)
+
+    @classmethod
+    def empty(cls) -> SphereScene:
+        return cls(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
+
+    def __len__(self) -> int:
+        return self.radii.shape[0]
+
+
+@dataclass(frozen=True)
+class ArmGeometry:
+    """The arm as capsules: ``points`` (F, 3) metres, consecutive points joined by capsules of ``radii`` (F-1,) m."""
+
+    points: np.ndarray
+    radii: tuple[float, ...]
+
+
+class TaskEnv(Protocol):
+    """What a task's gymnasium environment offers beyond ``reset`` / ``step``.
+
+    ``step``'s ``info`` has ``"success"`` (goal reached), ``"collision"`` (the end-effector inside any sphere) and
+    ``"clearance"`` (metres from the end-effector to the nearest sphere surface; inf without spheres).
+    """
+
+    dt: float
+    max_episode_steps: int
+    action_space: gym.spaces.Box
+    observation_space: gym.spaces.Box
+
+    @property
+    def max_speed(self) -> float:
+        """The end-effector's maximum speed per axis, m/s."""
+
+    def scene(self) -> SphereScene: ...
+
+    def arm(self) -> ArmGeometry | None: ...
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None): ...
+
+    def step(self, action): ...
+
+
+class Task(ABC):
+    """A benchmark task: environments, the observation layout and an expert.
+
+    Class attributes:
+        name: registry key (``--task``); obstacle_kinds: what ``make_env(obstacle=...)`` accepts;
+        obs_parts: named slices of the observation, at least ``"ee"`` and ``"goal"`` (metres).
+    """
+
+    name: ClassVar[str]
+    obstacle_kinds: ClassVar[tuple[str, ...]] = ("none",)
+    obs_parts: ClassVar[dict[str, slice]]
+
+    @abstractmethod
+    def make_env(self, obstacle: str = "none", obstacle_speed: float = 0.3, **kwargs) -> TaskEnv:
+        """A fresh environment with the given obstacle kind and speed (m/s)."""
+
+    @abstractmethod
+    def expert(self, obs: np.ndarray) -> np.ndarray:
+        """obs (B, Do) -> expert actions (B, D), environment units."""
+
+    def part(self, obs: np.ndarray, name: str) -> np.ndarray:
+        """The named part of observations (..., Do) -> (..., k)."""
+        if name not in self.obs_parts:
+            raise ValueError(f"task {self.name!r} has no observation part {name!r}; parts: {sorted(self.obs_parts)}")
+        return obs[..., self.obs_parts[name]]
+
+    def check_obstacle(self, obstacle: str) -> str:
+        if obstacle not in self.obstacle_kinds:
+            raise ValueError(f"task {self.name!r} has obstacle kinds {self.obstacle_kinds}, got {obstacle!r}")
+        return obstacle
+
+
+TASKS: dict[str, type[Task]] = {}
+
+
+def register_task(cls: type[Task]) -> type[Task]:
+    """Class decorator: make ``cls`` available as ``get_task(cls.name)`` and ``--task cls.name``."""
+    if not (isinstance(cls, type) and issubclass(cls, Task)):
+        raise ValueError(f"register_task needs a Task subclass, got {cls!r}")
+    TASKS[cls.name] = cls
+    return cls
+
+
+def _load_builtin() -> None:
+    import radp_bench.envs  # noqa: F401 - registers the built-in tasks
+
+
+def get_task(name: str) -> Task:
+    """A new instance of the registered task ``name`` (ValueError naming the registered ones otherwise)."""
+    _load_builtin()
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; registered tasks: {sorted(TASKS)}")
+    return TASKS[name]()
+
+
+def task_names() -> list[str]:
+    _load_builtin()
+    return sorted(TASKS)

@@ -1,0 +1,44 @@
+"""Build any sampler by name: ``"radp"`` (the queue), ``"dp"``, ``"guided-dp"``."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+from radp_core.baselines import DiffusionPolicySampler
+from radp_core.guidance import GradientMode, Guide
+from radp_core.policy import Policy
+from radp_core.queue import QueueSampler
+from radp_core.sampling import SamplerBase
+from radp_guide.step import GuidanceStepConfig
+
+__all__ = ["SamplerName", "SAMPLERS", "make_sampler"]
+
+
+class SamplerName(StrEnum):
+    """The samplers :func:`make_sampler` builds."""
+
+    RADP = "radp"
+    DP = "dp"
+    GUIDED_DP = "guided-dp"
+
+
+SAMPLERS = tuple(s.value for s in SamplerName)
+
+
+def make_sampler(name: SamplerName | str, policy: Policy, guide: Guide | None = None,
+                 step: GuidanceStepConfig | None = None, action_horizon: int = 8, seed: int = 0,
+                 gradient: GradientMode = "network") -> SamplerBase:
+    """Build a sampler by name: ``"radp"`` (queue, guided when ``guide`` is given), ``"dp"`` (unguided
+    baseline, ``guide`` ignored) or ``"guided-dp"`` (DP with guidance at every DDIM step)."""
+    try:
+        name = SamplerName(name)
+    except ValueError:
+        raise ValueError(f"unknown sampler {name!r}; choose one of {SAMPLERS}") from None
+    if name is SamplerName.RADP:
+        return QueueSampler(policy, guide=guide, step=step, seed=seed, gradient=gradient)
+    if name is SamplerName.DP:
+        return DiffusionPolicySampler(policy, guide=None, action_horizon=action_horizon, seed=seed)
+    if guide is None:
+        raise ValueError("sampler 'guided-dp' needs a guide")
+    return DiffusionPolicySampler(policy, guide=guide, step=step, action_horizon=action_horizon, seed=seed,
+                                  gradient=gradient)

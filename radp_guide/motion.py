@@ -1,0 +1,112 @@
+"""Motion terms: finite-difference speed and acceleration limits along the trajectory.
+
+Both may include the state now (slot ``current``, and for :class:`AccelLimit` also ``previous``, the state one
+step ago) so the first planned step is limited relative to where the robot is.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from radp_guide._checks import as_data, positive
+from radp_guide.algebra import Term
+from radp_guide.geometry import EPS, dist, squared_hinge
+
+__all__ = ["SpeedLimit", "AccelLimit"]
+
+
+def _state(value, name: str, dim: int) -> torch.Tensor | None:
+    """A (D,) or (B, D) state in trajectory units, or None."""
+    if value is None:
+        return None
+    v = as_data(value, name)
+    if v.shape[-1] != dim or v.ndim not in (1, 2):
+        raise ValueError(f"{name} must have shape ({dim},) or (B, {dim}) in trajectory units, got {tuple(v.shape)}")
+    return v
+
+
+def _prepend(traj: torch.Tensor, *states: torch.Tensor | None) -> torch.Tensor:
+    """[states..., traj] along the horizon, (B, H + len(states), D); missing states repeat traj[:, 0]."""
+    B, _, D = traj.shape
+    parts = [traj[:, :1] if s is None else s.to(traj).expand(B, D).unsqueeze(1) for s in states]
+    return torch.cat([*parts, traj], dim=1)
+
+
+class SpeedLimit(Term):
+    """Penalise finite-difference speed above ``v_max``.
+
+    With ``x_{-1}`` the slot ``current`` (the state now; if unset the first step is free):
+
+    - ``per_axis=False``: the Euclidean speed ``v_h = ||x_h - x_{h-1}|| / dt``, cost ``(relu(v_h - v_max) /
+      v_max)^2``.
+    - ``per_axis=True``: a box limit, each coordinate separately (joint velocity limits, or an end-effector
+      whose controller clips each axis): ``sum_d (relu(|x_hd - x_{h-1,d}| / dt - v_max_d) / v_max_d)^2`` with
+      ``v_max`` a scalar or (D,) per-axis limits.
+
+    Args:
+        v_max: units/s (> 0), scalar or, with ``per_axis``, (D,); dt: seconds per step (> 0); dim: D;
+        current: optional (D,) or (B, D); per_axis: see above.
+    """
+
+    def __init__(self, v_max, dt: float, dim: int = 3, current=None, per_axis: bool = False,
+                 name: str | None = None):
+        super().__init__(name)
+        self.dim = int(dim)
+        self.per_axis = bool(per_axis)
+        if self.per_axis:  # (D,) float64 limits, cast to the trajectory's dtype in use
+            vm = torch.as_tensor(v_max, dtype=torch.float64).reshape(-1)
+            vm = vm.expand(self.dim).clone() if vm.numel() == 1 else vm
+            if vm.shape != (self.dim,) or not (torch.isfinite(vm).all() and (vm > 0).all()):
+                raise ValueError(f"v_max must be > 0 trajectory units per second, a scalar or ({self.dim},) per "
+                                 f"axis, got {vm.tolist()}")
+            self.v_max = vm
+        else:
+            self.v_max = positive(v_max, "v_max", "trajectory units per second")
+        self.dt = positive(dt, "dt", "seconds per step")
+        self.current = _state(current, "current", self.dim)
+
+    slots = ("current",)
+
+    def _set(self, key, value):
+        setattr(self, key, _state(value, key, self.dim))
+
+    def _cost(self, traj):
+        x = _prepend(traj, self.current)
+        if self.per_axis:
+            vm = self.v_max.to(traj)
+            v = (x[:, 1:] - x[:, :-1]).abs() / self.dt
+            return squared_hinge(v - vm, vm).sum(-1)
+        v = dist(x[:, 1:], x[:, :-1]) / self.dt
+        return squared_hinge(v - self.v_max, self.v_max)
+
+
+
+class AccelLimit(Term):
+    """Penalise finite-difference acceleration above ``a_max``.
+
+    ``a_h = ||x_h - 2 x_{h-1} + x_{h-2}|| / dt^2`` with ``x_{-1}`` = slot ``current`` and ``x_{-2}`` = slot
+    ``previous`` (the state one step ago), cost ``(relu(a_h - a_max) / a_max)^2``.
+    """
+
+    slots = ("current", "previous")
+
+    def __init__(self, a_max: float, dt: float, dim: int = 3, current=None, previous=None, name: str | None = None):
+        super().__init__(name)
+        self.dim = int(dim)
+        self.a_max = positive(a_max, "a_max", "trajectory units per second^2")
+        self.dt = positive(dt, "dt", "seconds per step")
+        self.current = _state(current, "current", self.dim)
+        self.previous = _state(previous, "previous", self.dim)
+
+    def _set(self, key, value):
+        setattr(self, key, _state(value, key, self.dim))
+
+    def _cost(self, traj):
+        cur = self.current
+        prev = self.previous if self.previous is not None else cur
+        x = _prepend(traj, prev, cur)
+        acc = x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]
+        a = (acc.pow(2).sum(-1) + EPS**2).sqrt() / self.dt**2
+        return squared_hinge(a - self.a_max, self.a_max)
+
+
