@@ -39,7 +39,11 @@ def main(path: str) -> None:
         print(f"\nTuning of {m} on validation seeds {t['validation_seeds'][0]}..{t['validation_seeds'][1]} "
               "(success static / dynamic):\n")
         print("| setting | static | dynamic |\n| --- | --- | --- |")
-        for k, (a, b) in t["scores_static_dynamic"].items():
+        if "grid" in t:  # radp eval since the task interface: one record per setting
+            rows = [(f"{g['guide']}/{g['form']}/eta={g['eta']}", g["scores"]) for g in t["grid"]]
+        else:  # older JSONs (docs/data): "guide/form/eta=..." keys
+            rows = list(t["scores_static_dynamic"].items())
+        for k, (a, b) in rows:
             print(f"| {k} | {100 * a:.0f}% | {100 * b:.0f}% |")
         print(f"\nchosen: {t['chosen']}")
 
