@@ -31,15 +31,15 @@ def collect_demos(path: str | Path, n_episodes: int = 4000, episode_len: int = 6
     """Roll out the task's expert obstacle-free for ``n_episodes`` seeds ``seed .. seed+n-1``; write ``path``."""
     if n_episodes < 1 or episode_len < 2:
         raise ValueError(f"need n_episodes >= 1 and episode_len >= 2, got {n_episodes}, {episode_len}")
-    t_ = get_task(task)
-    env = t_.make_env("none")
+    spec = get_task(task)
+    env = spec.make_env("none")
     Do, D = env.observation_space.shape[0], env.action_space.shape[0]
     obs_all = np.zeros((n_episodes * episode_len, Do), np.float32)
     act_all = np.zeros((n_episodes * episode_len, D), np.float32)
     for e in tqdm(range(n_episodes), desc="collect", disable=not progress, dynamic_ncols=True):
         o, _ = env.reset(seed=seed + e)
         for t in range(episode_len):
-            a = t_.expert(o[None])[0]
+            a = spec.expert(o[None])[0]
             obs_all[e * episode_len + t], act_all[e * episode_len + t] = o, a
             o, *_ = env.step(a)
     ends = np.arange(1, n_episodes + 1, dtype=np.int64) * episode_len
@@ -48,8 +48,8 @@ def collect_demos(path: str | Path, n_episodes: int = 4000, episode_len: int = 6
     root.create_array("data/obs", data=obs_all, chunks=(chunk, Do))
     root.create_array("data/action", data=act_all, chunks=(chunk, D))
     root.create_array("meta/episode_ends", data=ends)
-    root.attrs.update(task=t_.name, n_episodes=n_episodes, episode_len=episode_len, seed=seed,
-                      expert=f"{type(t_).__name__}.expert")
+    root.attrs.update(task=spec.name, n_episodes=n_episodes, episode_len=episode_len, seed=seed,
+                      expert=f"{type(spec).__name__}.expert")
     return Path(path)
 
 

@@ -25,11 +25,18 @@ from radp_guide.step import SKIP_REASONS, GuidanceStepConfig, guidance_step
 if TYPE_CHECKING:
     from radp_core.denoiser import Denoiser
 
-__all__ = ["Guide", "Guidance", "GradientMode", "GRADIENT_MODES"]
+__all__ = ["Guide", "Guidance", "GradientMode", "GRADIENT_MODES", "check_gradient_mode"]
 
 Guide = Callable[..., torch.Tensor]
 GradientMode = Literal["network", "x0"]
 GRADIENT_MODES = ("network", "x0")
+
+
+def check_gradient_mode(gradient: str) -> GradientMode:
+    """``gradient`` if it is one of :data:`GRADIENT_MODES`, else ``ValueError`` naming the choices."""
+    if gradient not in GRADIENT_MODES:
+        raise ValueError(f"gradient must be 'network' (through the network, the paper) or 'x0', got {gradient!r}")
+    return gradient
 
 
 class Guidance:
@@ -47,9 +54,7 @@ class Guidance:
 
     def __init__(self, guide: Guide, step: GuidanceStepConfig | None, gradient: GradientMode, actions: AffineMap,
                  stats: SamplerStats):
-        if gradient not in GRADIENT_MODES:
-            raise ValueError(f"gradient must be 'network' (through the network, the paper) or 'x0', got {gradient!r}")
-        self.guide, self.gradient, self.actions, self.stats = guide, gradient, actions, stats
+        self.guide, self.gradient, self.actions, self.stats = guide, check_gradient_mode(gradient), actions, stats
         self.step_config = step or GuidanceStepConfig()
         self._takes_levels = _takes_levels(guide)
 

@@ -27,7 +27,7 @@ import torch
 
 from radp_core.action_output import ActionOutput
 from radp_core.denoiser import Denoiser
-from radp_core.guidance import GRADIENT_MODES, GradientMode, Guidance, Guide
+from radp_core.guidance import GradientMode, Guidance, Guide, check_gradient_mode
 from radp_core.history import ObservationHistory
 from radp_core.policy import Policy
 from radp_core.stats import SamplerStats
@@ -60,8 +60,7 @@ class SamplerBase:
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
                  seed: int = 0, gradient: GradientMode = "network"):
-        if gradient not in GRADIENT_MODES:
-            raise ValueError(f"gradient must be 'network' (through the network, the paper) or 'x0', got {gradient!r}")
+        check_gradient_mode(gradient)  # also without a guide: a typo is an error, not a silent default
         self.policy = policy.eval()
         self.policy.requires_grad_(False)
         self.stats = SamplerStats()
@@ -73,8 +72,6 @@ class SamplerBase:
         self.guidance = None if guide is None else Guidance(guide, step, gradient, actions, self.stats)
         self.output = ActionOutput(actions, *policy.action_bounds(), self.stats)
         self.generator = torch.Generator().manual_seed(seed)
-        self.gradient = gradient
-        self.step_config = step or GuidanceStepConfig()
 
     @property
     def guide(self) -> Guide | None:

@@ -24,3 +24,10 @@ def tiny_policy(noise_levels="mixed", prediction="sample", horizon=8, K=32, obs_
                       noise_levels=noise_levels, prediction=prediction, **kw)
     return Policy(pc, UNetConfig(down_dims=(16, 32), n_groups=4, step_embed_dim=16, cond_dim=16, kernel_size=3),
                   ScheduleConfig(num_train_steps=K))
+
+
+class IdentityDenoiser(torch.nn.Module):
+    """x0 = x: a denoiser whose Jacobian is the identity, so guidance effects are easy to predict."""
+
+    def forward(self, x, levels, obs):
+        return x * 1.0

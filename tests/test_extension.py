@@ -8,7 +8,7 @@ Both then work with the library's samplers, rollout loop and evaluation, unchang
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_policy
+from conftest import IdentityDenoiser, tiny_policy
 from toy_point import PointTask
 
 from radp_bench.evaluate import RunConfig, run_episodes, summarize
@@ -32,11 +32,6 @@ class StayBelow(Term):
 
     def _cost(self, traj):
         return (torch.relu(traj[..., self.axis] - self.limit) / self.scale).pow(2)
-
-
-class IdentityDenoiser(torch.nn.Module):
-    def forward(self, x, levels, obs):
-        return x * 1.0
 
 
 def test_a_new_task_registers_and_runs_through_evaluation():

@@ -1,6 +1,6 @@
 import pytest
 import torch
-from conftest import tiny_policy
+from conftest import IdentityDenoiser, tiny_policy
 
 from radp_core import DiffusionPolicySampler, QueueSampler, make_sampler
 from radp_guide.step import GuidanceStepConfig
@@ -28,13 +28,6 @@ class CountingNet(torch.nn.Module):
 
 def _obs(B=3):
     return torch.rand(B, 4, generator=torch.Generator().manual_seed(B)) * 2 - 1
-
-
-class IdentityDenoiser(torch.nn.Module):
-    """x0 = x: a denoiser whose Jacobian is the identity, so guidance effects are easy to predict."""
-
-    def forward(self, x, levels, obs):
-        return x * 1.0
 
 
 @pytest.mark.parametrize("name", ["radp", "dp"])
