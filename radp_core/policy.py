@@ -6,7 +6,11 @@ A checkpoint is a folder with two files:
   "schedule": {...}}``, plain JSON of the three config dataclasses. No class or module name is ever read
   from it; the classes are fixed here.
 - ``model.safetensors``: the network weights under ``model.*`` and the normaliser statistics under
-  ``obs_normalizer.*`` / ``action_normalizer.*`` (float32).
+  ``obs_normalizer.*`` / ``action_normalizer.*`` (float32); its metadata holds ``config_sha256``, the digest
+  of the config it was saved with (checked on load when present).
+
+Saving is atomic (the folder is written beside and renamed); the config schema is strict (every key present,
+no unknown key, JSON types exact; :mod:`radp_core.config_io`).
 
 Loading is strict: a missing, unexpected or mis-shaped tensor raises ``ValueError`` naming it before any
 weight is copied, and nothing is unpickled.
@@ -14,17 +18,19 @@ weight is copied, and nothing is unpickled.
 
 from __future__ import annotations
 
-import dataclasses
+import hashlib
 import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from radp_core.atomic import fault, interrupted_replacement, replace_dir
+from radp_core.config_io import from_json_object, read_json_object, to_json_object
 from radp_core.network import ConditionalUnet1D, UNetConfig
 from radp_core.normalizer import MinMaxNormalizer
 from radp_core.schedule import NoiseSchedule, ScheduleConfig
@@ -35,6 +41,12 @@ CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 _FORMAT = "radp-policy"
 _VERSION = 1
+_DIGEST = "config_sha256"  # metadata key of model.safetensors: the config it was saved with
+
+
+def _digest(config: dict) -> str:
+    """sha256 of the canonical JSON of a config dict (key order and whitespace do not matter)."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
 
 
 @dataclass
@@ -96,16 +108,6 @@ def _check_dims(policy: PolicyConfig, unet: UNetConfig, schedule: ScheduleConfig
     tau = schedule.check_horizon(policy.horizon)
     unet.check_horizon(policy.horizon)
     return tau
-
-
-def _config_from_dict(cls, d: dict, what: str):
-    if not isinstance(d, dict):
-        raise ValueError(f"config.json field {what!r} must be an object, got {type(d).__name__}")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - names
-    if unknown:
-        raise ValueError(f"config.json field {what!r} has unknown keys {sorted(unknown)}")
-    return cls(**d)
 
 
 class Policy(nn.Module):
@@ -185,61 +187,91 @@ class Policy(nn.Module):
         return {
             "format": _FORMAT,
             "version": _VERSION,
-            "policy": dataclasses.asdict(self.config),
-            "unet": dataclasses.asdict(self.unet_config),
-            "schedule": dataclasses.asdict(self.schedule_config),
+            "policy": to_json_object(self.config),
+            "unet": to_json_object(self.unet_config),
+            "schedule": to_json_object(self.schedule_config),
         }
 
     def save_pretrained(self, directory: str | Path) -> Path:
-        """Write ``config.json`` and ``model.safetensors`` into ``directory`` (created); returns the path."""
+        """Write ``config.json`` and ``model.safetensors`` into ``directory``; returns the path.
+
+        Atomic (:func:`radp_core.atomic.replace_dir`): both files are written into a sibling folder that then
+        takes the place of ``directory``; a save that fails half-way leaves the old checkpoint as it was. The
+        weights' metadata holds a digest of the config, so a folder whose two files come from different saves
+        fails to load. Other files in ``directory`` are not carried over.
+        """
         d = Path(directory)
-        d.mkdir(parents=True, exist_ok=True)
-        (d / CONFIG_NAME).write_text(json.dumps(self._config_dict(), indent=2) + "\n")
+        cfg = self._config_dict()
         tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in self.state_dict().items()}
-        save_file(tensors, str(d / WEIGHTS_NAME), metadata={"format": _FORMAT})
+        with replace_dir(d) as tmp:
+            (tmp / CONFIG_NAME).write_text(json.dumps(cfg, indent=2) + "\n")
+            fault("save_pretrained:between")
+            save_file(tensors, str(tmp / WEIGHTS_NAME), metadata={"format": _FORMAT, _DIGEST: _digest(cfg)})
         return d
 
     @classmethod
     def read_config(cls, directory: str | Path) -> tuple[PolicyConfig, UNetConfig, ScheduleConfig]:
-        """Parse and validate a checkpoint's ``config.json`` without touching the weights."""
-        d = Path(directory)
+        """Parse and validate a checkpoint's ``config.json`` without touching the weights.
+
+        The schema is strict (:mod:`radp_core.config_io`): a missing key, an unknown key or a value of the wrong
+        JSON type raises ``ValueError`` naming the file, the section and the key.
+        """
+        return cls._read_config(Path(directory))[0]
+
+    @classmethod
+    def _read_config(cls, d: Path) -> tuple[tuple[PolicyConfig, UNetConfig, ScheduleConfig], dict]:
         if not d.is_dir():
-            raise ValueError(f"checkpoint directory {str(d)!r} does not exist")
+            old = interrupted_replacement(d)
+            hint = f" (an interrupted save left the previous checkpoint at {str(old)!r})" if old else ""
+            raise ValueError(f"checkpoint directory {str(d)!r} does not exist{hint}")
         path = d / CONFIG_NAME
         if not path.is_file():
             raise ValueError(f"checkpoint {str(d)!r} has no {CONFIG_NAME}")
-        try:
-            raw = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise ValueError(f"{path} is not valid JSON: {e}") from None
-        if not isinstance(raw, dict) or raw.get("format") != _FORMAT:
+        raw = read_json_object(path)
+        if raw.get("format") != _FORMAT:
             raise ValueError(f"{path} is not a radp policy config (missing 'format': '{_FORMAT}')")
-        if raw.get("version") != _VERSION:
+        if raw.get("version") != _VERSION or isinstance(raw.get("version"), bool):
             raise ValueError(f"{path} has version {raw.get('version')!r}; this radp reads version {_VERSION}")
+        unknown = sorted(set(raw) - {"format", "version", "policy", "unet", "schedule"})
+        if unknown:
+            raise ValueError(f"{path} has unknown top-level key(s) {unknown}")
+        configs = (
+            from_json_object(PolicyConfig, raw.get("policy"), str(path), "policy"),
+            from_json_object(UNetConfig, raw.get("unet"), str(path), "unet"),
+            from_json_object(ScheduleConfig, raw.get("schedule"), str(path), "schedule"),
+        )
         try:
-            pc = _config_from_dict(PolicyConfig, raw.get("policy"), "policy")
-            uc = _config_from_dict(UNetConfig, raw.get("unet"), "unet")
-            sc = _config_from_dict(ScheduleConfig, raw.get("schedule"), "schedule")
-        except TypeError as e:
+            _check_dims(*configs)
+        except ValueError as e:
             raise ValueError(f"{path}: {e}") from None
-        return pc, uc, sc
+        return configs, raw
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu") -> Policy:
         """Load a checkpoint folder strictly; raises ``ValueError`` on any mismatch or corrupt file."""
         d = Path(directory)
-        pc, uc, sc = cls.read_config(d)
+        (pc, uc, sc), raw = cls._read_config(d)
         wpath = d / WEIGHTS_NAME
         if not wpath.is_file():
             pickled = [p.name for p in d.iterdir() if p.suffix in (".bin", ".pt", ".pth", ".ckpt", ".pkl")]
             hint = f" (found {pickled}: pickled checkpoints are never loaded)" if pickled else ""
             raise ValueError(f"checkpoint {str(d)!r} has no {WEIGHTS_NAME}{hint}")
         try:
+            with safe_open(str(wpath), framework="pt") as f:
+                meta = f.metadata() or {}
             tensors = load_file(str(wpath), device=str(map_location))
         except (SafetensorError, OSError, ValueError, RuntimeError) as e:
             raise ValueError(
                 f"{wpath} is not a readable safetensors file (truncated, pickled or corrupt): {e}"
             ) from None
+        if _DIGEST in meta and meta[_DIGEST] != _digest(raw):
+            raise ValueError(
+                f"{wpath} was saved with another {CONFIG_NAME} than the one in {str(d)!r} (config digest mismatch: "
+                "the two files come from different saves, or config.json was edited); re-save with save_pretrained"
+            )
+        for k, v in tensors.items():
+            if v.dtype != torch.float32:
+                raise ValueError(f"{wpath}: tensor {k!r} has dtype {v.dtype}, expected float32")
         policy = cls(pc, uc, sc)
         expected = policy.state_dict()
         missing = sorted(set(expected) - set(tensors))

@@ -13,14 +13,19 @@ Distributed: run the same script under ``torchrun --nproc_per_node N``; :func:`t
 ``WORLD_SIZE``/``RANK`` from the environment, initialises ``gloo`` (CPU) or ``nccl`` (CUDA), wraps the network
 in DistributedDataParallel and gives each rank its own data stream; rank 0 logs and writes checkpoints.
 
-Outputs in ``out_dir``: ``metrics.csv`` (step, loss, lr, seconds), ``policy/`` (EMA weights,
-:meth:`Policy.from_pretrained` format) and ``train_state/`` (``state.safetensors`` + ``state.json``: raw and
-EMA weights, optimiser and LR-scheduler state, step, RNG), which ``resume=True`` continues from.
+Outputs in ``out_dir``: ``metrics.csv`` (step, loss, lr, seconds; each row flushed when logged),
+``policy/`` (EMA weights, :meth:`Policy.from_pretrained` format, saved atomically) and
+``train_state/state.safetensors``: ONE file holding raw and EMA weights, optimiser and LR-scheduler state, the
+RNG states of every rank, and as JSON metadata the step, the running loss and both configs; it is replaced
+atomically, so a crash at any moment leaves the previous checkpoint or the new one. ``resume=True`` continues
+from it (bit-identical to an uninterrupted run on the same machine), after checking that the policy and
+training settings match, and trims ``metrics.csv`` back to the resumed step (docs/reliability.md).
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -31,11 +36,15 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file
+from safetensors.torch import save as save_bytes
 from torch.nn.parallel import DistributedDataParallel
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
+from radp_core.atomic import fault, write_bytes, write_text
+from radp_core.config_io import to_json_object
 from radp_core.policy import Policy
 
 __all__ = ["TrainConfig", "SequenceDataset", "sample_levels", "train"]
@@ -182,34 +191,109 @@ def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
-def _save_state(path: Path, step: int, model, ema, opt, sched, gen: torch.Generator) -> None:
+_STATE_FORMAT = "radp-train-state"
+_STATE_VERSION = 1
+STATE_NAME = "state.safetensors"
+METRICS_NAME = "metrics.csv"
+_METRICS_HEADER = ["step", "loss", "lr", "seconds"]
+#: TrainConfig fields a resume may change (the rest must match the run being resumed)
+_RESUMABLE = ("steps", "log_every", "checkpoint_every", "out_dir", "resume", "device", "progress")
+
+
+def _save_state(path: Path, progress: dict, config: TrainConfig, policy: Policy, model, ema, opt, sched,
+                gen: torch.Generator, rank: int, world: int) -> None:
+    """The whole training state as ONE safetensors file (tensors + JSON metadata), replaced atomically.
+
+    Called on every rank (the data generators of all ranks are gathered); rank 0 writes.
+    """
+    states = [gen.get_state()]
+    if world > 1:
+        states = [None] * world
+        dist.all_gather_object(states, gen.get_state())
+    if rank != 0:
+        return
     path.mkdir(parents=True, exist_ok=True)
     tensors = {f"model.{k}": v.contiguous() for k, v in model.state_dict().items()}
     tensors.update({f"ema.{k}": v.contiguous() for k, v in ema.module.state_dict().items()})
     opt_t, opt_meta = _flatten_optimizer(opt)
     tensors.update(opt_t)
-    tensors["rng.data"] = gen.get_state()
+    tensors.update({f"rng.data.{r}": st for r, st in enumerate(states)})
     tensors["rng.torch"] = torch.get_rng_state()
-    tmp = path / "state.safetensors.tmp"
-    save_file(tensors, str(tmp))
-    os.replace(tmp, path / "state.safetensors")
-    (path / "state.json").write_text(
-        json.dumps({"step": step, "optimizer": opt_meta, "scheduler": sched.state_dict(),
-                    "ema_n_averaged": int(ema.n_averaged)})
-    )
+    meta = {**progress, "optimizer": opt_meta, "scheduler": sched.state_dict(), "ema_n_averaged": int(ema.n_averaged),
+            "train_config": to_json_object(config), "policy_config": to_json_object(policy.config)}
+    blob = save_bytes({k: v.cpu() for k, v in tensors.items()},
+                      metadata={"format": _STATE_FORMAT, "version": str(_STATE_VERSION), "state": json.dumps(meta)})
+    write_bytes(path / STATE_NAME, blob)
 
 
-def _load_state(path: Path, model, ema, opt, sched, gen: torch.Generator) -> int:
-    tensors = load_file(str(path / "state.safetensors"))
-    meta = json.loads((path / "state.json").read_text())
-    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=True)
-    ema.module.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}, strict=True)
-    ema.n_averaged.fill_(meta["ema_n_averaged"])
-    opt.load_state_dict(_unflatten_optimizer(tensors, meta["optimizer"]))
-    sched.load_state_dict(meta["scheduler"])
-    gen.set_state(tensors["rng.data"])
-    torch.set_rng_state(tensors["rng.torch"])
-    return int(meta["step"])
+def _load_state(path: Path, config: TrainConfig, policy: Policy, model, ema, opt, sched,
+                gen: torch.Generator, rank: int, world: int) -> dict:
+    """Restore what :func:`_save_state` wrote; ``ValueError`` naming the file on any inconsistency."""
+    f = path / STATE_NAME
+    try:
+        with safe_open(str(f), framework="pt") as h:
+            header = h.metadata() or {}
+        tensors = load_file(str(f))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise ValueError(f"{f} is not a readable training state (truncated or corrupt): {e}") from None
+    if header.get("format") != _STATE_FORMAT or header.get("version") != str(_STATE_VERSION):
+        raise ValueError(f"{f} is not a radp training state of version {_STATE_VERSION} "
+                         f"(format {header.get('format')!r}, version {header.get('version')!r})")
+    try:
+        meta = json.loads(header["state"])
+        saved_policy = meta["policy_config"]
+        saved_train = meta["train_config"]
+        step = meta["step"]
+    except (KeyError, TypeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{f}: metadata is incomplete or not JSON ({e})") from None
+    if saved_policy != to_json_object(policy.config):
+        diff = sorted(k for k in saved_policy if saved_policy.get(k) != to_json_object(policy.config).get(k))
+        raise ValueError(f"{f} belongs to a policy with other settings (differs in {diff}); resume with the same "
+                         "policy, or start a fresh out_dir")
+    now = to_json_object(config)
+    diff = sorted(k for k in now if k not in _RESUMABLE and saved_train.get(k) != now[k])
+    if diff:
+        was = ", ".join(f"{k}={saved_train.get(k)!r}" for k in diff)
+        raise ValueError(f"{f} was trained with other settings: {was} (now "
+                         f"{', '.join(f'{k}={now[k]!r}' for k in diff)}); a resume may only change {_RESUMABLE}")
+    if not isinstance(step, int) or not 0 < step <= config.steps:
+        raise ValueError(f"{f} is at step {step!r}, outside 1..steps={config.steps}")
+    if meta.get("world") != world:
+        raise ValueError(f"{f} was written by a run of {meta.get('world')!r} processes; resume it with as many "
+                         f"(this run has {world})")
+    try:
+        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=True)
+        ema.module.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}, strict=True)
+        ema.n_averaged.fill_(meta["ema_n_averaged"])
+        opt.load_state_dict(_unflatten_optimizer(tensors, meta["optimizer"]))
+        sched.load_state_dict(meta["scheduler"])
+        gen.set_state(tensors[f"rng.data.{rank}"])
+        torch.set_rng_state(tensors["rng.torch"])
+    except (KeyError, RuntimeError, ValueError, TypeError) as e:
+        raise ValueError(f"{f}: cannot restore the training state: {e}") from None
+    return meta
+
+
+def _open_metrics(path: Path, resumed_step: int):
+    """metrics.csv opened for appending, holding its header and only the rows up to ``resumed_step``.
+
+    Rows logged after the checkpoint that a run resumes from are dropped (that run re-logs those steps).
+    """
+    rows: list[list[str]] = []
+    if resumed_step and path.is_file():
+        with open(path, newline="") as fh:
+            for row in csv.reader(fh):
+                if row == _METRICS_HEADER or len(row) != len(_METRICS_HEADER):
+                    continue
+                try:
+                    if int(row[0]) <= resumed_step:
+                        rows.append(row)
+                except ValueError:
+                    continue
+    buf = io.StringIO()
+    csv.writer(buf).writerows([_METRICS_HEADER, *rows])
+    write_text(path, buf.getvalue())
+    return open(path, "a", newline="")  # noqa: SIM115 - closed by train()
 
 
 def train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Policy:
@@ -242,24 +326,31 @@ def train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Poli
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config.warmup_steps, config.steps))
     gen = torch.Generator().manual_seed(config.seed * _RANK_SEED_STRIDE + rank)
     out = Path(config.out_dir)
-    start = 0
-    if config.resume and (out / "train_state" / "state.json").is_file():
-        start = _load_state(out / "train_state", model, ema, opt, sched, gen)
+    start, resumed = 0, {}
+    state_dir = out / "train_state"
+    if config.resume and (state_dir / STATE_NAME).is_file():
+        resumed = _load_state(state_dir, config, policy, model, ema, opt, sched, gen, rank, world)
+        start = resumed["step"]
+    elif config.resume and (state_dir / "state.json").is_file():
+        raise ValueError(f"{state_dir} holds a training state of an older radp (state.json); it cannot be resumed")
     H, K = pc.horizon, policy.K
     obs_norm = policy.obs_normalizer
     act_norm = policy.action_normalizer
     writer = None
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        fresh = start == 0 or not (out / "metrics.csv").exists()
-        f = open(out / "metrics.csv", "w" if fresh else "a", newline="")  # noqa: SIM115
+        f = _open_metrics(out / METRICS_NAME, start)
         writer = csv.writer(f)
-        if fresh:
-            writer.writerow(["step", "loss", "lr", "seconds"])
     bar = tqdm(total=config.steps, initial=start, desc="train", disable=rank != 0 or not config.progress,
                dynamic_ncols=True)
-    t0 = time.perf_counter()
-    running = 0.0
+    t0 = time.perf_counter() - resumed.get("seconds", 0.0)
+    running = resumed.get("running_loss", 0.0)
+
+    def checkpoint(done: int) -> None:
+        progress = {"step": done, "running_loss": running, "seconds": time.perf_counter() - t0, "world": world}
+        _save_state(state_dir, progress, config, policy, model, ema, opt, sched, gen, rank, world)
+        fault("train:after-state")
+
     for step in range(start, config.steps):
         idx = torch.randint(0, len(dataset), (config.batch_size,), generator=gen)
         o, a = dataset.batch(idx)
@@ -279,20 +370,22 @@ def train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Poli
         running += loss.item()
         bar.update(1)
         done = step + 1
-        if writer is not None and (done % config.log_every == 0 or done == config.steps):
+        if done % config.log_every == 0 or done == config.steps:
             n = config.log_every if done % config.log_every == 0 else done % config.log_every
-            writer.writerow([done, f"{running / n:.6f}", f"{sched.get_last_lr()[0]:.3e}",
-                             f"{time.perf_counter() - t0:.1f}"])
+            if writer is not None:
+                writer.writerow([done, f"{running / n:.6f}", f"{sched.get_last_lr()[0]:.3e}",
+                                 f"{time.perf_counter() - t0:.1f}"])
+                f.flush()  # a row is on disk once logged: a crash loses no logged row
             bar.set_postfix(loss=f"{running / n:.4f}")
             running = 0.0
-        if rank == 0 and config.checkpoint_every and done % config.checkpoint_every == 0 and done < config.steps:
-            _save_state(out / "train_state", done, model, ema, opt, sched, gen)
-            _export(policy, ema, out / "policy")
+        if config.checkpoint_every and done % config.checkpoint_every == 0 and done < config.steps:
+            checkpoint(done)
+            if rank == 0:
+                _export(policy, ema, out / "policy")
     bar.close()
     if writer is not None:
         f.close()
-    if rank == 0:
-        _save_state(out / "train_state", config.steps, model, ema, opt, sched, gen)
+    checkpoint(config.steps)
     model.load_state_dict(ema.module.state_dict())
     policy.eval()
     if rank == 0:

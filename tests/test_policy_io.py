@@ -78,7 +78,7 @@ def test_bad_config_files(tmp_path):
         Policy.from_pretrained(d)
     bad = dict(cfg, policy=dict(cfg["policy"], _target_="os.system"))
     (d / "config.json").write_text(json.dumps(bad))
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(ValueError, match="unknown key"):
         Policy.from_pretrained(d)
     bad = dict(cfg, schedule=dict(cfg["schedule"], num_train_steps=30))
     (d / "config.json").write_text(json.dumps(bad))

@@ -1,0 +1,126 @@
+"""One strict schema for every config file radp reads: a flat config dataclass <-> a JSON object.
+
+:func:`from_json_object` builds a config dataclass from a parsed JSON object and accepts only an exact match:
+
+- every field present (a missing key is an error, never the default: a checkpoint saved as epsilon-prediction
+  must not load as x0 because the key went missing);
+- no unknown key;
+- each value of the field's annotated type, with JSON's types taken literally: ``bool`` only from ``true`` /
+  ``false`` (the string ``"false"`` is an error, not truthy), ``int`` only from integers (not ``true``, not
+  ``3.0``), ``float`` from finite integers or floats, ``str`` from strings, ``tuple[T, ...]`` from arrays of ``T``;
+- then the dataclass's own ``__post_init__`` validation.
+
+Every failure is a ``ValueError`` that names the file, the section and the key. :func:`to_json_object` is the
+inverse (tuples become arrays).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+__all__ = ["from_json_object", "to_json_object", "read_json_object"]
+
+C = TypeVar("C")
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _check_value(value: Any, tp, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where} must be true or false, got {value!r} ({type(value).__name__})")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where} must be an integer, got {value!r} ({type(value).__name__})")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where} must be a number, got {value!r} ({type(value).__name__})")
+        if not math.isfinite(value):
+            raise ValueError(f"{where} must be finite, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where} must be a string, got {value!r} ({type(value).__name__})")
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ValueError(f"{where} must be an array, got {value!r} ({type(value).__name__})")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_check_value(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ValueError(f"{where} must be an array of {len(args)} entries, got {len(value)}")
+        return tuple(_check_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for a in typing.get_args(tp):
+            if a is type(None):
+                if value is None:
+                    return None
+                continue
+            try:
+                return _check_value(value, a, where)
+            except ValueError as e:
+                errors.append(str(e))
+        raise ValueError(f"{where} must be of type {_type_name(tp)}, got {value!r}")
+    raise TypeError(f"config_io cannot read fields of type {_type_name(tp)} ({where})")  # a radp bug, not input
+
+
+def from_json_object(cls: type[C], data: Any, source: str, section: str | None = None) -> C:
+    """Build the config dataclass ``cls`` from the JSON value ``data`` (see the module docstring).
+
+    Args:
+        cls: a flat dataclass whose fields are bool, int, float, str, tuples of those, or optional ones.
+        data: the parsed JSON value (must be an object).
+        source: the file it came from (for the messages); section: its key in that file, if nested.
+    """
+    where = f"{source}: {section!r}" if section else source
+    if not isinstance(data, dict):
+        raise ValueError(f"{where} must be a JSON object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = [f.name for f in dataclasses.fields(cls) if f.init]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where} has unknown key(s) {unknown}; {cls.__name__} has {fields}")
+    missing = [k for k in fields if k not in data]
+    if missing:
+        raise ValueError(f"{where} is missing key(s) {missing} (no default is assumed for a saved config)")
+    kwargs = {k: _check_value(data[k], hints[k], f"{where} key {k!r}") for k in fields}
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{where}: {e}") from None
+
+
+def to_json_object(config) -> dict:
+    """A config dataclass as a JSON-ready dict (tuples as lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def read_json_object(path: str | Path) -> dict:
+    """Parse ``path`` as a JSON object; ``ValueError`` naming the file if it is missing, not JSON or not an object."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"{p} does not exist") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"{p} is not readable UTF-8 text: {e}") from None
+    try:
+        raw = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as e:
+        raise ValueError(f"{p} is not valid JSON: {e}") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{p} must hold a JSON object, got {type(raw).__name__}")
+    return raw
