@@ -35,6 +35,27 @@ class CollectArgs:
     episode_len: int = 64
     """steps per demonstration (the expert reaches in about 36 and then holds)"""
     seed: int = 0
+    overwrite: bool = False
+    """replace --out if it holds a dataset (a folder of other files is never replaced)"""
+
+    def __post_init__(self) -> None:  # every option checked before any episode is collected
+        from radp_bench.data import check_output
+        from radp_bench.task import get_task
+
+        _option(get_task, "--task", self.task)
+        if self.n_episodes < 1:
+            raise ValueError(f"--n-episodes must be >= 1, got {self.n_episodes}")
+        if self.episode_len < 2:
+            raise ValueError(f"--episode-len must be >= 2 steps, got {self.episode_len}")
+        _option(check_output, "--out", self.out, self.overwrite)
+
+
+def _option(check, flag: str, *args):
+    """Run a validation, prefixing its ``ValueError`` with the CLI option it is about."""
+    try:
+        return check(*args)
+    except ValueError as e:
+        raise ValueError(f"{flag}: {e}") from None
 
 
 @dataclass
@@ -66,22 +87,46 @@ class TrainArgs:
     threads: int = 0
     """torch CPU threads (0 = torch's default)"""
 
+    def __post_init__(self) -> None:  # every option checked before the dataset is read or a step is taken
+        from radp_bench.task import get_task
+        from radp_core import ScheduleConfig, UNetConfig
+
+        _option(get_task, "--task", self.task)
+        if not self.data.exists():
+            raise ValueError(f"--data: dataset {str(self.data)!r} does not exist (run `radp collect --out "
+                             f"{self.data}` first)")
+        for flag, v, low in (("--horizon", self.horizon, 1), ("--n-obs-steps", self.n_obs_steps, 1),
+                             ("--num-train-steps", self.num_train_steps, 1), ("--threads", self.threads, 0)):
+            if v < low:
+                raise ValueError(f"{flag} must be >= {low}, got {v}")
+        _option(lambda: ScheduleConfig(num_train_steps=self.num_train_steps).check_horizon(self.horizon),
+                "--num-train-steps")
+        _option(lambda: UNetConfig(down_dims=self.down_dims).check_horizon(self.horizon), "--down-dims")
+        _option(self.train_config, "--steps/--batch-size/--lr/--checkpoint-every")
+        if self.out.exists() and not self.out.is_dir():
+            raise ValueError(f"--out: {str(self.out)!r} exists and is not a folder")
+        if self.resume and not (self.out / "train_state" / "state.safetensors").is_file():
+            raise ValueError(f"--resume: {str(self.out)!r} has no train_state/state.safetensors to resume from")
+
+    def train_config(self) -> TrainConfig:
+        return TrainConfig(steps=self.steps, batch_size=self.batch_size, lr=self.lr, seed=self.seed,
+                           out_dir=str(self.out), resume=self.resume, checkpoint_every=self.checkpoint_every)
+
 
 def collect_cmd(args: CollectArgs) -> None:
     from radp_bench.data import collect_demos
 
-    path = collect_demos(args.out, args.n_episodes, args.episode_len, args.seed, task=args.task)
+    path = collect_demos(args.out, args.n_episodes, args.episode_len, args.seed, task=args.task,
+                         overwrite=args.overwrite)
     print(f"wrote {args.n_episodes} demonstrations to {path}")
 
 
 def train_cmd(args: TrainArgs) -> None:
-    import shutil
-
     import torch
 
     from radp_bench.data import load_demos
     from radp_bench.task import get_task
-    from radp_core import Policy, PolicyConfig, ScheduleConfig, SequenceDataset, TrainConfig, UNetConfig, train
+    from radp_core import Policy, PolicyConfig, ScheduleConfig, SequenceDataset, UNetConfig, train
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -97,13 +142,9 @@ def train_cmd(args: TrainArgs) -> None:
     torch.manual_seed(args.seed)  # the initial weights
     policy = Policy(pc, UNetConfig(down_dims=args.down_dims), ScheduleConfig(num_train_steps=args.num_train_steps))
     ds = SequenceDataset(obs, act, ends, args.horizon, args.n_obs_steps)
-    tc = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                     out_dir=str(args.out), resume=args.resume, checkpoint_every=args.checkpoint_every)
-    train(policy, ds, tc)
+    policy = train(policy, ds, args.train_config())
     if args.export is not None:
-        args.export.mkdir(parents=True, exist_ok=True)
-        for name in ("config.json", "model.safetensors"):
-            shutil.copy2(args.out / "policy" / name, args.export / name)
+        policy.save_pretrained(args.export)  # atomic, like the run's own policy/
         print(f"exported policy to {args.export}")
 
 

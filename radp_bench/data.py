@@ -5,7 +5,7 @@ Layout of ``PATH.zarr``::
     data/obs       (T, Do) float32  the task's observations (reach-v3: [tcp xyz, goal xyz], metres)
     data/action    (T, D) float32   the expert's actions (reach-v3: absolute tcp target, metres)
     meta/episode_ends (E,) int64    exclusive end of each episode in data/*
-    attrs: task, n_episodes, episode_len, seed, expert
+    attrs: format ("radp-demos"), task, n_episodes, episode_len, seed, expert, sha256 (per array)
 
 The reach-v3 expert is MetaWorld's scripted ``SawyerReachV3Policy`` applied to the tcp (its observation's hand
 slot holds the tcp), its delta converted to an absolute target ``tcp + delta * action_scale``
@@ -14,6 +14,8 @@ slot holds the tcp), its delta converted to an absolute target ``tcp + delta * a
 
 from __future__ import annotations
 
+import hashlib
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -22,17 +24,54 @@ from tqdm.auto import tqdm
 
 from radp_bench.envs.reach_obstacle import expert_target
 from radp_bench.task import get_task
+from radp_core.atomic import interrupted_replacement, replace_dir
 
-__all__ = ["expert_target", "collect_demos", "load_demos"]
+__all__ = ["expert_target", "collect_demos", "load_demos", "check_output"]
+
+
+_FORMAT = "radp-demos"
+_ARRAYS = ("data/obs", "data/action", "meta/episode_ends")
+
+
+def _digest(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+
+def _is_dataset(p: Path) -> bool:
+    return (p / "zarr.json").is_file() or (p / ".zgroup").is_file()
+
+
+def check_output(path: str | Path, overwrite: bool = False) -> Path:
+    """Where :func:`collect_demos` may write: a new path, an empty folder, or (``overwrite``) a dataset.
+
+    A folder holding anything but a dataset is never replaced, with or without ``overwrite``.
+    """
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir():
+            raise ValueError(f"dataset path {str(p)!r} exists and is not a folder")
+        if any(p.iterdir()):
+            if not _is_dataset(p):
+                raise ValueError(f"dataset path {str(p)!r} is a folder of other files; it is never replaced "
+                                 "(choose a new path for --out)")
+            if not overwrite:
+                raise ValueError(f"dataset {str(p)!r} exists; pass overwrite=True (--overwrite) to replace it")
+    return p
 
 
 def collect_demos(path: str | Path, n_episodes: int = 4000, episode_len: int = 64, seed: int = 0,
-                  progress: bool = True, task: str = "reach-v3") -> Path:
-    """Roll out the task's expert obstacle-free for ``n_episodes`` seeds ``seed .. seed+n-1``; write ``path``."""
+                  progress: bool = True, task: str = "reach-v3", overwrite: bool = False) -> Path:
+    """Roll out the task's expert obstacle-free for ``n_episodes`` seeds ``seed .. seed+n-1``; write ``path``.
+
+    The dataset is written into a folder beside ``path`` that then takes its place (atomic: a crash leaves the
+    old dataset or none); see :func:`check_output` for what may be replaced. Each array's sha256 goes into the
+    attributes and :func:`load_demos` checks it.
+    """
     if n_episodes < 1 or episode_len < 2:
         raise ValueError(f"need n_episodes >= 1 and episode_len >= 2, got {n_episodes}, {episode_len}")
+    p = check_output(path, overwrite)
     spec = get_task(task)
-    env = spec.make_env("none")
+    env = spec.make_env("none", **spec.demo_env_kwargs)
     Do, D = env.observation_space.shape[0], env.action_space.shape[0]
     obs_all = np.zeros((n_episodes * episode_len, Do), np.float32)
     act_all = np.zeros((n_episodes * episode_len, D), np.float32)
@@ -43,25 +82,46 @@ def collect_demos(path: str | Path, n_episodes: int = 4000, episode_len: int = 6
             obs_all[e * episode_len + t], act_all[e * episode_len + t] = o, a
             o, *_ = env.step(a)
     ends = np.arange(1, n_episodes + 1, dtype=np.int64) * episode_len
-    root = zarr.open_group(str(path), mode="w")
-    chunk = min(len(obs_all), 8192)
-    root.create_array("data/obs", data=obs_all, chunks=(chunk, Do))
-    root.create_array("data/action", data=act_all, chunks=(chunk, D))
-    root.create_array("meta/episode_ends", data=ends)
-    root.attrs.update(task=spec.name, n_episodes=n_episodes, episode_len=episode_len, seed=seed,
-                      expert=f"{type(spec).__name__}.expert")
-    return Path(path)
+    with replace_dir(p) as tmp:
+        root = zarr.open_group(str(tmp), mode="w")
+        chunk = min(len(obs_all), 8192)
+        root.create_array("data/obs", data=obs_all, chunks=(chunk, Do))
+        root.create_array("data/action", data=act_all, chunks=(chunk, D))
+        root.create_array("meta/episode_ends", data=ends)
+        root.attrs.update(format=_FORMAT, task=spec.name, n_episodes=n_episodes, episode_len=episode_len, seed=seed,
+                          expert=f"{type(spec).__name__}.expert",
+                          sha256={k: _digest(v) for k, v in zip(_ARRAYS, (obs_all, act_all, ends), strict=True)})
+    return p
 
 
 def load_demos(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read a dataset written by :func:`collect_demos`: obs (T, Do), actions (T, D), episode_ends (E,)."""
+    """Read a dataset written by :func:`collect_demos`: obs (T, Do), actions (T, D), episode_ends (E,).
+
+    Raises ``ValueError`` for a path that is not a dataset, arrays of the wrong shapes, or arrays that do not match
+    their recorded sha256 (a missing or corrupt chunk file, e.g. an interrupted copy: zarr would fill it with
+    zeros). Datasets written before checksums were recorded load with a warning.
+    """
     p = Path(path)
     if not p.exists():
-        raise ValueError(f"dataset path {str(p)!r} does not exist (run `radp collect --out {p}` first)")
+        old = interrupted_replacement(p)
+        hint = f" (an interrupted collect left the previous dataset at {str(old)!r})" if old else ""
+        raise ValueError(f"dataset path {str(p)!r} does not exist (run `radp collect --out {p}` first){hint}")
     try:
         root = zarr.open_group(str(p), mode="r")
-        obs, act = np.asarray(root["data/obs"]), np.asarray(root["data/action"])
-        ends = np.asarray(root["meta/episode_ends"])
+        arrays = [np.asarray(root[k]) for k in _ARRAYS]
+        sums = dict(root.attrs).get("sha256")
     except Exception as e:  # noqa: BLE001 - any zarr failure is a bad dataset path for the user
         raise ValueError(f"{str(p)!r} is not a radp demonstration dataset: {e}") from None
+    if sums is None:
+        warnings.warn(f"dataset {str(p)!r} has no checksums (written by an older radp): missing chunks cannot be "
+                      "detected; collect it again to add them", UserWarning, stacklevel=2)
+    else:
+        for k, a in zip(_ARRAYS, arrays, strict=True):
+            if not isinstance(sums, dict) or sums.get(k) != _digest(a):
+                raise ValueError(f"dataset {str(p)!r}: {k} does not match its recorded sha256 (a chunk file is "
+                                 "missing or corrupt, e.g. an interrupted copy); copy or collect it again")
+    obs, act, ends = arrays
+    if obs.ndim != 2 or act.ndim != 2 or ends.ndim != 1 or len(obs) != len(act):
+        raise ValueError(f"dataset {str(p)!r}: expected data/obs (T, Do), data/action (T, D), meta/episode_ends "
+                         f"(E,); got {obs.shape}, {act.shape}, {ends.shape}")
     return obs, act, ends

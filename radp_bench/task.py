@@ -86,12 +86,15 @@ class Task(ABC):
 
     Class attributes:
         name: registry key (``--task``); obstacle_kinds: what ``make_env(obstacle=...)`` accepts;
-        obs_parts: named slices of the observation, at least ``"ee"`` and ``"goal"`` (metres).
+        obs_parts: named slices of the observation, at least ``"ee"`` and ``"goal"`` (metres);
+        demo_env_kwargs: extra ``make_env`` arguments for collecting demonstrations (e.g. not ending an episode
+        at the goal, so the expert's holding is recorded).
     """
 
     name: ClassVar[str]
     obstacle_kinds: ClassVar[tuple[str, ...]] = ("none",)
     obs_parts: ClassVar[dict[str, slice]]
+    demo_env_kwargs: ClassVar[dict] = {}
 
     @abstractmethod
     def make_env(self, obstacle: str = "none", obstacle_speed: float = 0.3, **kwargs) -> TaskEnv:

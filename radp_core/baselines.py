@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 
 from radp_core.guidance import GradientMode, Guide
+from radp_core.history import ObservationLimits
 from radp_core.policy import Policy
 from radp_core.sampling import SamplerBase
 from radp_guide.step import GuidanceStepConfig
@@ -29,8 +30,9 @@ class DiffusionPolicySampler(SamplerBase):
     """
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
-                 action_horizon: int = 8, seed: int = 0, gradient: GradientMode = "network"):
-        super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient)
+                 action_horizon: int = 8, seed: int = 0, gradient: GradientMode = "network",
+                 obs_limits: ObservationLimits | None = None):
+        super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits)
         if not isinstance(action_horizon, int) or not 1 <= action_horizon <= self.H:
             raise ValueError(f"action_horizon must be an int in [1, H={self.H}], got {action_horizon!r}")
         self.action_horizon = action_horizon

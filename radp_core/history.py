@@ -1,45 +1,102 @@
-"""The observation history a sampler conditions on: the last N observations, validated and normalised."""
+"""The observation history a sampler conditions on: the last N observations, validated and normalised.
+
+Observations are also checked against the range the policy was trained on (:class:`ObservationLimits`): the
+normaliser maps the training data to [-1, 1], so a normalised magnitude far beyond 1 means input the network has
+never seen. Beyond ``error`` (default 10, i.e. 4.5 training ranges past the edge) ``ValueError``: almost surely
+wrong units (millimetres for metres give ~10^3) or garbage (1e30 would otherwise silently give the centre of the
+action box). Beyond ``warn`` (default 1.5) a ``RuntimeWarning`` (once per sampler) and the counter
+``stats.obs_out_of_range`` (entries): a robot pushed off the demonstrated region by guidance does get there.
+"""
 
 from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
 
 import torch
 
 from radp_core.policy import Policy
+from radp_core.stats import SamplerStats
 
-__all__ = ["ObservationHistory"]
+__all__ = ["ObservationHistory", "ObservationLimits"]
+
+
+@dataclass(frozen=True)
+class ObservationLimits:
+    """Bounds on ``|normalised observation|`` (1 = the edge of the training range; dimensionless).
+
+    Attributes:
+        warn: beyond this a warning and ``stats.obs_out_of_range`` count; error: beyond this ``ValueError``
+        (``inf`` disables either).
+    """
+
+    warn: float = 1.5
+    error: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not (self.warn > 0 and self.error >= self.warn) or math.isnan(self.warn + self.error):
+            raise ValueError(f"ObservationLimits needs 0 < warn <= error, got warn={self.warn}, error={self.error}")
 
 
 class ObservationHistory:
     """The last ``N = policy.config.n_obs_steps`` observations of B environments, normalised.
 
     ``start(obs)`` fills all N slots with the first observation; ``push(obs)`` drops the oldest. Observations are
-    validated by :meth:`Policy.check_obs` ((B, Do) finite, environment units).
+    validated by :meth:`Policy.check_obs` ((B, Do) finite, environment units) and against ``limits``.
 
     Attributes:
         value: (B, N, Do) normalised observations, oldest first (None before ``start``).
+        limits: :class:`ObservationLimits`.
     """
 
-    def __init__(self, policy: Policy):
+    def __init__(self, policy: Policy, stats: SamplerStats | None = None, limits: ObservationLimits | None = None):
         self.policy = policy
         self.N = policy.config.n_obs_steps
         self.normalizer = policy.obs_normalizer.frozen()  # fixed while sampling: computed once (hot path)
+        self.stats = stats if stats is not None else SamplerStats()
+        self.limits = limits or ObservationLimits()
         self.value: torch.Tensor | None = None
+        self._warned = False
 
     @property
     def batch_size(self) -> int:
         return 0 if self.value is None else self.value.shape[0]
 
+    def _normalize(self, obs: torch.Tensor, name: str) -> torch.Tensor:
+        obs = self.policy.check_obs(obs, name)
+        y = self.normalizer.normalize(obs)
+        mag = y.abs()
+        worst = float(mag.max()) if mag.numel() else 0.0
+        if worst > self.limits.error:
+            env, feat = divmod(int(mag.argmax()), y.shape[1])
+            lo, hi = self.policy.obs_normalizer.low[feat].item(), self.policy.obs_normalizer.high[feat].item()
+            raise ValueError(
+                f"{name}[{env}, {feat}] = {obs[env, feat].item():.6g} is far outside the policy's training range "
+                f"[{lo:.4g}, {hi:.4g}] for that feature (normalised {y[env, feat].item():.3g}, limit "
+                f"{self.limits.error:g}): observations must be in the environment units the policy was trained in "
+                "(metres, not millimetres)"
+            )
+        if worst > self.limits.warn:
+            n = int((mag > self.limits.warn).sum())
+            self.stats.obs_out_of_range += n
+            if not self._warned:
+                self._warned = True
+                warnings.warn(f"{name}: {n} entries beyond {self.limits.warn:g}x the policy's training range "
+                              f"(max {worst:.3g}); counted in stats.obs_out_of_range", RuntimeWarning, stacklevel=4)
+        return y
+
     def start(self, obs: torch.Tensor) -> torch.Tensor:
         """obs (B, Do) environment units: a new episode in every environment; returns obs as float32."""
-        obs = self.policy.check_obs(obs)
-        self.value = self.normalizer.normalize(obs).unsqueeze(1).expand(-1, self.N, -1).contiguous()
+        obs = torch.as_tensor(obs, dtype=torch.float32)
+        self.value = self._normalize(obs, "obs").unsqueeze(1).expand(-1, self.N, -1).contiguous()
         return obs
 
     def push(self, obs: torch.Tensor) -> None:
         """Append obs (B, Do) environment units (same B as ``start``)."""
         if self.value is None:
             raise RuntimeError("call reset(obs) before step(obs)")
-        obs = self.policy.check_obs(obs)
-        if obs.shape[0] != self.value.shape[0]:
-            raise ValueError(f"obs has batch size {obs.shape[0]} but reset() was called with {self.value.shape[0]}")
-        self.value = torch.cat([self.value[:, 1:], self.normalizer.normalize(obs).unsqueeze(1)], dim=1)
+        y = self._normalize(obs, "obs")
+        if y.shape[0] != self.value.shape[0]:
+            raise ValueError(f"obs has batch size {y.shape[0]} but reset() was called with {self.value.shape[0]}")
+        self.value = torch.cat([self.value[:, 1:], y.unsqueeze(1)], dim=1)

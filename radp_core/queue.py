@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 
 from radp_core.guidance import GradientMode, Guide
+from radp_core.history import ObservationLimits
 from radp_core.policy import Policy
 from radp_core.sampling import SamplerBase
 from radp_guide.step import GuidanceStepConfig
@@ -40,8 +41,8 @@ class QueueSampler(SamplerBase):
     """
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
-                 seed: int = 0, gradient: GradientMode = "network"):
-        super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient)
+                 seed: int = 0, gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None):
+        super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits)
         self.queue: torch.Tensor | None = None
         self.levels: torch.Tensor | None = None
 

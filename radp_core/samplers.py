@@ -6,6 +6,7 @@ from enum import StrEnum
 
 from radp_core.baselines import DiffusionPolicySampler
 from radp_core.guidance import GradientMode, Guide
+from radp_core.history import ObservationLimits
 from radp_core.policy import Policy
 from radp_core.queue import QueueSampler
 from radp_core.sampling import SamplerBase
@@ -27,7 +28,7 @@ SAMPLERS = tuple(s.value for s in SamplerName)
 
 def make_sampler(name: SamplerName | str, policy: Policy, guide: Guide | None = None,
                  step: GuidanceStepConfig | None = None, action_horizon: int = 8, seed: int = 0,
-                 gradient: GradientMode = "network") -> SamplerBase:
+                 gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None) -> SamplerBase:
     """Build a sampler by name: ``"radp"`` (queue, guided when ``guide`` is given), ``"dp"`` (unguided
     baseline, ``guide`` ignored) or ``"guided-dp"`` (DP with guidance at every DDIM step)."""
     try:
@@ -35,10 +36,11 @@ def make_sampler(name: SamplerName | str, policy: Policy, guide: Guide | None = 
     except ValueError:
         raise ValueError(f"unknown sampler {name!r}; choose one of {SAMPLERS}") from None
     if name is SamplerName.RADP:
-        return QueueSampler(policy, guide=guide, step=step, seed=seed, gradient=gradient)
+        return QueueSampler(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits)
     if name is SamplerName.DP:
-        return DiffusionPolicySampler(policy, guide=None, action_horizon=action_horizon, seed=seed)
+        return DiffusionPolicySampler(policy, guide=None, action_horizon=action_horizon, seed=seed,
+                                      obs_limits=obs_limits)
     if guide is None:
         raise ValueError("sampler 'guided-dp' needs a guide")
     return DiffusionPolicySampler(policy, guide=guide, step=step, action_horizon=action_horizon, seed=seed,
-                                  gradient=gradient)
+                                  gradient=gradient, obs_limits=obs_limits)

@@ -28,7 +28,7 @@ import torch
 from radp_core.action_output import ActionOutput
 from radp_core.denoiser import Denoiser
 from radp_core.guidance import GradientMode, Guidance, Guide, check_gradient_mode
-from radp_core.history import ObservationHistory
+from radp_core.history import ObservationHistory, ObservationLimits
 from radp_core.policy import Policy
 from radp_core.stats import SamplerStats
 from radp_guide.step import GuidanceStepConfig
@@ -53,13 +53,14 @@ class SamplerBase:
         step: :class:`~radp_guide.step.GuidanceStepConfig` (eta, rule, cap).
         seed: seed of the sampler's own noise generator (same seed + same observations = same actions).
         gradient: ``"network"`` (the paper) or ``"x0"``, see :class:`~radp_core.guidance.Guidance`.
+        obs_limits: :class:`~radp_core.history.ObservationLimits` (warning / error beyond the training range).
 
     Attributes:
         history, denoiser, guidance (None without a guide), output: the parts; stats: their shared counters.
     """
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
-                 seed: int = 0, gradient: GradientMode = "network"):
+                 seed: int = 0, gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None):
         check_gradient_mode(gradient)  # also without a guide: a typo is an error, not a silent default
         self.policy = policy.eval()
         self.policy.requires_grad_(False)
@@ -67,7 +68,7 @@ class SamplerBase:
         cfg = policy.config
         self.H, self.D, self.K, self.tau = cfg.horizon, cfg.action_dim, policy.K, policy.tau
         actions = policy.action_normalizer.frozen()
-        self.history = ObservationHistory(policy)
+        self.history = ObservationHistory(policy, self.stats, obs_limits)
         self.denoiser = Denoiser(policy, self.stats)
         self.guidance = None if guide is None else Guidance(guide, step, gradient, actions, self.stats)
         self.output = ActionOutput(actions, *policy.action_bounds(), self.stats)

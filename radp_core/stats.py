@@ -19,6 +19,8 @@ class SamplerStats:
         guided: guidance corrections applied (per batch element); skipped: per-reason counts of guidance that
             was requested but not applied (``"zero cost"``, ``"guide raised: ..."``, ...).
         repaired_actions: action entries that were non-finite and replaced (should stay 0).
+        obs_out_of_range: observation entries beyond the warning limit of the training range
+            (:class:`~radp_core.history.ObservationLimits`).
         last_cost: (B,) guidance cost of the latest guided network call, or None.
     """
 
@@ -27,4 +29,5 @@ class SamplerStats:
     guided: int = 0
     skipped: Counter = field(default_factory=Counter)
     repaired_actions: int = 0
+    obs_out_of_range: int = 0
     last_cost: torch.Tensor | None = None

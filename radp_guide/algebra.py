@@ -26,12 +26,13 @@ A new term is a subclass of :class:`Term` that sets ``dim`` and ``slots``, imple
 from __future__ import annotations
 
 import copy
+import numbers
 import re
 from collections.abc import Callable, Iterable
 
 import torch
 
-from radp_guide._checks import as_data
+from radp_guide._checks import as_data, positive
 
 __all__ = ["Term", "Sum", "Scaled", "Through", "Weight"]
 
@@ -71,9 +72,29 @@ class Term:
         raise NotImplementedError
 
     def per_step(self, traj: torch.Tensor, levels: torch.Tensor | None = None) -> torch.Tensor:
-        """traj (B, H, D) environment units -> (B, H) costs; ``levels`` (B, H) feeds callable weights."""
+        """traj (B, H, D) environment units -> (B, H) costs; ``levels`` (B, H) feeds callable weights.
+
+        Raises ``ValueError`` naming this term when its data does not fit ``traj`` (e.g. data for 3 environments
+        and a trajectory batch of 1), instead of a broadcast cost or a bare torch size error.
+        """
         self._check(traj)
-        return self._cost(traj)
+        try:
+            cost = self._cost(traj)
+        except RuntimeError as e:
+            raise ValueError(f"{self.name}: cannot evaluate on traj of shape {tuple(traj.shape)} with its data "
+                             f"{self._data_shapes()}: {e}") from e
+        if tuple(cost.shape) != tuple(traj.shape[:2]):
+            raise ValueError(f"{self.name}: costs have shape {tuple(cost.shape)}, expected (B, H) = "
+                             f"{tuple(traj.shape[:2])}: its data {self._data_shapes()} is given for another number "
+                             "of environments than the trajectory batch")
+        return cost
+
+    def _slot_values(self) -> dict:
+        """{slot: current value} (what :meth:`_data_shapes` reports)."""
+        return {k: getattr(self, k, None) for k in self.slots}
+
+    def _data_shapes(self) -> dict[str, tuple]:
+        return {k: tuple(v.shape) for k, v in self._slot_values().items() if torch.is_tensor(v)}
 
     def __call__(self, traj: torch.Tensor, levels: torch.Tensor | None = None) -> torch.Tensor:
         """traj (B, H, D) -> (B,) total cost."""
@@ -117,7 +138,7 @@ class Term:
     __rmul__ = __mul__
 
     def __truediv__(self, value: float) -> Scaled:
-        return Scaled(self, 1.0 / float(value))
+        return Scaled(self, 1.0 / positive(value, "divisor of a term", "dimensionless"))
 
     def named(self, name: str) -> Term:
         """Return a shallow copy with another :attr:`name` (data slots stay shared)."""
@@ -136,22 +157,45 @@ class Term:
     def update(self, **data) -> Term:
         """Replace slot values in place on every term that has the slot; returns self.
 
-        Raises ``ValueError`` for a slot no term has, or data whose shape does not fit (printing the shapes).
+        All or nothing: the values a term receives are validated together (``centers`` (2, 3) with ``radii`` (2,)
+        may change the number of obstacles, or of environments, in one call), and if any term rejects its values
+        every term is restored as it was. Raises ``ValueError`` for a slot no term has, or data whose shape does
+        not fit (printing the shapes).
         """
-        found = set()
-        for leaf in self.leaves():
-            for k, v in data.items():
-                if k in leaf.slots:
-                    leaf._set(k, v)
-                    found.add(k)
-        missing = set(data) - found
+        leaves = list({id(leaf): leaf for leaf in self.leaves()}.values())
+        have = {s for leaf in leaves for s in leaf.slots}
+        missing = set(data) - have
         if missing:
-            have = sorted({s for leaf in self.leaves() for s in leaf.slots})
-            raise ValueError(f"no term has slot(s) {sorted(missing)}; available slots: {have}")
+            raise ValueError(f"no term has slot(s) {sorted(missing)}; available slots: {sorted(have)}")
+        restores = [leaf._snapshot() for leaf in leaves]
+        try:
+            for leaf in leaves:
+                mine = {k: data[k] for k in leaf.slots if k in data}  # in the order of the leaf's slots
+                if mine:
+                    leaf._set_many(mine)
+        except BaseException:
+            for restore in restores:
+                restore()
+            raise
         return self
+
+    def _set_many(self, values: dict) -> None:
+        """Set several slots at once (override to validate them together); default: :meth:`_set` each."""
+        for k, v in values.items():
+            self._set(k, v)
 
     def _set(self, key: str, value) -> None:  # pragma: no cover - overridden where slots exist
         raise ValueError(f"{self.name} has no slot {key!r}")
+
+    def _snapshot(self) -> Callable[[], None]:
+        """A function that restores this term's data as it is now (used by :meth:`update` on failure)."""
+        saved = dict(self.__dict__)
+
+        def restore() -> None:
+            self.__dict__.clear()
+            self.__dict__.update(saved)
+
+        return restore
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r})"
@@ -203,15 +247,14 @@ class Scaled(Term):
         if isinstance(term, Scaled) and not callable(term.weight) and not callable(weight):
             weight, term = _mul_weights(weight, term.weight), term.term
         if not callable(weight):  # python numbers are kept in float64 and cast to the costs' dtype on use
-            weight = as_data(weight if torch.is_tensor(weight) else torch.tensor(weight, dtype=torch.float64),
-                                "weight")
+            weight = _check_weight(weight if torch.is_tensor(weight) else _weight_tensor(weight), self.name)
         self.term, self.weight, self.dim = term, weight, term.dim
 
     def _w(self, like: torch.Tensor, levels: torch.Tensor | None) -> torch.Tensor:
         if callable(self.weight):
             if levels is None:
                 raise ValueError(f"{self.name}: this weight is a function of the noise levels; pass levels (B, H)")
-            w = torch.as_tensor(self.weight(levels), dtype=like.dtype)
+            w = _check_weight(torch.as_tensor(self.weight(levels), dtype=like.dtype), self.name)
         else:
             w = self.weight.to(like)
         try:
@@ -236,11 +279,26 @@ class Scaled(Term):
         return f"{w} * {self.term!r}"
 
 
+def _weight_tensor(w) -> torch.Tensor:
+    if isinstance(w, bool) or not isinstance(w, numbers.Real):
+        raise ValueError(f"a weight must be a number, a tensor or a function of the levels, got {type(w).__name__}")
+    return torch.tensor(float(w), dtype=torch.float64)
+
+
+def _check_weight(w: torch.Tensor, name: str) -> torch.Tensor:
+    """A weight tensor: finite and >= 0 (a negative weight would turn a cost to minimise into a reward)."""
+    w = as_data(w, f"weight of {name}", like=w if w.is_floating_point() else None)
+    if (w < 0).any():
+        raise ValueError(f"weight of {name} must be >= 0 (a term is a cost to minimise; a negative weight makes "
+                         f"it a reward and guidance would never apply), got {w.min().item():g}")
+    return w
+
+
 def _mul_weights(a, b):
     def t(w):
-        return w if torch.is_tensor(w) else torch.tensor(w, dtype=torch.float64)
+        return w if torch.is_tensor(w) else _weight_tensor(w)
 
-    return as_data(t(a), "weight") * as_data(t(b), "weight")
+    return t(a) * t(b)
 
 
 

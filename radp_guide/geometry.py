@@ -77,6 +77,18 @@ class Spheres:
             raise ValueError(f"velocities must have the shape of centers {tuple(c.shape)} (m/s), got {tuple(v.shape)}")
         self.centers, self.radii, self.velocities = c, r, v
 
+    def snapshot(self):
+        """A function restoring the current fields (for all-or-nothing updates)."""
+        saved = (self.centers, self.radii, self.velocities)
+
+        def restore() -> None:
+            self.centers, self.radii, self.velocities = saved
+
+        return restore
+
+    def fields(self) -> dict[str, torch.Tensor]:
+        return {"centers": self.centers, "radii": self.radii, "velocities": self.velocities}
+
     def predicted(self, H: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Centres (b, H, M, 3) at horizon steps 0..H-1 and radii (b, 1, M); b is 1 or B."""
         c, v = self.centers.to(like), self.velocities.to(like)

@@ -21,6 +21,7 @@ import os
 
 import torch
 
+from radp_guide._checks import integer, positive
 from radp_guide.algebra import Term
 from radp_guide.geometry import Spheres, dist, squared_hinge
 
@@ -142,11 +143,10 @@ class JointCollision(Term):
         super().__init__(name)
         if not isinstance(obstacles, Spheres):
             raise ValueError(f"JointCollision needs a Spheres obstacle set, got {type(obstacles).__name__}")
-        if spheres_per_segment < 2:
-            raise ValueError(f"spheres_per_segment must be >= 2, got {spheres_per_segment}")
-        if not margin > 0:
-            raise ValueError(f"margin must be > 0 metres, got {margin}")
-        self.obstacles, self.margin, self.omega = obstacles, float(margin), float(omega)
+        self.obstacles = obstacles
+        self.margin = positive(margin, "margin", "metres")
+        self.omega = positive(omega, "omega", "dimensionless")
+        spheres_per_segment = integer(spheres_per_segment, "spheres_per_segment", low=2)
         self.fk = fk or ForwardKinematics()
         self.dim = self.fk.in_dim
         self.frames = (segments[0][0], *(s[1] for s in segments))
@@ -155,6 +155,16 @@ class JointCollision(Term):
 
     def _set(self, key, value):
         self.obstacles.set(**{key: value})
+
+    def _set_many(self, values):
+        self.obstacles.set(**values)  # validated together (the number of spheres may change)
+
+    def _snapshot(self):
+        mine, spheres = super()._snapshot(), self.obstacles.snapshot()
+        return lambda: (mine(), spheres())
+
+    def _slot_values(self):
+        return self.obstacles.fields()
 
     def arm_spheres(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """q (B, H, J) -> centres (B, H, S, 3) metres and radii (S,) metres of the arm's spheres."""

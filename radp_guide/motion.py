@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from radp_guide._checks import as_data, positive
+from radp_guide._checks import as_data, integer, positive
 from radp_guide.algebra import Term
 from radp_guide.geometry import EPS, dist, squared_hinge
 
@@ -51,10 +51,10 @@ class SpeedLimit(Term):
     def __init__(self, v_max, dt: float, dim: int = 3, current=None, per_axis: bool = False,
                  name: str | None = None):
         super().__init__(name)
-        self.dim = int(dim)
+        self.dim = integer(dim, "dim")
         self.per_axis = bool(per_axis)
         if self.per_axis:  # (D,) float64 limits, cast to the trajectory's dtype in use
-            vm = torch.as_tensor(v_max, dtype=torch.float64).reshape(-1)
+            vm = as_data(v_max, "v_max", like=torch.zeros((), dtype=torch.float64)).reshape(-1)
             vm = vm.expand(self.dim).clone() if vm.numel() == 1 else vm
             if vm.shape != (self.dim,) or not (torch.isfinite(vm).all() and (vm > 0).all()):
                 raise ValueError(f"v_max must be > 0 trajectory units per second, a scalar or ({self.dim},) per "
@@ -92,7 +92,7 @@ class AccelLimit(Term):
 
     def __init__(self, a_max: float, dt: float, dim: int = 3, current=None, previous=None, name: str | None = None):
         super().__init__(name)
-        self.dim = int(dim)
+        self.dim = integer(dim, "dim")
         self.a_max = positive(a_max, "a_max", "trajectory units per second^2")
         self.dt = positive(dt, "dt", "seconds per step")
         self.current = _state(current, "current", self.dim)

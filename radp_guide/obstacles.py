@@ -70,6 +70,21 @@ class _SphereTerm(Term):
     omega = property(lambda self: self.sphere_cost.omega)
     lam = property(lambda self: self.sphere_cost.lam)
 
+    def _set_many(self, values):
+        sphere = {k: v for k, v in values.items() if k in _SPHERE_SLOTS}
+        if sphere:  # validated together: the number of spheres or environments may change in one update
+            self.spheres.set(**sphere)
+        for k, v in values.items():
+            if k not in _SPHERE_SLOTS:
+                self._set(k, v)
+
+    def _snapshot(self):
+        mine, spheres = super()._snapshot(), self.spheres.snapshot()
+        return lambda: (mine(), spheres())
+
+    def _slot_values(self):
+        return {**self.spheres.fields(), **{k: getattr(self, k) for k in self._point_slots}}
+
     def _set(self, key, value):
         if key in _SPHERE_SLOTS:
             self.spheres.set(**{key: value})

@@ -24,11 +24,12 @@ step norm is capped at ``max_norm``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
+
+from radp_guide._checks import nonnegative, positive
 
 __all__ = ["GuidanceStepConfig", "StepResult", "guidance_step", "SKIP_REASONS"]
 
@@ -55,14 +56,12 @@ class GuidanceStepConfig:
     min_cost: float = 0.0
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.eta) and self.eta >= 0):
-            raise ValueError(f"eta must be a finite number >= 0, got {self.eta}")
+        self.eta = nonnegative(self.eta, "eta", "dimensionless (polyak) or squared queue units (literal)")
         if self.rule not in ("polyak", "literal"):
             raise ValueError(f"rule must be 'polyak' or 'literal', got {self.rule!r}")
-        if not self.max_norm > 0:
-            raise ValueError(f"max_norm must be > 0 (queue units; inf disables the cap), got {self.max_norm}")
-        if not (self.min_grad_norm >= 0 and self.min_cost >= 0):
-            raise ValueError("min_grad_norm and min_cost must be >= 0")
+        self.max_norm = positive(self.max_norm, "max_norm", "queue units; inf disables the cap", allow_inf=True)
+        self.min_grad_norm = nonnegative(self.min_grad_norm, "min_grad_norm", "cost per queue unit")
+        self.min_cost = nonnegative(self.min_cost, "min_cost", "cost units")
 
 
 class StepResult(NamedTuple):

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-from radp_guide._checks import as_data, positive
+from radp_guide._checks import as_data, integer, nonnegative, positive
 from radp_guide.algebra import Term
 from radp_guide.geometry import dist, squared_hinge
 
@@ -34,10 +32,8 @@ class Waypoint(Term):
     def __init__(self, points, steps=None, tol: float = 0.01, temperature: float = 1.0, scale: float = 0.01,
                  dim: int = 3, name: str | None = None):
         super().__init__(name)
-        self.dim = int(dim)
-        self.tol = float(tol)
-        if not (math.isfinite(self.tol) and self.tol >= 0):
-            raise ValueError(f"tol must be >= 0 metres, got {tol}")
+        self.dim = integer(dim, "dim")
+        self.tol = nonnegative(tol, "tol", "metres")
         self.temperature = positive(temperature, "temperature", "dimensionless")
         self.scale = positive(scale, "scale", "metres")
         self.points = None

@@ -90,7 +90,7 @@ def test_truncation_and_bad_input():
     hold = env.tcp
     flags = [env.step(hold)[3] for _ in range(3)]
     assert flags == [False, False, True]
-    with pytest.raises(RuntimeError, match="reset"):
+    with pytest.raises(gym.error.ResetNeeded, match="reset"):
         env.step(hold)
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"\(3,\)"):

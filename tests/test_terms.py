@@ -170,7 +170,15 @@ def test_per_axis_speed_limit_is_a_box_not_a_ball():
 
 
 # ---------------------------------------------------------------------- algebra properties
-floats = st.floats(min_value=-3.0, max_value=3.0, allow_nan=False)
+floats = st.floats(min_value=0.0, max_value=3.0, allow_nan=False)  # weights are >= 0: terms are costs
+
+
+@settings(max_examples=50, deadline=None)
+@given(w=st.floats(max_value=-1e-300, allow_nan=False, allow_infinity=False), nest=st.booleans())
+def test_any_negative_weight_is_rejected(w, nest):
+    t = _terms()
+    with pytest.raises(ValueError, match="must be >= 0|NaN or inf"):  # w * 2 may overflow to -inf
+        (w * (2.0 * t["repel_metric"])) if nest else w * t["waypoint_any"]
 
 
 @settings(max_examples=25, deadline=None)
@@ -263,7 +271,7 @@ def test_dynamic_obstacle_is_extrapolated_along_the_horizon():
     (lambda: SpeedLimit(v_max=0.0, dt=0.1), "v_max must be"),
     (lambda: SpeedLimit(v_max=1.0, dt=-0.1), "dt must be"),
     (lambda: AccelLimit(a_max=1.0, dt=0.0), "dt must be"),
-    (lambda: 0.5 * Repel(Spheres(torch.zeros(1, 3), torch.tensor([0.1]))) * float("nan"), "weight contains NaN"),
+    (lambda: 0.5 * Repel(Spheres(torch.zeros(1, 3), torch.tensor([0.1]))) * float("nan"), "weight of repel contains"),
     (lambda: WorkspaceBox([0, 0, 0], [0, 1, 1]), "lo < hi"),
 ])
 def test_bad_construction_raises(make, match):

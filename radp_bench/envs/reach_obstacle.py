@@ -16,9 +16,12 @@
   along the path, against the arm's direction of motion (a hand reaching into the workspace towards the
   robot), timed the same way: waiting does not help, the arm has to get out of its way. It does not collide
   physically; it is drawn in renders.
-- **Episode**: terminated on success (tcp within 0.05 m of the goal, MetaWorld's criterion), truncated at
-  ``max_episode_steps`` (:data:`MAX_EPISODE_STEPS` = 500, MetaWorld's ``max_path_length``; stepping beyond
-  raises ``RuntimeError`` here instead of MetaWorld's bare ``ValueError``).
+- **Episode**: terminated on success (tcp within 0.05 m of the goal, MetaWorld's criterion; reward 1.0 on that
+  step, 0.0 before), truncated at ``max_episode_steps`` (:data:`MAX_EPISODE_STEPS` = 500, MetaWorld's
+  ``max_path_length``). ``step()`` before the first ``reset()`` or after the episode ended raises gymnasium's
+  ``ResetNeeded`` (never a transition of a stale or unplaced scene, never a second reward). With
+  ``terminate_on_success=False`` (the demonstrations: the expert reaches, then holds) success does not end the
+  episode and the reward is 1.0 on every step the tcp is within the goal tolerance.
 
 Seeding: ``reset(seed=s)`` gives the same goal and obstacle for the same ``s`` in any instance (MetaWorld's
 own ``reset(seed=...)`` ignores the seed; we seed its goal sampler with ``env.seed(s)``).
@@ -102,6 +105,7 @@ class ReachObstacleEnv(gym.Env):
         max_episode_steps: int = MAX_EPISODE_STEPS,
         render_mode: str | None = None,
         render_size: tuple[int, int] = (480, 480),
+        terminate_on_success: bool = True,
     ):
         if obstacle not in OBSTACLE_KINDS:
             raise ValueError(f"obstacle must be one of {OBSTACLE_KINDS}, got {obstacle!r}")
@@ -114,6 +118,8 @@ class ReachObstacleEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.kind = obstacle
+        self.terminate_on_success = bool(terminate_on_success)
+        self._done, self._started = True, False  # no episode until reset()
         self.obstacle_speed = float(obstacle_speed)
         self.obstacle_radius = float(obstacle_radius)
         self.max_episode_steps = max_episode_steps
@@ -207,6 +213,7 @@ class ReachObstacleEnv(gym.Env):
             warnings.simplefilter("ignore")
             self._mw.reset()
         self._steps = 0
+        self._done, self._started = False, True
         self._place_obstacle(np.random.default_rng([s, _OBSTACLE_SALT]))
         return self._obs(), self._info()
 
@@ -231,8 +238,9 @@ class ReachObstacleEnv(gym.Env):
             self._obs_center = self._obs_center - self._obs_vel * t_cross
 
     def step(self, action):
-        if self._steps >= self.max_episode_steps:
-            raise RuntimeError("episode is over (truncated); call reset()")
+        if self._done:
+            raise gym.error.ResetNeeded("the episode is over (terminated or truncated); call reset()" if self._started
+                                        else "call reset() before the first step()")
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (3,):
             raise ValueError(f"action must be a (3,) end-effector target in metres, got shape {a.shape}")
@@ -248,9 +256,11 @@ class ReachObstacleEnv(gym.Env):
         self._steps += 1
         self._obs_center = self._obs_center + self._obs_vel * self.dt
         info = self._info()
-        terminated = bool(info["success"])
+        success = bool(info["success"])
+        terminated = success and self.terminate_on_success
         truncated = self._steps >= self.max_episode_steps and not terminated
-        return self._obs(), 0.0 if not terminated else 1.0, terminated, truncated, info
+        self._done = terminated or truncated
+        return self._obs(), float(success), terminated, truncated, info
 
     # ------------------------------------------------------------------ rendering
     def render(self):
@@ -306,6 +316,8 @@ class ReachTask(Task):
     name = "reach-v3"
     obstacle_kinds = OBSTACLE_KINDS
     obs_parts = {"ee": slice(0, 3), "goal": slice(3, 6)}
+
+    demo_env_kwargs = {"terminate_on_success": False}  # the expert's demonstrations include holding at the goal
 
     def make_env(self, obstacle: str = "none", obstacle_speed: float = 0.3, **kwargs) -> ReachObstacleEnv:
         return ReachObstacleEnv(self.check_obstacle(obstacle), obstacle_speed=obstacle_speed, **kwargs)
