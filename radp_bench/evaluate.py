@@ -21,6 +21,7 @@ from radp_bench.guides import GuideSpec, LevelWeight, ObstacleGuide, RepelForm, 
 from radp_bench.rollout import EpisodeResult, ExpertController, SamplerController, rollout
 from radp_bench.task import Task, TaskEnv, get_task
 from radp_core import Policy, SamplerName, make_sampler
+from radp_core.atomic import write_text
 from radp_core.guidance import GradientMode
 from radp_guide import GuidanceStepConfig
 
@@ -249,6 +250,8 @@ class EvalConfig:
                 raise ValueError(f"--{name} must be an int >= 1, got {v!r}")
         if self.threads < 0:
             raise ValueError(f"--threads must be >= 0 (0 = torch's default), got {self.threads}")
+        if self.out.is_dir():
+            raise ValueError(f"--out: {str(self.out)!r} is a folder; give the path of the JSON file to write")
         if not (math.isfinite(self.obstacle_speed) and self.obstacle_speed >= 0):
             raise ValueError(f"--obstacle-speed must be a finite speed >= 0 m/s, got {self.obstacle_speed}")
         for name in ("eta_radp", "eta_dp"):
@@ -324,7 +327,8 @@ def run_eval(cfg: EvalConfig) -> dict:
                   f"collided {s['collided_episodes']:.2f}", flush=True)
             episodes += [{k: v for k, v in asdict(r).items() if k != "trajectory"} for r in rs]
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
-    cfg.out.write_text(json.dumps({**summary, "episodes": episodes}, indent=1, default=float) + "\n")
+    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+    write_text(cfg.out, json.dumps({**summary, "episodes": episodes}, indent=1, default=float) + "\n")
     return summary
 
 

@@ -1,0 +1,19 @@
+"""A few hundred fuzzed config files and weight files: the loader raises only ValueError (the benchmark script
+benchmarks/fuzz_checkpoints.py runs >= 10,000)."""
+
+import sys
+from collections import Counter
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent.parent / "benchmarks"))
+
+from fuzz_checkpoints import make_fuzzers  # noqa: E402
+
+
+def test_fuzzed_configs_and_weights_raise_only_value_error(tmp_path):
+    outcomes: Counter = Counter()
+    fuzz_config, fuzz_weights = make_fuzzers(tmp_path, 200, outcomes)
+    fuzz_config()
+    fuzz_weights()
+    assert outcomes["ValueError"] > 100  # the mutations really are rejected, and some inputs really load
+    assert outcomes["loaded"] > 0
