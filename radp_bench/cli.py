@@ -89,7 +89,7 @@ class TrainArgs:
 
     def __post_init__(self) -> None:  # every option checked before the dataset is read or a step is taken
         from radp_bench.task import get_task
-        from radp_core import ScheduleConfig, UNetConfig
+        from radp_core import Policy, ScheduleConfig, UNetConfig
 
         _option(get_task, "--task", self.task)
         if not self.data.exists():
@@ -105,6 +105,8 @@ class TrainArgs:
         _option(self.train_config, "--steps/--batch-size/--lr/--checkpoint-every")
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"--out: {str(self.out)!r} exists and is not a folder")
+        if self.export is not None:
+            _option(Policy.check_save_target, "--export", self.export)
         if self.resume and not (self.out / "train_state" / "state.safetensors").is_file():
             raise ValueError(f"--resume: {str(self.out)!r} has no train_state/state.safetensors to resume from")
 
@@ -164,7 +166,10 @@ def main(argv: list[str] | None = None) -> None:
         )
     except ValueError as e:  # a config's validation (__post_init__): say which option, exit 2 like argparse
         raise SystemExit(f"radp: error: {e}") from None
-    {CollectArgs: collect_cmd, TrainArgs: train_cmd, EvalConfig: eval_cmd}[type(args)](args)
+    try:
+        {CollectArgs: collect_cmd, TrainArgs: train_cmd, EvalConfig: eval_cmd}[type(args)](args)
+    except ValueError as e:  # bad input found while working (a corrupt dataset or checkpoint): a message, no trace
+        raise SystemExit(f"radp: error: {e}") from None
 
 
 if __name__ == "__main__":

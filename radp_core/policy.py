@@ -198,15 +198,28 @@ class Policy(nn.Module):
         Atomic (:func:`radp_core.atomic.replace_dir`): both files are written into a sibling folder that then
         takes the place of ``directory``; a save that fails half-way leaves the old checkpoint as it was. The
         weights' metadata holds a digest of the config, so a folder whose two files come from different saves
-        fails to load. Other files in ``directory`` are not carried over.
+        fails to load. A folder holding other files is never replaced (``ValueError``).
         """
-        d = Path(directory)
+        d = self.check_save_target(directory)
         cfg = self._config_dict()
         tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in self.state_dict().items()}
         with replace_dir(d) as tmp:
             (tmp / CONFIG_NAME).write_text(json.dumps(cfg, indent=2) + "\n")
             fault("save_pretrained:between")
             save_file(tensors, str(tmp / WEIGHTS_NAME), metadata={"format": _FORMAT, _DIGEST: _digest(cfg)})
+        return d
+
+    @staticmethod
+    def check_save_target(directory: str | Path) -> Path:
+        """``directory`` if :meth:`save_pretrained` may write there (new, or a checkpoint-only folder), else
+        ``ValueError``: a checkpoint folder is replaced as a whole, so a folder of other files is refused."""
+        d = Path(directory)
+        if d.exists() and not d.is_dir():
+            raise ValueError(f"checkpoint path {str(d)!r} exists and is not a folder")
+        other = sorted(p.name for p in d.iterdir() if p.name not in (CONFIG_NAME, WEIGHTS_NAME)) if d.is_dir() else []
+        if other:
+            raise ValueError(f"{str(d)!r} holds other files {other[:5]}; a checkpoint folder is replaced as a whole, "
+                             "so save into a new or a checkpoint-only folder")
         return d
 
     @classmethod

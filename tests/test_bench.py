@@ -132,8 +132,11 @@ def test_eval_config_validates_before_any_work(tmp_path):
         EvalConfig(obstacles=("static", "dynamc"))
     with pytest.raises(ValueError, match="--episodes"):
         EvalConfig(episodes=0)
-    with pytest.raises(ValueError, match="--batch"):
-        EvalConfig(batch=-1)
+    for batch in (-1, 0):
+        with pytest.raises(ValueError, match="--batch"):
+            EvalConfig(batch=batch)
+    with pytest.raises(ValueError, match="--out"):
+        EvalConfig(out=tmp_path)
     with pytest.raises(ValueError, match="unknown task"):
         EvalConfig(task="no-such-task")
     with pytest.raises(ValueError, match="overlap the validation seeds"):
@@ -143,6 +146,33 @@ def test_eval_config_validates_before_any_work(tmp_path):
     out = subprocess.run([sys.executable, "-m", "radp_bench.cli", "eval", "--obstacles", "static", "dynamc"],
                          capture_output=True, text=True)
     assert out.returncode != 0 and "--obstacles" in out.stderr
+
+
+@pytest.mark.parametrize("argv,flag", [
+    (["collect", "--n-episodes", "0"], "--n-episodes"),
+    (["collect", "--task", "nope"], "--task"),
+    (["train", "--data", "/no/such/dataset.zarr"], "--data"),
+    (["train", "--data", ".", "--horizon", "12"], "--num-train-steps"),
+    (["train", "--data", ".", "--steps", "0"], "--steps"),
+    (["train", "--data", ".", "--resume", "--out", "/no/such/run"], "--resume"),
+])
+def test_collect_and_train_options_are_validated_before_any_work(argv, flag, tmp_path):
+    from radp_bench.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code not in (0, None)
+
+
+def test_cli_turns_a_bad_dataset_into_an_error_message(tmp_path, capsys):
+    from radp_bench.cli import main
+
+    bad = tmp_path / "bad.zarr"
+    bad.mkdir()
+    (bad / "zarr.json").write_text("{}")
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--data", str(bad), "--out", str(tmp_path / "run")])
+    assert "not a radp demonstration dataset" in str(e.value.code)
 
 
 def test_shipped_radp_avoids_a_static_obstacle_it_never_saw():

@@ -85,6 +85,14 @@ def test_failed_save_leaves_the_old_checkpoint_and_permissions_are_kept(tmp_path
     assert Policy.from_pretrained(d).config.prediction == "epsilon"
 
 
+def test_save_pretrained_never_replaces_a_folder_of_other_files(tmp_path):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(ValueError, match="holds other files"):
+        tiny_policy().save_pretrained(tmp_path / "mine")
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
+
+
 def test_a_hybrid_of_two_checkpoints_does_not_load(tmp_path):
     a = tiny_policy().save_pretrained(tmp_path / "a")
     b = tiny_policy(prediction="epsilon").save_pretrained(tmp_path / "b")
