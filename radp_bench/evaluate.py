@@ -13,6 +13,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -69,6 +70,7 @@ class RunConfig:
         eta, max_norm: the Polyak step (:class:`~radp_guide.step.GuidanceStepConfig`).
         gradient: guidance gradient mode; sampler_seed: the sampler's noise seed.
         batch: environments in lock-step; arm_check: count arm collisions (fcl); record: keep trajectories.
+        reference: also run the expert obstacle-free on the same seeds, for path-length and jerk ratios.
     """
 
     obstacle: str = "none"
@@ -81,6 +83,7 @@ class RunConfig:
     batch: int = 50
     arm_check: bool = True
     record: bool = False
+    reference: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.obstacle_speed) and self.obstacle_speed >= 0):
@@ -130,6 +133,21 @@ def run_episodes(method: Method | str, policy: Policy | None, seeds: list[int], 
     out: list[EpisodeResult] = []
     for i in range(0, len(seeds), config.batch):
         out += _run_batch(task, method, policy, seeds[i : i + config.batch], config)
+    if config.reference:
+        ref = reference_motion(task, seeds)
+        for r in out:
+            r.reference_path_length, r.reference_jerk_mean = ref[r.seed]
+    return out
+
+
+def reference_motion(task: Task, seeds: list[int]) -> dict[int, tuple[float, float]]:
+    """The expert's obstacle-free path length (m) and mean jerk (m/s^3) per seed: what smoothness is measured
+    against (one environment, the episodes one after another; no network)."""
+    env = task.make_env("none")
+    out = {}
+    for s in seeds:
+        (r,) = rollout(task, [env], [int(s)], ExpertController(task), arm_check=False)
+        out[int(s)] = (r.path_length, r.jerk_mean)
     return out
 
 
@@ -172,13 +190,24 @@ def summarize(results: list[EpisodeResult]) -> dict:
         raise ValueError("summarize needs at least one episode result")
     k = sum(r.success for r in results)
     lo, hi = wilson(k, n)
+    ks = sum(r.strict_success for r in results)
+    slo, shi = wilson(ks, n)
 
     def mean(xs):
         xs = [x for x in xs if math.isfinite(x)]
         return float(np.mean(xs)) if xs else float("nan")
 
+    def ratio(a, b):
+        pairs = [(x, y) for x, y in zip(a, b, strict=True) if math.isfinite(x) and math.isfinite(y) and y > 0]
+        return float(np.mean([x for x, _ in pairs]) / np.mean([y for _, y in pairs])) if pairs else float("nan")
+
     return {
         "episodes": n,
+        "strict_success": ks / n,
+        "strict_success_ci95": [slo, shi],
+        "strict_tcp_collision": sum(r.strict_failure == "tcp collision" for r in results) / n,
+        "strict_arm_collision": sum(r.strict_failure == "arm collision" for r in results) / n,
+        "strict_goal_missed": sum(r.strict_failure == "goal missed" for r in results) / n,
         "success": k / n,
         "success_ci95": [lo, hi],
         "collision_failures": sum(r.failure == "collision" for r in results) / n,
@@ -192,6 +221,12 @@ def summarize(results: list[EpisodeResult]) -> dict:
         "mean_path_length_m": mean([r.path_length for r in results]),
         "mean_steps": mean([r.steps for r in results]),
         "tick_ms_median": mean([r.tick_ms for r in results]),
+        "jerk_mean": mean([r.jerk_mean for r in results]),
+        "jerk_p95": mean([r.jerk_p95 for r in results]),
+        "jerk_ratio_to_expert": ratio([r.jerk_mean for r in results], [r.reference_jerk_mean for r in results]),
+        "path_ratio_to_expert": ratio([r.path_length for r in results],
+                                      [r.reference_path_length for r in results]),
+        "max_target_change_m": mean([r.max_target_change for r in results]),
     }
 
 
@@ -227,6 +262,10 @@ class EvalConfig:
     """if given, pick eta (and the Repel form) per guided method by success on validation seeds first"""
     tune_forms: tuple[RepelForm, ...] = (RepelForm.METRIC,)
     tune_guides: tuple[ObstacleGuide, ...] = ()
+    tune_obstacles: tuple[str, ...] = TUNE_OBSTACLES
+    """obstacle kinds a tuning setting is scored on (validation seeds, summed)"""
+    tune_metric: Literal["success", "strict_success"] = "success"
+    """what tuning maximises: tcp-only success, or strict success (tcp and whole arm clear)"""
     """if given with tune_etas, the guide kind is tuned too (else --guide is used)"""
     val_episodes: int = 20
     """validation seeds 0 .. val_episodes-1 (disjoint from the test seeds)"""
@@ -265,9 +304,11 @@ class EvalConfig:
             if self.seed < self.val_episodes:
                 raise ValueError(f"test seeds from --seed {self.seed} overlap the validation seeds "
                                  f"0..{self.val_episodes - 1}")
-            missing = [o for o in TUNE_OBSTACLES if o not in task.obstacle_kinds]
-            if missing:
-                raise ValueError(f"tuning scores {TUNE_OBSTACLES}; task {self.task!r} lacks {missing}")
+            missing = [o for o in self.tune_obstacles if o not in task.obstacle_kinds]
+            if missing or not self.tune_obstacles:
+                raise ValueError(f"--tune-obstacles {self.tune_obstacles}: task {self.task!r} lacks {missing}")
+            if self.tune_metric not in ("success", "strict_success"):
+                raise ValueError(f"--tune-metric must be success or strict_success, got {self.tune_metric!r}")
         for m in self.methods:
             if m.checkpoint is not None:
                 path = self.radp_checkpoint if m.checkpoint == "radp" else self.dp_checkpoint
@@ -300,16 +341,18 @@ def run_eval(cfg: EvalConfig) -> dict:
                         spec = GuideSpec(kind=kind, form=form, level_weight=cfg.level_weight)
                         s = [summarize(run_episodes(m, policies[m], val_seeds, RunConfig(
                             obstacle=o, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
-                            arm_check=False), task))["success"] for o in TUNE_OBSTACLES]
+                            arm_check=cfg.tune_metric == "strict_success", reference=False), task))[cfg.tune_metric]
+                            for o in cfg.tune_obstacles]
                         grid.append({"guide": kind.value, "form": form.value, "eta": eta, "scores": s})
                         print(f"[tune] {m.value} {kind.value} {form.value} eta={eta}: "
-                              f"{' '.join(f'{o} {v:.2f}' for o, v in zip(TUNE_OBSTACLES, s, strict=True))}",
+                              f"{' '.join(f'{o} {v:.2f}' for o, v in zip(cfg.tune_obstacles, s, strict=True))}",
                               flush=True)
             # best summed success; ties go to the smaller eta, then to the earlier setting in the grid
             best = max(range(len(grid)), key=lambda i: (sum(grid[i]["scores"]), -grid[i]["eta"], -i))
             g = grid[best]
             settings[m] = (GuideSpec(kind=g["guide"], form=g["form"], level_weight=cfg.level_weight), g["eta"])
-            tuning[m.value] = {"validation_seeds": [0, cfg.val_episodes - 1], "obstacles": list(TUNE_OBSTACLES),
+            tuning[m.value] = {"validation_seeds": [0, cfg.val_episodes - 1], "obstacles": list(cfg.tune_obstacles),
+                               "metric": cfg.tune_metric,
                                "grid": grid, "chosen": _setting_json(*settings[m])}
     test_seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
     summary: dict = {"task": cfg.task, "test_seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
@@ -323,10 +366,12 @@ def run_eval(cfg: EvalConfig) -> dict:
             rs = run_episodes(m, policies[m], test_seeds, RunConfig(
                 obstacle=kind, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch), task)
             s = summary["results"][f"{m.value}/{kind}"] = summarize(rs)
-            print(f"[test] {m.value:<14}{kind:<9} success {s['success']:.2f} {s['success_ci95']} "
-                  f"collided {s['collided_episodes']:.2f}", flush=True)
+            print(f"[test] {m.value:<14}{kind:<9} strict {s['strict_success']:.2f} "
+                  f"[{s['strict_success_ci95'][0]:.2f}, {s['strict_success_ci95'][1]:.2f}] (tcp "
+                  f"{s['strict_tcp_collision']:.2f} arm {s['strict_arm_collision']:.2f} missed "
+                  f"{s['strict_goal_missed']:.2f}) success {s['success']:.2f} jerk x{s['jerk_ratio_to_expert']:.2f} "
+                  f"path x{s['path_ratio_to_expert']:.2f}", flush=True)
             episodes += [{k: v for k, v in asdict(r).items() if k != "trajectory"} for r in rs]
-    cfg.out.parent.mkdir(parents=True, exist_ok=True)
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     write_text(cfg.out, json.dumps({**summary, "episodes": episodes}, indent=1, default=float) + "\n")
     return summary

@@ -4,11 +4,19 @@ Every evaluation, ablation, example and test that runs episodes uses :func:`roll
 
     results = rollout(task, envs, seeds, SamplerController(sampler), guide=scene_guide)
 
-Per episode (:class:`EpisodeResult`): success (goal reached with zero end-effector collision steps within the
-episode), failure reason (``"collision"``, ``"goal missed"``, or ``"error: ..."`` when the controller, guide or
-simulator raised: the episode is recorded as a failure and the run goes on), end-effector collision steps
-(inside a sphere), arm collision steps (python-fcl between the arm's capsules and the spheres), minimum
-clearances, path length, steps, and the latency of the batched controller call.
+Per episode (:class:`EpisodeResult`):
+
+- ``strict_success`` (the headline): goal reached within the episode with zero collision steps of the tcp AND of
+  the whole arm (every link, the hand and the fingers: the env's ``arm_clearance()``, python-fcl on the robot's
+  real geometry; envs without it are checked with their ``arm()`` capsules); ``strict_failure`` splits the rest
+  into ``"tcp collision"``, ``"arm collision"`` and ``"goal missed"``;
+- ``success`` (tcp only: goal reached, zero end-effector collision steps) and ``failure`` (``"collision"``,
+  ``"goal missed"``, or ``"error: ..."`` when the controller, guide or simulator raised: the episode is recorded
+  as a failure and the run goes on);
+- collision steps and minimum clearances of the tcp and the arm, path length, steps;
+- smoothness of the executed tcp path: mean and p95 jerk (third finite difference, m/s^3), the largest per-tick
+  change of the commanded target (m);
+- the latency of the batched controller call.
 """
 
 from __future__ import annotations
@@ -26,7 +34,8 @@ import torch
 from radp_bench.task import SphereScene, Task, TaskEnv
 from radp_guide.collision import arm_clearance
 
-__all__ = ["EpisodeResult", "SceneBinding", "Controller", "SamplerController", "ExpertController", "rollout"]
+__all__ = ["EpisodeResult", "SceneBinding", "Controller", "SamplerController", "ExpertController", "rollout",
+           "jerk_stats"]
 
 
 @dataclass
@@ -42,6 +51,13 @@ class EpisodeResult:
     min_arm_clearance: float = math.inf
     path_length: float = 0.0
     goal_reached: bool = False
+    strict_success: bool = False
+    strict_failure: str = ""
+    jerk_mean: float = math.nan
+    jerk_p95: float = math.nan
+    max_target_change: float = math.nan
+    reference_path_length: float = math.nan  # the expert's, obstacle-free, same seed (evaluate.run_episodes)
+    reference_jerk_mean: float = math.nan
     steps: int = 0
     tick_ms: float = 0.0
     tick_ms_mean: float = 0.0
@@ -89,6 +105,25 @@ class ExpertController:
         return self.task.expert(obs)
 
 
+def jerk_stats(path: np.ndarray, dt: float) -> tuple[float, float]:
+    """Mean and p95 of ``||third finite difference|| / dt^3`` over a path (T, 3) metres -> m/s^3 (nan if T < 4)."""
+    if len(path) < 4:
+        return math.nan, math.nan
+    j = np.linalg.norm(np.diff(path, n=3, axis=0), axis=1) / dt**3
+    return float(j.mean()), float(np.percentile(j, 95))
+
+
+def _arm_clearance(env, scene: SphereScene):
+    """The env's exact whole-arm check if it has one, else its capsules (None: the env has no arm)."""
+    exact = getattr(env, "arm_clearance", None)
+    if exact is not None:
+        return exact()
+    arm = env.arm()
+    if arm is None:
+        return None
+    return arm_clearance(arm.points, arm.radii, scene.centers, scene.radii.tolist())
+
+
 def _error(e: Exception) -> str:
     return f"error: {type(e).__name__}: {e}"
 
@@ -117,6 +152,8 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
     obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds, strict=True)])
     active = np.ones(B, dtype=bool)
     prev = task.part(obs, "ee").copy()
+    ee_path = [[p.copy()] for p in prev]
+    last_action: list[np.ndarray | None] = [None] * B
     ticks: list[float] = []
     try:
         if guide is not None and not hasattr(guide, "update"):
@@ -151,18 +188,22 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
             r.steps += 1
             r.path_length += float(np.linalg.norm(ee - prev[i]))
             prev[i] = ee
+            ee_path[i].append(ee.copy())
+            a = np.asarray(actions[i], dtype=np.float64)
+            if last_action[i] is not None:
+                change = float(np.linalg.norm(a - last_action[i]))
+                r.max_target_change = change if math.isnan(r.max_target_change) else max(r.max_target_change, change)
+            last_action[i] = a
             r.collision_steps += int(info["collision"])
             r.min_clearance = min(r.min_clearance, info["clearance"])
             scene = env.scene()
             if record:
                 r.trajectory.append([*ee.tolist(), *scene.centers.reshape(-1).tolist()])
             if arm_check and len(scene):
-                arm = env.arm()
-                if arm is not None:
-                    c = arm_clearance(arm.points, arm.radii, scene.centers, scene.radii.tolist())
-                    if not c.error:
-                        r.arm_collision_steps += int(c.collision)
-                        r.min_arm_clearance = min(r.min_arm_clearance, c.distance)
+                c = _arm_clearance(env, scene)
+                if c is not None and not c.error:
+                    r.arm_collision_steps += int(c.collision)
+                    r.min_arm_clearance = min(r.min_arm_clearance, c.distance)
             if on_step is not None:
                 on_step(i, env, o, info)
             if term or trunc:
@@ -170,11 +211,16 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
                 active[i] = False
         if not active.any():
             break
-    for r in res:
+    for r, path, env in zip(res, ee_path, envs, strict=True):
+        r.jerk_mean, r.jerk_p95 = jerk_stats(np.asarray(path), env.dt)
         if r.failure:
+            r.strict_failure = r.failure
             continue
         r.success = r.goal_reached and r.collision_steps == 0
         r.failure = "" if r.success else ("collision" if r.collision_steps else "goal missed")
+        r.strict_success = r.success and r.arm_collision_steps == 0
+        r.strict_failure = ("" if r.strict_success else "tcp collision" if r.collision_steps else
+                            "arm collision" if r.arm_collision_steps else "goal missed")
         r.tick_ms = float(np.median(ticks)) if ticks else 0.0
         r.tick_ms_mean = float(np.mean(ticks)) if ticks else 0.0  # includes DP's replans
         r.tick_ms_p95 = float(np.percentile(ticks, 95)) if ticks else 0.0

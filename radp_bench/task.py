@@ -61,6 +61,9 @@ class TaskEnv(Protocol):
 
     ``step``'s ``info`` has ``"success"`` (goal reached), ``"collision"`` (the end-effector inside any sphere) and
     ``"clearance"`` (metres from the end-effector to the nearest sphere surface; inf without spheres).
+
+    Optionally ``arm_clearance() -> radp_guide.collision.Clearance``: the exact clearance of the whole arm (links,
+    hand, fingers) from the spheres now; the rollout's strict-success metric uses it, or ``arm()``'s capsules.
     """
 
     dt: float

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Clearance", "sphere_sphere", "capsule_sphere", "arm_clearance", "point_clearance"]
+__all__ = ["Clearance", "sphere_sphere", "capsule_sphere", "arm_clearance", "point_clearance", "Shape", "RigidShapes"]
 
 
 @dataclass
@@ -114,3 +114,94 @@ def point_clearance(point, centers, radii, point_radius: float = 1e-4) -> Cleara
         return _min_over([_sphere(point, point_radius)], centers, radii)
     except Exception as e:  # noqa: BLE001
         return Clearance(float("nan"), False, error=f"{type(e).__name__}: {e}")
+
+
+@dataclass(frozen=True)
+class Shape:
+    """One rigid shape in its own frame (metres): ``kind`` ``"mesh"`` (params: vertices (V, 3), faces (F, 3)
+    triangles), ``"convex"`` (the same, of a convex polytope: much faster),
+    ``"box"`` (half sizes (3,)), ``"cylinder"`` (radius, half length, along z), ``"capsule"`` (radius, half
+    length), ``"sphere"`` (radius); ``bound``: radius of a sphere about the frame's origin enclosing it."""
+
+    kind: str
+    params: tuple
+    bound: float
+    name: str = ""
+
+
+def _fcl_geometry(shape: Shape):
+    fcl = _fcl()
+    p = shape.params
+    if shape.kind == "mesh":
+        verts, faces = np.asarray(p[0], np.float64), np.asarray(p[1], np.int32)
+        m = fcl.BVHModel()
+        m.beginModel(len(verts), len(faces))
+        m.addSubModel(verts, faces)
+        m.endModel()
+        return m
+    if shape.kind == "convex":
+        verts, faces = np.asarray(p[0], np.float64), np.asarray(p[1], np.int64).reshape(-1, 3)
+        flat = np.concatenate([np.full((len(faces), 1), 3), faces], axis=1).ravel()
+        return fcl.Convex(verts, len(faces), flat)
+    if shape.kind == "box":
+        return fcl.Box(*(2.0 * np.asarray(p[0], np.float64)))
+    if shape.kind == "cylinder":
+        return fcl.Cylinder(float(p[0]), 2.0 * float(p[1]))
+    if shape.kind == "capsule":
+        return fcl.Capsule(float(p[0]), 2.0 * float(p[1]))
+    if shape.kind == "sphere":
+        return fcl.Sphere(float(p[0]))
+    raise ValueError(f"shape kind must be mesh, convex, box, cylinder, capsule or sphere, got {shape.kind!r}")
+
+
+class RigidShapes:
+    """A fixed set of G rigid shapes whose poses change (e.g. a robot's collision geometry): exact clearance to
+    obstacle spheres with python-fcl.
+
+    Pairs are screened by the shapes' bounding spheres first: only a pair whose bounding spheres come within
+    ``cutoff`` metres is measured exactly, so :attr:`Clearance.distance` is exact below ``cutoff`` and otherwise a
+    lower bound that is at least ``cutoff``. ``collision`` is exact (fcl's collide on every pair whose bounding
+    spheres overlap).
+
+    Args:
+        shapes: the G :class:`Shape` s, each in its own frame.
+    """
+
+    def __init__(self, shapes):
+        self.shapes = tuple(shapes)
+        self._objects = None
+        self.bounds = np.array([s.bound for s in self.shapes], dtype=np.float64)
+
+    def _objs(self):
+        if self._objects is None:  # built on first use (a BVH of a large mesh takes milliseconds)
+            fcl = _fcl()
+            self._objects = [fcl.CollisionObject(_fcl_geometry(s), fcl.Transform()) for s in self.shapes]
+        return self._objects
+
+    def clearance(self, positions, rotations, centers, radii, cutoff: float = 0.1) -> Clearance:
+        """positions (G, 3) m and rotations (G, 3, 3) of the shapes' frames; centers (M, 3) m, radii (M,) m."""
+        try:
+            fcl = _fcl()
+            pos = np.asarray(positions, np.float64).reshape(-1, 3)
+            rot = np.asarray(rotations, np.float64).reshape(-1, 3, 3)
+            centers = np.asarray(centers, np.float64).reshape(-1, 3)
+            radii = np.broadcast_to(np.asarray(radii, np.float64).reshape(-1), (len(centers),))
+            if not len(centers):
+                return Clearance(float("inf"), False)
+            lower = np.linalg.norm(pos[:, None] - centers[None], axis=-1) - self.bounds[:, None] - radii[None]  # (G, M)
+            best = Clearance(float(max(lower.min(), cutoff)), False)
+            objs = self._objs()
+            placed = set()
+            for g, j in zip(*np.nonzero(lower < max(cutoff, 0.0)), strict=True):
+                if g not in placed:
+                    objs[g].setTransform(fcl.Transform(rot[g], pos[g]))
+                    placed.add(g)
+                sphere = fcl.CollisionObject(fcl.Sphere(float(radii[j])), fcl.Transform(centers[j]))
+                d, hit = _pair(objs[g], sphere)
+                if hit and not best.collision:
+                    best = Clearance(0.0, True, (int(g), int(j)))
+                elif not best.collision and d < best.distance:
+                    best = Clearance(d, False, (int(g), int(j)))
+            return best
+        except Exception as e:  # noqa: BLE001 - fcl failures must never reach the control loop
+            return Clearance(float("nan"), False, error=f"{type(e).__name__}: {e}")

@@ -73,11 +73,10 @@ def test_expert_collides_in_static_episodes_and_metrics_are_consistent():
     s = summarize(rs)
     assert s["collided_episodes"] == 1.0 and s["success"] == 0.0
     assert all(r.collision_steps > 0 and r.min_clearance < 0 and r.path_length > 0.1 for r in rs)
-    # the arm check ran on every step: the capsules end at the hand frame, 16.5 cm above the tcp that passes
-    # through the sphere, so the last capsule comes within 16.5 cm of its surface (minus the capsule's radius);
-    # arm collision steps and a negative clearance go together
-    assert all(0.0 < r.min_arm_clearance < 0.165 for r in rs)
-    assert all((r.arm_collision_steps > 0) == (r.min_arm_clearance <= 0) for r in rs)
+    # the whole-arm check (the robot's real geometry, fingers included) ran on every step: the fingers around the
+    # tcp pass through the sphere too; arm collision steps and a zero clearance go together
+    assert all(r.arm_collision_steps > 0 and r.min_arm_clearance == 0.0 for r in rs)
+    assert all(r.strict_failure == "tcp collision" for r in rs)
     free = summarize(run_episodes("expert", None, [0, 1], RunConfig(obstacle="none", batch=2)))
     assert free["success"] == 1.0
 

@@ -15,7 +15,9 @@
   expert's end-effector would: it intercepts an arm that ignores it. An ``"oncoming"`` obstacle moves head-on
   along the path, against the arm's direction of motion (a hand reaching into the workspace towards the
   robot), timed the same way: waiting does not help, the arm has to get out of its way. It does not collide
-  physically; it is drawn in renders.
+  physically; it is drawn in renders. These three are the single-sphere presets the first results were measured
+  on. ``"scene"`` draws 1-4 spheres per episode from the scene distribution of :mod:`radp_bench.envs.scenes`
+  (on the path, near the goal, across the arm's links; static, crossing, oncoming or intruding).
 - **Episode**: terminated on success (tcp within 0.05 m of the goal, MetaWorld's criterion; reward 1.0 on that
   step, 0.0 before), truncated at ``max_episode_steps`` (:data:`MAX_EPISODE_STEPS` = 500, MetaWorld's
   ``max_path_length``). ``step()`` before the first ``reset()`` or after the episode ended raises gymnasium's
@@ -36,20 +38,29 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from radp_bench.envs.mujoco_shapes import BodyShapes
+from radp_bench.envs.scenes import SceneConfig, SceneDraw, sample_scene
 from radp_bench.task import ArmGeometry, SphereScene, Task, register_task
+from radp_guide.collision import Clearance
 from radp_guide.kinematics import SAWYER_FRAMES, SAWYER_SEGMENTS
 
 __all__ = ["ReachObstacleEnv", "ReachTask", "ObstacleState", "OBSTACLE_KINDS", "MAX_EPISODE_STEPS", "expert_path",
            "expert_target"]
 
-OBSTACLE_KINDS = ("none", "static", "dynamic", "oncoming")
+OBSTACLE_KINDS = ("none", "static", "dynamic", "oncoming", "scene")
 #: MetaWorld's ``max_path_length``: the longest episode (control steps)
 MAX_EPISODE_STEPS = 500
 #: the scripted expert's proportional gain (metaworld.policies.SawyerReachV3Policy)
 _EXPERT_GAIN = 5.0
 #: obstacle placement draws from ``default_rng([episode seed, _OBSTACLE_SALT])``: a stream apart from MetaWorld's
 _OBSTACLE_SALT = 7919
+#: scenes (``obstacle="scene"``) draw from ``default_rng([episode seed, _SCENE_SALT])``
+_SCENE_SALT = 104729
+#: steps of the shadow expert rollout that a scene is placed on (the expert reaches in 40-80 steps, then holds)
+_SHADOW_STEPS = 120
 _ARM_RADII = tuple(s[2] for s in SAWYER_SEGMENTS)
+#: the root body of the arm whose geoms the strict collision check covers (the whole subtree: links to fingers)
+ARM_ROOT = "right_l0"
 
 
 @dataclass
@@ -85,13 +96,17 @@ class ReachObstacleEnv(gym.Env):
     """Reach with an unseen obstacle. See the module docstring for spaces, obstacle and episode rules.
 
     Args:
-        obstacle: ``"none"``, ``"static"``, ``"dynamic"`` (crossing) or ``"oncoming"`` (head-on).
+        obstacle: ``"none"``, the single-sphere presets ``"static"``, ``"dynamic"`` (crossing) and ``"oncoming"``
+            (head-on), or ``"scene"``: 1-4 spheres drawn from ``scene`` (:mod:`radp_bench.envs.scenes`).
         obstacle_speed: m/s of a dynamic obstacle (>= 0); also see :attr:`normalized_speed`.
         obstacle_radius: sphere radius in metres (0 < r <= 0.2).
         seed: seed of the first ``reset`` when it is called without one.
         max_episode_steps: truncation limit (<= :data:`MAX_EPISODE_STEPS`).
         render_mode: ``None`` or ``"rgb_array"`` (MuJoCo offscreen; set ``MUJOCO_GL=osmesa`` on a CPU).
         render_size: (height, width) of rendered frames.
+        terminate_on_success: end the episode when the goal is reached (see the module docstring).
+        scene: the :class:`~radp_bench.envs.scenes.SceneConfig` of ``obstacle="scene"`` (default: the documented
+            distribution); ``obstacle_speed`` and ``obstacle_radius`` are the presets' and do not apply to it.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
@@ -106,6 +121,7 @@ class ReachObstacleEnv(gym.Env):
         render_mode: str | None = None,
         render_size: tuple[int, int] = (480, 480),
         terminate_on_success: bool = True,
+        scene: SceneConfig | None = None,
     ):
         if obstacle not in OBSTACLE_KINDS:
             raise ValueError(f"obstacle must be one of {OBSTACLE_KINDS}, got {obstacle!r}")
@@ -139,8 +155,11 @@ class ReachObstacleEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (6,), dtype=np.float64)
         self._renderer = None
         self._steps = 0
-        self._obs_center = np.zeros(3)
-        self._obs_vel = np.zeros(3)
+        self.scene_config = scene or SceneConfig()
+        self._shadow: ReachObstacleEnv | None = None
+        self._arm_shapes: BodyShapes | None = None  # the expert's obstacle-free rollout, for scene placement
+        self._set_spheres(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
+        self.scene_draw: SceneDraw | None = None
         self.episode_seed: int | None = None
 
     # ------------------------------------------------------------------ properties
@@ -169,21 +188,36 @@ class ReachObstacleEnv(gym.Env):
 
     def obstacle_state(self) -> ObstacleState | None:
         """The obstacle now (None when ``obstacle="none"``)."""
-        if self.kind == "none":
+        if not len(self._radii):
             return None
-        return ObstacleState(self._obs_center.copy(), self.obstacle_radius, self._obs_vel.copy())
+        return ObstacleState(self._centers[0].copy(), float(self._radii[0]), self._velocities()[0].copy())
 
     def scene(self) -> SphereScene:
-        """The obstacles now, typed (M = 0 or 1 sphere)."""
-        if self.kind == "none":
-            return SphereScene.empty()
-        return SphereScene(self._obs_center.reshape(1, 3).copy(), np.array([self.obstacle_radius]),
-                           self._obs_vel.reshape(1, 3).copy())
+        """The obstacles now, typed: M = 0 (``"none"``), 1 (the single-sphere presets) or 1-4 (``"scene"``)."""
+        return SphereScene(self._centers.copy(), self._radii.copy(), self._velocities())
+
+    def _velocities(self) -> np.ndarray:
+        """(M, 3) m/s now (a stopped intruding sphere has velocity 0)."""
+        return np.where((self._steps < self._stops)[:, None], self._vels, 0.0)
+
+    def _set_spheres(self, centers, radii, velocities, stops=None) -> None:
+        self._centers = np.asarray(centers, np.float64).reshape(-1, 3)
+        self._radii = np.asarray(radii, np.float64).reshape(-1)
+        self._vels = np.asarray(velocities, np.float64).reshape(-1, 3)
+        self._stops = np.full(len(self._radii), np.inf) if stops is None else np.asarray(stops, np.float64)
 
     def arm(self) -> ArmGeometry:
         """The Sawyer arm now: frame origins ``right_l0 .. right_hand`` (8, 3) m and the 7 capsule radii."""
         data = self._mw.data
         return ArmGeometry(np.stack([data.body(n).xpos for n in SAWYER_FRAMES]), _ARM_RADII)
+
+    def arm_clearance(self, cutoff: float = 0.1) -> Clearance:
+        """Exact clearance between the whole robot arm (every geom from ``right_l0`` down: links, wrist, hand,
+        claws and pads, with MuJoCo's own meshes and primitives) and the spheres now (python-fcl; distance exact
+        below ``cutoff`` metres, a lower bound above). The strict-success metric counts its collisions."""
+        if self._arm_shapes is None:
+            self._arm_shapes = BodyShapes(self._mw.model, ARM_ROOT)
+        return self._arm_shapes.clearance(self._mw.data, self._centers, self._radii, cutoff)
 
     # ------------------------------------------------------------------ gym API
     def _obs(self) -> np.ndarray:
@@ -196,9 +230,9 @@ class ReachObstacleEnv(gym.Env):
                 "episode_seed": self.episode_seed}
         ob = self.obstacle_state()
         if ob is not None:
-            d = float(np.linalg.norm(tcp - ob.center))
+            gaps = np.linalg.norm(self._centers - tcp, axis=1) - self._radii
             info.update(obstacle={"center": ob.center, "radius": ob.radius, "velocity": ob.velocity},
-                        clearance=d - ob.radius, collision=d < ob.radius)
+                        clearance=float(gaps.min()), collision=bool((gaps < 0).any()))
         else:
             info.update(obstacle=None, clearance=math.inf, collision=False)
         return info
@@ -214,11 +248,48 @@ class ReachObstacleEnv(gym.Env):
             self._mw.reset()
         self._steps = 0
         self._done, self._started = False, True
-        self._place_obstacle(np.random.default_rng([s, _OBSTACLE_SALT]))
+        if self.kind == "scene":
+            self._place_scene(s)
+        else:
+            self._place_obstacle(np.random.default_rng([s, _OBSTACLE_SALT]))
         return self._obs(), self._info()
 
+    def expert_rollout(self, seed: int, steps: int = _SHADOW_STEPS) -> tuple[np.ndarray, np.ndarray]:
+        """The scripted expert's obstacle-free motion for ``seed`` in a shadow copy of this env: tcp positions
+        (T, 3) m and arm frame origins (T, F, 3) m, step 0 first (this env's state is not touched)."""
+        if self._shadow is None:
+            self._shadow = ReachObstacleEnv("none", terminate_on_success=False)
+        sh = self._shadow
+        o, _ = sh.reset(seed=seed)
+        tcp, frames = [sh.tcp], [sh.arm().points]
+        for _ in range(steps):
+            o, *_ = sh.step(expert_target(o))
+            tcp.append(sh.tcp)
+            frames.append(sh.arm().points)
+        return np.stack(tcp), np.stack(frames)
+
+    def _place_scene(self, seed: int) -> None:
+        tcp, frames = self.expert_rollout(seed)
+        if self._arm_shapes is None:
+            self._arm_shapes = BodyShapes(self._mw.model, ARM_ROOT)
+        data = self._mw.data
+
+        def start_gap(center, radius):  # the real geometry at the start pose (this env was just reset)
+            c = self._arm_shapes.clearance(data, center[None], [radius], cutoff=1.0)
+            return -1.0 if c.collision or c.error else c.distance
+
+        draw = sample_scene(np.random.default_rng([seed, _SCENE_SALT]), tcp, frames, _ARM_RADII, self.goal, self.dt,
+                            self.scene_config, start_gap)
+        self.scene_draw = draw
+        self._set_spheres(draw.centers, draw.radii, draw.velocities, draw.stop_steps)
+
     def _place_obstacle(self, rng: np.random.Generator) -> None:
-        self._obs_vel = np.zeros(3)
+        """The single-sphere presets (``static``, ``dynamic``, ``oncoming``; none for ``"none"``)."""
+        self.scene_draw = None
+        if self.kind == "none":
+            self._set_spheres(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
+            return
+        vel = np.zeros(3)
         start, goal = self.tcp, self.goal
         path = expert_path(start, goal)
         seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
@@ -230,12 +301,13 @@ class ReachObstacleEnv(gym.Env):
         tangent = path[i] - path[i - 1]
         tangent /= max(np.linalg.norm(tangent), 1e-9)
         perp = _random_perpendicular(tangent, rng)
-        self._obs_center = point + perp * rng.uniform(0.0, 0.02)
+        center = point + perp * rng.uniform(0.0, 0.02)
         if self.kind in ("dynamic", "oncoming") and self.obstacle_speed > 0:
             direction = _random_perpendicular(tangent, rng) if self.kind == "dynamic" else -tangent
             t_cross = i * self.dt  # the expert reaches the crossing point after i steps
-            self._obs_vel = direction * self.obstacle_speed
-            self._obs_center = self._obs_center - self._obs_vel * t_cross
+            vel = direction * self.obstacle_speed
+            center = center - vel * t_cross
+        self._set_spheres(center, [self.obstacle_radius], vel)
 
     def step(self, action):
         if self._done:
@@ -253,8 +325,10 @@ class ReachObstacleEnv(gym.Env):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             mw.step(np.concatenate([delta, [0.0]]).astype(np.float32))
+        # spheres move by v dt per step; an intruding sphere only up to its stop (a fraction of its last step)
+        frac = np.clip(self._stops - self._steps, 0.0, 1.0)[:, None]
+        self._centers = self._centers + self._vels * (self.dt if np.all(frac == 1.0) else frac * self.dt)
         self._steps += 1
-        self._obs_center = self._obs_center + self._obs_vel * self.dt
         info = self._info()
         success = bool(info["success"])
         terminated = success and self.terminate_on_success
@@ -273,10 +347,11 @@ class ReachObstacleEnv(gym.Env):
             self._renderer = mujoco.Renderer(mw.model, *self.render_size)
         r = self._renderer
         r.update_scene(mw.data, camera="corner")
-        ob = self.obstacle_state()
-        if ob is not None and r.scene.ngeom < r.scene.maxgeom:
+        for c, rad in zip(self._centers, self._radii, strict=True):
+            if r.scene.ngeom >= r.scene.maxgeom:
+                break
             g = r.scene.geoms[r.scene.ngeom]
-            mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_SPHERE, np.array([ob.radius, 0, 0]), ob.center,
+            mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_SPHERE, np.array([rad, 0, 0]), c,
                                 np.eye(3).ravel(), np.array([0.1, 0.8, 0.2, 0.6], dtype=np.float32))
             r.scene.ngeom += 1
         return np.flipud(r.render()).copy()  # the corner camera renders upside down

@@ -1,0 +1,110 @@
+"""The scene distribution, the exact whole-arm check and the smoothness metrics (issue #10)."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from radp_bench.envs import ReachObstacleEnv
+from radp_bench.envs.scenes import SceneConfig
+from radp_bench.rollout import ExpertController, jerk_stats, rollout
+from radp_bench.task import get_task
+from radp_guide.collision import RigidShapes, Shape
+
+warnings.filterwarnings("ignore")
+
+
+@pytest.fixture(scope="module")
+def env():
+    return ReachObstacleEnv("scene")
+
+
+def test_scenes_are_seeded_and_follow_the_distribution(env):
+    other = ReachObstacleEnv("scene")
+    cfg = SceneConfig()
+    counts, places, motions = set(), set(), set()
+    for s in range(12):
+        env.reset(seed=s)
+        other.reset(seed=s)
+        a, b = env.scene_draw, other.scene_draw
+        np.testing.assert_array_equal(a.centers, b.centers)
+        np.testing.assert_array_equal(a.radii, b.radii)
+        assert cfg.n_min <= len(a.radii) <= cfg.n_max
+        assert ((a.radii >= 0.03) & (a.radii <= 0.10)).all()
+        # the goal stays reachable: every sphere's surface >= 3 cm from the goal at every step of the episode
+        centres = a.positions(np.arange(501), env.dt)
+        assert (np.linalg.norm(centres - env.goal, axis=-1) - a.radii).min() >= 0.03 - 1e-12
+        info = env._info()
+        assert info["clearance"] > 0.0 and not info["collision"] and not env.arm_clearance().collision
+        counts.add(len(a.radii))
+        places.update(a.placements)
+        motions.update(a.motions)
+    assert len(counts) >= 3 and places == {"path", "goal", "sweep"} and motions == {"static", "crossing", "oncoming",
+                                                                                   "intruding"}
+
+
+def test_intruding_spheres_stop_and_the_env_moves_spheres_as_drawn(env):
+    for s in range(40):
+        env.reset(seed=s)
+        if "intruding" in env.scene_draw.motions:
+            break
+    k = env.scene_draw.motions.index("intruding")
+    stop = env.scene_draw.stop_steps[k]
+    hold = env.tcp
+    for _ in range(int(math.ceil(stop)) + 5):
+        env.step(hold)
+    np.testing.assert_allclose(env.scene().centers, env.scene_draw.positions(env._steps, env.dt), atol=1e-9)
+    assert np.all(env.scene().velocities[k] == 0.0)
+
+
+def test_presets_are_single_spheres():
+    for kind in ("static", "dynamic", "oncoming"):
+        e = ReachObstacleEnv(kind)
+        e.reset(seed=3)
+        assert len(e.scene()) == 1 and e.scene().radii[0] == 0.05
+
+
+def test_whole_arm_check_sees_fingers_the_capsules_miss():
+    e = ReachObstacleEnv("none")
+    e.reset(seed=0)
+    pad = e.mujoco_env.data.body("rightpad").xpos.copy()
+    e._set_spheres(pad[None], [0.01], np.zeros((1, 3)))
+    assert e.arm_clearance().collision  # a 1 cm sphere on a finger pad
+    arm = e.arm()
+    from radp_guide.collision import arm_clearance
+    assert not arm_clearance(arm.points, arm.radii, pad[None], [0.01]).collision  # the capsules end at the wrist
+    e._set_spheres((pad + [0.0, 0.0, -0.5])[None], [0.01], np.zeros((1, 3)))
+    c = e.arm_clearance()
+    assert not c.collision and c.distance >= 0.1  # far: a lower bound of at least the cutoff
+
+
+def test_rigid_shapes_match_analytic_distances():
+    box = Shape("box", (np.array([0.1, 0.2, 0.3]),), bound=float(np.linalg.norm([0.1, 0.2, 0.3])))
+    cube = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * 0.05
+    from scipy.spatial import ConvexHull
+    hull = ConvexHull(cube)
+    convex = Shape("convex", (cube, hull.simplices), bound=float(np.linalg.norm([0.05] * 3)))
+    shapes = RigidShapes([box, convex])
+    pos = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    rot = np.stack([np.eye(3)] * 2)
+    c = shapes.clearance(pos, rot, [[0.0, 0.0, 0.5]], [0.05], cutoff=1.0)
+    assert c.distance == pytest.approx(0.5 - 0.3 - 0.05, abs=1e-6) and c.pair == (0, 0)
+    c = shapes.clearance(pos, rot, [[1.0, 0.15, 0.0]], [0.05], cutoff=1.0)
+    assert c.distance == pytest.approx(0.15 - 0.05 - 0.05, abs=1e-5)  # GJK tolerance and c.pair == (1, 0)
+    assert shapes.clearance(pos, rot, [[1.0, 0.0, 0.0]], [0.01]).collision
+
+
+def test_jerk_of_a_cubic_is_six_and_the_rollout_reports_smoothness_and_strict_failures():
+    dt = 0.1
+    t = np.arange(10) * dt
+    path = np.stack([t**3, np.zeros_like(t), np.zeros_like(t)], axis=1)
+    mean, p95 = jerk_stats(path, dt)
+    assert mean == pytest.approx(6.0) and p95 == pytest.approx(6.0)
+    assert all(math.isnan(x) for x in jerk_stats(path[:3], dt))
+    task = get_task("reach-v3")
+    envs = [task.make_env("static") for _ in range(2)]
+    res = rollout(task, envs, [0, 1], ExpertController(task))
+    for r in res:  # the expert drives straight through the sphere on its path
+        assert r.strict_failure == "tcp collision" and not r.strict_success
+        assert 50 < r.jerk_mean < 500 and 0 < r.max_target_change <= 0.02
