@@ -174,8 +174,9 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
     controller = SamplerController(None)
 
     def bind(envs, obs):  # after the reset: the scenes set the number of spheres and their radii
+        arms = (lambda: [env.arm_linearization() for env in envs]) if cfg.guide.arm else None
         guide = SceneGuide(cfg.guide, task, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
-                           level_weight=policy.noise.signal_rate)
+                           level_weight=policy.noise.signal_rate, arms=arms)
         controller.sampler = make_sampler(method.sampler(True), policy, guide=guide.term, step=step,
                                           seed=cfg.sampler_seed, gradient=cfg.gradient)
         return guide
@@ -253,6 +254,12 @@ class EvalConfig:
     """obstacle guide, see radp_bench.guides.GuideSpec (the same for every method)"""
     level_weight: LevelWeight = LevelWeight.SIGNAL
     """weight each action's guidance cost by sqrt(alpha_bar) of its noise level (uniform, so inert, for DP)"""
+    arm_guide: bool = False
+    """also keep the whole arm clear (ArmRepel through the arm's linearised kinematics; GuideSpec.arm)"""
+    arm_margin: float = 0.03
+    """metres: the arm term's hinge margin"""
+    arm_weight: float = 1.0
+    """the arm term's weight"""
     batch: int = 50
     """environments simulated in lock-step (the samplers are batched)"""
     out: Path = Path("runs/eval.json")
@@ -326,7 +333,8 @@ def run_eval(cfg: EvalConfig) -> dict:
     checkpoints = {"radp": cfg.radp_checkpoint, "dp": cfg.dp_checkpoint}
     policies = {m: None if m.checkpoint is None else Policy.from_pretrained(checkpoints[m.checkpoint])
                 for m in cfg.methods}
-    base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, level_weight=cfg.level_weight)
+    arm = dict(arm=cfg.arm_guide, arm_margin=cfg.arm_margin, arm_weight=cfg.arm_weight)
+    base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, level_weight=cfg.level_weight, **arm)
     settings = {m: (base, cfg.eta(m)) for m in cfg.methods}
     tuning = {}
     if cfg.tune_etas:
@@ -338,7 +346,7 @@ def run_eval(cfg: EvalConfig) -> dict:
             for kind in cfg.tune_guides or (cfg.guide,):
                 for form in cfg.tune_forms:
                     for eta in cfg.tune_etas:
-                        spec = GuideSpec(kind=kind, form=form, level_weight=cfg.level_weight)
+                        spec = GuideSpec(kind=kind, form=form, level_weight=cfg.level_weight, **arm)
                         s = [summarize(run_episodes(m, policies[m], val_seeds, RunConfig(
                             obstacle=o, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
                             arm_check=cfg.tune_metric == "strict_success", reference=False), task))[cfg.tune_metric]
@@ -350,7 +358,8 @@ def run_eval(cfg: EvalConfig) -> dict:
             # best summed success; ties go to the smaller eta, then to the earlier setting in the grid
             best = max(range(len(grid)), key=lambda i: (sum(grid[i]["scores"]), -grid[i]["eta"], -i))
             g = grid[best]
-            settings[m] = (GuideSpec(kind=g["guide"], form=g["form"], level_weight=cfg.level_weight), g["eta"])
+            settings[m] = (GuideSpec(kind=g["guide"], form=g["form"], level_weight=cfg.level_weight, **arm),
+                           g["eta"])
             tuning[m.value] = {"validation_seeds": [0, cfg.val_episodes - 1], "obstacles": list(cfg.tune_obstacles),
                                "metric": cfg.tune_metric,
                                "grid": grid, "chosen": _setting_json(*settings[m])}
@@ -378,4 +387,7 @@ def run_eval(cfg: EvalConfig) -> dict:
 
 
 def _setting_json(spec: GuideSpec, eta: float) -> dict:
-    return {"eta": eta, "form": spec.form.value, "guide": spec.kind.value}
+    out = {"eta": eta, "form": spec.form.value, "guide": spec.kind.value}
+    if spec.arm:
+        out.update(arm=True, arm_margin=spec.arm_margin, arm_weight=spec.arm_weight)
+    return out

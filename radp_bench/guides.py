@@ -16,8 +16,8 @@ from enum import StrEnum
 import numpy as np
 import torch
 
-from radp_bench.task import SphereScene, Task
-from radp_guide import Repel, RepelPath, RepelSwept, Spheres, Term
+from radp_bench.task import ArmLinearization, SphereScene, Task
+from radp_guide import ArmRepel, LinearizedArm, Repel, RepelPath, RepelSwept, Spheres, Term
 
 __all__ = ["ObstacleGuide", "RepelForm", "LevelWeight", "GuideSpec", "SceneGuide"]
 
@@ -59,12 +59,19 @@ class GuideSpec:
             next target.
         form: the repulsion's form; margin: metres.
         level_weight: see :class:`LevelWeight`.
+        arm: also keep the whole arm clear (:class:`~radp_guide.arm.ArmRepel` through
+            :class:`~radp_guide.arm.LinearizedArm`: spheres enclosing every arm geom, moved with the planned
+            targets by the arm's linearised kinematics, refreshed every tick from the environment's
+            ``arm_linearization()``); arm_margin: metres of that term's hinge; arm_weight: its weight.
     """
 
     kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT
     form: RepelForm = RepelForm.METRIC
     margin: float = 0.05
     level_weight: LevelWeight = LevelWeight.SIGNAL
+    arm: bool = False
+    arm_margin: float = 0.03
+    arm_weight: float = 1.0
 
     def __post_init__(self) -> None:
         for name, enum in (("kind", ObstacleGuide), ("form", RepelForm), ("level_weight", LevelWeight)):
@@ -73,8 +80,9 @@ class GuideSpec:
             except ValueError:
                 raise ValueError(f"GuideSpec.{name} must be one of {[e.value for e in enum]}, "
                                  f"got {getattr(self, name)!r}") from None
-        if not (np.isfinite(self.margin) and self.margin > 0):
-            raise ValueError(f"GuideSpec.margin must be > 0 metres, got {self.margin}")
+        for name in ("margin", "arm_margin", "arm_weight"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"GuideSpec.{name} must be a finite number > 0, got {getattr(self, name)}")
 
 
 def _stack_scenes(scenes: Sequence[SphereScene], M: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -95,15 +103,20 @@ class SceneGuide:
         spec: the guide; task: gives the observation parts; scenes: the B environments' scenes at reset (their
         largest sphere count sets M); dt: seconds per control step; max_speed: the end-effector's max speed per
         axis (m/s, the sight line's travel speed); level_weight: ``levels (B, H) -> (B, H)`` weights, used when
-        ``spec.level_weight`` is ``SIGNAL``.
+        ``spec.level_weight`` is ``SIGNAL``; arms: with ``spec.arm``, a function returning the B environments'
+        :class:`~radp_bench.task.ArmLinearization` now (called at construction and every :meth:`update`).
 
     Attributes:
         term: the DSL expression (a :class:`~radp_guide.algebra.Term`), the samplers' ``guide``.
     """
 
     def __init__(self, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], dt: float, max_speed: float,
-                 level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None):
+                 level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                 arms: Callable[[], Sequence[ArmLinearization]] | None = None):
         self.spec, self.task = spec, task
+        if spec.arm and arms is None:
+            raise ValueError("GuideSpec.arm needs the environments' arm_linearization (arms=)")
+        self.arms = arms if spec.arm else None
         self.B, self.M = len(scenes), max(1, max(len(s) for s in scenes))
         c, r, v = _stack_scenes(scenes, self.M)
         sph = Spheres(torch.tensor(c, dtype=torch.float32), torch.tensor(r, dtype=torch.float32),
@@ -115,11 +128,22 @@ class SceneGuide:
             term = term + RepelSwept(sph, **kw)
         elif spec.kind is K.POINT_SIGHT:
             term = term + RepelSwept(sph, anchor=torch.zeros(self.B, 3), anchor_speed=max_speed, **kw)
+        if self.arms is not None:
+            term = term + ArmRepel(sph, LinearizedArm(**self._arm_data()), margin=spec.arm_margin,
+                                   omega=spec.arm_weight, name="arm")
         if spec.level_weight is LevelWeight.SIGNAL:
             if level_weight is None:
                 raise ValueError("GuideSpec.level_weight='signal' needs the policy's signal rate (level_weight=)")
             term = term * level_weight
         self.term = term
+
+    def _arm_data(self) -> dict[str, torch.Tensor]:
+        arms = list(self.arms())
+        f32 = torch.float32
+        return {"base": torch.tensor(np.stack([a.centers for a in arms]), dtype=f32),
+                "gains": torch.tensor(np.stack([a.gains for a in arms]), dtype=f32),
+                "tcp": torch.tensor(np.stack([a.tcp for a in arms]), dtype=f32),
+                "radii": torch.tensor(np.stack([a.radii for a in arms]), dtype=f32)}
 
     def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
         """Write the scenes of the B environments and, per kind, the ee or the goal of obs (B, Do) into the slots."""
@@ -130,3 +154,7 @@ class SceneGuide:
             self.term.update(current=torch.as_tensor(self.task.part(obs, "ee"), dtype=torch.float32))
         elif self.spec.kind is ObstacleGuide.POINT_SIGHT:
             self.term.update(anchor=torch.as_tensor(self.task.part(obs, "goal"), dtype=torch.float32))
+        if self.arms is not None:
+            arm = self._arm_data()
+            arm["arm_radii"] = arm.pop("radii")
+            self.term.update(**arm)

@@ -16,7 +16,8 @@ from typing import ClassVar, Protocol
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["SphereScene", "ArmGeometry", "TaskEnv", "Task", "register_task", "get_task", "task_names", "TASKS"]
+__all__ = ["SphereScene", "ArmGeometry", "ArmLinearization", "TaskEnv", "Task", "register_task", "get_task",
+           "task_names", "TASKS"]
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,21 @@ class SphereScene:
 
 
 @dataclass(frozen=True)
+class ArmLinearization:
+    """The arm as K spheres, linearised about its configuration now (what ``LinearizedArm`` needs).
+
+    Attributes:
+        centers: (K, 3) m now; radii: (K,) m; gains: (K, 3, 3), sphere displacement per tcp displacement;
+        tcp: (3,) m now.
+    """
+
+    centers: np.ndarray
+    radii: np.ndarray
+    gains: np.ndarray
+    tcp: np.ndarray
+
+
+@dataclass(frozen=True)
 class ArmGeometry:
     """The arm as capsules: ``points`` (F, 3) metres, consecutive points joined by capsules of ``radii`` (F-1,) m."""
 
@@ -64,6 +80,7 @@ class TaskEnv(Protocol):
 
     Optionally ``arm_clearance() -> radp_guide.collision.Clearance``: the exact clearance of the whole arm (links,
     hand, fingers) from the spheres now; the rollout's strict-success metric uses it, or ``arm()``'s capsules.
+    And optionally ``arm_linearization() -> ArmLinearization``, for arm-aware guidance (``GuideSpec(arm=True)``).
     """
 
     dt: float

@@ -6,6 +6,8 @@ Depends on torch (and pytorch-kinematics / python-fcl for the arm); never import
 from radp_guide.step import GuidanceStepConfig, StepResult, guidance_step
 from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obstacles, motion, targets
     AccelLimit,
+    ArmRepel,
+    LinearizedArm,
     Repel,
     RepelPath,
     RepelSwept,
@@ -17,6 +19,7 @@ from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obst
     Through,
     Waypoint,
     WorkspaceBox,
+    dls_gains,
 )
 
 
@@ -29,7 +32,8 @@ def __getattr__(name):  # FK pulls in pytorch-kinematics and MetaWorld's assets:
 
 
 __all__ = [
-    "AccelLimit", "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "Repel", "RepelPath", "RepelSwept",
+    "AccelLimit", "ArmRepel", "LinearizedArm", "dls_gains",
+    "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "Repel", "RepelPath", "RepelSwept",
     "Scaled", "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Waypoint", "WorkspaceBox",
     "guidance_step", "sawyer_chain",
 ]

@@ -22,8 +22,8 @@ import os
 import torch
 
 from radp_guide._checks import integer, positive
-from radp_guide.algebra import Term
-from radp_guide.geometry import Spheres, dist, squared_hinge
+from radp_guide.arm import ArmRepel
+from radp_guide.geometry import Spheres
 
 __all__ = [
     "SAWYER_JOINTS", "SAWYER_FRAMES", "SAWYER_SEGMENTS", "sawyer_mjcf", "sawyer_chain", "ForwardKinematics",
@@ -123,57 +123,45 @@ def segment_spheres(points: torch.Tensor, n: int) -> torch.Tensor:
     return (a + (b - a) * t).flatten(-3, -2)
 
 
-class JointCollision(Term):
+class _FKSpheres:
+    """The arm's collision spheres of a joint trajectory: q (B, H, J) rad -> centres (B, H, S, 3), radii (1, 1, S)."""
+
+    def __init__(self, fk: ForwardKinematics, segments, n: int):
+        self.fk, self.n, self.in_dim = fk, n, fk.in_dim
+        self.frames = (segments[0][0], *(s[1] for s in segments))
+        self.link_radii = torch.tensor([s[2] for s in segments]).repeat_interleave(n)
+
+    def __call__(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        pts = self.fk.positions(q, self.frames)
+        return segment_spheres(pts, self.n), self.link_radii.to(q).view(1, 1, -1)
+
+
+class JointCollision(ArmRepel):
     """Keep the whole arm clear of obstacle spheres, for joint-space trajectories (B, H, 7) radians.
 
     FK maps each configuration to the arm's collision spheres (see the module docstring), and each pair
     (arm sphere i, obstacle j) costs ``omega * (relu(margin - s_ij) / margin)^2`` with the signed distance
-    ``s_ij = ||p_i - c_j|| - r_i - R_j`` (metres). Slots ``centers``, ``radii``, ``velocities`` update the
-    obstacles.
+    ``s_ij = ||p_i - c_j|| - r_i - R_j`` (metres): :class:`~radp_guide.arm.ArmRepel` with a forward-kinematics
+    map. Slots ``centers``, ``radii``, ``velocities`` update the obstacles.
 
     Args:
         obstacles: :class:`~radp_guide.terms.Spheres`; fk: :class:`ForwardKinematics` (Sawyer by default);
         margin: metres; omega: weight; spheres_per_segment: >= 2; segments: (from, to, radius) triples.
     """
 
-    slots = ("centers", "radii", "velocities")
-
     def __init__(self, obstacles: Spheres, fk: ForwardKinematics | None = None, margin: float = 0.05,
                  omega: float = 1.0, spheres_per_segment: int = 3, segments=SAWYER_SEGMENTS, name: str | None = None):
-        super().__init__(name)
         if not isinstance(obstacles, Spheres):
             raise ValueError(f"JointCollision needs a Spheres obstacle set, got {type(obstacles).__name__}")
-        self.obstacles = obstacles
-        self.margin = positive(margin, "margin", "metres")
-        self.omega = positive(omega, "omega", "dimensionless")
-        spheres_per_segment = integer(spheres_per_segment, "spheres_per_segment", low=2)
-        self.fk = fk or ForwardKinematics()
-        self.dim = self.fk.in_dim
-        self.frames = (segments[0][0], *(s[1] for s in segments))
-        self.n = spheres_per_segment
-        self.link_radii = torch.tensor([s[2] for s in segments]).repeat_interleave(spheres_per_segment)
-
-    def _set(self, key, value):
-        self.obstacles.set(**{key: value})
-
-    def _set_many(self, values):
-        self.obstacles.set(**values)  # validated together (the number of spheres may change)
-
-    def _snapshot(self):
-        mine, spheres = super()._snapshot(), self.obstacles.snapshot()
-        return lambda: (mine(), spheres())
-
-    def _slot_values(self):
-        return self.obstacles.fields()
+        positive(margin, "margin", "metres")
+        positive(omega, "omega", "dimensionless")
+        n = integer(spheres_per_segment, "spheres_per_segment", low=2)
+        fk = fk or ForwardKinematics()
+        super().__init__(obstacles, _FKSpheres(fk, segments, n), margin=margin, omega=omega,
+                         name=name or "joint_collision")
+        self.fk, self.n, self.frames, self.link_radii = fk, n, self.arm.frames, self.arm.link_radii
 
     def arm_spheres(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """q (B, H, J) -> centres (B, H, S, 3) metres and radii (S,) metres of the arm's spheres."""
-        pts = self.fk.positions(q, self.frames)
-        return segment_spheres(pts, self.n), self.link_radii.to(q)
-
-    def _cost(self, traj):
-        B, H, _ = traj.shape
-        p, r = self.arm_spheres(traj)  # (B, H, S, 3), (S,)
-        c, R = self.obstacles.predicted(H, traj)  # (b, H, M, 3), (b, 1, M)
-        s = dist(p.unsqueeze(3), c.unsqueeze(2)) - r.view(1, 1, -1, 1) - R.unsqueeze(2)
-        return self.omega * squared_hinge(self.margin - s, self.margin).sum((-1, -2))
+        p, r = self.arm(q)
+        return p, r.reshape(-1)

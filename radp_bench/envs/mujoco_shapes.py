@@ -14,7 +14,7 @@ from scipy.spatial import ConvexHull
 
 from radp_guide.collision import Clearance, RigidShapes, Shape
 
-__all__ = ["BodyShapes"]
+__all__ = ["BodyShapes", "enclosing_spheres"]
 
 _T = mujoco.mjtGeom
 
@@ -52,6 +52,40 @@ def _shape(model, g: int) -> Shape | None:
     if t == _T.mjGEOM_SPHERE:
         return Shape("sphere", (size[0],), bound, name)
     return None  # planes, height fields, ellipsoids: not part of an arm
+
+
+def _extents(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
+    """(offset (3,), half extents (3,)) of a shape's box in its own frame."""
+    p = shape.params
+    if shape.kind in ("convex", "mesh"):
+        v = np.asarray(p[0])
+        lo, hi = v.min(0), v.max(0)
+        return (lo + hi) / 2, (hi - lo) / 2
+    if shape.kind == "box":
+        return np.zeros(3), np.asarray(p[0], np.float64)
+    if shape.kind in ("cylinder", "capsule"):
+        r, h = float(p[0]), float(p[1])
+        return np.zeros(3), np.array([r, r, h + (r if shape.kind == "capsule" else 0.0)])
+    r = float(p[0])
+    return np.zeros(3), np.array([r, r, r])
+
+
+def enclosing_spheres(shape: Shape, max_per_shape: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Spheres that together enclose a shape: centres (n, 3) in its frame (m) and radii (n,) m.
+
+    The shape's box is cut into n equal slabs along its longest axis (n ~ length / cross-section, at most
+    ``max_per_shape``); each slab is enclosed by the sphere through its corners. Conservative: a point inside the
+    shape is inside some sphere.
+    """
+    offset, half = _extents(shape)
+    axis = int(np.argmax(half))
+    long, cross = half[axis], float(np.linalg.norm(np.delete(half, axis)))
+    n = int(np.clip(np.ceil(long / max(cross, 0.01)), 1, max_per_shape))
+    s = long / n
+    t = -long + s * (2 * np.arange(n) + 1)
+    centres = np.tile(offset, (n, 1))
+    centres[:, axis] += t
+    return centres, np.full(n, float(np.hypot(cross, s)))
 
 
 class BodyShapes:

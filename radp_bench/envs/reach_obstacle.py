@@ -37,10 +37,12 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
+import torch
 
-from radp_bench.envs.mujoco_shapes import BodyShapes
+from radp_bench.envs.mujoco_shapes import BodyShapes, enclosing_spheres
 from radp_bench.envs.scenes import SceneConfig, SceneDraw, sample_scene
-from radp_bench.task import ArmGeometry, SphereScene, Task, register_task
+from radp_bench.task import ArmGeometry, ArmLinearization, SphereScene, Task, register_task
+from radp_guide.arm import dls_gains
 from radp_guide.collision import Clearance
 from radp_guide.kinematics import SAWYER_FRAMES, SAWYER_SEGMENTS
 
@@ -157,7 +159,8 @@ class ReachObstacleEnv(gym.Env):
         self._steps = 0
         self.scene_config = scene or SceneConfig()
         self._shadow: ReachObstacleEnv | None = None
-        self._arm_shapes: BodyShapes | None = None  # the expert's obstacle-free rollout, for scene placement
+        self._arm_shapes: BodyShapes | None = None
+        self._arm_spheres = None  # the expert's obstacle-free rollout, for scene placement
         self._set_spheres(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
         self.scene_draw: SceneDraw | None = None
         self.episode_seed: int | None = None
@@ -218,6 +221,38 @@ class ReachObstacleEnv(gym.Env):
         if self._arm_shapes is None:
             self._arm_shapes = BodyShapes(self._mw.model, ARM_ROOT)
         return self._arm_shapes.clearance(self._mw.data, self._centers, self._radii, cutoff)
+
+    def arm_linearization(self, damping: float = 0.01) -> ArmLinearization:
+        """The arm as spheres, linearised about the current joint configuration (for :class:`~radp_guide.arm.
+        LinearizedArm`): sphere centres now (K, 3) m enclosing every arm geom (:func:`enclosing_spheres`), their
+        radii (K,) m, the tcp now (3,) m, and gains (K, 3, 3) = the spheres' Jacobians times a damped
+        least-squares inverse of the tcp's Jacobian with the hand's orientation held (MuJoCo ``mj_jac``)."""
+        import mujoco
+
+        m, d = self._mw.model, self._mw.data
+        if self._arm_spheres is None:
+            if self._arm_shapes is None:
+                self._arm_shapes = BodyShapes(m, ARM_ROOT)
+            local, radii, geoms = [], [], []
+            for g, shape in zip(self._arm_shapes.geom_ids, self._arm_shapes.shapes.shapes, strict=True):
+                c, r = enclosing_spheres(shape)
+                local.append(c)
+                radii.append(r)
+                geoms += [int(g)] * len(r)
+            dofs = np.array([m.jnt_dofadr[m.joint(f"right_j{i}").id] for i in range(7)])
+            self._arm_spheres = (np.concatenate(local), np.concatenate(radii), np.array(geoms), dofs)
+        local, radii, geoms, dofs = self._arm_spheres
+        centres = np.einsum("kij,kj->ki", d.geom_xmat[geoms].reshape(-1, 3, 3), local) + d.geom_xpos[geoms]
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        point_jac = np.empty((len(radii), 3, 7))
+        for k, (c, g) in enumerate(zip(centres, geoms, strict=True)):
+            mujoco.mj_jac(m, d, jp, None, c, int(m.geom_bodyid[g]))
+            point_jac[k] = jp[:, dofs]
+        tcp = self.tcp
+        mujoco.mj_jac(m, d, jp, jr, tcp, m.body("hand").id)
+        tcp_jac = np.concatenate([jp[:, dofs], jr[:, dofs]])
+        gains = dls_gains(torch.from_numpy(point_jac)[None], torch.from_numpy(tcp_jac)[None], damping)[0].numpy()
+        return ArmLinearization(centres, radii.copy(), gains, tcp)
 
     # ------------------------------------------------------------------ gym API
     def _obs(self) -> np.ndarray:

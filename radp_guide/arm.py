@@ -1,0 +1,144 @@
+"""Whole-arm repulsion: a set of arm spheres placed by a map from the trajectory, kept clear of obstacle spheres.
+
+:class:`ArmRepel` charges every pair (arm sphere k, obstacle j) at every horizon step h with the compact-support
+hinge on their surface gap ``s_hkj = ||p_hk - c_hj|| - r_k - R_j`` (metres)::
+
+    cost_h = omega * sum_kj (relu(margin - s_hkj) / margin)^2
+
+where the arm map gives the arm spheres ``p (B, H, K, 3)`` and radii ``r`` for a trajectory. Two maps:
+
+- :class:`LinearizedArm`, for a Cartesian (end-effector) policy: the arm spheres move linearly with the planned
+  end-effector targets, ``p_hk = base_k + G_k (x_h - tcp)``, where ``G_k`` (3, 3) is the arm's Jacobian at the
+  sphere times a damped-least-squares inverse of the end-effector's Jacobian at the current joint configuration
+  (:func:`dls_gains`): the first-order answer to "where is this piece of the arm when the end-effector is
+  there". The environment refreshes ``base``, ``gains`` and ``tcp`` every tick (slots).
+- forward kinematics of a joint-space trajectory (:class:`radp_guide.kinematics.JointCollision`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from radp_guide._checks import as_data, positive
+from radp_guide.algebra import Term
+from radp_guide.geometry import Spheres, dist, squared_hinge
+
+__all__ = ["ArmRepel", "LinearizedArm", "dls_gains"]
+
+_SPHERE_SLOTS = ("centers", "radii", "velocities")
+
+
+def dls_gains(point_jacobians: torch.Tensor, tcp_jacobian: torch.Tensor, damping: float = 0.01) -> torch.Tensor:
+    """Gains ``G_k = J_k J6^T (J6 J6^T + damping^2 I)^-1 [:, :3]`` (B, K, 3, 3).
+
+    Args:
+        point_jacobians: (B, K, 3, n) positional Jacobians of K arm points w.r.t. the n arm joints (m/rad);
+        tcp_jacobian: (B, 6, n) the end-effector's Jacobian, position rows then orientation rows (a held
+            orientation: its rows ask for zero rotation); damping: metres (the DLS regulariser).
+    """
+    J6 = tcp_jacobian
+    eye = torch.eye(J6.shape[-2], dtype=J6.dtype, device=J6.device)
+    pinv = J6.transpose(-1, -2) @ torch.linalg.inv(J6 @ J6.transpose(-1, -2) + damping**2 * eye)  # (B, n, 6)
+    return point_jacobians @ pinv[..., :3].unsqueeze(1)
+
+
+class LinearizedArm:
+    """Arm sphere centres ``p_hk = base_k + G_k (x_h - tcp)`` for planned end-effector targets x (B, H, 3) m.
+
+    Args:
+        base: (B, K, 3) or (K, 3) sphere centres now (m); gains: (B, K, 3, 3) or (K, 3, 3) (dimensionless,
+        :func:`dls_gains`); tcp: (B, 3) or (3,) the end-effector now (m); radii: (K,) or (B, K) m.
+
+    Slots (refreshed every tick by the environment): ``base``, ``gains``, ``tcp``, ``arm_radii``.
+    """
+
+    in_dim = 3
+    slots = ("base", "gains", "tcp", "arm_radii")
+
+    def __init__(self, base, gains, tcp, radii):
+        self.base = self.gains = self.tcp = self.arm_radii = None
+        self.set(base=base, gains=gains, tcp=tcp, arm_radii=radii)
+
+    def set(self, base=None, gains=None, tcp=None, arm_radii=None) -> None:
+        """Replace any of the fields, validated together (K may change)."""
+        b = self.base if base is None else as_data(base, "base")
+        g = self.gains if gains is None else as_data(gains, "gains")
+        t = self.tcp if tcp is None else as_data(tcp, "tcp")
+        r = self.arm_radii if arm_radii is None else as_data(arm_radii, "arm_radii")
+        if b.ndim not in (2, 3) or b.shape[-1] != 3:
+            raise ValueError(f"base must have shape (K, 3) or (B, K, 3) in metres, got {tuple(b.shape)}")
+        if g.shape[-2:] != (3, 3) or g.shape[:-2] != b.shape[:-1]:
+            raise ValueError(f"gains must have shape {(*b.shape[:-1], 3, 3)} to match base, got {tuple(g.shape)}")
+        if t.shape[-1] != 3 or t.ndim not in (1, 2):
+            raise ValueError(f"tcp must have shape (3,) or (B, 3) in metres, got {tuple(t.shape)}")
+        if r.shape[-1] != b.shape[-2] or r.ndim not in (1, 2) or (r <= 0).any():
+            raise ValueError(f"arm_radii must be (K,) or (B, K) metres > 0 with K={b.shape[-2]}, got {tuple(r.shape)}")
+        self.base, self.gains, self.tcp, self.arm_radii = b, g, t, r
+
+    def fields(self) -> dict:
+        return {"base": self.base, "gains": self.gains, "tcp": self.tcp, "arm_radii": self.arm_radii}
+
+    def __call__(self, traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """traj (B, H, 3) m -> sphere centres (B, H, K, 3) m and radii (B or 1, 1, K) m."""
+        B = traj.shape[0]
+        base, gains = self.base.to(traj), self.gains.to(traj)
+        base = base.unsqueeze(0) if base.ndim == 2 else base  # (b, K, 3)
+        gains = gains.unsqueeze(0) if gains.ndim == 3 else gains  # (b, K, 3, 3)
+        d = traj - self.tcp.to(traj).expand(B, 3).unsqueeze(1)  # (B, H, 3)
+        p = base.unsqueeze(1) + torch.einsum("bkij,bhj->bhki", gains, d)
+        r = self.arm_radii.to(traj)
+        return p, (r.unsqueeze(0) if r.ndim == 1 else r).unsqueeze(1)
+
+
+class ArmRepel(Term):
+    """Keep every arm sphere clear of obstacle spheres (see the module docstring).
+
+    Args:
+        spheres: :class:`~radp_guide.geometry.Spheres` obstacles (slots ``centers``, ``radii``, ``velocities``);
+        arm: a map ``traj (B, H, D) -> (points (B, H, K, 3) m, radii broadcastable to (B, 1, K) m)``, e.g.
+            :class:`LinearizedArm`; its ``slots`` (if any) are this term's slots too;
+        margin: metres; omega: weight (dimensionless).
+    """
+
+    def __init__(self, spheres: Spheres, arm: Callable, margin: float = 0.05, omega: float = 1.0,
+                 name: str | None = None):
+        super().__init__(name)
+        if not isinstance(spheres, Spheres):
+            raise ValueError(f"{type(self).__name__} needs a Spheres obstacle set, got {type(spheres).__name__}")
+        if not callable(arm):
+            raise ValueError(f"arm must be a callable map traj -> (points, radii), got {type(arm).__name__}")
+        self.obstacles, self.arm = spheres, arm
+        self.margin = positive(margin, "margin", "metres")
+        self.omega = positive(omega, "omega", "dimensionless")
+        self.dim = getattr(arm, "in_dim", None)
+        self.slots = (*_SPHERE_SLOTS, *getattr(arm, "slots", ()))
+
+    def _set(self, key, value):
+        self._set_many({key: value})
+
+    def _set_many(self, values):
+        sph = {k: v for k, v in values.items() if k in _SPHERE_SLOTS}
+        mine = {k: v for k, v in values.items() if k not in _SPHERE_SLOTS}
+        if sph:
+            self.obstacles.set(**sph)
+        if mine:
+            self.arm.set(**mine)
+
+    def _snapshot(self):
+        restores = [super()._snapshot(), self.obstacles.snapshot()]
+        if hasattr(self.arm, "fields"):
+            saved = self.arm.fields()
+            restores.append(lambda: self.arm.__dict__.update(saved))
+        return lambda: [r() for r in restores]
+
+    def _slot_values(self):
+        return {**self.obstacles.fields(), **(self.arm.fields() if hasattr(self.arm, "fields") else {})}
+
+    def _cost(self, traj):
+        H = traj.shape[1]
+        p, r = self.arm(traj)  # (B, H, K, 3), (b, 1, K)
+        c, R = self.obstacles.predicted(H, traj)  # (b, H, M, 3), (b, 1, M)
+        s = dist(p.unsqueeze(3), c.unsqueeze(2)) - r.unsqueeze(-1) - R.unsqueeze(2)  # (B, H, K, M)
+        return self.omega * squared_hinge(self.margin - s, self.margin).sum((-1, -2))

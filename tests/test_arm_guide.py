@@ -1,0 +1,82 @@
+"""Arm-aware guidance for the Cartesian policy: ArmRepel through the linearised arm (issue #10)."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from radp_guide import ArmRepel, LinearizedArm, Repel, Spheres, dls_gains
+
+warnings.filterwarnings("ignore")
+D64 = torch.float64
+
+
+def _arm(B=2, K=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    base = torch.rand(B, K, 3, generator=g, dtype=D64) * 0.2
+    gains = torch.eye(3, dtype=D64).expand(B, K, 3, 3) + 0.3 * torch.randn(B, K, 3, 3, generator=g, dtype=D64)
+    tcp = torch.rand(B, 3, generator=g, dtype=D64) * 0.1
+    return LinearizedArm(base, gains, tcp, torch.full((K,), 0.03, dtype=D64))
+
+
+def test_arm_repel_through_the_linearised_arm_passes_gradcheck():
+    sph = Spheres(torch.tensor([[0.1, 0.1, 0.1], [0.05, 0.15, 0.0]], dtype=D64), torch.tensor([0.04, 0.05], dtype=D64))
+    term = ArmRepel(sph, _arm(), margin=0.1)
+    traj = (torch.rand(2, 4, 3, dtype=D64) * 0.2).requires_grad_(True)
+    assert term(traj).gt(0).all()  # the test is not vacuous: the arm is inside the margin
+    assert torch.autograd.gradcheck(lambda x: term(x), (traj,))
+
+
+def test_arm_repel_equals_repel_of_each_arm_sphere():
+    # with unit gains and a zero tcp, arm sphere k sits at traj + base_k: ArmRepel = sum_k Repel(traj + base_k)
+    B, K = 1, 2
+    base = torch.tensor([[[0.0, 0.0, 0.0], [0.02, 0.0, 0.0]]], dtype=D64)
+    arm = LinearizedArm(base, torch.eye(3, dtype=D64).expand(B, K, 3, 3), torch.zeros(B, 3, dtype=D64),
+                        torch.full((K,), 0.01, dtype=D64))
+    sph = Spheres(torch.tensor([[0.05, 0.0, 0.0]], dtype=D64), torch.tensor([0.02], dtype=D64))
+    traj = torch.rand(B, 3, 3, dtype=D64) * 0.05
+    ref = sum(Repel(Spheres(sph.centers, sph.radii + 0.01), margin=0.05)(traj + base[0, k]) for k in range(K))
+    torch.testing.assert_close(ArmRepel(sph, arm, margin=0.05)(traj), ref)
+
+
+def test_dls_gains_are_the_identity_for_the_tcp_itself():
+    J = torch.randn(1, 6, 7, dtype=D64)
+    G = dls_gains(J[:, None, :3], J, damping=1e-6)
+    torch.testing.assert_close(G[0, 0], torch.eye(3, dtype=D64), atol=1e-6, rtol=0)
+
+
+def test_update_reaches_the_arm_slots_and_is_all_or_nothing():
+    sph = Spheres(torch.zeros(1, 3), torch.tensor([0.05]))
+    arm = LinearizedArm(torch.zeros(1, 2, 3), torch.eye(3).expand(1, 2, 3, 3), torch.zeros(1, 3), torch.ones(2) * 0.02)
+    guide = Repel(sph) + ArmRepel(sph, arm)
+    guide.update(base=torch.ones(1, 5, 3), gains=torch.eye(3).expand(1, 5, 3, 3), arm_radii=torch.ones(5) * 0.01)
+    assert arm.base.shape == (1, 5, 3)  # K changed in one call
+    with pytest.raises(ValueError, match="arm_radii"):
+        guide.update(base=torch.zeros(1, 2, 3), gains=torch.eye(3).expand(1, 2, 3, 3), centers=torch.ones(1, 3))
+    assert arm.base.shape == (1, 5, 3) and torch.equal(sph.centers, torch.zeros(1, 3))
+
+
+def test_linearised_arm_predicts_mujoco_after_executing_the_targets():
+    from radp_bench.envs import ReachObstacleEnv
+
+    env = ReachObstacleEnv("none")
+    env.reset(seed=0)
+    before = env.arm_linearization()
+    target = env.tcp + np.array([0.05, 0.08, 0.05])
+    for _ in range(40):
+        env.step(target)
+    after = env.arm_linearization()
+    moved = env.tcp - before.tcp
+    arm = LinearizedArm(torch.tensor(before.centers)[None], torch.tensor(before.gains)[None],
+                        torch.tensor(before.tcp)[None], torch.tensor(before.radii))
+    pred = arm(torch.tensor(env.tcp)[None, None])[0][0, 0].numpy()
+    err = np.linalg.norm(pred - after.centers, axis=1)
+    still = np.linalg.norm(after.centers - before.centers, axis=1)  # the error of assuming the arm stays put
+    m = env.mujoco_env.model
+    hand_bodies = [m.body(n).id for n in ("hand", "rightclaw", "rightpad", "leftclaw", "leftpad")]
+    hand = np.isin(m.geom_bodyid[env._arm_spheres[2]], hand_bodies)  # spheres of the hand and fingers
+    assert hand.sum() >= 5
+    assert np.linalg.norm(moved) > 0.08
+    assert err[hand].max() < 0.005  # hand and fingers: translated with the tcp, to 5 mm
+    assert err.max() < 0.25 * np.linalg.norm(moved) and err.max() < 0.2 * still.max()
