@@ -316,6 +316,10 @@ class EvalConfig:
                 raise ValueError(f"--tune-obstacles {self.tune_obstacles}: task {self.task!r} lacks {missing}")
             if self.tune_metric not in ("success", "strict_success"):
                 raise ValueError(f"--tune-metric must be success or strict_success, got {self.tune_metric!r}")
+        try:
+            GuideSpec(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight)
+        except ValueError as e:
+            raise ValueError(f"--arm-margin/--arm-weight: {e}") from None
         for m in self.methods:
             if m.checkpoint is not None:
                 path = self.radp_checkpoint if m.checkpoint == "radp" else self.dp_checkpoint
@@ -356,7 +360,8 @@ def run_eval(cfg: EvalConfig) -> dict:
                               f"{' '.join(f'{o} {v:.2f}' for o, v in zip(cfg.tune_obstacles, s, strict=True))}",
                               flush=True)
             # best summed success; ties go to the smaller eta, then to the earlier setting in the grid
-            best = max(range(len(grid)), key=lambda i: (sum(grid[i]["scores"]), -grid[i]["eta"], -i))
+            # (rounded: equal success counts must tie, whatever the float sum of their rates)
+            best = max(range(len(grid)), key=lambda i: (round(sum(grid[i]["scores"]), 9), -grid[i]["eta"], -i))
             g = grid[best]
             settings[m] = (GuideSpec(kind=g["guide"], form=g["form"], level_weight=cfg.level_weight, **arm),
                            g["eta"])

@@ -56,6 +56,7 @@ class EpisodeResult:
     jerk_mean: float = math.nan
     jerk_p95: float = math.nan
     max_target_change: float = math.nan
+    arm_collision_part: str = ""  # the arm shape of the first arm collision (e.g. a finger pad's geom)
     reference_path_length: float = math.nan  # the expert's, obstacle-free, same seed (evaluate.run_episodes)
     reference_jerk_mean: float = math.nan
     steps: int = 0
@@ -202,6 +203,8 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
             if arm_check and len(scene):
                 c = _arm_clearance(env, scene)
                 if c is not None and not c.error:
+                    if c.collision and not r.arm_collision_steps:
+                        r.arm_collision_part = c.part or str(c.pair[0])
                     r.arm_collision_steps += int(c.collision)
                     r.min_arm_clearance = min(r.min_arm_clearance, c.distance)
             if on_step is not None:

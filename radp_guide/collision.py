@@ -18,12 +18,14 @@ __all__ = ["Clearance", "sphere_sphere", "capsule_sphere", "arm_clearance", "poi
 class Clearance:
     """distance: metres between the closest pair (0 when in collision, nan when the check failed);
     collision: any overlap; pair: (index into the first set, index into obstacles) of the closest pair;
-    error: fcl's error message when the check failed, else ''."""
+    error: fcl's error message when the check failed, else ''; part: the name of the first set's shape in
+    ``pair`` where it has one (:class:`RigidShapes`)."""
 
     distance: float
     collision: bool
     pair: tuple[int, int] = (-1, -1)
     error: str = ""
+    part: str = ""
 
 
 def _fcl():
@@ -199,9 +201,9 @@ class RigidShapes:
                 sphere = fcl.CollisionObject(fcl.Sphere(float(radii[j])), fcl.Transform(centers[j]))
                 d, hit = _pair(objs[g], sphere)
                 if hit and not best.collision:
-                    best = Clearance(0.0, True, (int(g), int(j)))
+                    best = Clearance(0.0, True, (int(g), int(j)), part=self.shapes[g].name)
                 elif not best.collision and d < best.distance:
-                    best = Clearance(d, False, (int(g), int(j)))
+                    best = Clearance(d, False, (int(g), int(j)), part=self.shapes[g].name)
             return best
         except Exception as e:  # noqa: BLE001 - fcl failures must never reach the control loop
             return Clearance(float("nan"), False, error=f"{type(e).__name__}: {e}")

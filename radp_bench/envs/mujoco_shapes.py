@@ -31,7 +31,8 @@ def _subtree(model, root: int) -> list[int]:
 
 
 def _shape(model, g: int) -> Shape | None:
-    t, size, name = int(model.geom_type[g]), model.geom_size[g].astype(np.float64), model.geom(g).name or f"geom{g}"
+    t, size = int(model.geom_type[g]), model.geom_size[g].astype(np.float64)
+    name = f"{model.body(int(model.geom_bodyid[g])).name}/{model.geom(g).name or g}"  # e.g. "right_l4/22"
     bound = float(model.geom_rbound[g])
     if t == _T.mjGEOM_MESH:
         mid = int(model.geom_dataid[g])

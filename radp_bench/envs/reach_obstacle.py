@@ -313,8 +313,15 @@ class ReachObstacleEnv(gym.Env):
             c = self._arm_shapes.clearance(data, center[None], [radius], cutoff=1.0)
             return -1.0 if c.collision or c.error else c.distance
 
+        shadow = self._shadow  # holding at the goal after the expert's rollout
+
+        def goal_gap(center, radius):
+            shadow._set_spheres(center[None], [radius], np.zeros((1, 3)))
+            c = shadow.arm_clearance(cutoff=1.0)
+            return -1.0 if c.collision or c.error else c.distance
+
         draw = sample_scene(np.random.default_rng([seed, _SCENE_SALT]), tcp, frames, _ARM_RADII, self.goal, self.dt,
-                            self.scene_config, start_gap)
+                            self.scene_config, start_gap, goal_gap)
         self.scene_draw = draw
         self._set_spheres(draw.centers, draw.radii, draw.velocities, draw.stop_steps)
 

@@ -24,7 +24,9 @@ from a shadow rollout of the scripted expert). Per sphere, independently:
 
 The number of spheres is drawn first; then each sphere is rejected and redrawn (up to ``max_tries``) when it
 would make the goal unreachable (its surface comes within ``goal_clearance`` of the goal at any step of the
-episode) or touches the arm or tcp at the start (within ``start_clearance``). Everything is seeded by the episode seed
+episode), touches the arm or tcp at the start (within ``start_clearance``), or would touch the arm holding at
+the goal (capsules while the expert arrives and holds; the real geometry for a sphere that comes to rest).
+Everything is seeded by the episode seed
 (``default_rng([seed, salt])``).
 """
 
@@ -131,7 +133,8 @@ def _capsule_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray
 
 def sample_scene(rng: np.random.Generator, tcp_path: np.ndarray, arm_frames: np.ndarray, arm_radii,
                  goal: np.ndarray, dt: float, cfg: SceneConfig,
-                 start_gap: Callable[[np.ndarray, float], float] | None = None) -> SceneDraw:
+                 start_gap: Callable[[np.ndarray, float], float] | None = None,
+                 goal_gap: Callable[[np.ndarray, float], float] | None = None) -> SceneDraw:
     """Draw a scene (see the module docstring).
 
     Args:
@@ -139,7 +142,8 @@ def sample_scene(rng: np.random.Generator, tcp_path: np.ndarray, arm_frames: np.
         arm_frames: (T, F, 3) m, the arm's frame origins at those steps (consecutive frames joined by capsules of
         ``arm_radii`` (F-1,) m); goal: (3,) m; dt: seconds per step; cfg: :class:`SceneConfig`;
         start_gap: optional exact check ``(center (3,), radius) -> distance (m)`` from a sphere to the robot's real
-        geometry at the start (the capsules of ``arm_frames`` are checked in any case).
+        geometry at the start (the capsules of ``arm_frames`` are checked in any case); goal_gap: the same for
+        the robot holding at the goal (the last pose of ``arm_frames``).
     """
     tcp_path = np.asarray(tcp_path, np.float64)
     arm_frames = np.asarray(arm_frames, np.float64)
@@ -192,15 +196,23 @@ def sample_scene(rng: np.random.Generator, tcp_path: np.ndarray, arm_frames: np.
         return SceneDraw(c[None], np.array([r]), v[None], np.array([stop]), (place,), (motion,))
 
     def valid(sphere: SceneDraw) -> bool:
-        goal_gap = np.linalg.norm(sphere.positions(steps, dt) - goal, axis=-1) - sphere.radii  # (S, 1)
-        if goal_gap.min() < cfg.goal_clearance:
+        gap = np.linalg.norm(sphere.positions(steps, dt) - goal, axis=-1) - sphere.radii  # (S, 1)
+        if gap.min() < cfg.goal_clearance:
             return False
         c = sphere.centers
         start = np.concatenate([_capsule_distance(c, arm_frames[0, :-1], arm_frames[0, 1:]) - arm_radii,
                                 np.linalg.norm(c - tcp_path[0], axis=-1)[:, None]], axis=1)
         if (start - sphere.radii[:, None]).min() < cfg.start_clearance:
             return False
-        return start_gap is None or start_gap(c[0], float(sphere.radii[0])) >= cfg.start_clearance
+        if start_gap is not None and start_gap(c[0], float(sphere.radii[0])) < cfg.start_clearance:
+            return False
+        # the arm must fit at the goal: clear of the sphere while the expert would arrive and hold there
+        late = sphere.positions(np.arange(t_goal, t_goal + 41, 5, dtype=np.float64), dt)[:, 0]  # (9, 3)
+        at_goal = _capsule_distance(late, arm_frames[-1, :-1], arm_frames[-1, 1:]) - arm_radii
+        if (at_goal - sphere.radii[0]).min() < cfg.goal_clearance:
+            return False
+        rest = late[-1] if sphere.motions[0] in ("static", "intruding") else None
+        return rest is None or goal_gap is None or goal_gap(rest, float(sphere.radii[0])) >= cfg.goal_clearance
 
     n = int(rng.integers(cfg.n_min, cfg.n_max + 1))
     spheres = []
