@@ -71,6 +71,7 @@ class RunConfig:
         gradient: guidance gradient mode; sampler_seed: the sampler's noise seed.
         batch: environments in lock-step; arm_check: count arm collisions (fcl); record: keep trajectories.
         reference: also run the expert obstacle-free on the same seeds, for path-length and jerk ratios.
+        max_action_change: the samplers' slew-rate limit of the executed action (m per tick; None: off).
     """
 
     obstacle: str = "none"
@@ -84,6 +85,7 @@ class RunConfig:
     arm_check: bool = True
     record: bool = False
     reference: bool = True
+    max_action_change: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.obstacle_speed) and self.obstacle_speed >= 0):
@@ -91,6 +93,9 @@ class RunConfig:
         if not isinstance(self.batch, int) or self.batch < 1:
             raise ValueError(f"batch must be an int >= 1 (environments in lock-step), got {self.batch!r}")
         GuidanceStepConfig(eta=self.eta, max_norm=self.max_norm)  # validates both
+        mc = self.max_action_change
+        if mc is not None and not (math.isfinite(mc) and mc > 0):
+            raise ValueError(f"max_action_change must be None or a finite number > 0 m per tick, got {mc}")
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -169,7 +174,7 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
     step = GuidanceStepConfig(eta=cfg.eta, max_norm=cfg.max_norm)
     if not guided:
         sampler = make_sampler(method.sampler(False), policy, step=step, seed=cfg.sampler_seed,
-                               gradient=cfg.gradient)
+                               gradient=cfg.gradient, max_action_change=cfg.max_action_change)
         return rollout(task, envs, seeds, SamplerController(sampler), **opts)
     controller = SamplerController(None)
 
@@ -178,7 +183,8 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
         guide = SceneGuide(cfg.guide, task, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
                            level_weight=policy.noise.signal_rate, arms=arms)
         controller.sampler = make_sampler(method.sampler(True), policy, guide=guide.term, step=step,
-                                          seed=cfg.sampler_seed, gradient=cfg.gradient)
+                                          seed=cfg.sampler_seed, gradient=cfg.gradient,
+                                          max_action_change=cfg.max_action_change)
         return guide
 
     return rollout(task, envs, seeds, controller, guide=bind, **opts)
@@ -260,6 +266,8 @@ class EvalConfig:
     """metres: the arm term's hinge margin"""
     arm_weight: float = 1.0
     """the arm term's weight"""
+    max_action_change: float | None = None
+    """slew-rate limit of the executed action, metres per tick (None: off)"""
     batch: int = 50
     """environments simulated in lock-step (the samplers are batched)"""
     out: Path = Path("runs/eval.json")
@@ -316,6 +324,9 @@ class EvalConfig:
                 raise ValueError(f"--tune-obstacles {self.tune_obstacles}: task {self.task!r} lacks {missing}")
             if self.tune_metric not in ("success", "strict_success"):
                 raise ValueError(f"--tune-metric must be success or strict_success, got {self.tune_metric!r}")
+        if self.max_action_change is not None and not (math.isfinite(self.max_action_change)
+                                                       and self.max_action_change > 0):
+            raise ValueError(f"--max-action-change must be > 0 metres per tick, got {self.max_action_change}")
         try:
             GuideSpec(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight)
         except ValueError as e:
@@ -353,7 +364,8 @@ def run_eval(cfg: EvalConfig) -> dict:
                         spec = GuideSpec(kind=kind, form=form, level_weight=cfg.level_weight, **arm)
                         s = [summarize(run_episodes(m, policies[m], val_seeds, RunConfig(
                             obstacle=o, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
-                            arm_check=cfg.tune_metric == "strict_success", reference=False), task))[cfg.tune_metric]
+                            arm_check=cfg.tune_metric == "strict_success", reference=False,
+                            max_action_change=cfg.max_action_change), task))[cfg.tune_metric]
                             for o in cfg.tune_obstacles]
                         grid.append({"guide": kind.value, "form": form.value, "eta": eta, "scores": s})
                         print(f"[tune] {m.value} {kind.value} {form.value} eta={eta}: "
@@ -371,6 +383,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     test_seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
     summary: dict = {"task": cfg.task, "test_seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
                      "obstacle_speed": cfg.obstacle_speed, "level_weight": cfg.level_weight.value,
+                     "max_action_change": cfg.max_action_change,
                      "settings": {m.value: _setting_json(*settings[m]) for m in cfg.methods}, "tuning": tuning,
                      "results": {}}
     episodes = []
@@ -378,7 +391,8 @@ def run_eval(cfg: EvalConfig) -> dict:
         spec, eta = settings[m]
         for kind in cfg.obstacles:
             rs = run_episodes(m, policies[m], test_seeds, RunConfig(
-                obstacle=kind, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch), task)
+                obstacle=kind, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
+                max_action_change=cfg.max_action_change), task)
             s = summary["results"][f"{m.value}/{kind}"] = summarize(rs)
             print(f"[test] {m.value:<14}{kind:<9} strict {s['strict_success']:.2f} "
                   f"[{s['strict_success_ci95'][0]:.2f}, {s['strict_success_ci95'][1]:.2f}] (tcp "

@@ -41,8 +41,10 @@ class QueueSampler(SamplerBase):
     """
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
-                 seed: int = 0, gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None):
-        super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits)
+                 seed: int = 0, gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None,
+                 max_action_change: float | None = None):
+        super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits,
+                         max_action_change=max_action_change)
         self.queue: torch.Tensor | None = None
         self.levels: torch.Tensor | None = None
 

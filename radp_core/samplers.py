@@ -28,7 +28,8 @@ SAMPLERS = tuple(s.value for s in SamplerName)
 
 def make_sampler(name: SamplerName | str, policy: Policy, guide: Guide | None = None,
                  step: GuidanceStepConfig | None = None, action_horizon: int = 8, seed: int = 0,
-                 gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None) -> SamplerBase:
+                 gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None,
+                 max_action_change: float | None = None) -> SamplerBase:
     """Build a sampler by name: ``"radp"`` (queue, guided when ``guide`` is given), ``"dp"`` (unguided
     baseline, ``guide`` ignored) or ``"guided-dp"`` (DP with guidance at every DDIM step)."""
     try:
@@ -36,11 +37,12 @@ def make_sampler(name: SamplerName | str, policy: Policy, guide: Guide | None = 
     except ValueError:
         raise ValueError(f"unknown sampler {name!r}; choose one of {SAMPLERS}") from None
     if name is SamplerName.RADP:
-        return QueueSampler(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits)
+        return QueueSampler(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits,
+                            max_action_change=max_action_change)
     if name is SamplerName.DP:
         return DiffusionPolicySampler(policy, guide=None, action_horizon=action_horizon, seed=seed,
-                                      obs_limits=obs_limits)
+                                      obs_limits=obs_limits, max_action_change=max_action_change)
     if guide is None:
         raise ValueError("sampler 'guided-dp' needs a guide")
     return DiffusionPolicySampler(policy, guide=guide, step=step, action_horizon=action_horizon, seed=seed,
-                                  gradient=gradient, obs_limits=obs_limits)
+                                  gradient=gradient, obs_limits=obs_limits, max_action_change=max_action_change)

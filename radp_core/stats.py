@@ -19,6 +19,7 @@ class SamplerStats:
         guided: guidance corrections applied (per batch element); skipped: per-reason counts of guidance that
             was requested but not applied (``"zero cost"``, ``"guide raised: ..."``, ...).
         repaired_actions: action entries that were non-finite and replaced (should stay 0).
+        limited_actions: actions whose change was limited by ``max_action_change``.
         obs_out_of_range: observation entries beyond the warning limit of the training range
             (:class:`~radp_core.history.ObservationLimits`).
         last_cost: (B,) guidance cost of the latest guided network call, or None.
@@ -30,4 +31,5 @@ class SamplerStats:
     skipped: Counter = field(default_factory=Counter)
     repaired_actions: int = 0
     obs_out_of_range: int = 0
+    limited_actions: int = 0
     last_cost: torch.Tensor | None = None

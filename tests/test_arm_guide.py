@@ -80,3 +80,24 @@ def test_linearised_arm_predicts_mujoco_after_executing_the_targets():
     assert np.linalg.norm(moved) > 0.08
     assert err[hand].max() < 0.005  # hand and fingers: translated with the tcp, to 5 mm
     assert err.max() < 0.25 * np.linalg.norm(moved) and err.max() < 0.2 * still.max()
+
+
+def test_max_action_change_limits_the_command_slew_rate():
+    from conftest import tiny_policy
+
+    from radp_core import QueueSampler
+
+    p = tiny_policy(action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    p.obs_normalizer.fit(torch.rand(50, 4))
+    p.action_normalizer.fit(torch.rand(50, 2) * 2 - 1)
+    free, limited = QueueSampler(p, seed=0), QueueSampler(p, seed=0, max_action_change=0.01)
+    obs = torch.full((3, 4), 0.5)
+    free.reset(obs)
+    limited.reset(obs)
+    a = [free.step(obs) for _ in range(12)]
+    b = [limited.step(obs) for _ in range(12)]
+    assert max((x - y).norm(dim=-1).max().item() for x, y in zip(a, a[1:], strict=False)) > 0.01  # not vacuous
+    assert max((x - y).norm(dim=-1).max().item() for x, y in zip(b, b[1:], strict=False)) <= 0.01 + 1e-6
+    assert limited.stats.limited_actions > 0
+    with pytest.raises(ValueError, match="max_action_change"):
+        QueueSampler(p, max_action_change=0.0)

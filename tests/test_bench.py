@@ -136,6 +136,10 @@ def test_eval_config_validates_before_any_work(tmp_path):
             EvalConfig(batch=batch)
     with pytest.raises(ValueError, match="--out"):
         EvalConfig(out=tmp_path)
+    with pytest.raises(ValueError, match="--arm-margin"):
+        EvalConfig(arm_guide=True, arm_margin=-0.01)
+    with pytest.raises(ValueError, match="--tune-obstacles"):
+        EvalConfig(tune_etas=(0.5,), val_episodes=10, tune_obstacles=("scene", "wall"))
     with pytest.raises(ValueError, match="unknown task"):
         EvalConfig(task="no-such-task")
     with pytest.raises(ValueError, match="overlap the validation seeds"):
