@@ -72,6 +72,7 @@ class RunConfig:
         batch: environments in lock-step; arm_check: count arm collisions (fcl); record: keep trajectories.
         reference: also run the expert obstacle-free on the same seeds, for path-length and jerk ratios.
         max_action_change: the samplers' slew-rate limit of the executed action (m per tick; None: off).
+        candidates: RA-DP queues per environment with cost-based selection (1: the paper's sampler).
     """
 
     obstacle: str = "none"
@@ -86,6 +87,7 @@ class RunConfig:
     record: bool = False
     reference: bool = True
     max_action_change: float | None = None
+    candidates: int = 1
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.obstacle_speed) and self.obstacle_speed >= 0):
@@ -184,7 +186,8 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
                            level_weight=policy.noise.signal_rate, arms=arms)
         controller.sampler = make_sampler(method.sampler(True), policy, guide=guide.term, step=step,
                                           seed=cfg.sampler_seed, gradient=cfg.gradient,
-                                          max_action_change=cfg.max_action_change)
+                                          max_action_change=cfg.max_action_change,
+                                          candidates=cfg.candidates if method.checkpoint == "radp" else 1)
         return guide
 
     return rollout(task, envs, seeds, controller, guide=bind, **opts)
@@ -268,6 +271,9 @@ class EvalConfig:
     """the arm term's weight"""
     max_action_change: float | None = None
     """slew-rate limit of the executed action, metres per tick (None: off)"""
+    candidates: int = 1
+    """RA-DP queues per environment, executing the one the guide charges least (1: the paper's sampler)"""
+
     batch: int = 50
     """environments simulated in lock-step (the samplers are batched)"""
     out: Path = Path("runs/eval.json")
@@ -324,6 +330,8 @@ class EvalConfig:
                 raise ValueError(f"--tune-obstacles {self.tune_obstacles}: task {self.task!r} lacks {missing}")
             if self.tune_metric not in ("success", "strict_success"):
                 raise ValueError(f"--tune-metric must be success or strict_success, got {self.tune_metric!r}")
+        if not isinstance(self.candidates, int) or self.candidates < 1:
+            raise ValueError(f"--candidates must be an int >= 1, got {self.candidates!r}")
         if self.max_action_change is not None and not (math.isfinite(self.max_action_change)
                                                        and self.max_action_change > 0):
             raise ValueError(f"--max-action-change must be > 0 metres per tick, got {self.max_action_change}")
@@ -365,7 +373,7 @@ def run_eval(cfg: EvalConfig) -> dict:
                         s = [summarize(run_episodes(m, policies[m], val_seeds, RunConfig(
                             obstacle=o, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
                             arm_check=cfg.tune_metric == "strict_success", reference=False,
-                            max_action_change=cfg.max_action_change), task))[cfg.tune_metric]
+                            max_action_change=cfg.max_action_change, candidates=cfg.candidates), task))[cfg.tune_metric]
                             for o in cfg.tune_obstacles]
                         grid.append({"guide": kind.value, "form": form.value, "eta": eta, "scores": s})
                         print(f"[tune] {m.value} {kind.value} {form.value} eta={eta}: "
@@ -383,7 +391,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     test_seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
     summary: dict = {"task": cfg.task, "test_seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
                      "obstacle_speed": cfg.obstacle_speed, "level_weight": cfg.level_weight.value,
-                     "max_action_change": cfg.max_action_change,
+                     "max_action_change": cfg.max_action_change, "candidates": cfg.candidates,
                      "settings": {m.value: _setting_json(*settings[m]) for m in cfg.methods}, "tuning": tuning,
                      "results": {}}
     episodes = []
@@ -392,7 +400,7 @@ def run_eval(cfg: EvalConfig) -> dict:
         for kind in cfg.obstacles:
             rs = run_episodes(m, policies[m], test_seeds, RunConfig(
                 obstacle=kind, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
-                max_action_change=cfg.max_action_change), task)
+                max_action_change=cfg.max_action_change, candidates=cfg.candidates), task)
             s = summary["results"][f"{m.value}/{kind}"] = summarize(rs)
             print(f"[test] {m.value:<14}{kind:<9} strict {s['strict_success']:.2f} "
                   f"[{s['strict_success_ci95'][0]:.2f}, {s['strict_success_ci95'][1]:.2f}] (tcp "

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import torch
 
-from radp_core.guidance import GradientMode, Guide
+from radp_core.guidance import GradientMode, Guide, _takes_levels
 from radp_core.history import ObservationLimits
 from radp_core.policy import Policy
 from radp_core.sampling import SamplerBase
@@ -34,6 +34,10 @@ class QueueSampler(SamplerBase):
             on staircase levels).
         guide: optional cost callable on (B, H, D) environment-unit trajectories.
         step: guidance step configuration; seed: noise generator seed.
+        candidates: n >= 1 queues per environment, denoised in the batch dimension from independent noise; with a
+            guide, each tick executes the first action of the queue whose plan the guide charges least (cost-based
+            selection: the queues explore different ways around an obstacle). The guide is evaluated per
+            candidate (wrapped in :class:`radp_guide.algebra.Tiled` when it is a Term). n = 1 is the paper's sampler.
 
     Attributes:
         queue: (B, H, D) noisy normalised actions after the latest ``reset``/``step``.
@@ -42,15 +46,28 @@ class QueueSampler(SamplerBase):
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
                  seed: int = 0, gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None,
-                 max_action_change: float | None = None):
+                 max_action_change: float | None = None, candidates: int = 1):
+        if isinstance(candidates, bool) or not isinstance(candidates, int) or candidates < 1:
+            raise ValueError(f"candidates must be an int >= 1 (queues per environment), got {candidates!r}")
+        if candidates > 1 and guide is not None:
+            guide = _tile(guide, candidates)
         super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits,
                          max_action_change=max_action_change)
+        self.candidates = candidates
+        self.chosen: torch.Tensor | None = None  # (B,) the candidate executed at the latest tick
         self.queue: torch.Tensor | None = None
         self.levels: torch.Tensor | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return self.history.batch_size // self.candidates
 
     @torch.no_grad()
     def reset(self, obs: torch.Tensor) -> None:
         """Start an episode: obs (B, Do) environment units; fills the queue (H - 1 network calls)."""
+        obs = torch.as_tensor(obs, dtype=torch.float32)
+        if self.candidates > 1:
+            obs = obs.repeat_interleave(self.candidates, dim=0)
         obs = self._start(obs)
         B, H, D, tau = obs.shape[0], self.H, self.D, self.tau
         noise = self.policy.noise
@@ -70,8 +87,39 @@ class QueueSampler(SamplerBase):
         """One control tick: obs (B, Do) environment units -> action (B, D) environment units."""
         if self.queue is None:
             raise RuntimeError("call reset(obs) before step(obs)")
-        self.history.push(obs)
+        n = self.candidates
+        obs = torch.as_tensor(obs, dtype=torch.float32)
+        self.history.push(obs.repeat_interleave(n, dim=0) if n > 1 else obs)
+        self.stats.last_cost = None
         new = self._denoise(self.queue, self.levels, self._c0, self._c1)
-        action = self.output.emit(new[:, 0])
+        if n == 1:
+            action = self.output.emit(new[:, 0])
+        else:
+            B = new.shape[0] // n
+            cost = self.stats.last_cost
+            pick = (cost.view(B, n).argmin(dim=1) if cost is not None and cost.shape == (B * n,)
+                    else torch.zeros(B, dtype=torch.long))
+            self.chosen = pick
+            action = self.output.emit(new.view(B, n, *new.shape[1:])[torch.arange(B), pick, 0])
         self.queue = torch.cat([new[:, 1:], self._noise(new.shape[0], 1, self.D)], dim=1)
         return action
+
+
+def _tile(guide, n: int):
+    """The guide on B * n candidate trajectories (candidate j of environment b at row b * n + j)."""
+    from radp_guide.algebra import Term, Tiled
+
+    if isinstance(guide, Term):
+        return Tiled(guide, n)
+
+    takes_levels = _takes_levels(guide)
+
+    def tiled(traj, levels=None):
+        B = traj.shape[0] // n
+        x = traj.view(B, n, *traj.shape[1:])
+        lv = None if levels is None else levels.view(B, n, *levels.shape[1:])
+        costs = [guide(x[:, j], levels=lv[:, j]) if takes_levels and lv is not None else guide(x[:, j])
+                 for j in range(n)]
+        return torch.stack(costs, dim=1).reshape(B * n)
+
+    return tiled

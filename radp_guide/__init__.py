@@ -17,6 +17,7 @@ from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obst
     Sum,
     Term,
     Through,
+    Tiled,
     Waypoint,
     WorkspaceBox,
     dls_gains,
@@ -34,6 +35,6 @@ def __getattr__(name):  # FK pulls in pytorch-kinematics and MetaWorld's assets:
 __all__ = [
     "AccelLimit", "ArmRepel", "LinearizedArm", "dls_gains",
     "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "Repel", "RepelPath", "RepelSwept",
-    "Scaled", "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Waypoint", "WorkspaceBox",
+    "Scaled", "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Tiled", "Waypoint", "WorkspaceBox",
     "guidance_step", "sawyer_chain",
 ]

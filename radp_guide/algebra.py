@@ -32,9 +32,9 @@ from collections.abc import Callable, Iterable
 
 import torch
 
-from radp_guide._checks import as_data, positive
+from radp_guide._checks import as_data, integer, positive
 
-__all__ = ["Term", "Sum", "Scaled", "Through", "Weight"]
+__all__ = ["Term", "Sum", "Scaled", "Through", "Tiled", "Weight"]
 
 Weight = float | torch.Tensor | Callable[[torch.Tensor], torch.Tensor]
 
@@ -324,6 +324,41 @@ class Through(Term):
     def weighted_leaves(self, traj, levels=None):
         self._check(traj)
         return self.term.weighted_leaves(self.mapping(traj), levels)
+
+    def leaves(self):
+        return self.term.leaves()
+
+
+class Tiled(Term):
+    """``term`` on a batch of ``n`` candidate trajectories per environment: traj (B * n, H, D), candidate j of
+    environment b at row ``b * n + j``; each candidate slice (B, H, D) is charged by ``term`` with the data of
+    its environment (a sampler that keeps several plans per environment wraps its guide in this)."""
+
+    def __init__(self, term: Term, n: int, name: str | None = None):
+        if not isinstance(term, Term):
+            raise ValueError(f"Tiled needs a Term, got {type(term).__name__}")
+        super().__init__(name or term.name)
+        self.term, self.n, self.dim = term, integer(n, "n"), term.dim
+
+    def _slices(self, traj, levels):
+        if traj.shape[0] % self.n:
+            raise ValueError(f"{self.name}: traj batch {traj.shape[0]} is not a multiple of n={self.n} candidates")
+        B = traj.shape[0] // self.n
+        x = traj.view(B, self.n, *traj.shape[1:])
+        lv = None if levels is None else levels.view(B, self.n, *levels.shape[1:])
+        return B, [(x[:, j], None if lv is None else lv[:, j]) for j in range(self.n)]
+
+    def per_step(self, traj, levels=None):
+        self._check(traj)
+        B, parts = self._slices(traj, levels)
+        return torch.stack([self.term.per_step(x, lv) for x, lv in parts], dim=1).reshape(B * self.n, -1)
+
+    def weighted_leaves(self, traj, levels=None):
+        self._check(traj)
+        B, parts = self._slices(traj, levels)
+        per = [self.term.weighted_leaves(x, lv) for x, lv in parts]  # n lists of (name, (B, H))
+        return [(name, torch.stack([p[i][1] for p in per], dim=1).reshape(B * self.n, -1))
+                for i, (name, _) in enumerate(per[0])]
 
     def leaves(self):
         return self.term.leaves()

@@ -6,7 +6,7 @@ The code lives by concern: the algebra in :mod:`radp_guide.algebra`, spheres and
 :mod:`radp_guide.arm`.
 """
 
-from radp_guide.algebra import Scaled, Sum, Term, Through, Weight
+from radp_guide.algebra import Scaled, Sum, Term, Through, Tiled, Weight
 from radp_guide.arm import ArmRepel, LinearizedArm, dls_gains
 from radp_guide.geometry import Spheres
 from radp_guide.motion import AccelLimit, SpeedLimit
@@ -15,5 +15,5 @@ from radp_guide.targets import Waypoint, WorkspaceBox
 
 __all__ = [
     "Term", "Sum", "Scaled", "Spheres", "SphereCost", "Repel", "RepelPath", "RepelSwept", "Waypoint", "SpeedLimit",
-    "AccelLimit", "WorkspaceBox", "Through", "Weight", "ArmRepel", "LinearizedArm", "dls_gains",
+    "AccelLimit", "WorkspaceBox", "Through", "Weight", "ArmRepel", "LinearizedArm", "dls_gains", "Tiled",
 ]

@@ -101,3 +101,46 @@ def test_max_action_change_limits_the_command_slew_rate():
     assert limited.stats.limited_actions > 0
     with pytest.raises(ValueError, match="max_action_change"):
         QueueSampler(p, max_action_change=0.0)
+
+
+def test_tiled_charges_each_candidate_with_its_environments_data():
+    from radp_guide import Tiled, Waypoint
+
+    pts = torch.tensor([[[0.0, 0.0, 0.0]], [[1.0, 1.0, 1.0]]], dtype=D64)  # one waypoint per environment (B = 2)
+    term = Waypoint(pts)
+    traj = torch.rand(2 * 3, 4, 3, dtype=D64)  # 3 candidates per environment, candidate j of env b at b * 3 + j
+    got = Tiled(term, 3).per_step(traj)
+    want = torch.stack([term.per_step(traj.view(2, 3, 4, 3)[:, j]) for j in range(3)], 1).reshape(6, 4)
+    torch.testing.assert_close(got, want)
+    assert set(Tiled(term, 3).breakdown(traj)) == {"waypoint"}
+    with pytest.raises(ValueError, match="multiple of n=4"):
+        Tiled(term, 4)(traj)
+
+
+def test_candidate_queues_execute_the_cheapest_plan():
+    from conftest import tiny_policy
+
+    from radp_core import QueueSampler, make_sampler
+
+    p = tiny_policy(action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    p.obs_normalizer.fit(torch.rand(50, 4))
+    p.action_normalizer.fit(torch.rand(50, 2) * 2 - 1)
+    obs = torch.full((2, 4), 0.5)
+
+    def guide(traj):  # prefers plans whose first action is far to the left
+        return traj[:, 0, 0] + 10.0
+
+    s = QueueSampler(p, guide=guide, seed=0, candidates=5)
+    s.reset(obs)
+    a = s.step(obs)
+    assert a.shape == (2, 2) and s.batch_size == 2 and s.chosen.shape == (2,)
+    cost = s.stats.last_cost.view(2, 5)
+    assert torch.equal(s.chosen, cost.argmin(1))
+    one, ref = QueueSampler(p, seed=3, candidates=1), QueueSampler(p, seed=3)
+    one.reset(obs)
+    ref.reset(obs)
+    assert torch.equal(one.step(obs), ref.step(obs))  # n = 1 is the paper's sampler, bit for bit
+    with pytest.raises(ValueError, match="candidates"):
+        QueueSampler(p, candidates=0)
+    with pytest.raises(ValueError, match="RA-DP queue sampler"):
+        make_sampler("guided-dp", p, guide=guide, candidates=2)
