@@ -18,6 +18,37 @@ def speed_table(d: dict) -> None:
                   f"{100 * lo:.0f}-{100 * hi:.0f}% | {r['mean_collision_steps']:.2f} |")
 
 
+def _pct(key):
+    return lambda s: f"{100 * s[key]:.1f}%"
+
+
+def _ci(key):
+    return lambda s: f"{100 * s[key][0]:.1f}-{100 * s[key][1]:.1f}%"
+
+
+def _num(key, fmt):
+    return lambda s: format(s[key], fmt)
+
+
+#: (header, cell formatter) of the results tables: strict success (issue #10 on) and the older tcp-only tables
+_STRICT_COLUMNS = [
+    ("strict success", _pct("strict_success")), ("95% CI", _ci("strict_success_ci95")),
+    ("fail: tcp collision", _pct("strict_tcp_collision")), ("fail: arm collision", _pct("strict_arm_collision")),
+    ("fail: goal missed", _pct("strict_goal_missed")), ("tcp-only success", _pct("success")),
+    ("jerk (m/s^3)", _num("jerk_mean", ".0f")), ("jerk / expert", _num("jerk_ratio_to_expert", ".2f")),
+    ("path / expert", _num("path_ratio_to_expert", ".2f")),
+    ("max target change (m)", _num("max_target_change_m", ".3f")),
+    ("steps", _num("mean_steps", ".0f")), ("tick (ms, batch)", _num("tick_ms_median", ".1f")),
+]
+_TCP_COLUMNS = [
+    ("success", _pct("success")), ("95% CI", _ci("success_ci95")), ("fail: collision", _pct("collision_failures")),
+    ("fail: goal missed", _pct("goal_missed_failures")), ("collided (ee)", _pct("collided_episodes")),
+    ("collided (arm, fcl)", _pct("arm_collided_episodes")), ("collision steps", _num("mean_collision_steps", ".2f")),
+    ("min clearance (m)", _num("mean_min_clearance_m", ".3f")), ("path (m)", _num("mean_path_length_m", ".3f")),
+    ("steps", _num("mean_steps", ".0f")), ("tick (ms, batch)", _num("tick_ms_median", ".1f")),
+]
+
+
 def main(path: str) -> None:
     d = json.loads(open(path).read())
     if "results" not in d:
@@ -25,32 +56,12 @@ def main(path: str) -> None:
     print(f"test seeds {d['test_seeds'][0]}..{d['test_seeds'][1]}, obstacle speed {d['obstacle_speed']} m/s, "
           f"settings {json.dumps(d['settings'])}\n")
     strict = any("strict_success" in s for s in d["results"].values())
-    if strict:  # since issue #10: strict success (tcp and whole arm clear) first, smoothness beside it
-        print("| method | obstacle | episodes | strict success | 95% CI | fail: tcp collision | fail: arm collision "
-              "| fail: goal missed | tcp-only success | jerk (m/s^3) | jerk / expert | path / expert "
-              "| max target change (m) | steps | tick (ms, batch) |")
-        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-        for key, s in d["results"].items():
-            m, kind = key.split("/")
-            lo, hi = s["strict_success_ci95"]
-            print(f"| {m} | {kind} | {s['episodes']} | {100 * s['strict_success']:.1f}% | "
-                  f"{100 * lo:.1f}-{100 * hi:.1f}% | {100 * s['strict_tcp_collision']:.1f}% | "
-                  f"{100 * s['strict_arm_collision']:.1f}% | "
-                  f"{100 * s['strict_goal_missed']:.1f}% | {100 * s['success']:.1f}% | {s['jerk_mean']:.0f} | "
-                  f"{s['jerk_ratio_to_expert']:.2f} | {s['path_ratio_to_expert']:.2f} | {s['max_target_change_m']:.3f} "
-                  f"| {s['mean_steps']:.0f} | {s['tick_ms_median']:.1f} |")
-    else:
-        print("| method | obstacle | episodes | success | 95% CI | fail: collision | fail: goal missed | collided (ee) "
-              "| collided (arm, fcl) | collision steps | min clearance (m) | path (m) | steps | tick (ms, batch) |")
-        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-        for key, s in d["results"].items():
-            m, kind = key.split("/")
-            lo, hi = s["success_ci95"]
-            print(f"| {m} | {kind} | {s['episodes']} | {100 * s['success']:.1f}% | {100 * lo:.1f}-{100 * hi:.1f}% | "
-                  f"{100 * s['collision_failures']:.1f}% | {100 * s['goal_missed_failures']:.1f}% | "
-                  f"{100 * s['collided_episodes']:.1f}% | {100 * s['arm_collided_episodes']:.1f}% | "
-                  f"{s['mean_collision_steps']:.2f} | {s['mean_min_clearance_m']:.3f} | "
-                  f"{s['mean_path_length_m']:.3f} | {s['mean_steps']:.0f} | {s['tick_ms_median']:.1f} |")
+    columns = _STRICT_COLUMNS if strict else _TCP_COLUMNS  # since issue #10: strict success first
+    print("| method | obstacle | episodes | " + " | ".join(h for h, _ in columns) + " |")
+    print("| --- | --- | --- |" + " --- |" * len(columns))
+    for key, s in d["results"].items():
+        m, kind = key.split("/")
+        print(f"| {m} | {kind} | {s['episodes']} | " + " | ".join(cell(s) for _, cell in columns) + " |")
     for m, t in d.get("tuning", {}).items():
         kinds = t.get("obstacles", ["static", "dynamic"])
         print(f"\nTuning of {m} on validation seeds {t['validation_seeds'][0]}..{t['validation_seeds'][1]} "

@@ -98,6 +98,8 @@ class RunConfig:
         mc = self.max_action_change
         if mc is not None and not (math.isfinite(mc) and mc > 0):
             raise ValueError(f"max_action_change must be None or a finite number > 0 m per tick, got {mc}")
+        if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 1:
+            raise ValueError(f"candidates must be an int >= 1 (RA-DP queues per environment), got {self.candidates!r}")
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -330,11 +332,10 @@ class EvalConfig:
                 raise ValueError(f"--tune-obstacles {self.tune_obstacles}: task {self.task!r} lacks {missing}")
             if self.tune_metric not in ("success", "strict_success"):
                 raise ValueError(f"--tune-metric must be success or strict_success, got {self.tune_metric!r}")
-        if not isinstance(self.candidates, int) or self.candidates < 1:
-            raise ValueError(f"--candidates must be an int >= 1, got {self.candidates!r}")
-        if self.max_action_change is not None and not (math.isfinite(self.max_action_change)
-                                                       and self.max_action_change > 0):
-            raise ValueError(f"--max-action-change must be > 0 metres per tick, got {self.max_action_change}")
+        try:  # the run options every method shares, validated where they are defined
+            RunConfig(max_action_change=self.max_action_change, candidates=self.candidates)
+        except ValueError as e:
+            raise ValueError(f"--max-action-change/--candidates: {e}") from None
         try:
             GuideSpec(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight)
         except ValueError as e:

@@ -152,8 +152,7 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
     res = [EpisodeResult(method, obstacle, int(s)) for s in seeds]
     obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds, strict=True)])
     active = np.ones(B, dtype=bool)
-    prev = task.part(obs, "ee").copy()
-    ee_path = [[p.copy()] for p in prev]
+    ee_path = [[p.copy()] for p in task.part(obs, "ee")]  # executed tcp positions per environment
     last_action: list[np.ndarray | None] = [None] * B
     ticks: list[float] = []
     try:
@@ -187,8 +186,7 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
             obs[i] = o
             ee = task.part(o, "ee")
             r.steps += 1
-            r.path_length += float(np.linalg.norm(ee - prev[i]))
-            prev[i] = ee
+            r.path_length += float(np.linalg.norm(ee - ee_path[i][-1]))
             ee_path[i].append(ee.copy())
             a = np.asarray(actions[i], dtype=np.float64)
             if last_action[i] is not None:

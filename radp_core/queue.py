@@ -90,7 +90,8 @@ class QueueSampler(SamplerBase):
         n = self.candidates
         obs = torch.as_tensor(obs, dtype=torch.float32)
         self.history.push(obs.repeat_interleave(n, dim=0) if n > 1 else obs)
-        self.stats.last_cost = None
+        if n > 1:
+            self.stats.last_cost = None  # so a guide that raised this tick cannot select by a stale cost
         new = self._denoise(self.queue, self.levels, self._c0, self._c1)
         if n == 1:
             action = self.output.emit(new[:, 0])

@@ -27,7 +27,7 @@ from radp_guide.geometry import Spheres, dist, squared_hinge
 
 __all__ = ["ArmRepel", "LinearizedArm", "dls_gains"]
 
-_SPHERE_SLOTS = ("centers", "radii", "velocities")
+_SPHERE_SLOTS = Spheres.SLOTS
 
 
 def dls_gains(point_jacobians: torch.Tensor, tcp_jacobian: torch.Tensor, damping: float = 0.01) -> torch.Tensor:

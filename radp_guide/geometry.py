@@ -46,6 +46,9 @@ class Spheres:
         dt: seconds between horizon steps, for the extrapolation ``c + v * dt * (h + 1)``.
     """
 
+    #: the fields :meth:`set` replaces: the slot names of every term that reads a Spheres
+    SLOTS = ("centers", "radii", "velocities")
+
     def __init__(self, centers, radii, velocities=None, dt: float = 0.0125):
         self.dt = positive(dt, "dt", "seconds per horizon step")
         self.centers = self.radii = self.velocities = None
@@ -87,7 +90,7 @@ class Spheres:
         return restore
 
     def fields(self) -> dict[str, torch.Tensor]:
-        return {"centers": self.centers, "radii": self.radii, "velocities": self.velocities}
+        return {k: getattr(self, k) for k in self.SLOTS}
 
     def predicted(self, H: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Centres (b, H, M, 3) at horizon steps 0..H-1 and radii (b, 1, M); b is 1 or B."""

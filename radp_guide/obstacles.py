@@ -17,7 +17,7 @@ from radp_guide.geometry import Spheres, closest_on_segment, dist, squared_hinge
 
 __all__ = ["SphereCost", "Repel", "RepelSwept", "RepelPath"]
 
-_SPHERE_SLOTS = ("centers", "radii", "velocities")
+_SPHERE_SLOTS = Spheres.SLOTS
 
 
 class SphereCost:
