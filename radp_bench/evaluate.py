@@ -143,16 +143,18 @@ def run_episodes(method: Method | str, policy: Policy | None, seeds: list[int], 
     for i in range(0, len(seeds), config.batch):
         out += _run_batch(task, method, policy, seeds[i : i + config.batch], config)
     if config.reference:
-        ref = reference_motion(task, seeds)
+        ref = reference_motion(task, seeds, config.obstacle)
         for r in out:
             r.reference_path_length, r.reference_jerk_mean = ref[r.seed]
     return out
 
 
-def reference_motion(task: Task, seeds: list[int]) -> dict[int, tuple[float, float]]:
-    """The expert's obstacle-free path length (m) and mean jerk (m/s^3) per seed: what smoothness is measured
-    against (one environment, the episodes one after another; no network)."""
-    env = task.make_env("none")
+def reference_motion(task: Task, seeds: list[int], obstacle: str = "none") -> dict[int, tuple[float, float]]:
+    """The expert's path length (m) and mean jerk (m/s^3) per seed, ignoring the obstacles: what smoothness is
+    measured against (one environment of kind ``obstacle``, so that the episode's start and goal are the evaluated
+    one's even where a task redraws goals for a scene; the expert does not see the spheres, so its motion is the
+    obstacle-free one; no network)."""
+    env = task.make_env(obstacle)
     out = {}
     for s in seeds:
         (r,) = rollout(task, [env], [int(s)], ExpertController(task), arm_check=False)
@@ -183,9 +185,11 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
     controller = SamplerController(None)
 
     def bind(envs, obs):  # after the reset: the scenes set the number of spheres and their radii
-        arms = (lambda: [env.arm_linearization() for env in envs]) if cfg.guide.arm else None
-        guide = SceneGuide(cfg.guide, task, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
-                           level_weight=policy.noise.signal_rate, arms=arms)
+        guide = task.guide(cfg.guide, envs, policy.noise.signal_rate)
+        if guide is None:
+            arms = (lambda: [env.arm_linearization() for env in envs]) if cfg.guide.arm else None
+            guide = SceneGuide(cfg.guide, task, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
+                               level_weight=policy.noise.signal_rate, arms=arms)
         controller.sampler = make_sampler(method.sampler(True), policy, guide=guide.term, step=step,
                                           seed=cfg.sampler_seed, gradient=cfg.gradient,
                                           max_action_change=cfg.max_action_change,
@@ -220,6 +224,8 @@ def summarize(results: list[EpisodeResult]) -> dict:
         "strict_tcp_collision": sum(r.strict_failure == "tcp collision" for r in results) / n,
         "strict_arm_collision": sum(r.strict_failure == "arm collision" for r in results) / n,
         "strict_goal_missed": sum(r.strict_failure == "goal missed" for r in results) / n,
+        "strict_joint_limit": sum(r.strict_failure == "joint limit" for r in results) / n,
+        "limit_violation_episodes": sum(r.limit_violation_steps > 0 for r in results) / n,
         "success": k / n,
         "success_ci95": [lo, hi],
         "collision_failures": sum(r.failure == "collision" for r in results) / n,

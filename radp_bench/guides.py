@@ -19,7 +19,7 @@ import torch
 from radp_bench.task import ArmLinearization, SphereScene, Task
 from radp_guide import ArmRepel, LinearizedArm, Repel, RepelPath, RepelSwept, Spheres, Term
 
-__all__ = ["ObstacleGuide", "RepelForm", "LevelWeight", "GuideSpec", "SceneGuide"]
+__all__ = ["ObstacleGuide", "RepelForm", "LevelWeight", "GuideSpec", "SceneGuide", "JointSceneGuide"]
 
 _FAR = 1e3  # metres: where padding spheres sit
 _PAD_RADIUS = 0.01
@@ -158,3 +158,69 @@ class SceneGuide:
             arm = self._arm_data()
             arm["arm_radii"] = arm.pop("radii")
             self.term.update(**arm)
+
+
+class JointSceneGuide:
+    """The guide of a joint-space task, bound to its scenes: one line of the DSL,
+
+    ``(JointCollision(spheres, fk, link_spheres) + SpeedLimit(v_max, dt, per_axis=True) + JointLimits(low, high))
+    * level_weight``
+
+    i.e. every link sphere of the arm (placed by forward kinematics of each planned configuration) kept
+    ``spec.margin`` clear of every obstacle sphere (weight ``spec.arm_weight``), Franka-style per-joint speed
+    limits from the last command (slot ``current``, refreshed from the observation's ``"command"`` part), and
+    the joint ranges with ``limit_margin`` to spare.
+
+    Args:
+        spec: :class:`GuideSpec` (uses ``margin``, ``arm_weight``, ``level_weight``; the Cartesian ``kind`` does not
+        apply); task: its observation parts; scenes: the B environments' scenes at reset; fk: a
+        :class:`~radp_guide.kinematics.ForwardKinematics` of the arm; link_spheres: ``{frame: (centres (n, 3),
+        radii (n,))}`` metres; v_max: (J,) rad/s; dt: seconds per step; low, high: (J,) rad; level_weight: as for
+        :class:`SceneGuide`; limit_margin: rad.
+    """
+
+    def __init__(self, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], fk, link_spheres: dict,
+                 v_max, dt: float, low, high, level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                 limit_margin: float = 0.05):
+        from radp_guide import JointCollision, JointLimits, SpeedLimit
+
+        self.spec, self.task = spec, task
+        self.B, self.M = len(scenes), max(1, max(len(s) for s in scenes))
+        c, r, v = _stack_scenes(scenes, self.M)
+        f32 = torch.float32
+        sph = Spheres(torch.tensor(c, dtype=f32), torch.tensor(r, dtype=f32), torch.tensor(v, dtype=f32), dt=dt)
+        J = len(np.asarray(low).reshape(-1))
+        term: Term = (JointCollision(sph, fk=fk, link_spheres=link_spheres, margin=spec.margin, omega=spec.arm_weight)
+                      + SpeedLimit(torch.as_tensor(np.asarray(v_max), dtype=f32), dt, dim=J, per_axis=True,
+                                   current=torch.zeros(self.B, J), name="speed")
+                      + JointLimits(torch.as_tensor(np.asarray(low), dtype=f32),
+                                    torch.as_tensor(np.asarray(high), dtype=f32), margin=limit_margin))
+        if spec.level_weight is LevelWeight.SIGNAL:
+            if level_weight is None:
+                raise ValueError("GuideSpec.level_weight='signal' needs the policy's signal rate (level_weight=)")
+            term = term * level_weight
+        self.term = term
+
+    @classmethod
+    def for_franka(cls, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], level_weight=None):
+        """The Panda's guide: its pytorch-kinematics chain and the spheres fitted to its collision meshes."""
+        from radp_bench.envs.franka_reach import (
+            CONTROL_DT,
+            FRANKA_VMAX,
+            franka_chain,
+            franka_link_spheres,
+            joint_ranges,
+        )
+        from radp_guide import ForwardKinematics
+
+        low, high = joint_ranges()
+        return cls(spec, task, scenes, ForwardKinematics(franka_chain(), link="panda0_link7"), franka_link_spheres(),
+                   FRANKA_VMAX, CONTROL_DT, low, high, level_weight)
+
+    def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
+        """Write the B scenes into the sphere slots and the last commands of obs (B, Do) into ``current``."""
+        c, r, v = _stack_scenes(scenes, self.M)
+        f32 = torch.float32
+        self.term.update(centers=torch.tensor(c, dtype=f32), radii=torch.tensor(r, dtype=f32),
+                         velocities=torch.tensor(v, dtype=f32),
+                         current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32))

@@ -8,8 +8,9 @@ Per episode (:class:`EpisodeResult`):
 
 - ``strict_success`` (the headline): goal reached within the episode with zero collision steps of the tcp AND of
   the whole arm (every link, the hand and the fingers: the env's ``arm_clearance()``, python-fcl on the robot's
-  real geometry; envs without it are checked with their ``arm()`` capsules); ``strict_failure`` splits the rest
-  into ``"tcp collision"``, ``"arm collision"`` and ``"goal missed"``;
+  real geometry; envs without it are checked with their ``arm()`` capsules), and no step with a joint outside its
+  range (envs whose ``info`` has ``"limit_violation"``); ``strict_failure`` splits the rest into
+  ``"tcp collision"``, ``"arm collision"``, ``"joint limit"`` and ``"goal missed"``;
 - ``success`` (tcp only: goal reached, zero end-effector collision steps) and ``failure`` (``"collision"``,
   ``"goal missed"``, or ``"error: ..."`` when the controller, guide or simulator raised: the episode is recorded
   as a failure and the run goes on);
@@ -56,6 +57,7 @@ class EpisodeResult:
     jerk_mean: float = math.nan
     jerk_p95: float = math.nan
     max_target_change: float = math.nan
+    limit_violation_steps: int = 0  # steps with a joint outside its range (envs reporting info["limit_violation"])
     arm_collision_part: str = ""  # the arm shape of the first arm collision (e.g. a finger pad's geom)
     reference_path_length: float = math.nan  # the expert's, obstacle-free, same seed (evaluate.run_episodes)
     reference_jerk_mean: float = math.nan
@@ -194,6 +196,7 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
                 r.max_target_change = change if math.isnan(r.max_target_change) else max(r.max_target_change, change)
             last_action[i] = a
             r.collision_steps += int(info["collision"])
+            r.limit_violation_steps += int(info.get("limit_violation", False))
             r.min_clearance = min(r.min_clearance, info["clearance"])
             scene = env.scene()
             if record:
@@ -219,9 +222,10 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
             continue
         r.success = r.goal_reached and r.collision_steps == 0
         r.failure = "" if r.success else ("collision" if r.collision_steps else "goal missed")
-        r.strict_success = r.success and r.arm_collision_steps == 0
+        r.strict_success = r.success and r.arm_collision_steps == 0 and r.limit_violation_steps == 0
         r.strict_failure = ("" if r.strict_success else "tcp collision" if r.collision_steps else
-                            "arm collision" if r.arm_collision_steps else "goal missed")
+                            "arm collision" if r.arm_collision_steps else
+                            "joint limit" if r.limit_violation_steps else "goal missed")
         r.tick_ms = float(np.median(ticks)) if ticks else 0.0
         r.tick_ms_mean = float(np.mean(ticks)) if ticks else 0.0  # includes DP's replans
         r.tick_ms_p95 = float(np.percentile(ticks, 95)) if ticks else 0.0

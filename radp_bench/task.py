@@ -124,6 +124,13 @@ class Task(ABC):
     def expert(self, obs: np.ndarray) -> np.ndarray:
         """obs (B, Do) -> expert actions (B, D), environment units."""
 
+    def guide(self, spec, envs, level_weight):
+        """The guide a guided method uses on ``envs`` (built after their reset): an object with ``term`` (the DSL
+        expression) and ``update(scenes, obs)``. ``None`` (the default): the Cartesian
+        :class:`~radp_bench.guides.SceneGuide` of ``spec`` on the end-effector targets. Joint-space tasks return
+        their own (e.g. :class:`~radp_bench.guides.JointSceneGuide`)."""
+        return None
+
     def part(self, obs: np.ndarray, name: str) -> np.ndarray:
         """The named part of observations (..., Do) -> (..., k)."""
         if name not in self.obs_parts:

@@ -7,6 +7,7 @@ from radp_guide.step import GuidanceStepConfig, StepResult, guidance_step
 from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obstacles, motion, targets
     AccelLimit,
     ArmRepel,
+    JointLimits,
     LinearizedArm,
     Repel,
     RepelPath,
@@ -25,7 +26,7 @@ from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obst
 
 
 def __getattr__(name):  # FK pulls in pytorch-kinematics and MetaWorld's assets: import it on first use
-    if name in ("ForwardKinematics", "JointCollision", "sawyer_chain"):
+    if name in ("ForwardKinematics", "JointCollision", "LinkSpheres", "sawyer_chain"):
         from radp_guide import kinematics
 
         return getattr(kinematics, name)
@@ -34,7 +35,8 @@ def __getattr__(name):  # FK pulls in pytorch-kinematics and MetaWorld's assets:
 
 __all__ = [
     "AccelLimit", "ArmRepel", "LinearizedArm", "dls_gains",
-    "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "Repel", "RepelPath", "RepelSwept",
+    "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "JointLimits", "LinkSpheres", "Repel", "RepelPath",
+    "RepelSwept",
     "Scaled", "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Tiled", "Waypoint", "WorkspaceBox",
     "guidance_step", "sawyer_chain",
 ]

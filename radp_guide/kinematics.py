@@ -27,7 +27,7 @@ from radp_guide.geometry import Spheres
 
 __all__ = [
     "SAWYER_JOINTS", "SAWYER_FRAMES", "SAWYER_SEGMENTS", "sawyer_mjcf", "sawyer_chain", "ForwardKinematics",
-    "JointCollision",
+    "JointCollision", "LinkSpheres",
 ]
 
 SAWYER_JOINTS = tuple(f"right_j{i}" for i in range(7))
@@ -136,6 +136,52 @@ class _FKSpheres:
         return segment_spheres(pts, self.n), self.link_radii.to(q).view(1, 1, -1)
 
 
+class LinkSpheres:
+    """The arm's collision spheres fixed in its link frames: q (B, H, J) rad -> centres (B, H, K, 3) m, radii.
+
+    Args:
+        fk: :class:`ForwardKinematics` of the arm; spheres: ``{frame: (centres (n, 3) m in that frame's
+            coordinates, radii (n,) m)}`` (e.g. spheres fitted to each link's collision mesh).
+
+    Each sphere's world centre is ``R_f(q) c + t_f(q)`` with the frame's FK pose; one batched FK call for all frames.
+    """
+
+    def __init__(self, fk: ForwardKinematics, spheres: dict):
+        if not spheres:
+            raise ValueError("LinkSpheres needs at least one frame with spheres")
+        names = set(fk.chain.get_frame_names(exclude_fixed=False))
+        missing = [f for f in spheres if f not in names]
+        if missing:
+            raise ValueError(f"frames {missing} are not frames of the chain; frames: {sorted(names)}")
+        self.fk, self.in_dim, self.frames = fk, fk.in_dim, tuple(spheres)
+        cs, rs, idx = [], [], []
+        for i, f in enumerate(self.frames):
+            c = torch.as_tensor(spheres[f][0], dtype=torch.float64).reshape(-1, 3)
+            r = torch.as_tensor(spheres[f][1], dtype=torch.float64).reshape(-1)
+            if r.shape[0] != c.shape[0] or not (r > 0).all():
+                raise ValueError(f"frame {f!r}: centres must be (n, 3) m and radii (n,) m > 0, got "
+                                 f"{tuple(c.shape)} and {tuple(r.shape)}")
+            cs.append(c)
+            rs.append(r)
+            idx += [i] * len(r)
+        self.local, self.radii = torch.cat(cs), torch.cat(rs)
+        self.frame_index = torch.tensor(idx)
+
+    def __len__(self) -> int:
+        return self.radii.shape[0]
+
+    def __call__(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        self.fk._check(q)
+        B, H, J = q.shape
+        chain = self.fk.chain
+        if chain.dtype != q.dtype:
+            chain = chain.to(dtype=q.dtype, device=q.device)
+        tf = chain.forward_kinematics(q.reshape(B * H, J), end_only=False)
+        mats = torch.stack([tf[f].get_matrix() for f in self.frames], dim=1)[:, self.frame_index]  # (N, K, 4, 4)
+        p = (mats[..., :3, :3] @ self.local.to(q).unsqueeze(-1)).squeeze(-1) + mats[..., :3, 3]
+        return p.reshape(B, H, -1, 3), self.radii.to(q).view(1, 1, -1)
+
+
 class JointCollision(ArmRepel):
     """Keep the whole arm clear of obstacle spheres, for joint-space trajectories (B, H, 7) radians.
 
@@ -146,20 +192,24 @@ class JointCollision(ArmRepel):
 
     Args:
         obstacles: :class:`~radp_guide.terms.Spheres`; fk: :class:`ForwardKinematics` (Sawyer by default);
-        margin: metres; omega: weight; spheres_per_segment: >= 2; segments: (from, to, radius) triples.
+        margin: metres; omega: weight; spheres_per_segment: >= 2; segments: (from, to, radius) triples;
+        link_spheres: instead of segments, spheres fixed in the link frames, ``{frame: (centres (n, 3) m,
+        radii (n,) m)}`` (:class:`LinkSpheres`, e.g. fitted to the collision meshes).
     """
 
     def __init__(self, obstacles: Spheres, fk: ForwardKinematics | None = None, margin: float = 0.05,
-                 omega: float = 1.0, spheres_per_segment: int = 3, segments=SAWYER_SEGMENTS, name: str | None = None):
+                 omega: float = 1.0, spheres_per_segment: int = 3, segments=SAWYER_SEGMENTS, name: str | None = None,
+                 link_spheres: dict | None = None):
         if not isinstance(obstacles, Spheres):
             raise ValueError(f"JointCollision needs a Spheres obstacle set, got {type(obstacles).__name__}")
         positive(margin, "margin", "metres")
         positive(omega, "omega", "dimensionless")
         n = integer(spheres_per_segment, "spheres_per_segment", low=2)
         fk = fk or ForwardKinematics()
-        super().__init__(obstacles, _FKSpheres(fk, segments, n), margin=margin, omega=omega,
-                         name=name or "joint_collision")
-        self.fk, self.n, self.frames, self.link_radii = fk, n, self.arm.frames, self.arm.link_radii
+        arm = LinkSpheres(fk, link_spheres) if link_spheres is not None else _FKSpheres(fk, segments, n)
+        super().__init__(obstacles, arm, margin=margin, omega=omega, name=name or "joint_collision")
+        self.fk, self.n, self.frames = fk, n, self.arm.frames
+        self.link_radii = self.arm.radii if link_spheres is not None else self.arm.link_radii
 
     def arm_spheres(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """q (B, H, J) -> centres (B, H, S, 3) metres and radii (S,) metres of the arm's spheres."""

@@ -1,4 +1,4 @@
-"""Target terms: pass through waypoints, stay inside a workspace box."""
+"""Target terms: pass through waypoints, stay inside a workspace box or inside joint ranges."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from radp_guide._checks import as_data, integer, nonnegative, positive
 from radp_guide.algebra import Term
 from radp_guide.geometry import dist, squared_hinge
 
-__all__ = ["Waypoint", "WorkspaceBox"]
+__all__ = ["Waypoint", "WorkspaceBox", "JointLimits"]
 
 
 class Waypoint(Term):
@@ -112,3 +112,20 @@ class WorkspaceBox(Term):
         return (out / self.scale).pow(2).sum(-1)
 
 
+
+
+class JointLimits(WorkspaceBox):
+    """Keep every joint ``margin`` inside its range: :class:`WorkspaceBox` on ``[low + margin, high - margin]``.
+
+    Args:
+        low, high: (J,) radians (or metres for prismatic joints), low + 2 margin < high; margin: same units
+        (default 0.05); scale: the hinge's unit (default 0.05).
+    """
+
+    def __init__(self, low, high, margin: float = 0.05, scale: float = 0.05, name: str | None = None):
+        m = nonnegative(margin, "margin", "joint units (rad)")
+        lo, hi = as_data(low, "low").reshape(-1), as_data(high, "high").reshape(-1)
+        if lo.shape != hi.shape or not (lo + 2 * m < hi).all():
+            raise ValueError(f"low and high must be (J,) joint ranges wider than 2 * margin = {2 * m}, got "
+                             f"low={lo.tolist()} high={hi.tolist()}")
+        super().__init__(lo + m, hi - m, scale=scale, name=name or "joint_limits")

@@ -11,9 +11,10 @@ from radp_guide.arm import ArmRepel, LinearizedArm, dls_gains
 from radp_guide.geometry import Spheres
 from radp_guide.motion import AccelLimit, SpeedLimit
 from radp_guide.obstacles import Repel, RepelPath, RepelSwept, SphereCost
-from radp_guide.targets import Waypoint, WorkspaceBox
+from radp_guide.targets import JointLimits, Waypoint, WorkspaceBox
 
 __all__ = [
     "Term", "Sum", "Scaled", "Spheres", "SphereCost", "Repel", "RepelPath", "RepelSwept", "Waypoint", "SpeedLimit",
     "AccelLimit", "WorkspaceBox", "Through", "Weight", "ArmRepel", "LinearizedArm", "dls_gains", "Tiled",
+    "JointLimits",
 ]

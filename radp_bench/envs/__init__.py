@@ -1,8 +1,9 @@
-"""Gymnasium environments and their tasks. Importing this package registers ``radp/ReachObstacle-v0`` and the
-``reach-v3`` task."""
+"""Gymnasium environments and their tasks. Importing this package registers ``radp/ReachObstacle-v0`` (task
+``reach-v3``) and ``radp/FrankaReach-v0`` (task ``franka-reach``)."""
 
 import gymnasium as gym
 
+from radp_bench.envs.franka_reach import FrankaReachEnv, FrankaReachTask
 from radp_bench.envs.reach_obstacle import (
     MAX_EPISODE_STEPS,
     OBSTACLE_KINDS,
@@ -12,8 +13,11 @@ from radp_bench.envs.reach_obstacle import (
 )
 
 ENV_ID = "radp/ReachObstacle-v0"
-if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="radp_bench.envs.reach_obstacle:ReachObstacleEnv",
-                 disable_env_checker=True)
+FRANKA_ENV_ID = "radp/FrankaReach-v0"
+for _id, _entry in ((ENV_ID, "radp_bench.envs.reach_obstacle:ReachObstacleEnv"),
+                    (FRANKA_ENV_ID, "radp_bench.envs.franka_reach:FrankaReachEnv")):
+    if _id not in gym.registry:
+        gym.register(id=_id, entry_point=_entry, disable_env_checker=True)
 
-__all__ = ["ENV_ID", "MAX_EPISODE_STEPS", "OBSTACLE_KINDS", "ObstacleState", "ReachObstacleEnv", "ReachTask"]
+__all__ = ["ENV_ID", "FRANKA_ENV_ID", "FrankaReachEnv", "FrankaReachTask", "MAX_EPISODE_STEPS", "OBSTACLE_KINDS",
+           "ObstacleState", "ReachObstacleEnv", "ReachTask"]

@@ -14,7 +14,7 @@ from scipy.spatial import ConvexHull
 
 from radp_guide.collision import Clearance, RigidShapes, Shape
 
-__all__ = ["BodyShapes", "enclosing_spheres"]
+__all__ = ["BodyShapes", "enclosing_spheres", "fitted_spheres", "surface_points"]
 
 _T = mujoco.mjtGeom
 
@@ -89,20 +89,62 @@ def enclosing_spheres(shape: Shape, max_per_shape: int = 6) -> tuple[np.ndarray,
     return centres, np.full(n, float(np.hypot(cross, s)))
 
 
+def surface_points(shape: Shape, per_triangle: int = 3) -> np.ndarray:
+    """Points (N, 3) on a convex shape's surface in its frame: the hull's vertices, edge midpoints and
+    ``per_triangle`` random barycentric points per triangle (seeded)."""
+    if shape.kind not in ("convex", "mesh"):
+        raise ValueError(f"surface_points needs a convex or mesh shape, got {shape.kind!r}")
+    v, tri = np.asarray(shape.params[0]), np.asarray(shape.params[1])
+    a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
+    w = np.random.default_rng(0).dirichlet(np.ones(3), size=(len(tri), per_triangle))  # (T, n, 3)
+    inner = w[..., :1] * a[:, None] + w[..., 1:2] * b[:, None] + w[..., 2:] * c[:, None]
+    return np.concatenate([v, (a + b) / 2, (b + c) / 2, (c + a) / 2, inner.reshape(-1, 3)])
+
+
+def fitted_spheres(shape: Shape, n: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Spheres fitted to a convex shape: centres (n, 3) in its frame (m) and radii (n,) m.
+
+    Tighter than :func:`enclosing_spheres` (which encloses the bounding box): ``n`` centres spread through the
+    shape's volume (k-means of uniform points inside it, seeded); each surface point (:func:`surface_points`) is
+    assigned to its nearest centre, and each sphere reaches its farthest assigned point. Every surface point, hence
+    (the shape being convex and the spheres covering its boundary) essentially all of it, lies inside some sphere.
+    Other shapes fall back to :func:`enclosing_spheres`.
+    """
+    from scipy.cluster.vq import kmeans2
+
+    if shape.kind not in ("convex", "mesh"):
+        return enclosing_spheres(shape, n)
+    pts = surface_points(shape)
+    v = np.asarray(shape.params[0])
+    hull = ConvexHull(v)
+    rng = np.random.default_rng(0)
+    box = rng.uniform(v.min(0), v.max(0), size=(20000, 3))
+    inside = box[(box @ hull.equations[:, :3].T + hull.equations[:, 3] <= 0).all(1)]
+    centres, _ = kmeans2(inside, n, seed=0, minit="++")
+    label = np.argmin(np.linalg.norm(pts[:, None] - centres[None], axis=-1), axis=1)
+    keep = [k for k in range(len(centres)) if (label == k).any()]
+    radii = np.array([np.linalg.norm(pts[label == k] - centres[k], axis=1).max() for k in keep])
+    return centres[keep], radii
+
+
 class BodyShapes:
     """The geoms of a body subtree of a MuJoCo model, for exact clearance checks.
 
     Args:
-        model: ``mujoco.MjModel``; root: name of the subtree's root body (e.g. the Sawyer's ``"right_l0"``).
+        model: ``mujoco.MjModel``; root: name of the subtree's root body (e.g. the Sawyer's ``"right_l0"``);
+        collision_only: only geoms that take part in collisions (``contype`` or ``conaffinity`` non-zero), leaving
+            out visual-only meshes (the Franka model has both); the default takes every geom.
 
     Attributes:
         geom_ids: (G,) model geom ids; names: their names; shapes: the :class:`RigidShapes`.
     """
 
-    def __init__(self, model, root: str):
+    def __init__(self, model, root: str, collision_only: bool = False):
         bodies = set(_subtree(model, model.body(root).id))
         ids, shapes = [], []
         for g in range(model.ngeom):
+            if collision_only and not (model.geom_contype[g] or model.geom_conaffinity[g]):
+                continue
             if int(model.geom_bodyid[g]) in bodies:
                 s = _shape(model, g)
                 if s is not None:

@@ -41,6 +41,7 @@ import torch
 
 from radp_bench.envs.mujoco_shapes import BodyShapes, enclosing_spheres
 from radp_bench.envs.scenes import SceneConfig, SceneDraw, sample_scene
+from radp_bench.envs.sphere_env import SphereEnv, draw_sphere
 from radp_bench.task import ArmGeometry, ArmLinearization, SphereScene, Task, register_task
 from radp_guide.arm import dls_gains
 from radp_guide.collision import Clearance
@@ -94,7 +95,7 @@ def _make_metaworld(seed: int):
     return env
 
 
-class ReachObstacleEnv(gym.Env):
+class ReachObstacleEnv(SphereEnv):
     """Reach with an unseen obstacle. See the module docstring for spaces, obstacle and episode rules.
 
     Args:
@@ -137,7 +138,6 @@ class ReachObstacleEnv(gym.Env):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.kind = obstacle
         self.terminate_on_success = bool(terminate_on_success)
-        self._done, self._started = True, False  # no episode until reset()
         self.obstacle_speed = float(obstacle_speed)
         self.obstacle_radius = float(obstacle_radius)
         self.max_episode_steps = max_episode_steps
@@ -156,12 +156,11 @@ class ReachObstacleEnv(gym.Env):
                                            (high - self._offset_nominal).astype(np.float32), dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (6,), dtype=np.float64)
         self._renderer = None
-        self._steps = 0
         self.scene_config = scene or SceneConfig()
         self._shadow: ReachObstacleEnv | None = None
         self._arm_shapes: BodyShapes | None = None
         self._arm_spheres = None  # the expert's obstacle-free rollout, for scene placement
-        self._set_spheres(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
+        self._init_spheres()
         self.scene_draw: SceneDraw | None = None
         self.episode_seed: int | None = None
 
@@ -197,17 +196,7 @@ class ReachObstacleEnv(gym.Env):
 
     def scene(self) -> SphereScene:
         """The obstacles now, typed: M = 0 (``"none"``), 1 (the single-sphere presets) or 1-4 (``"scene"``)."""
-        return SphereScene(self._centers.copy(), self._radii.copy(), self._velocities())
-
-    def _velocities(self) -> np.ndarray:
-        """(M, 3) m/s now (a stopped intruding sphere has velocity 0)."""
-        return np.where((self._steps < self._stops)[:, None], self._vels, 0.0)
-
-    def _set_spheres(self, centers, radii, velocities, stops=None) -> None:
-        self._centers = np.asarray(centers, np.float64).reshape(-1, 3)
-        self._radii = np.asarray(radii, np.float64).reshape(-1)
-        self._vels = np.asarray(velocities, np.float64).reshape(-1, 3)
-        self._stops = np.full(len(self._radii), np.inf) if stops is None else np.asarray(stops, np.float64)
+        return super().scene()
 
     def arm(self) -> ArmGeometry:
         """The Sawyer arm now: frame origins ``right_l0 .. right_hand`` (8, 3) m and the 7 capsule radii."""
@@ -264,12 +253,8 @@ class ReachObstacleEnv(gym.Env):
         info = {"success": d_goal <= 0.05, "goal_distance": d_goal, "steps": self._steps,
                 "episode_seed": self.episode_seed}
         ob = self.obstacle_state()
-        if ob is not None:
-            gaps = np.linalg.norm(self._centers - tcp, axis=1) - self._radii
-            info.update(obstacle={"center": ob.center, "radius": ob.radius, "velocity": ob.velocity},
-                        clearance=float(gaps.min()), collision=bool((gaps < 0).any()))
-        else:
-            info.update(obstacle=None, clearance=math.inf, collision=False)
+        info["obstacle"] = None if ob is None else {"center": ob.center, "radius": ob.radius, "velocity": ob.velocity}
+        info.update(self._sphere_info(tcp))
         return info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -281,8 +266,7 @@ class ReachObstacleEnv(gym.Env):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self._mw.reset()
-        self._steps = 0
-        self._done, self._started = False, True
+        self._begin_episode()
         if self.kind == "scene":
             self._place_scene(s)
         else:
@@ -352,9 +336,7 @@ class ReachObstacleEnv(gym.Env):
         self._set_spheres(center, [self.obstacle_radius], vel)
 
     def step(self, action):
-        if self._done:
-            raise gym.error.ResetNeeded("the episode is over (terminated or truncated); call reset()" if self._started
-                                        else "call reset() before the first step()")
+        self._check_step()
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (3,):
             raise ValueError(f"action must be a (3,) end-effector target in metres, got shape {a.shape}")
@@ -367,16 +349,7 @@ class ReachObstacleEnv(gym.Env):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             mw.step(np.concatenate([delta, [0.0]]).astype(np.float32))
-        # spheres move by v dt per step; an intruding sphere only up to its stop (a fraction of its last step)
-        frac = np.clip(self._stops - self._steps, 0.0, 1.0)[:, None]
-        self._centers = self._centers + self._vels * (self.dt if np.all(frac == 1.0) else frac * self.dt)
-        self._steps += 1
-        info = self._info()
-        success = bool(info["success"])
-        terminated = success and self.terminate_on_success
-        truncated = self._steps >= self.max_episode_steps and not terminated
-        self._done = terminated or truncated
-        return self._obs(), float(success), terminated, truncated, info
+        return self._finish_step(self._obs, self._info)
 
     # ------------------------------------------------------------------ rendering
     def render(self):
@@ -390,18 +363,8 @@ class ReachObstacleEnv(gym.Env):
         r = self._renderer
         r.update_scene(mw.data, camera="corner")
         for c, rad in zip(self._centers, self._radii, strict=True):
-            if r.scene.ngeom >= r.scene.maxgeom:
-                break
-            g = r.scene.geoms[r.scene.ngeom]
-            mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_SPHERE, np.array([rad, 0, 0]), c,
-                                np.eye(3).ravel(), np.array([0.1, 0.8, 0.2, 0.6], dtype=np.float32))
-            r.scene.ngeom += 1
+            draw_sphere(r.scene, c, rad, (0.1, 0.8, 0.2, 0.6))
         return np.flipud(r.render()).copy()  # the corner camera renders upside down
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
 
 def _random_perpendicular(t: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -58,6 +58,9 @@ class SceneConfig:
         intrude_distance: the farthest an intruding sphere starts from its stop point.
         episode_steps: steps over which goal reachability is checked.
         max_tries: redraws of one sphere before giving up (``RuntimeError``; not reached with the defaults).
+        exact_rest_check: a sphere that comes to rest (static, intruding) is checked against the arm at the goal
+            only by ``goal_gap`` (the real geometry), not also by the coarse capsules (off for the reach task, whose
+            scenes were drawn with both; on for the Franka, whose capsules through the frame origins are coarse).
     """
 
     n_min: int = 1
@@ -71,6 +74,7 @@ class SceneConfig:
     intrude_distance: float = 0.25
     episode_steps: int = 500
     max_tries: int = 200
+    exact_rest_check: bool = False
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_min <= self.n_max:
@@ -134,7 +138,8 @@ def _capsule_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray
 def sample_scene(rng: np.random.Generator, tcp_path: np.ndarray, arm_frames: np.ndarray, arm_radii,
                  goal: np.ndarray, dt: float, cfg: SceneConfig,
                  start_gap: Callable[[np.ndarray, float], float] | None = None,
-                 goal_gap: Callable[[np.ndarray, float], float] | None = None) -> SceneDraw:
+                 goal_gap: Callable[[np.ndarray, float], float] | None = None,
+                 keep_out: Callable[[np.ndarray, float], bool] | None = None) -> SceneDraw:
     """Draw a scene (see the module docstring).
 
     Args:
@@ -143,7 +148,9 @@ def sample_scene(rng: np.random.Generator, tcp_path: np.ndarray, arm_frames: np.
         ``arm_radii`` (F-1,) m); goal: (3,) m; dt: seconds per step; cfg: :class:`SceneConfig`;
         start_gap: optional exact check ``(center (3,), radius) -> distance (m)`` from a sphere to the robot's real
         geometry at the start (the capsules of ``arm_frames`` are checked in any case); goal_gap: the same for
-        the robot holding at the goal (the last pose of ``arm_frames``).
+        the robot holding at the goal (the last pose of ``arm_frames``); keep_out: optional
+        ``(centres (S, 3) m at every step of the episode, radius) -> True`` to redraw a sphere whose motion comes
+        somewhere it must not (e.g. a robot's fixed base).
     """
     tcp_path = np.asarray(tcp_path, np.float64)
     arm_frames = np.asarray(arm_frames, np.float64)
@@ -199,6 +206,8 @@ def sample_scene(rng: np.random.Generator, tcp_path: np.ndarray, arm_frames: np.
         gap = np.linalg.norm(sphere.positions(steps, dt) - goal, axis=-1) - sphere.radii  # (S, 1)
         if gap.min() < cfg.goal_clearance:
             return False
+        if keep_out is not None and keep_out(sphere.positions(steps, dt)[:, 0], float(sphere.radii[0])):
+            return False
         c = sphere.centers
         start = np.concatenate([_capsule_distance(c, arm_frames[0, :-1], arm_frames[0, 1:]) - arm_radii,
                                 np.linalg.norm(c - tcp_path[0], axis=-1)[:, None]], axis=1)
@@ -208,10 +217,11 @@ def sample_scene(rng: np.random.Generator, tcp_path: np.ndarray, arm_frames: np.
             return False
         # the arm must fit at the goal: clear of the sphere while the expert would arrive and hold there
         late = sphere.positions(np.arange(t_goal, t_goal + 41, 5, dtype=np.float64), dt)[:, 0]  # (9, 3)
-        at_goal = _capsule_distance(late, arm_frames[-1, :-1], arm_frames[-1, 1:]) - arm_radii
-        if (at_goal - sphere.radii[0]).min() < cfg.goal_clearance:
-            return False
         rest = late[-1] if sphere.motions[0] in ("static", "intruding") else None
+        if not (cfg.exact_rest_check and rest is not None and goal_gap is not None):
+            at_goal = _capsule_distance(late, arm_frames[-1, :-1], arm_frames[-1, 1:]) - arm_radii
+            if (at_goal - sphere.radii[0]).min() < cfg.goal_clearance:
+                return False
         return rest is None or goal_gap is None or goal_gap(rest, float(sphere.radii[0])) >= cfg.goal_clearance
 
     n = int(rng.integers(cfg.n_min, cfg.n_max + 1))

@@ -1,0 +1,203 @@
+"""The Franka Panda joint-space task: model, FK, the arm's sphere fit, the env's rules, the expert, the scenes and
+the joint-space guide."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from radp_bench.envs.franka_reach import (
+    CONTROL_DT,
+    FRANKA_JOINTS,
+    FRANKA_VMAX,
+    READY,
+    FrankaReachEnv,
+    franka_chain,
+    franka_expert,
+    franka_ik,
+    franka_link_spheres,
+    franka_model,
+    joint_ranges,
+)
+from radp_bench.envs.mujoco_shapes import BodyShapes, fitted_spheres, surface_points
+from radp_bench.guides import GuideSpec, JointSceneGuide
+from radp_bench.rollout import ExpertController, rollout
+from radp_bench.task import get_task
+from radp_guide import ForwardKinematics, JointCollision, JointLimits, LinkSpheres, Spheres
+
+
+@pytest.fixture(scope="module")
+def env():
+    return FrankaReachEnv("none")
+
+
+def _random_q(rng, n):
+    low, high = joint_ranges()
+    return rng.uniform(low + 0.1, high - 0.1, size=(n, 7))
+
+
+def test_chain_fk_matches_mujoco_to_1e6():
+    import mujoco
+
+    m = franka_model()
+    d = mujoco.MjData(m)
+    chain = franka_chain(torch.float64)
+    assert tuple(chain.get_joint_parameter_names()) == FRANKA_JOINTS
+    qs = _random_q(np.random.default_rng(0), 20)
+    tf = chain.forward_kinematics(torch.tensor(qs), end_only=False)
+    qadr = [m.jnt_qposadr[m.joint(j).id] for j in FRANKA_JOINTS]
+    for i, q in enumerate(qs):
+        d.qpos[:] = 0
+        d.qpos[qadr] = q
+        mujoco.mj_kinematics(m, d)
+        for k in range(8):
+            name = f"panda0_link{k}"
+            err = np.abs(tf[name].get_matrix()[i, :3, 3].numpy() - d.body(name).xpos).max()
+            assert err < 1e-6, (name, err)
+            rot = np.abs(tf[name].get_matrix()[i, :3, :3].numpy() - d.body(name).xmat.reshape(3, 3)).max()
+            assert rot < 1e-5, (name, rot)  # the MJCF round trip keeps quaternions to ~1e-6
+
+
+def test_fitted_spheres_cover_a_convex_shape_and_are_tighter_than_its_box():
+    m = franka_model()
+    shapes = BodyShapes(m, "panda0_link1", collision_only=True)
+    shape = shapes.shapes.shapes[0]
+    c, r = fitted_spheres(shape)
+    pts = surface_points(shape, per_triangle=10)
+    inside = (np.linalg.norm(pts[:, None] - c[None], axis=-1) - r[None] <= 1e-9).any(1)
+    assert inside.mean() > 0.995  # the fit's own points are all inside; fresh surface samples nearly all
+    v = np.asarray(shape.params[0])
+    half_diag = np.linalg.norm(v.max(0) - v.min(0)) / 2
+    assert r.max() < 0.7 * half_diag  # far tighter than one sphere around the bounding box
+
+
+def test_link_spheres_enclose_the_collision_meshes_in_any_pose():
+    """Every surface point of every collision geom of link1..hand/fingers lies inside (or within 5 mm of) a sphere
+    that FK puts there, in random poses: the guide's arm model is conservative."""
+    import mujoco
+
+    m = franka_model()
+    d = mujoco.MjData(m)
+    shapes = BodyShapes(m, "panda0_link1", collision_only=True)
+    spheres = LinkSpheres(ForwardKinematics(franka_chain(torch.float64), link="panda0_link7"), franka_link_spheres())
+    qadr = [m.jnt_qposadr[m.joint(j).id] for j in FRANKA_JOINTS]
+    for q in _random_q(np.random.default_rng(1), 4):
+        d.qpos[:] = 0
+        d.qpos[qadr] = q
+        mujoco.mj_kinematics(m, d)
+        p, r = spheres(torch.tensor(q).view(1, 1, 7))
+        p, r = p[0, 0].numpy(), r.reshape(-1).numpy()
+        worst = 0.0
+        for g, shape in zip(shapes.geom_ids, shapes.shapes.shapes, strict=True):
+            if shape.kind != "convex":
+                continue
+            pts = surface_points(shape) @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]
+            outside = (np.linalg.norm(pts[:, None] - p[None], axis=-1) - r[None]).min(1)
+            worst = max(worst, float(outside.max()))
+        assert worst < 0.005, worst
+
+
+def test_joint_collision_with_link_spheres_gradcheck_float64():
+    fk = ForwardKinematics(franka_chain(torch.float64), link="panda0_link7")
+    ls = {k: v for k, v in franka_link_spheres().items() if k in ("panda0_link4", "panda0_link7")}
+    q0 = torch.tensor(READY, dtype=torch.float64)
+    with torch.no_grad():
+        centre = LinkSpheres(fk, ls)(q0.view(1, 1, 7))[0][0, 0, 0]  # a sphere of link4 at the ready pose
+    obs = Spheres(centre.view(1, 3) + torch.tensor([[0.0, 0.0, 0.12]], dtype=torch.float64),
+                  torch.tensor([0.05], dtype=torch.float64))
+    term = JointCollision(obs, fk=fk, link_spheres=ls, margin=0.08)
+    q = (q0 + 0.05 * torch.randn(1, 3, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0)))
+    assert term(q).item() > 0  # the test exercises the active part of the hinge
+    torch.autograd.gradcheck(lambda x: term(x), (q.requires_grad_(),))
+
+
+def test_joint_limits_term():
+    low, high = np.array([-1.0, -2.0]), np.array([1.0, 0.5])
+    t = JointLimits(low, high, margin=0.1)
+    inside = torch.tensor([[[0.0, 0.0], [0.85, -1.85]]])
+    assert torch.equal(t(inside), torch.zeros(1))
+    out = torch.tensor([[[0.95, 0.0]]])
+    assert t(out).item() == pytest.approx(((0.95 - 0.9) / 0.05) ** 2)
+    with pytest.raises(ValueError, match="wider than 2 \\* margin"):
+        JointLimits(low, high, margin=1.3)
+
+
+def test_env_spaces_clipping_and_bad_input(env):
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (20,) and env.action_space.shape == (7,)
+    np.testing.assert_allclose(obs[:7], obs[7:14])  # at rest at the start: q == command
+    np.testing.assert_allclose(obs[14:17], env.hand)
+    np.testing.assert_allclose(obs[17:], env.goal)
+    start = obs[7:14].copy()
+    obs, *_ = env.step(start + 1.0)  # far beyond one step's reach: limited by Franka's velocity limits
+    np.testing.assert_allclose(obs[7:14], start + FRANKA_VMAX * CONTROL_DT)
+    low, high = joint_ranges()
+    for _ in range(200):  # push joint 4 against its upper limit: the command is clipped to the range
+        obs, _, _, _, info = env.step(np.where(np.arange(7) == 3, 10.0, obs[7:14]))
+        assert not info["limit_violation"]
+    assert obs[10] == pytest.approx(high[3])
+    with pytest.raises(ValueError, match="\\(7,\\) joint position targets in radians"):
+        env.step(np.zeros(3))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.full(7, np.nan))
+    fresh = FrankaReachEnv()
+    with pytest.raises(gym.error.ResetNeeded):
+        fresh.step(READY)
+
+
+def test_env_seeding_and_goal_override(env):
+    a, _ = env.reset(seed=11)
+    b, _ = FrankaReachEnv().reset(seed=11)
+    np.testing.assert_array_equal(a, b)
+    goal = np.array([0.5, 0.1, 0.4])
+    c, _ = env.reset(seed=11, options={"goal": goal})
+    np.testing.assert_array_equal(c[17:], goal)
+    assert gym.make("radp/FrankaReach-v0").unwrapped.__class__ is FrankaReachEnv
+
+
+def test_ik_and_expert_reach_every_goal_without_limit_violations():
+    task = get_task("franka-reach")
+    envs = [task.make_env("none") for _ in range(8)]
+    res = rollout(task, envs, list(range(8)), ExpertController(task), method="expert")
+    assert all(r.strict_success for r in res), [r.failure for r in res]
+    assert max(r.steps for r in res) <= 150
+    assert all(r.limit_violation_steps == 0 for r in res)
+    q, err = franka_ik(np.array([0.5, -0.2, 0.3]))
+    assert err < 1e-3
+    q2, _ = franka_ik(np.array([0.5, 0.3, 0.3]))
+    assert np.linalg.norm(q - q2) > 0.5  # goals left and right ask for different postures
+    obs = np.concatenate([READY, READY, np.zeros(3), [0.5, -0.2, 0.3]])
+    step = franka_expert(obs) - READY
+    assert (np.abs(step) <= FRANKA_VMAX * CONTROL_DT + 1e-12).all()
+
+
+@pytest.mark.parametrize("kind", ["static", "moving"])
+def test_scenes_block_the_expert_but_leave_start_and_goal_clear(kind):
+    task = get_task("franka-reach")
+    envs = [task.make_env(kind) for _ in range(6)]
+    res = rollout(task, envs, list(range(200, 206)), ExpertController(task), method="expert", obstacle=kind)
+    assert sum(r.arm_collision_steps > 0 for r in res) >= 5  # the scenes lie on the expert's motion
+    for s, e in zip(range(200, 206), envs, strict=True):
+        e.reset(seed=s)
+        assert 1 <= len(e.scene()) <= 3
+        assert not e.arm_clearance().collision  # clear at the start
+        assert np.all(np.linalg.norm(e.scene().centers - e.goal, axis=1) - e.scene().radii >= 0.03)
+
+
+def test_joint_scene_guide_repels_and_updates(env):
+    task = get_task("franka-reach")
+    obs, _ = env.reset(seed=5, options={"goal": np.array([0.5, 0.0, 0.4])})
+    hand = env.hand
+    from radp_bench.task import SphereScene
+
+    scene = SphereScene(hand[None] + [[0.0, 0.0, 0.06]], np.array([0.05]), np.zeros((1, 3)))
+    g = JointSceneGuide.for_franka(GuideSpec(level_weight="none"), task, [scene])
+    g.update([scene], obs[None])
+    q = torch.tensor(np.tile(obs[:7], (1, 16, 1)), dtype=torch.float32, requires_grad=True)
+    cost = g.term(q)
+    assert cost.item() > 0
+    (grad,) = torch.autograd.grad(cost.sum(), q)
+    assert torch.isfinite(grad).all() and grad.abs().max() > 0
+    far = SphereScene(np.array([[3.0, 3.0, 3.0]]), np.array([0.05]), np.zeros((1, 3)))
+    g.update([far], obs[None])
+    assert g.term(q.detach()).item() == 0.0  # compact support: nothing near, no cost (inside limits, slow)
