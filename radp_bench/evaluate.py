@@ -27,7 +27,8 @@ from radp_core.guidance import GradientMode
 from radp_guide import GuidanceStepConfig
 
 __all__ = [
-    "Method", "RunConfig", "EvalConfig", "EpisodeResult", "run_episodes", "run_method", "summarize", "wilson",
+    "Method", "RunConfig", "EvalConfig", "EpisodeResult", "run_episodes", "run_method", "build_guide", "summarize",
+    "wilson",
     "run_eval",
     "check_policy_for_env", "TUNE_OBSTACLES",
 ]
@@ -167,6 +168,17 @@ def _run_batch(task: Task, method: Method, policy: Policy | None, seeds: list[in
     return run_method(task, method, policy, envs, seeds, cfg)
 
 
+def build_guide(task: Task, spec: GuideSpec, envs: list[TaskEnv], policy: Policy):
+    """The guide of ``spec`` bound to ``envs`` (just reset): the task's own (:meth:`Task.guide`, e.g. joint space)
+    or the Cartesian :class:`SceneGuide`, weighted by ``policy.noise.signal_rate``; ``.term`` is the DSL term."""
+    guide = task.guide(spec, envs, policy.noise.signal_rate)
+    if guide is None:
+        arms = (lambda: [env.arm_linearization() for env in envs]) if spec.arm else None
+        guide = SceneGuide(spec, task, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
+                           level_weight=policy.noise.signal_rate, arms=arms)
+    return guide
+
+
 def run_method(task: Task, method: Method, policy: Policy | None, envs: list[TaskEnv], seeds: list[int],
                cfg: RunConfig, on_step=None) -> list[EpisodeResult]:
     """One episode of ``method`` in each of ``envs`` (made by the caller, e.g. rendering), via :func:`rollout`."""
@@ -185,11 +197,7 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
     controller = SamplerController(None)
 
     def bind(envs, obs):  # after the reset: the scenes set the number of spheres and their radii
-        guide = task.guide(cfg.guide, envs, policy.noise.signal_rate)
-        if guide is None:
-            arms = (lambda: [env.arm_linearization() for env in envs]) if cfg.guide.arm else None
-            guide = SceneGuide(cfg.guide, task, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
-                               level_weight=policy.noise.signal_rate, arms=arms)
+        guide = build_guide(task, cfg.guide, envs, policy)
         controller.sampler = make_sampler(method.sampler(True), policy, guide=guide.term, step=step,
                                           seed=cfg.sampler_seed, gradient=cfg.gradient,
                                           max_action_change=cfg.max_action_change,
@@ -279,6 +287,12 @@ class EvalConfig:
     """the arm term's weight"""
     max_action_change: float | None = None
     """slew-rate limit of the executed action, metres per tick (None: off)"""
+    max_norm: float = 1.0
+    """cap of one guidance step's norm, in normalised action units (the Polyak step's max_norm)"""
+    gradient: GradientMode = "network"
+    """guidance gradient through the network (the paper) or w.r.t. the predicted clean actions (x0)"""
+    joint_swept: int = 6
+    """joint-space tasks: leading planned configurations whose segment from the measured one is also checked"""
     candidates: int = 1
     """RA-DP queues per environment, executing the one the guide charges least (1: the paper's sampler)"""
 
@@ -339,13 +353,16 @@ class EvalConfig:
             if self.tune_metric not in ("success", "strict_success"):
                 raise ValueError(f"--tune-metric must be success or strict_success, got {self.tune_metric!r}")
         try:  # the run options every method shares, validated where they are defined
-            RunConfig(max_action_change=self.max_action_change, candidates=self.candidates)
+            RunConfig(max_action_change=self.max_action_change, candidates=self.candidates, max_norm=self.max_norm)
         except ValueError as e:
-            raise ValueError(f"--max-action-change/--candidates: {e}") from None
+            raise ValueError(f"--max-action-change/--candidates/--max-norm: {e}") from None
+        if self.gradient not in ("network", "x0"):
+            raise ValueError(f"--gradient must be network or x0, got {self.gradient!r}")
         try:
-            GuideSpec(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight)
+            GuideSpec(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight,
+                      joint_swept=self.joint_swept)
         except ValueError as e:
-            raise ValueError(f"--arm-margin/--arm-weight: {e}") from None
+            raise ValueError(f"--arm-margin/--arm-weight/--joint-swept: {e}") from None
         for m in self.methods:
             if m.checkpoint is not None:
                 path = self.radp_checkpoint if m.checkpoint == "radp" else self.dp_checkpoint
@@ -363,7 +380,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     checkpoints = {"radp": cfg.radp_checkpoint, "dp": cfg.dp_checkpoint}
     policies = {m: None if m.checkpoint is None else Policy.from_pretrained(checkpoints[m.checkpoint])
                 for m in cfg.methods}
-    arm = dict(arm=cfg.arm_guide, arm_margin=cfg.arm_margin, arm_weight=cfg.arm_weight)
+    arm = dict(arm=cfg.arm_guide, arm_margin=cfg.arm_margin, arm_weight=cfg.arm_weight, joint_swept=cfg.joint_swept)
     base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, level_weight=cfg.level_weight, **arm)
     settings = {m: (base, cfg.eta(m)) for m in cfg.methods}
     tuning = {}
@@ -379,7 +396,8 @@ def run_eval(cfg: EvalConfig) -> dict:
                         spec = GuideSpec(kind=kind, form=form, level_weight=cfg.level_weight, **arm)
                         s = [summarize(run_episodes(m, policies[m], val_seeds, RunConfig(
                             obstacle=o, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
-                            arm_check=cfg.tune_metric == "strict_success", reference=False,
+                            arm_check=cfg.tune_metric == "strict_success", reference=False, max_norm=cfg.max_norm,
+                            gradient=cfg.gradient,
                             max_action_change=cfg.max_action_change, candidates=cfg.candidates), task))[cfg.tune_metric]
                             for o in cfg.tune_obstacles]
                         grid.append({"guide": kind.value, "form": form.value, "eta": eta, "scores": s})
@@ -399,6 +417,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     summary: dict = {"task": cfg.task, "test_seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
                      "obstacle_speed": cfg.obstacle_speed, "level_weight": cfg.level_weight.value,
                      "max_action_change": cfg.max_action_change, "candidates": cfg.candidates,
+                     "max_norm": cfg.max_norm, "gradient": cfg.gradient,
                      "settings": {m.value: _setting_json(*settings[m]) for m in cfg.methods}, "tuning": tuning,
                      "results": {}}
     episodes = []
@@ -407,6 +426,7 @@ def run_eval(cfg: EvalConfig) -> dict:
         for kind in cfg.obstacles:
             rs = run_episodes(m, policies[m], test_seeds, RunConfig(
                 obstacle=kind, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
+                max_norm=cfg.max_norm, gradient=cfg.gradient,
                 max_action_change=cfg.max_action_change, candidates=cfg.candidates), task)
             s = summary["results"][f"{m.value}/{kind}"] = summarize(rs)
             print(f"[test] {m.value:<14}{kind:<9} strict {s['strict_success']:.2f} "

@@ -63,6 +63,8 @@ class GuideSpec:
             :class:`~radp_guide.arm.LinearizedArm`: spheres enclosing every arm geom, moved with the planned
             targets by the arm's linearised kinematics, refreshed every tick from the environment's
             ``arm_linearization()``); arm_margin: metres of that term's hinge; arm_weight: its weight.
+        joint_swept: joint-space tasks (:class:`JointSceneGuide`): how many leading planned configurations also
+            have their segment from the measured configuration checked (``JointCollision(swept=)``; 0: off).
     """
 
     kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT
@@ -72,6 +74,7 @@ class GuideSpec:
     arm: bool = False
     arm_margin: float = 0.03
     arm_weight: float = 1.0
+    joint_swept: int = 6
 
     def __post_init__(self) -> None:
         for name, enum in (("kind", ObstacleGuide), ("form", RepelForm), ("level_weight", LevelWeight)):
@@ -80,6 +83,8 @@ class GuideSpec:
             except ValueError:
                 raise ValueError(f"GuideSpec.{name} must be one of {[e.value for e in enum]}, "
                                  f"got {getattr(self, name)!r}") from None
+        if isinstance(self.joint_swept, bool) or not isinstance(self.joint_swept, int) or self.joint_swept < 0:
+            raise ValueError(f"GuideSpec.joint_swept must be an int >= 0, got {self.joint_swept!r}")
         for name in ("margin", "arm_margin", "arm_weight"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"GuideSpec.{name} must be a finite number > 0, got {getattr(self, name)}")
@@ -167,30 +172,33 @@ class JointSceneGuide:
     * level_weight``
 
     i.e. every link sphere of the arm (placed by forward kinematics of each planned configuration) kept
-    ``spec.margin`` clear of every obstacle sphere (weight ``spec.arm_weight``), Franka-style per-joint speed
+    ``spec.arm_margin`` clear of every obstacle sphere (weight ``spec.arm_weight``), Franka-style per-joint speed
     limits from the last command (slot ``current``, refreshed from the observation's ``"command"`` part), and
     the joint ranges with ``limit_margin`` to spare.
 
     Args:
-        spec: :class:`GuideSpec` (uses ``margin``, ``arm_weight``, ``level_weight``; the Cartesian ``kind`` does not
-        apply); task: its observation parts; scenes: the B environments' scenes at reset; fk: a
-        :class:`~radp_guide.kinematics.ForwardKinematics` of the arm; link_spheres: ``{frame: (centres (n, 3),
-        radii (n,))}`` metres; v_max: (J,) rad/s; dt: seconds per step; low, high: (J,) rad; level_weight: as for
+        spec: :class:`GuideSpec` (uses ``arm_margin``, ``arm_weight``, ``joint_swept``, ``level_weight``; the
+            Cartesian ``kind``, ``form`` and ``margin`` do not apply);
+        task: its observation parts; scenes: the B environments' scenes at reset;
+        fk: a :class:`~radp_guide.kinematics.ForwardKinematics` of the arm;
+        link_spheres: ``{frame: (centres (n, 3), radii (n,))}`` metres;
+        v_max: (J,) rad/s; dt: seconds per step; low, high: (J,) rad; level_weight: as for
         :class:`SceneGuide`; limit_margin: rad.
     """
 
     def __init__(self, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], fk, link_spheres: dict,
                  v_max, dt: float, low, high, level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                 limit_margin: float = 0.05):
+                 limit_margin: float = 0.05, swept: int = 0):
         from radp_guide import JointCollision, JointLimits, SpeedLimit
 
-        self.spec, self.task = spec, task
+        self.spec, self.task, self.swept = spec, task, swept
         self.B, self.M = len(scenes), max(1, max(len(s) for s in scenes))
         c, r, v = _stack_scenes(scenes, self.M)
         f32 = torch.float32
         sph = Spheres(torch.tensor(c, dtype=f32), torch.tensor(r, dtype=f32), torch.tensor(v, dtype=f32), dt=dt)
         J = len(np.asarray(low).reshape(-1))
-        term: Term = (JointCollision(sph, fk=fk, link_spheres=link_spheres, margin=spec.margin, omega=spec.arm_weight)
+        term: Term = (JointCollision(sph, fk=fk, link_spheres=link_spheres, margin=spec.arm_margin,
+                                     omega=spec.arm_weight, swept=swept, measured=torch.zeros(self.B, J))
                       + SpeedLimit(torch.as_tensor(np.asarray(v_max), dtype=f32), dt, dim=J, per_axis=True,
                                    current=torch.zeros(self.B, J), name="speed")
                       + JointLimits(torch.as_tensor(np.asarray(low), dtype=f32),
@@ -215,7 +223,7 @@ class JointSceneGuide:
 
         low, high = joint_ranges()
         return cls(spec, task, scenes, ForwardKinematics(franka_chain(), link="panda0_link7"), franka_link_spheres(),
-                   FRANKA_VMAX, CONTROL_DT, low, high, level_weight)
+                   FRANKA_VMAX, CONTROL_DT, low, high, level_weight, swept=spec.joint_swept)
 
     def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
         """Write the B scenes into the sphere slots and the last commands of obs (B, Do) into ``current``."""
@@ -223,4 +231,5 @@ class JointSceneGuide:
         f32 = torch.float32
         self.term.update(centers=torch.tensor(c, dtype=f32), radii=torch.tensor(r, dtype=f32),
                          velocities=torch.tensor(v, dtype=f32),
-                         current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32))
+                         current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32),
+                         **({"measured": torch.as_tensor(self.task.part(obs, "q"), dtype=f32)} if self.swept else {}))

@@ -21,9 +21,9 @@ import os
 
 import torch
 
-from radp_guide._checks import integer, positive
+from radp_guide._checks import as_data, integer, positive
 from radp_guide.arm import ArmRepel
-from radp_guide.geometry import Spheres
+from radp_guide.geometry import Spheres, dist, squared_hinge
 
 __all__ = [
     "SAWYER_JOINTS", "SAWYER_FRAMES", "SAWYER_SEGMENTS", "sawyer_mjcf", "sawyer_chain", "ForwardKinematics",
@@ -194,12 +194,16 @@ class JointCollision(ArmRepel):
         obstacles: :class:`~radp_guide.terms.Spheres`; fk: :class:`ForwardKinematics` (Sawyer by default);
         margin: metres; omega: weight; spheres_per_segment: >= 2; segments: (from, to, radius) triples;
         link_spheres: instead of segments, spheres fixed in the link frames, ``{frame: (centres (n, 3) m,
-        radii (n,) m)}`` (:class:`LinkSpheres`, e.g. fitted to the collision meshes).
+        radii (n,) m)}`` (:class:`LinkSpheres`, e.g. fitted to the collision meshes);
+        swept: also check the straight joint-space segments from the measured configuration (slot ``measured``,
+        (J,) or (B, J) rad) to each of the first ``swept`` planned configurations, at ``swept_samples`` interior
+        points each, charged to that step. A position-controlled arm lags its command and cuts the corner
+        between where it is and where it is sent; these segments are where it actually passes (0: off).
     """
 
     def __init__(self, obstacles: Spheres, fk: ForwardKinematics | None = None, margin: float = 0.05,
                  omega: float = 1.0, spheres_per_segment: int = 3, segments=SAWYER_SEGMENTS, name: str | None = None,
-                 link_spheres: dict | None = None):
+                 link_spheres: dict | None = None, swept: int = 0, swept_samples: int = 2, measured=None):
         if not isinstance(obstacles, Spheres):
             raise ValueError(f"JointCollision needs a Spheres obstacle set, got {type(obstacles).__name__}")
         positive(margin, "margin", "metres")
@@ -210,6 +214,46 @@ class JointCollision(ArmRepel):
         super().__init__(obstacles, arm, margin=margin, omega=omega, name=name or "joint_collision")
         self.fk, self.n, self.frames = fk, n, self.arm.frames
         self.link_radii = self.arm.radii if link_spheres is not None else self.arm.link_radii
+        self.swept = integer(swept, "swept", low=0)
+        self.swept_samples = integer(swept_samples, "swept_samples", low=1)
+        self.measured = None
+        if self.swept:
+            self.slots = (*self.slots, "measured")
+            if measured is not None:
+                self._set_many({"measured": measured})
+
+    def _set_many(self, values):
+        values = dict(values)
+        if "measured" in values:
+            q = as_data(values.pop("measured"), "measured")
+            if q.ndim not in (1, 2) or q.shape[-1] != self.fk.in_dim:
+                raise ValueError(f"measured must be ({self.fk.in_dim},) or (B, {self.fk.in_dim}) radians, got "
+                                 f"{tuple(q.shape)}")
+            self.measured = q
+        if values:
+            super()._set_many(values)
+
+    def _slot_values(self):
+        out = super()._slot_values()
+        if self.swept:
+            out["measured"] = self.measured
+        return out
+
+    def _cost(self, traj):
+        cost = super()._cost(traj)
+        if not self.swept or self.measured is None:
+            return cost
+        B, H, J = traj.shape
+        L, S = min(self.swept, H), self.swept_samples
+        q = self.measured.to(traj).expand(B, J).view(B, 1, 1, J)
+        t = torch.arange(1, S + 1, dtype=traj.dtype, device=traj.device).view(1, 1, S, 1) / (S + 1)
+        mids = q + t * (traj[:, :L].unsqueeze(2) - q)  # (B, L, S, J)
+        p, r = self.arm(mids.reshape(B, L * S, J))  # (B, L*S, K, 3)
+        c, R = self.obstacles.predicted(H, traj)  # (b, H, M, 3): the step's sphere positions
+        c = c[:, :L].repeat_interleave(S, dim=1)  # (b, L*S, M, 3)
+        gap = dist(p.unsqueeze(3), c.unsqueeze(2)) - r.unsqueeze(-1) - R.unsqueeze(2)
+        extra = self.omega * squared_hinge(self.margin - gap, self.margin).sum((-1, -2))  # (B, L*S)
+        return torch.cat([cost[:, :L] + extra.view(B, L, S).sum(-1), cost[:, L:]], dim=1)
 
     def arm_spheres(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """q (B, H, J) -> centres (B, H, S, 3) metres and radii (S,) metres of the arm's spheres."""

@@ -201,3 +201,30 @@ def test_joint_scene_guide_repels_and_updates(env):
     far = SphereScene(np.array([[3.0, 3.0, 3.0]]), np.array([0.05]), np.zeros((1, 3)))
     g.update([far], obs[None])
     assert g.term(q.detach()).item() == 0.0  # compact support: nothing near, no cost (inside limits, slow)
+
+
+def test_joint_collision_swept_charges_the_segment_from_the_measured_configuration():
+    """Both end configurations clear, the straight joint-space segment between them through a sphere: only the swept
+    check sees it (a lagging position-controlled arm passes there), and its gradient checks in float64."""
+    fk = ForwardKinematics(franka_chain(torch.float64), link="panda0_link7")
+    ls = franka_link_spheres()
+    q0 = torch.tensor(READY, dtype=torch.float64)
+    q1 = q0.clone()
+    q1[0] += 1.0  # swing the base by 1 rad
+    mid = q0.clone()
+    mid[0] += 0.5
+    with torch.no_grad():
+        hand_mid = LinkSpheres(fk, ls)(mid.view(1, 1, 7))[0][0, 0, -1]  # a hand sphere half-way
+    obs = Spheres(hand_mid.view(1, 3), torch.tensor([0.03], dtype=torch.float64))
+    plain = JointCollision(obs, fk=fk, link_spheres=ls, margin=0.02)
+    swept = JointCollision(obs, fk=fk, link_spheres=ls, margin=0.02, swept=1, swept_samples=3, measured=q0)
+    traj = q1.view(1, 1, 7).repeat(1, 2, 1)
+    assert plain(traj).item() == 0.0 and swept(traj).item() > 0
+    swept.update(measured=q1)  # already there: nothing swept
+    assert swept(traj).item() == 0.0
+    with pytest.raises(ValueError, match="measured must be"):
+        swept.update(measured=torch.zeros(3))
+    swept.update(measured=q0)
+    x = (q1 - 0.4 * (q1 - q0)).view(1, 1, 7).repeat(1, 2, 1).requires_grad_(True)
+    assert swept(x).item() > 0
+    torch.autograd.gradcheck(lambda t: swept(t), (x,))

@@ -78,7 +78,8 @@ EXPERT_GAIN = 4.0
 ARM_FRAMES = ("panda0_link0", "panda0_link1", "panda0_link3", "panda0_link4", "panda0_link5", "panda0_link7", "ee")
 OBSTACLE_KINDS = ("none", "static", "moving", "scene")
 _BASE = SceneConfig(n_min=1, n_max=3, radius_range=(0.04, 0.10), placements=("path", "sweep", "sweep"),
-                    speed_range=(0.1, 0.4), episode_steps=MAX_EPISODE_STEPS, exact_rest_check=True)
+                    speed_range=(0.1, 0.4), episode_steps=MAX_EPISODE_STEPS, exact_rest_check=True,
+                    sweep_window=(0.25, 0.75), sweep_segments=(2, 4))
 #: the obstacle kinds' scene distributions
 FRANKA_SCENES = {"static": replace(_BASE, motions=("static",)),
                  "moving": replace(_BASE, motions=("crossing", "oncoming", "intruding")),
@@ -424,6 +425,7 @@ class FrankaReachEnv(SphereEnv):
         self.scene_draw = None
         self._set_spheres(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
         for attempt in range(_GOAL_ATTEMPTS):
+            self.goal_draws = attempt + 1  # goals drawn for this episode (> 1: redrawn for the scene)
             if options and "goal" in options:
                 self.goal = np.asarray(options["goal"], np.float64).reshape(3).copy()
             else:

@@ -61,6 +61,9 @@ class SceneConfig:
         exact_rest_check: a sphere that comes to rest (static, intruding) is checked against the arm at the goal
             only by ``goal_gap`` (the real geometry), not also by the coarse capsules (off for the reach task, whose
             scenes were drawn with both; on for the Franka, whose capsules through the frame origins are coarse).
+        sweep_window: the fraction of the expert's motion a ``"sweep"`` sphere's step t_P is drawn from (the
+            default, the whole motion); sweep_segments: the arm segments [first, last] it is placed on (default:
+            the third to the last, forearm to hand).
     """
 
     n_min: int = 1
@@ -75,6 +78,8 @@ class SceneConfig:
     episode_steps: int = 500
     max_tries: int = 200
     exact_rest_check: bool = False
+    sweep_window: tuple[float, float] = (0.0, 1.0)
+    sweep_segments: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_min <= self.n_max:
@@ -180,8 +185,13 @@ def sample_scene(rng: np.random.Generator, tcp_path: np.ndarray, arm_frames: np.
             p = goal + u * (r + cfg.goal_clearance + rng.uniform(0.005, 0.02))
             tangent, t_p = -approach, t_goal
         else:
-            t_p = min(int(rng.integers(1, moving + 1)), T - 1)
-            k = int(rng.integers(2, arm_frames.shape[1] - 1))  # forearm .. hand segments
+            if cfg.sweep_window == (0.0, 1.0):
+                t_p = min(int(rng.integers(1, moving + 1)), T - 1)
+            else:
+                lo, hi = cfg.sweep_window
+                t_p = min(max(int(rng.integers(int(lo * moving), int(hi * moving) + 1)), 1), T - 1)
+            first, last = cfg.sweep_segments or (2, arm_frames.shape[1] - 2)
+            k = int(rng.integers(first, last + 1))  # default: forearm .. hand segments
             a, b = arm_frames[t_p, k], arm_frames[t_p, k + 1]
             tangent = _unit(tcp_path[t_p] - tcp_path[t_p - 1])
             p = a + (b - a) * rng.uniform() + _perpendicular(_unit(b - a), rng) * rng.uniform(0.0, 0.5 * r)

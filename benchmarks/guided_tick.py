@@ -1,0 +1,120 @@
+"""Batch-1 latency of the guided control tick per task, measured in one run (the figures docs/performance.md
+quotes side by side).
+
+For each task: its shipped RA-DP and DP checkpoints, one environment of an obstacle kind reset with a seed, and
+the guide ``radp eval`` builds for it (:func:`radp_bench.evaluate.build_guide`: the Cartesian scene guide with the
+whole-arm term for ``reach-v3``; ``JointCollision`` through forward kinematics + per-joint speed limits + joint
+limits for ``franka-reach``). Timed, interleaved in rounds after warm-up: the guide's slot update from the scene,
+the unguided and the guided RA-DP tick (``QueueSampler.step``), the Guided-DP replan (H guided DDIM steps), and
+one environment step. Median and p95 in ms.
+
+Usage::
+
+    python benchmarks/guided_tick.py --threads 2 --json runs/guided_tick.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from radp_bench.evaluate import build_guide
+from radp_bench.guides import GuideSpec
+from radp_bench.task import get_task
+from radp_core import DiffusionPolicySampler, Policy, QueueSampler
+from radp_guide import GuidanceStepConfig
+
+#: task -> (RA-DP checkpoint, DP checkpoint, obstacle kind, guide spec as radp eval uses it)
+SETUPS = {
+    "reach-v3": ("checkpoints/reach-v3-radp", "checkpoints/reach-v3-dp", "scene",
+                 GuideSpec(arm=True, arm_weight=3.0)),
+    "franka-reach": ("checkpoints/franka-reach-radp", "checkpoints/franka-reach-dp", "static", GuideSpec()),
+}
+
+
+def _timer(fn, n: int) -> list[float]:
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t) * 1e3)
+    return out
+
+
+def _measures(task_name: str, seed: int) -> dict:
+    radp_ckpt, dp_ckpt, kind, spec = SETUPS[task_name]
+    task = get_task(task_name)
+    radp, dp = Policy.from_pretrained(radp_ckpt), Policy.from_pretrained(dp_ckpt)
+    for p in (radp, dp):
+        p.requires_grad_(False)
+    env = task.make_env(kind)
+    obs_np, _ = env.reset(seed=seed)
+    obs = torch.tensor(obs_np, dtype=torch.float32).unsqueeze(0)
+    guide = build_guide(task, spec, [env], radp)
+    guide_dp = build_guide(task, spec, [env], dp)
+    step = GuidanceStepConfig(eta=1.0)
+    q, qg = QueueSampler(radp, seed=0), QueueSampler(radp, guide=guide.term, step=step, seed=0)
+    dpg = DiffusionPolicySampler(dp, guide=guide_dp.term, step=step, seed=0)
+    for s in (q, qg, dpg):
+        s.reset(obs)
+    hold = None
+
+    def env_step():
+        nonlocal obs_np
+        obs_np, _, term, trunc, _ = env.step(hold)
+        if term or trunc:
+            obs_np, _ = env.reset(seed=seed)
+
+    hold = np.asarray(q.step(obs)[0].numpy(), dtype=np.float64)  # a real command of the policy
+    return {
+        "guide_update_ms": lambda: guide.update([env.scene()], obs_np[None]),
+        "radp_tick_ms": lambda: q.step(obs),
+        "radp_guided_tick_ms": lambda: qg.step(obs),
+        "guided_dp_replan_ms": dpg.plan,
+        "env_step_ms": env_step,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--tasks", nargs="+", default=list(SETUPS), choices=list(SETUPS))
+    ap.add_argument("--ticks", type=int, default=200, help="timed calls per measurement and round")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--warmup", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=10000)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    measures = {t: _measures(t, args.seed) for t in args.tasks}
+    samples = {t: {k: [] for k in m} for t, m in measures.items()}
+    for m in measures.values():
+        for fn in m.values():
+            _timer(fn, args.warmup)
+    for _ in range(args.rounds):
+        for t, m in measures.items():
+            for k, fn in m.items():
+                samples[t][k] += _timer(fn, max(args.ticks // 16, 5) if "replan" in k else args.ticks)
+    out = {"threads": torch.get_num_threads(), "batch": 1, "tasks": {}}
+    print(f"{'task':<14}{'measure':<22}{'median ms':>10}{'p95 ms':>9}")
+    for t, ks in samples.items():
+        res = {}
+        for k, v in ks.items():
+            res[k] = statistics.median(v)
+            res[k.replace("_ms", "_p95_ms")] = float(np.percentile(v, 95))
+            print(f"{t:<14}{k:<22}{res[k]:>10.2f}{res[k.replace('_ms', '_p95_ms')]:>9.2f}")
+        out["tasks"][t] = res
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
