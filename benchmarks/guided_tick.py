@@ -2,11 +2,12 @@
 quotes side by side).
 
 For each task: its shipped RA-DP and DP checkpoints, one environment of an obstacle kind reset with a seed, and
-the guide ``radp eval`` builds for it (:func:`radp_bench.evaluate.build_guide`: the Cartesian scene guide with the
-whole-arm term for ``reach-v3``; ``JointCollision`` through forward kinematics + per-joint speed limits + joint
-limits for ``franka-reach``). Timed, interleaved in rounds after warm-up: the guide's slot update from the scene,
-the unguided and the guided RA-DP tick (``QueueSampler.step``), the Guided-DP replan (H guided DDIM steps), and
-one environment step. Median and p95 in ms.
+the guide ``radp eval`` builds for it (:func:`radp_bench.evaluate.build_guide`) with the settings of its
+docs/results.md runs: the Cartesian scene guide with the whole-arm term for ``reach-v3`` (gradient through the
+network); ``JointCollision`` through forward kinematics + per-joint speed limits + joint limits for
+``franka-reach`` (gradient w.r.t. the predicted clean actions, ``x0``). Timed, interleaved in rounds after
+warm-up: the guide's slot update from the scene, the unguided and the guided RA-DP tick (``QueueSampler.step``),
+the Guided-DP replan (H guided DDIM steps), and one environment step. Median and p95 in ms.
 
 Usage::
 
@@ -30,11 +31,12 @@ from radp_bench.task import get_task
 from radp_core import DiffusionPolicySampler, Policy, QueueSampler
 from radp_guide import GuidanceStepConfig
 
-#: task -> (RA-DP checkpoint, DP checkpoint, obstacle kind, guide spec as radp eval uses it)
+#: task -> (RA-DP checkpoint, DP checkpoint, obstacle kind, guide spec and gradient mode of its docs/results.md runs)
 SETUPS = {
     "reach-v3": ("checkpoints/reach-v3-radp", "checkpoints/reach-v3-dp", "scene",
-                 GuideSpec(arm=True, arm_weight=3.0)),
-    "franka-reach": ("checkpoints/franka-reach-radp", "checkpoints/franka-reach-dp", "static", GuideSpec()),
+                 GuideSpec(arm=True, arm_weight=3.0), "network"),
+    "franka-reach": ("checkpoints/franka-reach-radp", "checkpoints/franka-reach-dp", "moving",
+                     GuideSpec(arm_margin=0.03, level_weight="none", joint_swept=6, joint_lead=8), "x0"),
 }
 
 
@@ -48,7 +50,7 @@ def _timer(fn, n: int) -> list[float]:
 
 
 def _measures(task_name: str, seed: int) -> dict:
-    radp_ckpt, dp_ckpt, kind, spec = SETUPS[task_name]
+    radp_ckpt, dp_ckpt, kind, spec, gradient = SETUPS[task_name]
     task = get_task(task_name)
     radp, dp = Policy.from_pretrained(radp_ckpt), Policy.from_pretrained(dp_ckpt)
     for p in (radp, dp):
@@ -59,8 +61,9 @@ def _measures(task_name: str, seed: int) -> dict:
     guide = build_guide(task, spec, [env], radp)
     guide_dp = build_guide(task, spec, [env], dp)
     step = GuidanceStepConfig(eta=1.0)
-    q, qg = QueueSampler(radp, seed=0), QueueSampler(radp, guide=guide.term, step=step, seed=0)
-    dpg = DiffusionPolicySampler(dp, guide=guide_dp.term, step=step, seed=0)
+    q = QueueSampler(radp, seed=0)
+    qg = QueueSampler(radp, guide=guide.term, step=step, seed=0, gradient=gradient)
+    dpg = DiffusionPolicySampler(dp, guide=guide_dp.term, step=step, seed=0, gradient=gradient)
     for s in (q, qg, dpg):
         s.reset(obs)
     hold = None

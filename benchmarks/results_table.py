@@ -57,6 +57,9 @@ def main(path: str) -> None:
           f"settings {json.dumps(d['settings'])}\n")
     strict = any("strict_success" in s for s in d["results"].values())
     columns = _STRICT_COLUMNS if strict else _TCP_COLUMNS  # since issue #10: strict success first
+    if strict and d.get("task", "reach-v3") != "reach-v3":  # joint-space tasks: joint-limit violations too
+        columns = [*columns[:5], ("fail: joint limit", _pct("strict_joint_limit")),
+                   ("joint-limit episodes", _pct("limit_violation_episodes")), *columns[5:]]
     print("| method | obstacle | episodes | " + " | ".join(h for h, _ in columns) + " |")
     print("| --- | --- | --- |" + " --- |" * len(columns))
     for key, s in d["results"].items():

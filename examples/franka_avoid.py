@@ -4,10 +4,11 @@ The RA-DP policy in ``checkpoints/franka-reach-radp`` commands 7 joint targets; 
 of the DSL, forward kinematics of every planned configuration included::
 
     guide = (JointCollision(obstacles, fk, link_spheres=spheres, margin=0.03, swept=6, measured=q)
-             + SpeedLimit(FRANKA_VMAX, dt, dim=7, per_axis=True) + JointLimits(low, high)) * signal_rate
+             + SpeedLimit(FRANKA_VMAX, dt, dim=7, per_axis=True) + JointLimits(low, high))
 
-(``signal_rate`` weights each queued action's cost by how clean its noise level is, ``swept=6`` also checks the
-segments from the measured configuration ``q`` to the first 6 planned ones, as in ``radp eval``).
+(``swept=6`` also checks the segments from the measured configuration ``q`` to the first 6 planned ones; moving
+spheres are handed to the guide ``--lead`` steps ahead, the arm's lag behind its command; the settings of
+``radp eval`` in docs/results.md).
 
 Run: ``python examples/franka_avoid.py [--seed 20007] [--obstacle static] [--out-dir runs/franka_avoid]``.
 Runs the same episode unguided and guided, prints both outcomes, and writes ``franka_avoid.gif`` (the guided
@@ -40,7 +41,7 @@ from radp_guide.collision import RigidShapes
 #: parts of the arm whose clearance is plotted: label -> bodies
 PARTS = {"upper arm (link 1-3)": ("panda0_link1", "panda0_link2", "panda0_link3"),
          "elbow + forearm (link 4-5)": ("panda0_link4", "panda0_link5"),
-         "wrist (link 6-7)": ("panda0_link6", "panda0_link7"),
+         "wrist + hand (link 6-7)": ("panda0_link6", "panda0_link7"),
          "fingers": ("panda0_leftfinger", "panda0_rightfinger")}
 
 
@@ -60,7 +61,7 @@ class PartClearance:
                                     cutoff=0.3).distance for label, (g, rs) in self.groups.items()}
 
 
-def run(policy, task, obstacle: str, seed: int, guided: bool, eta: float, frames: list | None):
+def run(policy, task, obstacle: str, seed: int, guided: bool, eta: float, lead: int, frames: list | None):
     env = task.make_env(obstacle, render_mode="rgb_array" if frames is not None else None, render_size=(360, 360))
     obs, _ = env.reset(seed=seed)
     scene = env.scene()
@@ -71,14 +72,15 @@ def run(policy, task, obstacle: str, seed: int, guided: bool, eta: float, frames
     q = torch.tensor(task.part(obs, "q")).float()
     guide = (JointCollision(obstacles, fk, link_spheres=franka_link_spheres(), margin=0.03, swept=6, measured=q)
              + SpeedLimit(FRANKA_VMAX, env.dt, dim=7, per_axis=True)
-             + JointLimits(low, high)) * policy.noise.signal_rate
+             + JointLimits(low, high))
     sampler = QueueSampler(policy, guide=guide if guided else None, step=GuidanceStepConfig(eta=eta), seed=0,
                            gradient="x0")
 
     class Binding:  # the guide's data, refreshed before every tick by the rollout loop
         def update(self, scenes, obs):
             s = scenes[0]
-            guide.update(centers=torch.tensor(s.centers).float(), velocities=torch.tensor(s.velocities).float(),
+            ahead = s.centers + s.velocities * lead * env.dt
+            guide.update(centers=torch.tensor(ahead).float(), velocities=torch.tensor(s.velocities).float(),
                          current=torch.tensor(task.part(obs, "command")).float(),
                          measured=torch.tensor(task.part(obs, "q")).float())
 
@@ -99,7 +101,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="checkpoints/franka-reach-radp")
     ap.add_argument("--obstacle", default="static", choices=["static", "moving", "scene"])
     ap.add_argument("--seed", type=int, default=20007)
-    ap.add_argument("--eta", type=float, default=1.0)
+    ap.add_argument("--eta", type=float, default=3.0)
+    ap.add_argument("--lead", type=int, default=8, help="steps ahead the guide sees moving spheres")
     ap.add_argument("--out-dir", default="runs/franka_avoid")
     args = ap.parse_args()
     torch.set_num_threads(2)
@@ -111,7 +114,8 @@ def main() -> None:
     frames: list = []
     results = {}
     for guided in (False, True):
-        res, clear = run(policy, task, args.obstacle, args.seed, guided, args.eta, frames if guided else None)
+        res, clear = run(policy, task, args.obstacle, args.seed, guided, args.eta, args.lead,
+                         frames if guided else None)
         label = "guided RA-DP" if guided else "unguided RA-DP"
         results[label] = clear
         print(f"{label:>15}: strict success {res.strict_success} ({res.strict_failure or 'ok'}), "

@@ -293,6 +293,8 @@ class EvalConfig:
     """guidance gradient through the network (the paper) or w.r.t. the predicted clean actions (x0)"""
     joint_swept: int = 6
     """joint-space tasks: leading planned configurations whose segment from the measured one is also checked"""
+    joint_lead: int = 0
+    """joint-space tasks: steps ahead the guide sees moving spheres (the arm's lag behind its command)"""
     candidates: int = 1
     """RA-DP queues per environment, executing the one the guide charges least (1: the paper's sampler)"""
 
@@ -360,9 +362,9 @@ class EvalConfig:
             raise ValueError(f"--gradient must be network or x0, got {self.gradient!r}")
         try:
             GuideSpec(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight,
-                      joint_swept=self.joint_swept)
+                      joint_swept=self.joint_swept, joint_lead=self.joint_lead)
         except ValueError as e:
-            raise ValueError(f"--arm-margin/--arm-weight/--joint-swept: {e}") from None
+            raise ValueError(f"--arm-margin/--arm-weight/--joint-swept/--joint-lead: {e}") from None
         for m in self.methods:
             if m.checkpoint is not None:
                 path = self.radp_checkpoint if m.checkpoint == "radp" else self.dp_checkpoint
@@ -380,7 +382,8 @@ def run_eval(cfg: EvalConfig) -> dict:
     checkpoints = {"radp": cfg.radp_checkpoint, "dp": cfg.dp_checkpoint}
     policies = {m: None if m.checkpoint is None else Policy.from_pretrained(checkpoints[m.checkpoint])
                 for m in cfg.methods}
-    arm = dict(arm=cfg.arm_guide, arm_margin=cfg.arm_margin, arm_weight=cfg.arm_weight, joint_swept=cfg.joint_swept)
+    arm = dict(arm=cfg.arm_guide, arm_margin=cfg.arm_margin, arm_weight=cfg.arm_weight, joint_swept=cfg.joint_swept,
+               joint_lead=cfg.joint_lead)
     base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, level_weight=cfg.level_weight, **arm)
     settings = {m: (base, cfg.eta(m)) for m in cfg.methods}
     tuning = {}
@@ -443,5 +446,7 @@ def run_eval(cfg: EvalConfig) -> dict:
 def _setting_json(spec: GuideSpec, eta: float) -> dict:
     out = {"eta": eta, "form": spec.form.value, "guide": spec.kind.value}
     if spec.arm:
-        out.update(arm=True, arm_margin=spec.arm_margin, arm_weight=spec.arm_weight)
+        out.update(arm=True)
+    out.update(arm_margin=spec.arm_margin, arm_weight=spec.arm_weight, level_weight=spec.level_weight.value,
+               joint_swept=spec.joint_swept, joint_lead=spec.joint_lead)
     return out

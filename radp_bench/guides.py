@@ -64,7 +64,9 @@ class GuideSpec:
             targets by the arm's linearised kinematics, refreshed every tick from the environment's
             ``arm_linearization()``); arm_margin: metres of that term's hinge; arm_weight: its weight.
         joint_swept: joint-space tasks (:class:`JointSceneGuide`): how many leading planned configurations also
-            have their segment from the measured configuration checked (``JointCollision(swept=)``; 0: off).
+            have their segment from the measured configuration checked (``JointCollision(swept=)``; 0: off);
+            joint_lead: steps the guide sees moving spheres ahead of now (the arm reaches a commanded
+            configuration about this many steps after the command: lag compensation; 0: off).
     """
 
     kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT
@@ -75,6 +77,7 @@ class GuideSpec:
     arm_margin: float = 0.03
     arm_weight: float = 1.0
     joint_swept: int = 6
+    joint_lead: int = 0
 
     def __post_init__(self) -> None:
         for name, enum in (("kind", ObstacleGuide), ("form", RepelForm), ("level_weight", LevelWeight)):
@@ -83,8 +86,10 @@ class GuideSpec:
             except ValueError:
                 raise ValueError(f"GuideSpec.{name} must be one of {[e.value for e in enum]}, "
                                  f"got {getattr(self, name)!r}") from None
-        if isinstance(self.joint_swept, bool) or not isinstance(self.joint_swept, int) or self.joint_swept < 0:
-            raise ValueError(f"GuideSpec.joint_swept must be an int >= 0, got {self.joint_swept!r}")
+        for name in ("joint_swept", "joint_lead"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"GuideSpec.{name} must be an int >= 0, got {v!r}")
         for name in ("margin", "arm_margin", "arm_weight"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"GuideSpec.{name} must be a finite number > 0, got {getattr(self, name)}")
@@ -188,10 +193,10 @@ class JointSceneGuide:
 
     def __init__(self, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], fk, link_spheres: dict,
                  v_max, dt: float, low, high, level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                 limit_margin: float = 0.05, swept: int = 0):
+                 limit_margin: float = 0.05, swept: int = 0, lead_steps: int = 0):
         from radp_guide import JointCollision, JointLimits, SpeedLimit
 
-        self.spec, self.task, self.swept = spec, task, swept
+        self.spec, self.task, self.swept, self.lead = spec, task, swept, lead_steps * dt
         self.B, self.M = len(scenes), max(1, max(len(s) for s in scenes))
         c, r, v = _stack_scenes(scenes, self.M)
         f32 = torch.float32
@@ -223,13 +228,14 @@ class JointSceneGuide:
 
         low, high = joint_ranges()
         return cls(spec, task, scenes, ForwardKinematics(franka_chain(), link="panda0_link7"), franka_link_spheres(),
-                   FRANKA_VMAX, CONTROL_DT, low, high, level_weight, swept=spec.joint_swept)
+                   FRANKA_VMAX, CONTROL_DT, low, high, level_weight, swept=spec.joint_swept,
+                   lead_steps=spec.joint_lead)
 
     def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
         """Write the B scenes into the sphere slots and the last commands of obs (B, Do) into ``current``."""
         c, r, v = _stack_scenes(scenes, self.M)
         f32 = torch.float32
-        self.term.update(centers=torch.tensor(c, dtype=f32), radii=torch.tensor(r, dtype=f32),
+        self.term.update(centers=torch.tensor(c + v * self.lead, dtype=f32), radii=torch.tensor(r, dtype=f32),
                          velocities=torch.tensor(v, dtype=f32),
                          current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32),
                          **({"measured": torch.as_tensor(self.task.part(obs, "q"), dtype=f32)} if self.swept else {}))

@@ -228,3 +228,22 @@ def test_joint_collision_swept_charges_the_segment_from_the_measured_configurati
     x = (q1 - 0.4 * (q1 - q0)).view(1, 1, 7).repeat(1, 2, 1).requires_grad_(True)
     assert swept(x).item() > 0
     torch.autograd.gradcheck(lambda t: swept(t), (x,))
+
+
+def test_strict_success_fails_on_a_joint_limit_violation(monkeypatch):
+    """An episode whose env reports a joint outside its range at any step is not a strict success, however it ends."""
+    task = get_task("franka-reach")
+    env = task.make_env("none")
+    info_fn = env._info
+
+    def violating():
+        info = info_fn()
+        info["limit_violation"] = env._steps == 3
+        return info
+
+    monkeypatch.setattr(env, "_info", violating)
+    (r,) = rollout(task, [env], [4], ExpertController(task), method="expert")
+    assert r.goal_reached and r.success and r.limit_violation_steps == 1
+    assert not r.strict_success and r.strict_failure == "joint limit"
+    assert task.guide(GuideSpec(level_weight="none"), [env], None) is not None
+    assert get_task("reach-v3").guide(GuideSpec(), [], None) is None  # the Cartesian SceneGuide
