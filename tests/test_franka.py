@@ -247,3 +247,18 @@ def test_strict_success_fails_on_a_joint_limit_violation(monkeypatch):
     assert not r.strict_success and r.strict_failure == "joint limit"
     assert task.guide(GuideSpec(level_weight="none"), [env], None) is not None
     assert get_task("reach-v3").guide(GuideSpec(), [], None) is None  # the Cartesian SceneGuide
+
+
+def test_env_rejects_bad_options_and_arguments(env):
+    with pytest.raises(ValueError, match="finite \\(3,\\) position in metres"):
+        env.reset(seed=0, options={"goal": [0.5, 0.1]})
+    with pytest.raises(ValueError, match="finite \\(3,\\) position in metres"):
+        env.reset(seed=0, options={"goal": [0.5, np.nan, 0.3]})
+    with pytest.raises(ValueError, match="millimetres"):
+        env.reset(seed=0, options={"goal": [500.0, 100.0, 300.0]})
+    with pytest.raises(ValueError, match="obstacle must be one of"):
+        FrankaReachEnv("dynamic")
+    with pytest.raises(ValueError, match="scene must be a SceneConfig"):
+        FrankaReachEnv("static", scene={"n_max": 2})
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        FrankaReachEnv(max_episode_steps=0)

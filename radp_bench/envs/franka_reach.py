@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import math
 import os
 from dataclasses import replace
 
@@ -278,6 +279,16 @@ def franka_link_spheres() -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return {f: (np.concatenate(v[0]), np.concatenate(v[1])) for f, v in out.items() if v[0]}
 
 
+def _goal_option(goal) -> np.ndarray:
+    g = np.asarray(goal, dtype=np.float64)
+    if g.shape != (3,) or not np.isfinite(g).all():
+        raise ValueError(f"options['goal'] must be a finite (3,) position in metres, got shape {g.shape}: {g}")
+    if np.linalg.norm(g[:2]) > 0.9 or not 0.0 < g[2] < 1.2:
+        raise ValueError(f"options['goal'] = {g.tolist()} m is outside the Panda's reach (within 0.9 m of the base "
+                         "axis, 0 < z < 1.2 m; millimetres?)")
+    return g.copy()
+
+
 class FrankaReachEnv(SphereEnv):
     """The joint-space reach task of the module docstring.
 
@@ -299,6 +310,10 @@ class FrankaReachEnv(SphereEnv):
 
         if obstacle not in OBSTACLE_KINDS:
             raise ValueError(f"obstacle must be one of {OBSTACLE_KINDS}, got {obstacle!r}")
+        if scene is not None and not isinstance(scene, SceneConfig):
+            raise ValueError(f"scene must be a SceneConfig, got {type(scene).__name__}")
+        if not (math.isfinite(obstacle_speed) and obstacle_speed >= 0):
+            raise ValueError(f"obstacle_speed must be a finite speed >= 0 in m/s, got {obstacle_speed}")
         if not 1 <= max_episode_steps <= MAX_EPISODE_STEPS:
             raise ValueError(f"max_episode_steps must be in [1, {MAX_EPISODE_STEPS}], got {max_episode_steps}")
         if render_mode not in (None, "rgb_array"):
@@ -427,7 +442,7 @@ class FrankaReachEnv(SphereEnv):
         for attempt in range(_GOAL_ATTEMPTS):
             self.goal_draws = attempt + 1  # goals drawn for this episode (> 1: redrawn for the scene)
             if options and "goal" in options:
-                self.goal = np.asarray(options["goal"], np.float64).reshape(3).copy()
+                self.goal = _goal_option(options["goal"])
             else:
                 self.goal = self._draw_goal(s, start, attempt)
             if self.kind == "none":
