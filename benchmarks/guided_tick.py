@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from _timing import median_p95, timer
 
 from radp_bench.evaluate import build_guide
 from radp_bench.guides import GuideSpec
@@ -39,14 +38,6 @@ SETUPS = {
                      GuideSpec(arm_margin=0.03, level_weight="none", joint_swept=6, joint_lead=8), "x0"),
 }
 
-
-def _timer(fn, n: int) -> list[float]:
-    out = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        out.append((time.perf_counter() - t) * 1e3)
-    return out
 
 
 def _measures(task_name: str, seed: int) -> dict:
@@ -66,15 +57,13 @@ def _measures(task_name: str, seed: int) -> dict:
     dpg = DiffusionPolicySampler(dp, guide=guide_dp.term, step=step, seed=0, gradient=gradient)
     for s in (q, qg, dpg):
         s.reset(obs)
-    hold = None
+    hold = np.asarray(q.step(obs)[0].numpy(), dtype=np.float64)  # a real command of the policy, held
 
     def env_step():
         nonlocal obs_np
         obs_np, _, term, trunc, _ = env.step(hold)
         if term or trunc:
             obs_np, _ = env.reset(seed=seed)
-
-    hold = np.asarray(q.step(obs)[0].numpy(), dtype=np.float64)  # a real command of the policy
     return {
         "guide_update_ms": lambda: guide.update([env.scene()], obs_np[None]),
         "radp_tick_ms": lambda: q.step(obs),
@@ -100,20 +89,17 @@ def main() -> None:
     samples = {t: {k: [] for k in m} for t, m in measures.items()}
     for m in measures.values():
         for fn in m.values():
-            _timer(fn, args.warmup)
+            timer(fn, args.warmup)
     for _ in range(args.rounds):
         for t, m in measures.items():
             for k, fn in m.items():
-                samples[t][k] += _timer(fn, max(args.ticks // 16, 5) if "replan" in k else args.ticks)
+                samples[t][k] += timer(fn, max(args.ticks // 16, 5) if "replan" in k else args.ticks)
     out = {"threads": torch.get_num_threads(), "batch": 1, "tasks": {}}
     print(f"{'task':<14}{'measure':<22}{'median ms':>10}{'p95 ms':>9}")
     for t, ks in samples.items():
-        res = {}
-        for k, v in ks.items():
-            res[k] = statistics.median(v)
-            res[k.replace("_ms", "_p95_ms")] = float(np.percentile(v, 95))
+        res = out["tasks"][t] = median_p95(ks)
+        for k in ks:
             print(f"{t:<14}{k:<22}{res[k]:>10.2f}{res[k.replace('_ms', '_p95_ms')]:>9.2f}")
-        out["tasks"][t] = res
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")

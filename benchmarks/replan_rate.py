@@ -22,12 +22,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 from pathlib import Path
 
-import numpy as np
 import torch
+from _timing import median_p95, timer
 
 from radp_core import DiffusionPolicySampler, Policy, PolicyConfig, QueueSampler, ScheduleConfig, UNetConfig
 from radp_guide import Repel, SpeedLimit, Spheres
@@ -42,14 +40,6 @@ def _policy(checkpoint: str | None) -> Policy:
     p.action_normalizer.fit(torch.rand(100, 3))
     return p.eval()
 
-
-def _timer(fn, n: int) -> list[float]:
-    out = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        out.append((time.perf_counter() - t) * 1e3)
-    return out
 
 
 def main() -> None:
@@ -121,16 +111,13 @@ def main() -> None:
     }
     samples: dict[str, list[float]] = {k: [] for k in measures}
     for fn in measures.values():
-        _timer(fn, args.warmup)
+        timer(fn, args.warmup)
     for _ in range(args.rounds):
         for k, fn in measures.items():
             n = max(args.ticks // H, 10) if "replan" in k else args.ticks
-            samples[k] += _timer(fn, n)
+            samples[k] += timer(fn, n)
 
-    res = {}
-    for k, v in samples.items():
-        res[k] = statistics.median(v)
-        res[k.replace("_ms", "_p95_ms")] = float(np.percentile(v, 95))
+    res = median_p95(samples)
     da = res["env_step_ms"]
     res["rf_radp_hz"] = 1e3 / (res["radp_tick_ms"] + da)
     res["rf_dp_hz"] = 1e3 / (res["dp_replan_ms"] + Ha * da)

@@ -106,6 +106,15 @@ def _stack_scenes(scenes: Sequence[SphereScene], M: int) -> tuple[np.ndarray, np
     return c, r, v
 
 
+def _sphere_slots(scenes: Sequence[SphereScene], M: int, lead: float = 0.0) -> dict[str, torch.Tensor]:
+    """The ``centers`` (B, M, 3), ``radii`` (B, M), ``velocities`` (B, M, 3) slots of the scenes (float32; centres
+    moved ``lead`` seconds ahead along their velocities)."""
+    c, r, v = _stack_scenes(scenes, M)
+    f32 = torch.float32
+    return {"centers": torch.tensor(c + v * lead if lead else c, dtype=f32), "radii": torch.tensor(r, dtype=f32),
+            "velocities": torch.tensor(v, dtype=f32)}
+
+
 class SceneGuide:
     """A :class:`GuideSpec` built for B environments of ``task``; call :meth:`update` every tick.
 
@@ -128,9 +137,7 @@ class SceneGuide:
             raise ValueError("GuideSpec.arm needs the environments' arm_linearization (arms=)")
         self.arms = arms if spec.arm else None
         self.B, self.M = len(scenes), max(1, max(len(s) for s in scenes))
-        c, r, v = _stack_scenes(scenes, self.M)
-        sph = Spheres(torch.tensor(c, dtype=torch.float32), torch.tensor(r, dtype=torch.float32),
-                      torch.tensor(v, dtype=torch.float32), dt=dt)
+        sph = Spheres(*_sphere_slots(scenes, self.M).values(), dt=dt)
         kw = dict(form=spec.form.value, margin=spec.margin)
         K = ObstacleGuide
         term: Term = RepelPath(sph, current=torch.zeros(self.B, 3), **kw) if spec.kind is K.PATH else Repel(sph, **kw)
@@ -157,9 +164,7 @@ class SceneGuide:
 
     def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
         """Write the scenes of the B environments and, per kind, the ee or the goal of obs (B, Do) into the slots."""
-        c, r, v = _stack_scenes(scenes, self.M)
-        self.term.update(centers=torch.tensor(c, dtype=torch.float32), radii=torch.tensor(r, dtype=torch.float32),
-                         velocities=torch.tensor(v, dtype=torch.float32))
+        self.term.update(**_sphere_slots(scenes, self.M))
         if self.spec.kind is ObstacleGuide.PATH:
             self.term.update(current=torch.as_tensor(self.task.part(obs, "ee"), dtype=torch.float32))
         elif self.spec.kind is ObstacleGuide.POINT_SIGHT:
@@ -198,9 +203,8 @@ class JointSceneGuide:
 
         self.spec, self.task, self.swept, self.lead = spec, task, swept, lead_steps * dt
         self.B, self.M = len(scenes), max(1, max(len(s) for s in scenes))
-        c, r, v = _stack_scenes(scenes, self.M)
         f32 = torch.float32
-        sph = Spheres(torch.tensor(c, dtype=f32), torch.tensor(r, dtype=f32), torch.tensor(v, dtype=f32), dt=dt)
+        sph = Spheres(*_sphere_slots(scenes, self.M).values(), dt=dt)
         J = len(np.asarray(low).reshape(-1))
         term: Term = (JointCollision(sph, fk=fk, link_spheres=link_spheres, margin=spec.arm_margin,
                                      omega=spec.arm_weight, swept=swept, measured=torch.zeros(self.B, J))
@@ -233,9 +237,7 @@ class JointSceneGuide:
 
     def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
         """Write the B scenes into the sphere slots and the last commands of obs (B, Do) into ``current``."""
-        c, r, v = _stack_scenes(scenes, self.M)
         f32 = torch.float32
-        self.term.update(centers=torch.tensor(c + v * self.lead, dtype=f32), radii=torch.tensor(r, dtype=f32),
-                         velocities=torch.tensor(v, dtype=f32),
+        self.term.update(**_sphere_slots(scenes, self.M, self.lead),
                          current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32),
                          **({"measured": torch.as_tensor(self.task.part(obs, "q"), dtype=f32)} if self.swept else {}))

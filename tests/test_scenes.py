@@ -108,3 +108,15 @@ def test_jerk_of_a_cubic_is_six_and_the_rollout_reports_smoothness_and_strict_fa
     for r in res:  # the expert drives straight through the sphere on its path
         assert r.strict_failure == "tcp collision" and not r.strict_success
         assert 50 < r.jerk_mean < 500 and 0 < r.max_target_change <= 0.02
+
+
+def test_scene_config_rejects_bad_sweep_window_and_segments():
+    import pytest
+
+    from radp_bench.envs.scenes import SceneConfig
+
+    with pytest.raises(ValueError, match="sweep_window"):
+        SceneConfig(sweep_window=(0.6, 0.4))
+    with pytest.raises(ValueError, match="sweep_segments"):
+        SceneConfig(sweep_segments=(3, 1))
+    SceneConfig(sweep_window=(0.25, 0.75), sweep_segments=(2, 4))

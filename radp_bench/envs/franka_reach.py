@@ -115,10 +115,8 @@ def _assets_dir() -> str:
 def _spec():
     import mujoco
 
-    with contextlib.chdir(_assets_dir()):  # the includes and mesh files resolve from the assets folder
-        spec = mujoco.MjSpec.from_string(_XML)
-        spec.compile()  # loads the meshes while the folder is current
-    return spec
+    with contextlib.chdir(_assets_dir()):  # the includes resolve from the assets folder
+        return mujoco.MjSpec.from_string(_XML)
 
 
 def franka_model():
@@ -191,9 +189,13 @@ class _Kinematics:
         self.mj.mj_kinematics(self.m, self.d)
 
     def frames(self, q) -> np.ndarray:
-        """(F, 3) metres: the origins of :data:`ARM_FRAMES` (the last: the end-effector site)."""
+        """(F, 3) metres: the origins of :data:`ARM_FRAMES` at ``q`` (the last: the end-effector site)."""
         self.set(q)
-        return np.concatenate([self.d.xpos[self.frame_ids], self.d.site_xpos[self.site][None]])
+        return self.frames_of(self.d)
+
+    def frames_of(self, data) -> np.ndarray:
+        """(F, 3) metres: the origins of :data:`ARM_FRAMES` in ``data``'s current pose."""
+        return np.concatenate([data.xpos[self.frame_ids], data.site_xpos[self.site][None]])
 
     def ik(self, goal, q_init=READY, iters: int = 300, damping: float = 0.05, posture: float = 0.2):
         """Damped least squares on the site's positional Jacobian with a pull towards ``q_init`` in the null
@@ -333,7 +335,6 @@ class FrankaReachEnv(SphereEnv):
                                            dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (20,), dtype=np.float64)
         self._site = self.model.site("end_effector").id
-        self._frame_ids = self.kin.frame_ids
         self._arm_shapes: BodyShapes | None = None
         self._shadow: FrankaReachEnv | None = None
         self._renderer = None
@@ -361,18 +362,24 @@ class FrankaReachEnv(SphereEnv):
 
     def frames(self) -> np.ndarray:
         """(F, 3) m: the origins of :data:`ARM_FRAMES` now."""
-        return np.concatenate([self.data.xpos[self._frame_ids], self.data.site_xpos[self._site][None]])
+        return self.kin.frames_of(self.data)
+
+    @property
+    def arm_shapes(self) -> BodyShapes:
+        """Every collision geom of the Panda (base to fingers), for exact clearance checks (built once)."""
+        if self._arm_shapes is None:
+            self._arm_shapes = BodyShapes(self.model, "panda0_link0", collision_only=True)
+        return self._arm_shapes
 
     def arm_radii(self) -> tuple[float, ...]:
         """Capsule radii (F-1,) m between consecutive :data:`ARM_FRAMES`, fitted to the collision meshes at the ready
         pose: each hull vertex is assigned to its nearest capsule axis, and each radius reaches its farthest vertex
         (coarse: the scene sampler's quick checks use them; exact checks use the meshes)."""
         if self._arm_radii is None:
-            kin = _Kinematics(self.model)
+            kin = self.kin
             pts = kin.frames(READY)
-            shapes = BodyShapes(self.model, "panda0_link0", collision_only=True)
             radii = np.full(len(pts) - 1, 0.02)
-            for g, shape in zip(shapes.geom_ids, shapes.shapes.shapes, strict=True):
+            for g, shape in zip(self.arm_shapes.geom_ids, self.arm_shapes.shapes.shapes, strict=True):
                 if shape.kind != "convex":
                     continue  # the fingers' small primitives lie inside the hand's capsule radius
                 v = np.asarray(shape.params[0]) @ kin.d.geom_xmat[g].reshape(3, 3).T + kin.d.geom_xpos[g]
@@ -389,9 +396,7 @@ class FrankaReachEnv(SphereEnv):
     def arm_clearance(self, cutoff: float = 0.1) -> Clearance:
         """Exact clearance between every collision mesh of the Panda (base, links, hand, fingers) and the spheres
         now (python-fcl on the meshes' convex hulls)."""
-        if self._arm_shapes is None:
-            self._arm_shapes = BodyShapes(self.model, "panda0_link0", collision_only=True)
-        return self._arm_shapes.clearance(self.data, self._centers, self._radii, cutoff)
+        return self.arm_shapes.clearance(self.data, self._centers, self._radii, cutoff)
 
     # ------------------------------------------------------------------ gym API
     def _obs(self) -> np.ndarray:
@@ -472,12 +477,10 @@ class FrankaReachEnv(SphereEnv):
 
     def _place_scene(self, seed: int) -> None:
         hand, frames = self.expert_rollout(seed)
-        if self._arm_shapes is None:
-            self._arm_shapes = BodyShapes(self.model, "panda0_link0", collision_only=True)
         data, shadow = self.data, self._shadow
 
         def start_gap(center, radius):
-            c = self._arm_shapes.clearance(data, center[None], [radius], cutoff=1.0)
+            c = self.arm_shapes.clearance(data, center[None], [radius], cutoff=1.0)
             return -1.0 if c.collision or c.error else c.distance
 
         def goal_gap(center, radius):  # the shadow holds at the goal after the expert's rollout

@@ -90,6 +90,13 @@ class SceneConfig:
         slo, shi = self.speed_range
         if not 0 <= slo <= shi <= 2.0:
             raise ValueError(f"speed_range must be 0 <= min <= max <= 2 m/s, got {self.speed_range}")
+        wlo, whi = self.sweep_window
+        if not 0.0 <= wlo < whi <= 1.0:
+            raise ValueError(f"sweep_window must be 0 <= start < end <= 1 (fractions of the motion), got "
+                             f"{self.sweep_window}")
+        if self.sweep_segments is not None and not 0 <= self.sweep_segments[0] <= self.sweep_segments[1]:
+            raise ValueError(f"sweep_segments must be (first, last) segment indices with 0 <= first <= last, got "
+                             f"{self.sweep_segments}")
         for name, allowed in (("placements", PLACEMENTS), ("motions", MOTIONS)):
             v = getattr(self, name)
             if not v or any(x not in allowed for x in v):
@@ -185,11 +192,8 @@ def sample_scene(rng: np.random.Generator, tcp_path: np.ndarray, arm_frames: np.
             p = goal + u * (r + cfg.goal_clearance + rng.uniform(0.005, 0.02))
             tangent, t_p = -approach, t_goal
         else:
-            if cfg.sweep_window == (0.0, 1.0):
-                t_p = min(int(rng.integers(1, moving + 1)), T - 1)
-            else:
-                lo, hi = cfg.sweep_window
-                t_p = min(max(int(rng.integers(int(lo * moving), int(hi * moving) + 1)), 1), T - 1)
+            lo, hi = cfg.sweep_window  # the default (0, 1): a step in 1 .. moving
+            t_p = min(int(rng.integers(max(int(lo * moving), 1), int(hi * moving) + 1)), T - 1)
             first, last = cfg.sweep_segments or (2, arm_frames.shape[1] - 2)
             k = int(rng.integers(first, last + 1))  # default: forearm .. hand segments
             a, b = arm_frames[t_p, k], arm_frames[t_p, k + 1]

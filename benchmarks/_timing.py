@@ -1,0 +1,27 @@
+"""Timing helpers shared by the benchmark scripts (run them from the repository root: ``python benchmarks/X.py``)."""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+
+def timer(fn, n: int) -> list[float]:
+    """Wall times (ms) of ``n`` calls of ``fn``."""
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t) * 1e3)
+    return out
+
+
+def median_p95(samples: dict[str, list[float]]) -> dict[str, float]:
+    """``{"x_ms": [...]}`` -> ``{"x_ms": median, "x_p95_ms": 95th percentile}``."""
+    res = {}
+    for k, v in samples.items():
+        res[k] = statistics.median(v)
+        res[k.replace("_ms", "_p95_ms")] = float(np.percentile(v, 95))
+    return res
