@@ -24,7 +24,8 @@ from radp_bench.task import Task, TaskEnv, get_task
 from radp_core import Policy, SamplerName, make_sampler
 from radp_core.atomic import write_text
 from radp_core.guidance import GradientMode
-from radp_guide import GuidanceStepConfig
+from radp_core.realtime import Chunker, LatencyController
+from radp_guide import GuidanceStepConfig, MatchPrefix
 
 __all__ = [
     "Method", "RunConfig", "EvalConfig", "EpisodeResult", "run_episodes", "run_method", "build_guide", "summarize",
@@ -43,21 +44,30 @@ class Method(StrEnum):
     RADP = "radp"  #: the RA-DP queue, guided where there are obstacles
     RADP_UNGUIDED = "radp-unguided"  #: the RA-DP queue, never guided
     GUIDED_DP = "guided-dp"  #: DP with guidance at every DDIM step where there are obstacles
+    GUIDED_DP_RTC = "guided-dp-rtc"  #: Guided-DP with real-time chunking (the plan inpaints the committed prefix)
     DP = "dp"  #: DP, never guided
     EXPERT = "expert"  #: the task's expert (sees no obstacle)
 
     @property
     def guided(self) -> bool:
-        return self in (Method.RADP, Method.GUIDED_DP)
+        return self in (Method.RADP, Method.GUIDED_DP, Method.GUIDED_DP_RTC)
 
     @property
     def checkpoint(self) -> str | None:
         """Which checkpoint the method runs: ``"radp"``, ``"dp"`` or None (the expert)."""
-        return {Method.RADP: "radp", Method.RADP_UNGUIDED: "radp", Method.GUIDED_DP: "dp", Method.DP: "dp"}.get(self)
+        return {Method.RADP: "radp", Method.RADP_UNGUIDED: "radp", Method.GUIDED_DP: "dp", Method.GUIDED_DP_RTC: "dp",
+                Method.DP: "dp"}.get(self)
+
+    @property
+    def chunk_mode(self) -> str:
+        """How it runs under latency (:class:`radp_core.realtime.Chunker`): ``queue``, ``chunk`` or ``rtc``."""
+        return ("queue" if self.checkpoint == "radp" else "rtc" if self is Method.GUIDED_DP_RTC else "chunk")
 
     def sampler(self, guided: bool) -> SamplerName:
         if self in (Method.RADP, Method.RADP_UNGUIDED):
             return SamplerName.RADP
+        if self is Method.GUIDED_DP_RTC:
+            return SamplerName.GUIDED_DP  # guided by the prefix match even without obstacles
         return SamplerName.GUIDED_DP if (self is Method.GUIDED_DP and guided) else SamplerName.DP
 
 
@@ -74,6 +84,9 @@ class RunConfig:
         reference: also run the expert obstacle-free on the same seeds, for path-length and jerk ratios.
         max_action_change: the samplers' slew-rate limit of the executed action (m per tick; None: off).
         candidates: RA-DP queues per environment with cost-based selection (1: the paper's sampler).
+        latency: None (the simulator waits for the policy), an int d >= 0 (every policy call takes d control
+            periods while the world runs on; :mod:`radp_core.realtime`) or ``"measured"`` (d from each call's wall
+            time); rtc_weight: weight of the prefix-matching term of ``guided-dp-rtc``.
     """
 
     obstacle: str = "none"
@@ -89,8 +102,13 @@ class RunConfig:
     reference: bool = True
     max_action_change: float | None = None
     candidates: int = 1
+    latency: int | str | None = None
+    rtc_weight: float = 1.0
 
     def __post_init__(self) -> None:
+        check_latency(self.latency)
+        if not (math.isfinite(self.rtc_weight) and self.rtc_weight > 0):
+            raise ValueError(f"rtc_weight must be a finite weight > 0, got {self.rtc_weight}")
         if not (math.isfinite(self.obstacle_speed) and self.obstacle_speed >= 0):
             raise ValueError(f"obstacle_speed must be a finite speed >= 0 m/s, got {self.obstacle_speed}")
         if not isinstance(self.batch, int) or self.batch < 1:
@@ -101,6 +119,16 @@ class RunConfig:
             raise ValueError(f"max_action_change must be None or a finite number > 0 m per tick, got {mc}")
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 1:
             raise ValueError(f"candidates must be an int >= 1 (RA-DP queues per environment), got {self.candidates!r}")
+
+
+def check_latency(latency):
+    """``latency`` if it is None, an int >= 0 (control steps) or ``"measured"``; else ``ValueError``."""
+    if latency is None or latency == "measured":
+        return latency
+    if isinstance(latency, bool) or not isinstance(latency, int) or latency < 0:
+        raise ValueError(f"latency must be None, an int >= 0 (control steps per policy call) or 'measured', "
+                         f"got {latency!r}")
+    return latency
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -140,6 +168,9 @@ def run_episodes(method: Method | str, policy: Policy | None, seeds: list[int], 
     task.check_obstacle(config.obstacle)
     if method is not Method.EXPERT and policy is None:
         raise ValueError(f"method {method.value!r} needs a policy checkpoint")
+    if method is Method.GUIDED_DP_RTC and config.latency is None:
+        raise ValueError("guided-dp-rtc needs a latency (RunConfig.latency, --latency N or measured): without one "
+                         "it is guided-dp")
     out: list[EpisodeResult] = []
     for i in range(0, len(seeds), config.batch):
         out += _run_batch(task, method, policy, seeds[i : i + config.batch], config)
@@ -186,25 +217,61 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
         check_policy_for_env(policy, envs[0])
     guided = method.guided and cfg.obstacle != "none"
     opts = dict(method=method.value, obstacle=cfg.obstacle, arm_check=cfg.arm_check, record=cfg.record,
+                reaction_margin=cfg.guide.margin,
                 on_step=on_step)
     if method is Method.EXPERT:
         return rollout(task, envs, seeds, ExpertController(task), **opts)
     step = GuidanceStepConfig(eta=cfg.eta, max_norm=cfg.max_norm)
-    if not guided:
+    rtc = method is Method.GUIDED_DP_RTC
+    if not guided and not rtc:
         sampler = make_sampler(method.sampler(False), policy, step=step, seed=cfg.sampler_seed,
                                gradient=cfg.gradient, max_action_change=cfg.max_action_change)
-        return rollout(task, envs, seeds, SamplerController(sampler), **opts)
-    controller = SamplerController(None)
+        return rollout(task, envs, seeds, _controller(method, sampler, policy, envs, cfg), **opts)
+    controller = _Deferred()
 
     def bind(envs, obs):  # after the reset: the scenes set the number of spheres and their radii
-        guide = build_guide(task, cfg.guide, envs, policy)
-        controller.sampler = make_sampler(method.sampler(True), policy, guide=guide.term, step=step,
-                                          seed=cfg.sampler_seed, gradient=cfg.gradient,
-                                          max_action_change=cfg.max_action_change,
-                                          candidates=cfg.candidates if method.checkpoint == "radp" else 1)
+        guide = build_guide(task, cfg.guide, envs, policy) if guided else None
+        term = None if guide is None else guide.term
+        prefix = None
+        if rtc:
+            H, D = policy.config.horizon, policy.config.action_dim
+            prefix = MatchPrefix(torch.zeros(len(envs), H, D), torch.zeros(H))
+            term = cfg.rtc_weight * prefix if term is None else term + cfg.rtc_weight * prefix
+        sampler = make_sampler(method.sampler(True), policy, guide=term, step=step, seed=cfg.sampler_seed,
+                               gradient=cfg.gradient, max_action_change=cfg.max_action_change,
+                               candidates=cfg.candidates if method.checkpoint == "radp" else 1)
+        controller.inner = _controller(method, sampler, policy, envs, cfg, prefix)
         return guide
 
     return rollout(task, envs, seeds, controller, guide=bind, **opts)
+
+
+class _Deferred:
+    """A controller built by the guide factory after the reset (the scenes size the guide), then delegated to."""
+
+    inner = None
+
+    def reset(self, obs):
+        self.inner.reset(obs)
+
+    def step(self, obs):
+        return self.inner.step(obs)
+
+    def __getattr__(self, name):  # new_plan, delays, schedule of a LatencyController
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+
+def _controller(method: Method, sampler, policy: Policy, envs: list[TaskEnv], cfg: RunConfig, prefix=None):
+    """The sampler as the rollout's controller: synchronous, or under ``cfg.latency``."""
+    if cfg.latency is None:
+        if method is Method.GUIDED_DP_RTC:
+            raise ValueError("guided-dp-rtc needs a latency (--latency N or measured): without one it is guided-dp")
+        return SamplerController(sampler)
+    lo, hi = policy.action_bounds()
+    chunker = Chunker(sampler, method.chunk_mode, prefix)
+    return LatencyController(chunker, lo.numpy(), hi.numpy(), envs[0].dt, cfg.latency)
 
 
 def summarize(results: list[EpisodeResult]) -> dict:
@@ -253,6 +320,10 @@ def summarize(results: list[EpisodeResult]) -> dict:
         "path_ratio_to_expert": ratio([r.path_length for r in results],
                                       [r.reference_path_length for r in results]),
         "max_target_change_m": mean([r.max_target_change for r in results]),
+        "max_boundary_jump_m": mean([r.max_boundary_jump for r in results]),
+        "reaction_steps_mean": mean([r.reaction_steps for r in results]),
+        "reaction_episodes": sum(math.isfinite(r.reaction_steps) for r in results),
+        "delay_steps_mean": mean([r.delay_steps_mean for r in results]),
     }
 
 
@@ -297,6 +368,11 @@ class EvalConfig:
     """joint-space tasks: steps ahead the guide sees moving spheres (the arm's lag behind its command)"""
     candidates: int = 1
     """RA-DP queues per environment, executing the one the guide charges least (1: the paper's sampler)"""
+    latency: str = "none"
+    """none (the simulator waits for the policy), N (every policy call takes N control steps while the world runs
+    on) or measured (N from each call's wall time); see radp_core.realtime"""
+    rtc_weight: float = 1.0
+    """guided-dp-rtc: weight of the prefix-matching (inpainting) term"""
 
     batch: int = 50
     """environments simulated in lock-step (the samplers are batched)"""
@@ -355,9 +431,12 @@ class EvalConfig:
             if self.tune_metric not in ("success", "strict_success"):
                 raise ValueError(f"--tune-metric must be success or strict_success, got {self.tune_metric!r}")
         try:  # the run options every method shares, validated where they are defined
-            RunConfig(max_action_change=self.max_action_change, candidates=self.candidates, max_norm=self.max_norm)
+            RunConfig(max_action_change=self.max_action_change, candidates=self.candidates, max_norm=self.max_norm,
+                      latency=self.run_latency, rtc_weight=self.rtc_weight)
         except ValueError as e:
-            raise ValueError(f"--max-action-change/--candidates/--max-norm: {e}") from None
+            raise ValueError(f"--max-action-change/--candidates/--max-norm/--latency/--rtc-weight: {e}") from None
+        if Method.GUIDED_DP_RTC in self.methods and self.run_latency is None:
+            raise ValueError("--methods guided-dp-rtc needs --latency N or measured (without a delay it is guided-dp)")
         if self.gradient not in ("network", "x0"):
             raise ValueError(f"--gradient must be network or x0, got {self.gradient!r}")
         try:
@@ -369,6 +448,22 @@ class EvalConfig:
             if m.checkpoint is not None:
                 path = self.radp_checkpoint if m.checkpoint == "radp" else self.dp_checkpoint
                 Policy.read_config(path)  # a missing or broken checkpoint fails now, before any episode
+
+    @property
+    def run_latency(self) -> int | str | None:
+        """--latency as RunConfig takes it: None, an int, or "measured" (ValueError for anything else)."""
+        v = str(self.latency).strip()
+        if v == "none":
+            return None
+        if v == "measured":
+            return v
+        try:
+            d = int(v)
+        except ValueError:
+            raise ValueError(f"--latency must be none, measured or an int >= 0 (control steps), got {v!r}") from None
+        if d < 0:
+            raise ValueError(f"--latency must be an int >= 0 control steps, got {d}")
+        return d
 
     def eta(self, method: Method) -> float:
         return self.eta_radp if method.checkpoint == "radp" else self.eta_dp
@@ -400,7 +495,7 @@ def run_eval(cfg: EvalConfig) -> dict:
                         s = [summarize(run_episodes(m, policies[m], val_seeds, RunConfig(
                             obstacle=o, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
                             arm_check=cfg.tune_metric == "strict_success", reference=False, max_norm=cfg.max_norm,
-                            gradient=cfg.gradient,
+                            gradient=cfg.gradient, latency=cfg.run_latency, rtc_weight=cfg.rtc_weight,
                             max_action_change=cfg.max_action_change, candidates=cfg.candidates), task))[cfg.tune_metric]
                             for o in cfg.tune_obstacles]
                         grid.append({"guide": kind.value, "form": form.value, "eta": eta, "scores": s})
@@ -420,7 +515,8 @@ def run_eval(cfg: EvalConfig) -> dict:
     summary: dict = {"task": cfg.task, "test_seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
                      "obstacle_speed": cfg.obstacle_speed, "level_weight": cfg.level_weight.value,
                      "max_action_change": cfg.max_action_change, "candidates": cfg.candidates,
-                     "max_norm": cfg.max_norm, "gradient": cfg.gradient,
+                     "max_norm": cfg.max_norm, "gradient": cfg.gradient, "latency": cfg.latency,
+                     "rtc_weight": cfg.rtc_weight,
                      "settings": {m.value: _setting_json(*settings[m]) for m in cfg.methods}, "tuning": tuning,
                      "results": {}}
     episodes = []
@@ -429,14 +525,15 @@ def run_eval(cfg: EvalConfig) -> dict:
         for kind in cfg.obstacles:
             rs = run_episodes(m, policies[m], test_seeds, RunConfig(
                 obstacle=kind, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
-                max_norm=cfg.max_norm, gradient=cfg.gradient,
+                max_norm=cfg.max_norm, gradient=cfg.gradient, latency=cfg.run_latency, rtc_weight=cfg.rtc_weight,
                 max_action_change=cfg.max_action_change, candidates=cfg.candidates), task)
             s = summary["results"][f"{m.value}/{kind}"] = summarize(rs)
             print(f"[test] {m.value:<14}{kind:<9} strict {s['strict_success']:.2f} "
                   f"[{s['strict_success_ci95'][0]:.2f}, {s['strict_success_ci95'][1]:.2f}] (tcp "
                   f"{s['strict_tcp_collision']:.2f} arm {s['strict_arm_collision']:.2f} missed "
                   f"{s['strict_goal_missed']:.2f}) success {s['success']:.2f} jerk x{s['jerk_ratio_to_expert']:.2f} "
-                  f"path x{s['path_ratio_to_expert']:.2f}", flush=True)
+                  f"path x{s['path_ratio_to_expert']:.2f}" + (f" delay {s['delay_steps_mean']:.1f}" if
+                                                              cfg.run_latency is not None else ""), flush=True)
             episodes += [{k: v for k, v in asdict(r).items() if k != "trajectory"} for r in rs]
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     write_text(cfg.out, json.dumps({**summary, "episodes": episodes}, indent=1, default=float) + "\n")

@@ -17,7 +17,14 @@ Per episode (:class:`EpisodeResult`):
 - collision steps and minimum clearances of the tcp and the arm, path length, steps;
 - smoothness of the executed tcp path: mean and p95 jerk (third finite difference, m/s^3), the largest per-tick
   change of the commanded target (m);
-- the latency of the batched controller call.
+- the latency of the batched controller call;
+- under a latency (a :class:`radp_core.realtime.LatencyController`): the mean delay of its calls in control
+  steps, and the largest change of the command at a tick where a newly committed plan took over
+  (``max_boundary_jump``);
+- ``reaction_steps``: control steps from the first step at which a sphere's surface comes within
+  ``reaction_margin`` of the tcp to the first step at which the command deviates by more than
+  ``reaction_tolerance`` (action units: 5 mm for tcp targets) from the straight continuation of the two commands
+  before it (nan when no sphere came that close or nothing deviated).
 """
 
 from __future__ import annotations
@@ -36,7 +43,7 @@ from radp_bench.task import SphereScene, Task, TaskEnv
 from radp_guide.collision import arm_clearance
 
 __all__ = ["EpisodeResult", "SceneBinding", "Controller", "SamplerController", "ExpertController", "rollout",
-           "jerk_stats"]
+           "jerk_stats", "reaction_steps"]
 
 
 @dataclass
@@ -57,6 +64,9 @@ class EpisodeResult:
     jerk_mean: float = math.nan
     jerk_p95: float = math.nan
     max_target_change: float = math.nan
+    max_boundary_jump: float = math.nan  # largest change of the command where a new plan took over (latency runs)
+    reaction_steps: float = math.nan  # steps from a sphere entering the margin to the command's first deviation
+    delay_steps_mean: float = math.nan  # mean control steps per policy call (latency runs)
     limit_violation_steps: int = 0  # steps with a joint outside its range (envs reporting info["limit_violation"])
     arm_collision_part: str = ""  # the arm shape of the first arm collision (e.g. a finger pad's geom)
     reference_path_length: float = math.nan  # the expert's, obstacle-free, same seed (evaluate.run_episodes)
@@ -116,6 +126,23 @@ def jerk_stats(path: np.ndarray, dt: float) -> tuple[float, float]:
     return float(j.mean()), float(np.percentile(j, 95))
 
 
+def reaction_steps(commands: Sequence[np.ndarray], clearances: Sequence[float], margin: float,
+                   tolerance: float) -> float:
+    """Steps from the first clearance below ``margin`` (m) to the first command (per step, action units) farther
+    than ``tolerance`` from the straight continuation of the two commands before that step; nan if none."""
+    clear = np.asarray(clearances, dtype=np.float64)
+    inside = np.flatnonzero(clear < margin)
+    if not len(inside) or inside[0] < 2:
+        return math.nan
+    e = int(inside[0])
+    cmd = np.asarray(commands, dtype=np.float64)
+    v = cmd[e - 1] - cmd[e - 2]
+    k = np.arange(1, len(cmd) - e + 1)[:, None]
+    off = np.linalg.norm(cmd[e:] - (cmd[e - 1] + k * v), axis=1)
+    dev = np.flatnonzero(off > tolerance)
+    return float(dev[0]) if len(dev) else math.nan
+
+
 def _arm_clearance(env, scene: SphereScene):
     """The env's exact whole-arm check if it has one, else its capsules (None: the env has no arm)."""
     exact = getattr(env, "arm_clearance", None)
@@ -134,7 +161,8 @@ def _error(e: Exception) -> str:
 def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controller: Controller, *,
             guide: SceneBinding | Callable[[Sequence[TaskEnv], np.ndarray], SceneBinding] | None = None,
             method: str = "", obstacle: str = "", arm_check: bool = True, record: bool = False,
-            on_step: Callable[[int, TaskEnv, np.ndarray, dict], None] | None = None) -> list[EpisodeResult]:
+            on_step: Callable[[int, TaskEnv, np.ndarray, dict], None] | None = None,
+            reaction_margin: float = 0.05, reaction_tolerance: float = 0.005) -> list[EpisodeResult]:
     """Run one episode in each of ``envs`` (reset with ``seeds``) until all end; returns their results.
 
     Args:
@@ -147,6 +175,7 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
         arm_check: count arm-link collisions (python-fcl) where the env has an arm and spheres.
         record: store ``[ee xyz, sphere centres...]`` per step in ``EpisodeResult.trajectory``.
         on_step: ``on_step(i, env, obs_i, info)`` after environment i stepped (examples, renders).
+        reaction_margin: metres, the tcp clearance that starts the reaction clock; reaction_tolerance: action units.
     """
     B = len(envs)
     if len(seeds) != B:
@@ -156,6 +185,8 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
     active = np.ones(B, dtype=bool)
     ee_path = [[p.copy()] for p in task.part(obs, "ee")]  # executed tcp positions per environment
     last_action: list[np.ndarray | None] = [None] * B
+    commands: list[list[np.ndarray]] = [[] for _ in range(B)]
+    clearances: list[list[float]] = [[] for _ in range(B)]
     ticks: list[float] = []
     try:
         if guide is not None and not hasattr(guide, "update"):
@@ -176,6 +207,7 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
                 res[i].failure = _error(e)
             break
         ticks.append((time.perf_counter() - t0) * 1e3)
+        new_plan = getattr(controller, "new_plan", None)
         for i in np.flatnonzero(active):
             r, env = res[i], envs[i]
             try:
@@ -194,7 +226,12 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
             if last_action[i] is not None:
                 change = float(np.linalg.norm(a - last_action[i]))
                 r.max_target_change = change if math.isnan(r.max_target_change) else max(r.max_target_change, change)
+                if new_plan is not None and len(new_plan) == B and new_plan[i]:
+                    r.max_boundary_jump = change if math.isnan(r.max_boundary_jump) else max(r.max_boundary_jump,
+                                                                                             change)
             last_action[i] = a
+            commands[i].append(a)
+            clearances[i].append(float(info["clearance"]))
             r.collision_steps += int(info["collision"])
             r.limit_violation_steps += int(info.get("limit_violation", False))
             r.min_clearance = min(r.min_clearance, info["clearance"])
@@ -215,8 +252,12 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
                 active[i] = False
         if not active.any():
             break
-    for r, path, env in zip(res, ee_path, envs, strict=True):
+    delays = getattr(controller, "delays", None)
+    for i, (r, path, env) in enumerate(zip(res, ee_path, envs, strict=True)):
         r.jerk_mean, r.jerk_p95 = jerk_stats(np.asarray(path), env.dt)
+        r.reaction_steps = reaction_steps(commands[i], clearances[i], reaction_margin, reaction_tolerance)
+        if delays:
+            r.delay_steps_mean = float(np.mean(delays))
         if r.failure:
             r.strict_failure = r.failure
             continue

@@ -61,6 +61,18 @@ class DiffusionPolicySampler(SamplerBase):
             x = self._denoise(x, k, c0, c1)
         return x
 
+    def plan_chunk(self, obs: torch.Tensor | None) -> torch.Tensor:
+        """One replan on the latest observation: obs (B, Do) -> all H actions (B, H, D), environment units, each
+        through the action output in order (finite, inside the bounds, slew-limited when set). The latency-aware
+        protocol (:mod:`radp_core.realtime`) decides which of them execute. ``obs=None``: condition on
+        :attr:`history` as it is (set by the caller)."""
+        if not self._coef:
+            raise RuntimeError("call reset(obs) before plan_chunk(obs)")
+        if obs is not None:
+            self.history.push(obs)
+        x = self.plan()
+        return torch.stack([self.output.emit(x[:, h]) for h in range(self.H)], dim=1)
+
     def step(self, obs: torch.Tensor) -> torch.Tensor:
         """One control tick: obs (B, Do) -> action (B, D) environment units; replans every Ha ticks."""
         if not self._coef:

@@ -92,6 +92,16 @@ class ObservationHistory:
         self.value = self._normalize(obs, "obs").unsqueeze(1).expand(-1, self.N, -1).contiguous()
         return obs
 
+    def set(self, window: torch.Tensor) -> None:
+        """Replace the whole history with ``window`` (B, N, Do) environment units, oldest first (same B)."""
+        w = torch.as_tensor(window, dtype=torch.float32)
+        if w.ndim != 3 or w.shape[1] != self.N:
+            raise ValueError(f"window must be (B, N={self.N}, Do) observations, oldest first, got {tuple(w.shape)}")
+        if self.value is not None and w.shape[0] != self.value.shape[0]:
+            raise ValueError(f"window has batch size {w.shape[0]} but reset() was called with {self.value.shape[0]}")
+        B, N, Do = w.shape
+        self.value = self._normalize(w.reshape(B * N, Do), "obs").reshape(B, N, -1)
+
     def push(self, obs: torch.Tensor) -> None:
         """Append obs (B, Do) environment units (same B as ``start``)."""
         if self.value is None:

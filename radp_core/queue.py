@@ -11,6 +11,13 @@ The queue holds H noisy actions at monotonically increasing levels ``k = [tau, 2
 
 With no guide, ``step`` runs under ``torch.inference_mode`` (no autograd at all). The levels of the queue
 never change, so the DDIM coefficients are computed once per ``reset``.
+
+**Stride** (``stride=s``, for a controller whose every call takes s control periods, see
+:mod:`radp_core.realtime`): the queue's levels rise in blocks of s, ``k_h = (h // s + 1) s tau``; one call
+(:meth:`QueueSampler.step_chunk`) makes one DDIM step of ``s tau``, so the first block of s actions becomes clean
+and is executed, and s fresh noise actions are appended at level K. s = 1 is the paper's sampler; s = H is one
+DDIM step from pure noise per chunk. The mixed noise schedule trains on independent per-action levels, which
+covers the blocked ones.
 """
 
 from __future__ import annotations
@@ -38,22 +45,26 @@ class QueueSampler(SamplerBase):
             guide, each tick executes the first action of the queue whose plan the guide charges least (cost-based
             selection: the queues explore different ways around an obstacle). The guide is evaluated per
             candidate (wrapped in :class:`radp_guide.algebra.Tiled` when it is a Term). n = 1 is the paper's sampler.
+        stride: s, actions made clean and executed per call, dividing H (1: the paper's sampler; see the module
+            docstring).
 
     Attributes:
         queue: (B, H, D) noisy normalised actions after the latest ``reset``/``step``.
-        levels: (B, H) the queue's levels ``tau * (1..H)``.
+        levels: (B, H) the queue's levels ``tau * (1..H)`` (stride 1), ``(h // s + 1) s tau`` (stride s).
     """
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
                  seed: int = 0, gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None,
-                 max_action_change: float | None = None, candidates: int = 1):
+                 max_action_change: float | None = None, candidates: int = 1, stride: int = 1):
         if isinstance(candidates, bool) or not isinstance(candidates, int) or candidates < 1:
             raise ValueError(f"candidates must be an int >= 1 (queues per environment), got {candidates!r}")
+        _check_stride(stride, policy.config.horizon)
         if candidates > 1 and guide is not None:
             guide = _tile(guide, candidates)
         super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits,
                          max_action_change=max_action_change)
         self.candidates = candidates
+        self.stride = stride
         self.chosen: torch.Tensor | None = None  # (B,) the candidate executed at the latest tick
         self.queue: torch.Tensor | None = None
         self.levels: torch.Tensor | None = None
@@ -63,47 +74,84 @@ class QueueSampler(SamplerBase):
         return self.history.batch_size // self.candidates
 
     @torch.no_grad()
-    def reset(self, obs: torch.Tensor) -> None:
-        """Start an episode: obs (B, Do) environment units; fills the queue (H - 1 network calls)."""
+    def reset(self, obs: torch.Tensor, stride: int | None = None) -> None:
+        """Start an episode: obs (B, Do) environment units; fills the queue (H / stride - 1 network calls).
+
+        ``stride``: change the actions per call from now on (None: keep it)."""
+        if stride is not None:
+            self.stride = _check_stride(stride, self.H)
         obs = torch.as_tensor(obs, dtype=torch.float32)
         if self.candidates > 1:
             obs = obs.repeat_interleave(self.candidates, dim=0)
         obs = self._start(obs)
-        B, H, D, tau = obs.shape[0], self.H, self.D, self.tau
+        B, H, D, s = obs.shape[0], self.H, self.D, self.stride
+        gap = s * self.tau  # the level step of one call
         noise = self.policy.noise
         x = self._noise(B, H, D)
         queue = torch.empty(B, H, D)
-        queue[:, H - 1] = x[:, H - 1]
-        for m in range(H, 1, -1):  # level m*tau -> (m-1)*tau
-            k = torch.full((B, H), m * tau, dtype=torch.long)
+        queue[:, H - s :] = x[:, H - s :]
+        for j in range(H // s, 1, -1):  # blocks at level j*gap -> (j-1)*gap; block j-2 keeps its intermediate
+            k = torch.full((B, H), j * gap, dtype=torch.long)
             x0 = self.denoiser.predict(x, k, self.history.value)
-            x = noise.ddim_step(x, x0, k, k - tau)
-            queue[:, m - 2] = x[:, m - 2]
+            x = noise.ddim_step(x, x0, k, k - gap)
+            queue[:, (j - 2) * s : (j - 1) * s] = x[:, (j - 2) * s : (j - 1) * s]
         self.queue = queue
-        self.levels = (tau * torch.arange(1, H + 1, dtype=torch.long)).expand(B, H).contiguous()
-        self._c0, self._c1 = noise.ddim_coefficients(self.levels, self.levels - tau, queue)
+        self.levels = (gap * (torch.arange(H, dtype=torch.long) // s + 1)).expand(B, H).contiguous()
+        self._c0, self._c1 = noise.ddim_coefficients(self.levels, self.levels - gap, queue)
 
     def step(self, obs: torch.Tensor) -> torch.Tensor:
-        """One control tick: obs (B, Do) environment units -> action (B, D) environment units."""
+        """One control tick: obs (B, Do) environment units -> action (B, D) environment units (stride 1)."""
+        if self.stride != 1:
+            raise RuntimeError(f"a stride-{self.stride} queue executes {self.stride} actions per call: use "
+                               "step_chunk(obs)")
+        return self.step_chunk(obs)[:, 0]
+
+    def step_chunk(self, obs: torch.Tensor | None, offset: int = 0) -> torch.Tensor:
+        """One call: obs (B, Do) environment units -> actions (B, L, D), environment units.
+
+        The queue advances by ``stride``: its first ``stride`` actions become clean. Returned are the actions of
+        slots ``offset .. offset + stride - 1`` (L = stride, fewer where that passes H): the clean ones, and beyond
+        them the clean estimate this call implies for the slot (:meth:`NoiseSchedule.implied_x0`, the guidance
+        included). ``offset=0`` is the paper's sampler; ``offset=d`` serves a call that returns d ticks after the
+        observation it was made on (:mod:`radp_core.realtime`: slot i is the action for i ticks after it).
+        ``obs=None``: condition on :attr:`history` as it is (set by the caller)."""
         if self.queue is None:
             raise RuntimeError("call reset(obs) before step(obs)")
-        n = self.candidates
-        obs = torch.as_tensor(obs, dtype=torch.float32)
-        self.history.push(obs.repeat_interleave(n, dim=0) if n > 1 else obs)
+        n, s = self.candidates, self.stride
+        if isinstance(offset, bool) or not isinstance(offset, int) or not 0 <= offset < self.H:
+            raise ValueError(f"offset must be an int in [0, H={self.H}) (queue slots), got {offset!r}")
+        if obs is not None:
+            obs = torch.as_tensor(obs, dtype=torch.float32)
+            self.history.push(obs.repeat_interleave(n, dim=0) if n > 1 else obs)
         if n > 1:
             self.stats.last_cost = None  # so a guide that raised this tick cannot select by a stale cost
-        new = self._denoise(self.queue, self.levels, self._c0, self._c1)
+        out = self.denoiser.step(self.queue, self.levels, self.history.value, self._c0, self._c1, self.guidance)
+        new = out.x_prev
+        if offset:  # slots beyond the clean block: the clean estimate this step implies
+            est = self.policy.noise.implied_x0(self.queue, out.x0, new, self.levels, self.levels - s * self.tau)
+            est = torch.where((torch.arange(self.H) < s).view(1, -1, 1), new, est)
+        else:
+            est = new
+        hi = min(offset + s, self.H)
         if n == 1:
-            action = self.output.emit(new[:, 0])
+            head = est[:, offset:hi]
         else:
             B = new.shape[0] // n
             cost = self.stats.last_cost
             pick = (cost.view(B, n).argmin(dim=1) if cost is not None and cost.shape == (B * n,)
                     else torch.zeros(B, dtype=torch.long))
             self.chosen = pick
-            action = self.output.emit(new.view(B, n, *new.shape[1:])[torch.arange(B), pick, 0])
-        self.queue = torch.cat([new[:, 1:], self._noise(new.shape[0], 1, self.D)], dim=1)
-        return action
+            head = est.view(B, n, *new.shape[1:])[torch.arange(B), pick, offset:hi]
+        actions = torch.stack([self.output.emit(head[:, i]) for i in range(hi - offset)], dim=1)
+        self.queue = torch.cat([new[:, s:], self._noise(new.shape[0], s, self.D)], dim=1)
+        return actions
+
+
+def _check_stride(stride, H: int) -> int:
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1 or H % stride:
+        raise ValueError(f"stride must be an int >= 1 dividing the horizon H={H} (actions executed per call), "
+                         f"got {stride!r}")
+    return stride
 
 
 def _tile(guide, n: int):

@@ -217,6 +217,19 @@ class NoiseSchedule:
         c0, c1 = self.ddim_coefficients(k, k_prev, x_k)
         return self.ddim_apply(x_k, self.clip(x0), c0, c1)
 
+    def implied_x0(self, x_k: torch.Tensor, x0: torch.Tensor, x_prev: torch.Tensor, k: torch.Tensor,
+                   k_prev: torch.Tensor) -> torch.Tensor:
+        """The clean estimate a (possibly guided) DDIM step implies at its target level, (B, H, D).
+
+        With the step's noise estimate ``eps = (x_k - sqrt(abar_k) x0) / sqrt(1 - abar_k)`` held fixed,
+        ``x0' = (x_prev - sqrt(1 - abar_prev) eps) / sqrt(abar_prev)``: equal to ``x0`` for an unguided step, and
+        carrying a guidance correction of ``x_prev`` into clean-action space. Where ``k_prev <= 0`` it is ``x_prev``.
+        """
+        ab, ab_prev = self._abar(k, x_k), self._abar(k_prev, x_k)
+        eps = (x_k - ab.sqrt() * x0) / (1.0 - ab).clamp_min(1e-12).sqrt()
+        est = (x_prev - (1.0 - ab_prev).sqrt() * eps) / ab_prev.sqrt()
+        return torch.where(k_prev.unsqueeze(-1) <= 0, x_prev, est)
+
     @staticmethod
     def ddim_apply(x_k: torch.Tensor, x0: torch.Tensor, c0: torch.Tensor, c1: torch.Tensor) -> torch.Tensor:
         """The DDIM update with precomputed coefficients: ``c0 * x0 + c1 * x_k``; (B, H, D), c0/c1 (B, H, 1).

@@ -9,6 +9,7 @@ from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obst
     ArmRepel,
     JointLimits,
     LinearizedArm,
+    MatchPrefix,
     Repel,
     RepelPath,
     RepelSwept,
@@ -22,6 +23,7 @@ from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obst
     Waypoint,
     WorkspaceBox,
     dls_gains,
+    prefix_weights,
 )
 
 
@@ -35,8 +37,9 @@ def __getattr__(name):  # FK pulls in pytorch-kinematics and MetaWorld's assets:
 
 __all__ = [
     "AccelLimit", "ArmRepel", "LinearizedArm", "dls_gains",
-    "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "JointLimits", "LinkSpheres", "Repel", "RepelPath",
+    "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "JointLimits", "LinkSpheres", "MatchPrefix", "Repel",
+    "RepelPath",
     "RepelSwept",
     "Scaled", "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Tiled", "Waypoint", "WorkspaceBox",
-    "guidance_step", "sawyer_chain",
+    "guidance_step", "prefix_weights", "sawyer_chain",
 ]

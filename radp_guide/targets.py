@@ -1,6 +1,8 @@
-"""Target terms: pass through waypoints, stay inside a workspace box or inside joint ranges."""
+"""Target terms: pass through waypoints, stay inside a workspace box or inside joint ranges, match a prefix."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -8,7 +10,7 @@ from radp_guide._checks import as_data, integer, nonnegative, positive
 from radp_guide.algebra import Term
 from radp_guide.geometry import dist, squared_hinge
 
-__all__ = ["Waypoint", "WorkspaceBox", "JointLimits"]
+__all__ = ["Waypoint", "WorkspaceBox", "JointLimits", "MatchPrefix", "prefix_weights"]
 
 
 class Waypoint(Term):
@@ -129,3 +131,70 @@ class JointLimits(WorkspaceBox):
             raise ValueError(f"low and high must be (J,) joint ranges wider than 2 * margin = {2 * m}, got "
                              f"low={lo.tolist()} high={hi.tolist()}")
         super().__init__(lo + m, hi - m, scale=scale, name=name or "joint_limits")
+
+
+def prefix_weights(horizon: int, delay: int, execute: int) -> torch.Tensor:
+    """Real-time chunking's soft mask over a new chunk of ``horizon`` actions (Black et al., 2025, Eq. 5).
+
+    ``w_i = 1`` for the ``delay`` actions that execute while the new chunk is computed; exponentially decaying,
+    ``c_i (e^c_i - 1) / (e - 1)`` with ``c_i = (H - s - i) / (H - s - d + 1)``, over the rest of the previous
+    chunk's overlap; 0 from ``H - s`` on (no previous action there), where ``s = execute`` is the number of
+    actions executed per chunk.
+
+    Args:
+        horizon: H >= 1; delay: d in [0, H]; execute: s in [1, H] (ticks between chunk starts).
+
+    Returns:
+        (H,) float weights in [0, 1], non-increasing.
+    """
+    H = integer(horizon, "horizon")
+    d = int(delay)
+    s = int(execute)
+    if not 0 <= d <= H or not 1 <= s <= H:
+        raise ValueError(f"need 0 <= delay <= horizon={H} and 1 <= execute <= horizon, got delay={delay}, "
+                         f"execute={execute} (control steps)")
+    i = torch.arange(H, dtype=torch.float64)
+    span = H - s - d + 1
+    c = (H - s - i) / span if span > 0 else torch.zeros(H, dtype=torch.float64)
+    w = torch.where(i < d, 1.0, c * torch.expm1(c) / math.expm1(1.0))
+    return torch.where(i >= max(H - s, d), torch.where(i < d, 1.0, 0.0), w).clamp(0.0, 1.0)
+
+
+class MatchPrefix(Term):
+    """Stay on a previously committed plan: ``w_h (||x_h - p_h|| / scale)^2`` per step.
+
+    The inpainting cost of real-time chunking written as a guidance term: ``prefix`` holds the actions already
+    committed for the new plan's times, ``weights`` how much each step must keep them (:func:`prefix_weights`;
+    0 where there is nothing to keep).
+
+    Args:
+        prefix: (B, H, D) in the trajectory's units (slot ``prefix``); weights: (H,) or (B, H), >= 0 (slot
+            ``weights``); scale: trajectory units (1 cm default).
+    """
+
+    slots = ("prefix", "weights")
+
+    def __init__(self, prefix, weights, scale: float = 0.01, name: str | None = None):
+        super().__init__(name)
+        self.scale = positive(scale, "scale", "trajectory units")
+        self.prefix = self.weights = None
+        self._set("prefix", prefix)
+        self._set("weights", weights)
+
+    def _set(self, key, value):
+        v = as_data(value, key)
+        if key == "prefix":
+            if v.ndim != 3:
+                raise ValueError(f"prefix must have shape (B, H, D) in trajectory units, got {tuple(v.shape)}")
+            self.prefix, self.dim = v, v.shape[-1]
+            return
+        if v.ndim not in (1, 2) or v.shape[-1] != self.prefix.shape[1] or (v < 0).any():
+            raise ValueError(f"weights must be (H,) or (B, H) >= 0 with H={self.prefix.shape[1]}, got "
+                             f"{tuple(v.shape)}")
+        self.weights = v
+
+    def _cost(self, traj):
+        p, w = self.prefix.to(traj), self.weights.to(traj)
+        if p.shape[1] != traj.shape[1]:
+            raise ValueError(f"{self.name}: prefix has H={p.shape[1]}, traj has H={traj.shape[1]}")
+        return w * ((traj - p) / self.scale).pow(2).sum(-1)

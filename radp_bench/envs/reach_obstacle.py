@@ -50,7 +50,10 @@ from radp_guide.kinematics import SAWYER_FRAMES, SAWYER_SEGMENTS
 __all__ = ["ReachObstacleEnv", "ReachTask", "ObstacleState", "OBSTACLE_KINDS", "MAX_EPISODE_STEPS", "expert_path",
            "expert_target"]
 
-OBSTACLE_KINDS = ("none", "static", "dynamic", "oncoming", "scene")
+OBSTACLE_KINDS = ("none", "static", "dynamic", "oncoming", "scene", "moving")
+#: the scene kinds and their distributions: ``"moving"`` is ``"scene"`` with moving spheres only (the real-time
+#: experiments: crossing, oncoming and intruding spheres)
+SCENE_KINDS = {"scene": SceneConfig(), "moving": SceneConfig(motions=("crossing", "oncoming", "intruding"))}
 #: MetaWorld's ``max_path_length``: the longest episode (control steps)
 MAX_EPISODE_STEPS = 500
 #: the scripted expert's proportional gain (metaworld.policies.SawyerReachV3Policy)
@@ -100,7 +103,8 @@ class ReachObstacleEnv(SphereEnv):
 
     Args:
         obstacle: ``"none"``, the single-sphere presets ``"static"``, ``"dynamic"`` (crossing) and ``"oncoming"``
-            (head-on), or ``"scene"``: 1-4 spheres drawn from ``scene`` (:mod:`radp_bench.envs.scenes`).
+            (head-on), or ``"scene"``: 1-4 spheres drawn from ``scene`` (:mod:`radp_bench.envs.scenes`), or
+            ``"moving"``: the same with crossing, oncoming and intruding spheres only (:data:`SCENE_KINDS`).
         obstacle_speed: m/s of a dynamic obstacle (>= 0); also see :attr:`normalized_speed`.
         obstacle_radius: sphere radius in metres (0 < r <= 0.2).
         seed: seed of the first ``reset`` when it is called without one.
@@ -156,7 +160,7 @@ class ReachObstacleEnv(SphereEnv):
                                            (high - self._offset_nominal).astype(np.float32), dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (6,), dtype=np.float64)
         self._renderer = None
-        self.scene_config = scene or SceneConfig()
+        self.scene_config = scene or SCENE_KINDS.get(obstacle, SCENE_KINDS["scene"])
         self._shadow: ReachObstacleEnv | None = None
         self._arm_shapes: BodyShapes | None = None
         self._arm_spheres = None  # the expert's obstacle-free rollout, for scene placement
@@ -195,7 +199,8 @@ class ReachObstacleEnv(SphereEnv):
         return ObstacleState(self._centers[0].copy(), float(self._radii[0]), self._velocities()[0].copy())
 
     def scene(self) -> SphereScene:
-        """The obstacles now, typed: M = 0 (``"none"``), 1 (the single-sphere presets) or 1-4 (``"scene"``)."""
+        """The obstacles now, typed: M = 0 (``"none"``), 1 (the single-sphere presets) or 1-4 (``"scene"``,
+        ``"moving"``)."""
         return super().scene()
 
     def arm(self) -> ArmGeometry:
@@ -267,7 +272,7 @@ class ReachObstacleEnv(SphereEnv):
             warnings.simplefilter("ignore")
             self._mw.reset()
         self._begin_episode()
-        if self.kind == "scene":
+        if self.kind in SCENE_KINDS:
             self._place_scene(s)
         else:
             self._place_obstacle(np.random.default_rng([s, _OBSTACLE_SALT]))

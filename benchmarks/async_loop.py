@@ -1,0 +1,95 @@
+"""The asynchronous control loop driving the simulated robot in real time (issue #12): rate, jitter, overruns.
+
+:class:`radp_core.realtime.AsyncControlLoop` ticks at ``--hz`` on this thread, sending each command to the
+reach environment (``radp/ReachObstacle-v0``, ``moving`` scenes: crossing, oncoming and intruding spheres) and
+reading its observation; the guided RA-DP policy (the shipped checkpoint, the whole-arm guide of docs/results.md,
+eta 0.5) runs in a worker thread, its guide refreshed from a scene snapshot taken at each tick. Episodes run back
+to back (a new one when the env terminates or after 500 ticks) until ``--ticks`` ticks in all. Printed and
+written (``--json``): ticks, p50/p99/max tick jitter (actual minus scheduled start), overruns (ticks whose work
+ended after the deadline), late plans, holds, invalid commands (always 0), policy call time, episode outcomes.
+
+Usage::
+
+    python benchmarks/async_loop.py --ticks 10000 --hz 80 --delay 2 --threads 2 \
+        --json docs/data/realtime/async_loop.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from radp_bench.evaluate import build_guide
+from radp_bench.guides import GuideSpec
+from radp_bench.task import get_task
+from radp_core import Policy, QueueSampler
+from radp_core.realtime import AsyncControlLoop, Chunker, LoopStats
+from radp_guide import GuidanceStepConfig
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--ticks", type=int, default=10_000)
+    ap.add_argument("--hz", type=float, default=80.0, help="control rate (the env's is 80 Hz)")
+    ap.add_argument("--delay", type=int, default=2, help="expected control periods per policy call")
+    ap.add_argument("--overrun", default="continue", choices=["continue", "hold"])
+    ap.add_argument("--seed", type=int, default=10000)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    task = get_task("reach-v3")
+    policy = Policy.from_pretrained("checkpoints/reach-v3-radp")
+    env = task.make_env("moving")
+    lo, hi = (b.numpy() for b in policy.action_bounds())
+    total = LoopStats()
+    episodes, seed = [], a.seed
+    while total.ticks < a.ticks:
+        obs, _ = env.reset(seed=seed)
+        state = {"obs": obs, "scene": env.scene(), "done": False, "success": False, "collision_steps": 0}
+        guide = build_guide(task, GuideSpec(arm=True, arm_weight=3.0), [env], policy)
+        sampler = QueueSampler(policy, guide=guide.term, step=GuidanceStepConfig(eta=0.5), seed=0,
+                               max_action_change=0.02)
+
+        def prepare(window, tick, guide=guide, state=state):  # on the worker: the latest snapshot
+            guide.update([state["scene"]], window[:, -1])
+
+        def get_obs(state=state):
+            return state["obs"]
+
+        def send(action, state=state):
+            o, _, term, trunc, info = env.step(action)
+            state.update(obs=o, scene=env.scene())
+            state["collision_steps"] += int(info["collision"])
+            if term or trunc:
+                state.update(done=True, success=bool(info["success"]))
+                state["loop"].stop()
+
+        chunker = Chunker(sampler, "queue", prepare=prepare)
+        loop = state["loop"] = AsyncControlLoop(chunker, get_obs, send, lo, hi, 1.0 / a.hz, delay=a.delay,
+                                                overrun=a.overrun)
+        st = loop.run(min(500, a.ticks - total.ticks))
+        for k in ("ticks", "overruns", "late_plans", "holds", "invalid", "calls"):
+            setattr(total, k, getattr(total, k) + getattr(st, k))
+        total.jitter_s += st.jitter_s
+        total.call_s += st.call_s
+        episodes.append({"seed": seed, "ticks": st.ticks, "goal_reached": state["success"],
+                         "tcp_collision_steps": state["collision_steps"]})
+        seed += 1
+    out = {"hz": a.hz, "delay": a.delay, "overrun": a.overrun, "threads": a.threads, **total.summary(),
+           "episodes": len(episodes), "goal_reached": float(np.mean([e["goal_reached"] for e in episodes])),
+           "per_episode": episodes}
+    for k, v in out.items():
+        if k != "per_episode":
+            print(f"{k:<18}{v:.3f}" if isinstance(v, float) else f"{k:<18}{v}")
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,128 @@
+"""The real-time experiments of docs/results.md: strict success under inference delay (issue #12).
+
+Every point is one ``radp eval`` (:func:`radp_bench.evaluate.run_eval`) on the reach task with ``--latency d``:
+each policy call takes d control periods while the world runs on (:mod:`radp_core.realtime`). A point whose JSON
+already exists is skipped, so the schedule can be rerun after an interruption; ``--plot`` draws the figures from
+the JSONs.
+
+1. ``tune``: eta of RTC-Guided-DP on validation seeds 0..49 of ``moving`` scenes at d = 8 (strict success).
+2. ``delay``: d in {0, 1, 2, 4, 8, 16} x {RA-DP, Guided-DP (naive asynchronous), RTC-Guided-DP} on ``moving``
+   scenes (crossing, oncoming and intruding spheres), test seeds 10000..10099; plus unguided RA-DP at d = 0.
+3. ``speed``: an oncoming sphere at 0.1 / 0.3 / 0.5 m/s, each method at the delay its batch-1 call measured on
+   this CPU (``--measured-radp``, ``--measured-dp``: from ``benchmarks/guided_tick.py``).
+
+Usage::
+
+    python benchmarks/latency_sweep.py --out docs/data/realtime --threads 2 --measured-radp 2 --measured-dp 18
+    python benchmarks/latency_sweep.py --out docs/data/realtime --plot
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from radp_bench.evaluate import EvalConfig, Method, run_eval
+
+DELAYS = (0, 1, 2, 4, 8, 16)
+SPEEDS = (0.1, 0.3, 0.5)
+#: each method's documented settings (docs/results.md, issue #10 test protocol); eta_dp also for RTC unless tuned
+COMMON = dict(arm_guide=True, arm_weight=3.0, batch=50)
+SETTINGS = {
+    Method.RADP: dict(eta_radp=0.5, max_action_change=0.02),
+    Method.GUIDED_DP: dict(eta_dp=1.0),
+    Method.GUIDED_DP_RTC: dict(eta_dp=1.0),
+    Method.RADP_UNGUIDED: dict(),
+}
+
+
+def _run(out: Path, name: str, **kw) -> dict:
+    path = out / f"{name}.json"
+    if path.exists():
+        print(f"[skip] {path} exists", flush=True)
+        return json.loads(path.read_text())
+    print(f"[run] {name}", flush=True)
+    run_eval(EvalConfig(out=path, **kw))
+    return json.loads(path.read_text())
+
+
+def schedule(out: Path, measured: dict[Method, int]) -> None:
+    tuned = _run(out, "tune_rtc_d8", methods=(Method.GUIDED_DP_RTC,), obstacles=("moving",), episodes=1, seed=10000,
+                 latency="8", tune_etas=(0.5, 1.0, 2.0), tune_obstacles=("moving",), tune_metric="strict_success",
+                 val_episodes=50, **COMMON)
+    rtc_eta = tuned["settings"]["guided-dp-rtc"]["eta"]
+    SETTINGS[Method.GUIDED_DP_RTC] = dict(eta_dp=rtc_eta)
+    _run(out, "unguided_d0", methods=(Method.RADP_UNGUIDED,), obstacles=("moving",), episodes=100, seed=10000,
+         latency="0", **COMMON)
+    for d in DELAYS:
+        for m in (Method.RADP, Method.GUIDED_DP, Method.GUIDED_DP_RTC):
+            _run(out, f"delay_{m.value}_d{d}", methods=(m,), obstacles=("moving",), episodes=100, seed=10000,
+                 latency=str(d), **COMMON, **SETTINGS[m])
+    for v in SPEEDS:
+        for m in (Method.RADP, Method.GUIDED_DP, Method.GUIDED_DP_RTC):
+            _run(out, f"speed_{m.value}_v{v}", methods=(m,), obstacles=("oncoming",), obstacle_speed=v, episodes=100,
+                 seed=10000, latency=str(measured[m]), **COMMON, **SETTINGS[m])
+
+
+def plot(out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = {"radp": "RA-DP", "guided-dp": "Guided-DP (naive async)", "guided-dp-rtc": "Guided-DP + RTC"}
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for key, xs, prefix, kind, ax, xlabel in (
+            ("d", DELAYS, "delay", "moving", axes[0], "inference delay d (control steps of 12.5 ms)"),
+            ("v", SPEEDS, "speed", "oncoming", axes[1], "oncoming sphere speed (m/s), measured latencies")):
+        for m, label in labels.items():
+            pts = []
+            for x in xs:
+                p = out / f"{prefix}_{m}_{key}{x}.json"
+                if p.exists():
+                    r = json.loads(p.read_text())["results"][f"{m}/{kind}"]
+                    pts.append((x, r["strict_success"], *r["strict_success_ci95"]))
+            if not pts:
+                continue
+            x, y, lo, hi = zip(*pts, strict=True)
+            ax.errorbar(x, [100 * v for v in y], yerr=[[100 * (a - b) for a, b in zip(y, lo, strict=True)],
+                                                      [100 * (b - a) for a, b in zip(y, hi, strict=True)]],
+                        marker="o", capsize=3, label=label)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("strict success (%), 95 % Wilson")
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+    axes[0].set_xscale("symlog", linthresh=1)
+    axes[0].set_xticks(DELAYS, [str(d) for d in DELAYS])
+    axes[0].legend(fontsize=8)
+    axes[0].set_title("moving scenes (100 test seeds per point)")
+    axes[1].set_title("one oncoming sphere")
+    fig.tight_layout()
+    Path("docs/img").mkdir(parents=True, exist_ok=True)
+    fig.savefig("docs/img/latency_sweep.png", dpi=110)
+    print("wrote docs/img/latency_sweep.png")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("docs/data/realtime"))
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--measured-radp", type=int, default=2, help="control steps of RA-DP's batch-1 guided tick")
+    ap.add_argument("--measured-dp", type=int, default=18, help="control steps of Guided-DP's batch-1 replan")
+    ap.add_argument("--plot", action="store_true", help="only draw docs/img/latency_sweep.png from the JSONs")
+    a = ap.parse_args()
+    if a.plot:
+        plot(a.out)
+        return
+    torch.set_num_threads(a.threads)
+    a.out.mkdir(parents=True, exist_ok=True)
+    schedule(a.out, {Method.RADP: a.measured_radp, Method.GUIDED_DP: a.measured_dp,
+                     Method.GUIDED_DP_RTC: a.measured_dp})
+    plot(a.out)
+
+
+if __name__ == "__main__":
+    main()

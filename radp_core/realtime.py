@@ -1,0 +1,486 @@
+"""Real time: policies whose calls take control periods, what executes meanwhile, and the asynchronous loop.
+
+A robot does not wait for its policy. A call that starts at control tick t on the observation of tick t and
+takes d periods returns at tick t + d; the ticks t .. t + d - 1 execute what was committed before. This module
+is that protocol, shared by the simulated evaluation (:class:`LatencyController`, a fixed or measured d, the world
+stepped by the rollout loop) and deployment (:class:`AsyncControlLoop`, a worker thread and a wall clock): both
+drive the same :class:`Chunker` (how a sampler turns one call into a :class:`Plan`) and the same
+:class:`ActionSchedule` (what executes at each tick).
+
+The methods (:class:`Chunker` ``mode``):
+
+- ``"queue"`` (RA-DP): the queue sampler with stride ``s = max(d, 1)`` (:class:`~radp_core.queue.QueueSampler`):
+  a call at tick t denoises one step of ``s tau`` and returns s clean actions for ticks ``t + d .. t + d + s - 1``;
+  the next call starts at ``t + s``, so during a call the previous call's actions execute. d = 0 is the paper's
+  sampler, one action per tick.
+- ``"chunk"`` (DP / Guided-DP, naive asynchronous): a call at tick t plans H actions for ticks ``t .. t + H - 1``;
+  the first d are in the past when it returns and are dropped; the next call starts at ``t + max(Ha, d)``.
+- ``"rtc"`` (real-time chunking, Black et al. 2025): as ``"chunk"``, but the plan is guided to match the previous
+  plan where it overlaps: a :class:`radp_guide.targets.MatchPrefix` term, weighted by
+  :func:`radp_guide.targets.prefix_weights` (1 on the d actions that execute during the call, decaying over the
+  rest of the overlap, 0 where nothing was committed), added to the sampler's guide.
+
+When no committed action exists for a tick (a call overran, or d >= H for a chunked method) the schedule holds
+the last executed action (for position targets: stand still). Every executed action is finite and inside the
+action bounds: a plan with a non-finite entry is rejected for that environment (counted) and the old plan kept.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+
+from radp_guide.targets import MatchPrefix, prefix_weights
+
+__all__ = ["Plan", "ActionSchedule", "Chunker", "ChunkMode", "CHUNK_MODES", "LatencyController", "delay_steps",
+           "AsyncControlLoop", "LoopStats", "OverrunPolicy"]
+
+ChunkMode = Literal["queue", "chunk", "rtc"]
+CHUNK_MODES = ("queue", "chunk", "rtc")
+OverrunPolicy = Literal["continue", "hold"]
+
+
+def delay_steps(seconds: float, period: float) -> int:
+    """Control periods a call of ``seconds`` occupies: ``ceil(seconds / period)`` (0 for an instant call).
+
+    A float tolerance of 1e-9 s keeps a call of exactly k periods at k."""
+    if not (math.isfinite(seconds) and seconds >= 0):
+        raise ValueError(f"seconds must be a finite duration >= 0 s, got {seconds}")
+    if not (math.isfinite(period) and period > 0):
+        raise ValueError(f"period must be a finite control period > 0 s, got {period}")
+    return max(0, math.ceil(seconds / period - 1e-9))
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Actions for consecutive control ticks: ``actions[:, i]`` executes at tick ``start + i``.
+
+    Attributes:
+        start: absolute control tick of the first action; actions: (B, L, D) environment units.
+    """
+
+    start: int
+    actions: np.ndarray
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.actions, dtype=np.float64)
+        if a.ndim != 3 or a.shape[1] < 1:
+            raise ValueError(f"a plan's actions must be (B, L >= 1, D) environment units, got {a.shape}")
+        object.__setattr__(self, "actions", a)
+
+
+class ActionSchedule:
+    """The actions committed for B environments by absolute control tick, and what executes at each tick.
+
+    Args:
+        low, high: (D,) action bounds, environment units; every executed action is clamped into them.
+
+    Attributes:
+        holds: (B,) ticks per environment that had no committed action (the last executed one was held);
+        rejected: (B,) plans rejected for a non-finite entry; last: (B, D) the last executed actions.
+    """
+
+    def __init__(self, low, high):
+        self.low = np.asarray(low, dtype=np.float64).reshape(-1)
+        self.high = np.asarray(high, dtype=np.float64).reshape(-1)
+        if self.low.shape != self.high.shape or not (self.low <= self.high).all():
+            raise ValueError(f"low and high must be (D,) action bounds with low <= high, got {self.low}, {self.high}")
+        self.start = 0
+        self.actions: np.ndarray | None = None  # (B, L, D), NaN where nothing is committed
+        self.last: np.ndarray | None = None
+        self.holds = np.zeros(0, dtype=np.int64)
+        self.rejected = np.zeros(0, dtype=np.int64)
+
+    def reset(self, plan: Plan, last: np.ndarray) -> None:
+        """A new episode: ``plan`` committed, ``last`` (B, D) the action held when nothing is committed."""
+        last = np.clip(np.asarray(last, dtype=np.float64), self.low, self.high)
+        if not np.isfinite(last).all():
+            raise ValueError("last: the initial hold action (B, D) must be finite (environment units)")
+        self.last = last
+        self.holds = np.zeros(len(last), dtype=np.int64)
+        self.rejected = np.zeros(len(last), dtype=np.int64)
+        self.actions, self.start = None, plan.start
+        self.commit(plan, plan.start)
+
+    def commit(self, plan: Plan, now: int) -> None:
+        """Commit ``plan`` at tick ``now``: its actions replace the committed ones from ``plan.start`` on; those
+        before ``plan.start`` stay; ticks before ``now`` are forgotten. An environment whose plan has a non-finite
+        entry keeps its old actions (counted in ``rejected``)."""
+        if self.last is None:
+            raise RuntimeError("call reset(plan, last) before commit(plan, now)")
+        a = plan.actions
+        if a.shape[0] != len(self.last) or a.shape[2] != self.low.size:
+            raise ValueError(f"plan actions must be (B={len(self.last)}, L, D={self.low.size}), got {a.shape}")
+        ok = np.isfinite(a).all(axis=(1, 2))
+        self.rejected += ~ok
+        end = plan.start + a.shape[1]
+        if self.actions is not None:
+            end = max(end, self.start + self.actions.shape[1])
+        begin = min(now, plan.start)
+        merged = self.window(begin, end - begin)
+        new = np.clip(a, self.low, self.high)
+        i = plan.start - begin
+        merged[ok, i : i + a.shape[1]] = new[ok]
+        keep = max(now - begin, 0)
+        self.actions, self.start = merged[:, keep:], begin + keep
+
+    def window(self, start: int, length: int) -> np.ndarray:
+        """The committed actions for ticks ``start .. start + length - 1``: (B, length, D), NaN where none."""
+        out = np.full((len(self.last), max(length, 0), self.low.size), np.nan)
+        if self.actions is not None:
+            lo, hi = max(start, self.start), min(start + length, self.start + self.actions.shape[1])
+            if lo < hi:
+                out[:, lo - start : hi - start] = self.actions[:, lo - self.start : hi - self.start]
+        return out
+
+    def action(self, tick: int) -> np.ndarray:
+        """The action (B, D) executed at ``tick``: the committed one, else the last executed (counted)."""
+        a = self.window(tick, 1)[:, 0]
+        missing = np.isnan(a).any(axis=1)
+        self.holds += missing
+        a = np.where(missing[:, None], self.last, a)
+        self.last = a
+        return a.copy()
+
+
+class Chunker:
+    """How one policy call becomes a :class:`Plan` under a delay of d control periods (module docstring).
+
+    Args:
+        sampler: a :class:`~radp_core.queue.QueueSampler` (mode ``"queue"``) or
+            :class:`~radp_core.baselines.DiffusionPolicySampler` (``"chunk"``, ``"rtc"``).
+        mode: ``"queue"``, ``"chunk"`` or ``"rtc"``.
+        prefix_term: mode ``"rtc"``: the :class:`~radp_guide.targets.MatchPrefix` term inside the sampler's guide
+            (its slots are set before every call).
+        prepare: optional ``prepare(window, tick)`` run at the start of every call, on the thread that makes it
+            (e.g. refresh the guide's obstacle slots from the latest scene snapshot in :class:`AsyncControlLoop`).
+    """
+
+    def __init__(self, sampler, mode: ChunkMode, prefix_term: MatchPrefix | None = None,
+                 prepare: Callable[[np.ndarray, int], None] | None = None):
+        if mode not in CHUNK_MODES:
+            raise ValueError(f"mode must be one of {CHUNK_MODES}, got {mode!r}")
+        if mode == "rtc" and not isinstance(prefix_term, MatchPrefix):
+            raise ValueError("mode 'rtc' needs prefix_term, the MatchPrefix term inside the sampler's guide")
+        is_queue = hasattr(sampler, "step_chunk")
+        if (mode == "queue") != is_queue:
+            raise ValueError(f"mode {mode!r} does not fit a {type(sampler).__name__}")
+        self.sampler, self.mode, self.prefix_term, self.prepare = sampler, mode, prefix_term, prepare
+        self.H = sampler.H
+        self.delay = 0
+
+    def stride(self, delay: int) -> int:
+        """Queue mode: actions per call for an expected delay (the smallest divisor of H >= max(delay, 1))."""
+        return next(s for s in range(max(delay, 1), self.H + 1) if self.H % s == 0) if delay < self.H else self.H
+
+    def first_call(self) -> int:
+        """The tick of an episode's first call after :meth:`reset`'s plan (its plan follows that one's end)."""
+        return self.stride(self.delay) - min(self.delay, self.stride(self.delay)) if self.mode == "queue" \
+            else self.interval()
+
+    def interval(self) -> int:
+        """Ticks from one call's start to the next one's (for the expected delay set at :meth:`reset`)."""
+        if self.mode == "queue":
+            return self.stride(self.delay)
+        return max(self.sampler.action_horizon, self.delay)
+
+    def observe(self, obs: np.ndarray) -> np.ndarray:
+        """Record the observation (B, Do) of a tick (every tick, calls or not); returns the history window
+        (B, N, Do) a call started now conditions on (a new array: a worker may keep it)."""
+        o = np.asarray(obs, dtype=np.float64)
+        if o.ndim != 2 or o.shape[1] != self.window.shape[2] or o.shape[0] != self.window.shape[0]:
+            raise ValueError(f"obs must be (B={self.window.shape[0]}, Do={self.window.shape[2]}) environment units, "
+                             f"got {o.shape}")
+        self.window = np.concatenate([self.window[:, 1:], o[:, None]], axis=1)
+        return self.window
+
+    def reset(self, obs: np.ndarray, delay: int) -> Plan:
+        """Start an episode on obs (B, Do) with an expected delay of ``delay`` periods per call; returns the first
+        plan (the world waits for it: tick 0 is the first executed one), made on obs."""
+        if isinstance(delay, bool) or not isinstance(delay, int | np.integer) or delay < 0:
+            raise ValueError(f"delay must be an int >= 0 (control periods per call), got {delay!r}")
+        self.delay = int(delay)
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim != 2:
+            raise ValueError(f"obs must be (B, Do) environment units, got {obs.shape}")
+        obs_t = torch.as_tensor(obs, dtype=torch.float32)
+        self.window = np.repeat(obs[:, None], self.sampler.history.N, axis=1)
+        if self.mode == "queue":
+            self.sampler.reset(obs_t, stride=self.stride(self.delay))
+            # ticks 0 .. s - 1 (the world waits for them once, as for a chunked method's first plan); the first
+            # call then starts at tick s - d (first_call) so that its plan begins at tick s
+            return Plan(0, self._run(self.window, 0, None))
+        self.sampler.reset(obs_t)
+        return Plan(0, self._run(self.window, 0, None))
+
+    def call(self, window: np.ndarray, tick: int, schedule: ActionSchedule) -> Plan:
+        """One policy call on the history ``window`` (B, N, Do) of ``tick`` (from :meth:`observe`): its plan."""
+        if self.prepare is not None:
+            self.prepare(window, tick)
+        start = tick + min(self.delay, self.H - 1) if self.mode == "queue" else tick
+        return Plan(start, self._run(window, tick, schedule))
+
+    def _run(self, window: np.ndarray, tick: int, schedule: ActionSchedule | None) -> np.ndarray:
+        n = getattr(self.sampler, "candidates", 1)
+        self.sampler.history.set(torch.as_tensor(np.repeat(window, n, axis=0) if n > 1 else window,
+                                                 dtype=torch.float32))
+        if self.mode == "queue":  # the first plan (tick 0, schedule None) starts at its observation's tick
+            offset = 0 if schedule is None else min(self.delay, self.H - 1)
+            return self.sampler.step_chunk(None, offset=offset).numpy()
+        if self.mode == "rtc":
+            B, D = window.shape[0], self.sampler.D
+            if schedule is None:  # the first plan: nothing committed
+                prefix, avail = np.zeros((B, self.H, D)), np.zeros((B, self.H))
+            else:
+                prefix = schedule.window(tick, self.H)
+                avail = (~np.isnan(prefix).any(axis=2)).astype(np.float64)
+                prefix = np.nan_to_num(prefix)
+            w = prefix_weights(self.H, min(self.delay, self.H), min(self.interval(), self.H)).numpy()[None] * avail
+            self.prefix_term.update(prefix=torch.as_tensor(prefix, dtype=torch.float32),
+                                    weights=torch.as_tensor(w, dtype=torch.float32))
+        return self.sampler.plan_chunk(None).numpy()
+
+
+class LatencyController:
+    """A :class:`Chunker` as the rollout loop's per-tick controller, with simulated inference delay.
+
+    ``step(obs)`` is called once per control tick. On the ticks where a call starts, the policy runs on that
+    tick's observation; its plan is committed ``d`` ticks later (``d`` fixed, or ``delay_steps`` of the call's
+    wall time measured with ``clock``), and the ticks in between execute what was committed before. The world
+    never waits, except for the first plan of an episode.
+
+    Args:
+        chunker: the method; low, high: (D,) action bounds (environment units); period: control period, s.
+        latency: ``int`` d >= 0 (fixed) or ``"measured"`` (each call's own d; the queue's stride, the queue's
+            offset and the chunk interval use the delay of one timed call made at ``reset``, before the episode).
+        clock: seconds, monotonic (default ``time.perf_counter``; a fake one in tests).
+
+    Attributes:
+        delays: d of every call (the first plan's excluded); new_plan: (B,) bool, whether the action returned by
+            the latest ``step`` is the first one executed from a newly committed plan; schedule: the
+            :class:`ActionSchedule`.
+    """
+
+    def __init__(self, chunker: Chunker, low, high, period: float, latency: int | str = 0,
+                 clock: Callable[[], float] = time.perf_counter):
+        if latency != "measured" and (isinstance(latency, bool) or not isinstance(latency, int) or latency < 0):
+            raise ValueError(f"latency must be an int >= 0 (control steps) or 'measured', got {latency!r}")
+        delay_steps(0.0, period)  # validates the period
+        self.chunker, self.period, self.latency, self.clock = chunker, float(period), latency, clock
+        self.schedule = ActionSchedule(low, high)
+        self.delays: list[int] = []
+        self.new_plan = np.zeros(0, dtype=bool)
+
+    def reset(self, obs: np.ndarray) -> None:
+        obs = np.asarray(obs, dtype=np.float64)
+        d0 = 0 if self.latency == "measured" else self.latency
+        first = self.chunker.reset(obs, d0)
+        if self.latency == "measured":  # one timed call sets the expected delay; the episode then starts over
+            trial = ActionSchedule(self.schedule.low, self.schedule.high)
+            trial.reset(first, first.actions[:, 0])
+            t0 = self.clock()
+            self.chunker.call(self.chunker.window, 0, trial)
+            d0 = delay_steps(max(self.clock() - t0, 0.0), self.period)
+            first = self.chunker.reset(obs, d0)
+        self.schedule.reset(first, first.actions[:, 0])
+        self.tick = 0
+        self.next_call = self.chunker.first_call()
+        self.pending: tuple[int, Plan] | None = None
+        self.delays = []
+        self.new_plan = np.zeros(len(obs), dtype=bool)
+        self._fresh = True
+
+    def step(self, obs: np.ndarray) -> np.ndarray:
+        """One control tick: obs (B, Do) of this tick -> the action (B, D) executed at it (environment units)."""
+        t = self.tick
+        fresh = self._fresh
+        window = self.chunker.observe(obs) if t > 0 else self.chunker.window
+        if self.pending is not None and self.pending[0] <= t:  # a call that started earlier returns now
+            self.schedule.commit(self.pending[1], t)
+            self.pending, fresh = None, True
+        if self.pending is None and t >= self.next_call:
+            t0 = self.clock()
+            plan = self.chunker.call(window, t, self.schedule)
+            d = self.latency if self.latency != "measured" else delay_steps(max(self.clock() - t0, 0.0), self.period)
+            self.delays.append(d)
+            self.next_call = max(t + self.chunker.interval(), t + d)
+            if d == 0:
+                self.schedule.commit(plan, t)
+                fresh = True
+            else:
+                self.pending = (t + d, plan)
+        a = self.schedule.action(t)
+        self.new_plan = np.full(len(a), fresh)
+        self._fresh = False
+        self.tick += 1
+        return a
+
+
+@dataclass
+class LoopStats:
+    """What :class:`AsyncControlLoop` measured.
+
+    Attributes:
+        ticks: control ticks run; overruns: ticks whose work (read, command, send) ended after the tick's deadline;
+        late_plans: calls that returned after the tick their plan was due; holds: ticks with no committed action
+        (the last action held); invalid: commands that were not finite or outside the bounds (always 0: checked
+        before sending); calls: policy calls; jitter_s: per tick, actual start minus scheduled start (s).
+    """
+
+    ticks: int = 0
+    overruns: int = 0
+    late_plans: int = 0
+    holds: int = 0
+    invalid: int = 0
+    calls: int = 0
+    jitter_s: list[float] = field(default_factory=list)
+    call_s: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        j = np.abs(np.asarray(self.jitter_s)) * 1e3 if self.jitter_s else np.zeros(1)
+        c = np.asarray(self.call_s) * 1e3 if self.call_s else np.zeros(1)
+        return {"ticks": self.ticks, "overruns": self.overruns, "late_plans": self.late_plans, "holds": self.holds,
+                "invalid_commands": self.invalid, "calls": self.calls,
+                "jitter_ms_p50": float(np.percentile(j, 50)), "jitter_ms_p99": float(np.percentile(j, 99)),
+                "jitter_ms_max": float(j.max()), "call_ms_p50": float(np.percentile(c, 50)),
+                "call_ms_p99": float(np.percentile(c, 99))}
+
+
+class AsyncControlLoop:
+    """Deployment: a fixed-rate control loop on the calling thread, the policy in a worker thread.
+
+    Ticks are scheduled on an absolute time grid (``start + t * period``, so errors do not accumulate). Each tick
+    reads the observation, commits the plan the worker finished (if any), starts the next call when it is due and
+    the worker is free, and sends the schedule's action for the tick, checked finite and inside ``[low, high]``.
+
+    A call is expected to take ``delay`` periods (with ``delay=0`` the loop waits for it inside the tick: the
+    synchronous case). A plan that is not back by then is **late**: with ``overrun="continue"`` the committed
+    actions go on executing (then the last one is held) and the late plan is committed when it arrives (its
+    actions for ticks already past are dropped); with ``overrun="hold"`` the loop holds the last action from the
+    due tick on, discards the late plan and starts a new call. A tick whose own work ends after its deadline
+    (the next tick's start) is an **overrun**. An exception in the worker, ``get_obs`` or ``send`` stops the loop:
+    the last safe action is sent once more and :meth:`run` raises ``RuntimeError`` from it.
+
+    Args:
+        chunker: the method (:class:`Chunker`); get_obs: ``() -> obs`` (Do,) or (B, Do), environment units;
+        send: ``(action (D,) or (B, D)) -> None``; low, high: (D,) action bounds; period: s; delay: int >= 0,
+        expected periods per call; overrun: ``"continue"`` or ``"hold"``; clock, sleep: ``time.perf_counter`` /
+        ``time.sleep`` unless given.
+    """
+
+    def __init__(self, chunker: Chunker, get_obs: Callable[[], np.ndarray], send: Callable[[np.ndarray], None],
+                 low, high, period: float, delay: int = 1, overrun: OverrunPolicy = "continue",
+                 clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep):
+        delay_steps(0.0, period)
+        if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+            raise ValueError(f"delay must be an int >= 0 (control periods per call), got {delay!r}")
+        if overrun not in ("continue", "hold"):
+            raise ValueError(f"overrun must be 'continue' or 'hold', got {overrun!r}")
+        self.chunker, self.get_obs, self.send = chunker, get_obs, send
+        self.schedule = ActionSchedule(low, high)
+        self.period, self.delay, self.overrun, self.clock, self.sleep = float(period), delay, overrun, clock, sleep
+        self.stats = LoopStats()
+        self._stop = threading.Event()
+
+    def stop(self) -> None:
+        """Ask a running :meth:`run` to end after its current tick (thread-safe)."""
+        self._stop.set()
+
+    def _read(self) -> tuple[np.ndarray, bool]:
+        o = np.asarray(self.get_obs(), dtype=np.float64)
+        return (o[None], True) if o.ndim == 1 else (o, False)
+
+    def run(self, ticks: int) -> LoopStats:
+        """Run ``ticks`` control ticks (or until :meth:`stop`); returns :attr:`stats` (also on error, then raised)."""
+        if isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < 1:
+            raise ValueError(f"ticks must be an int >= 1, got {ticks!r}")
+        self._stop.clear()
+        self.stats = st = LoopStats()
+        obs, single = self._read()
+        first = self.chunker.reset(obs, self.delay)
+        self.schedule.reset(first, first.actions[:, 0])
+        next_call = self.chunker.first_call()
+        box: dict = {}
+        worker: threading.Thread | None = None
+        due = 0
+        error: BaseException | None = None
+
+        def work(o: np.ndarray, tick: int) -> None:
+            t0 = self.clock()
+            try:
+                box["plan"] = self.chunker.call(o, tick, self.schedule)
+            except BaseException as e:  # noqa: BLE001 - re-raised on the loop's thread
+                box["error"] = e
+            box["seconds"] = self.clock() - t0
+
+        def collect(t: int) -> None:
+            if "error" in box:
+                raise box["error"]
+            st.calls += 1
+            st.call_s.append(box["seconds"])
+            late = t > due
+            st.late_plans += int(late)
+            if not late or self.overrun == "continue":
+                self.schedule.commit(box["plan"], t)
+            box.clear()
+
+        origin = self.clock()
+        try:
+            for t in range(ticks):
+                if self._stop.is_set():
+                    break
+                scheduled = origin + t * self.period
+                wait = scheduled - self.clock()
+                if wait > 0:
+                    self.sleep(wait)
+                st.jitter_s.append(self.clock() - scheduled)
+                obs, _ = self._read()
+                window = self.chunker.observe(obs)
+                if worker is not None and not worker.is_alive():
+                    worker.join()
+                    worker = None
+                    collect(t)
+                holding = worker is not None and self.overrun == "hold" and t >= due
+                if worker is None and t >= next_call:
+                    due, next_call = t + self.delay, t + self.chunker.interval()
+                    worker = threading.Thread(target=work, args=(window, t), daemon=True, name="radp-policy")
+                    worker.start()
+                    if self.delay == 0:  # synchronous: this tick's action comes from this call
+                        worker.join()
+                        worker = None
+                        collect(t)
+                before = int(self.schedule.holds.sum())
+                if holding:
+                    a = self.schedule.last.copy()
+                    self.schedule.holds += 1
+                else:
+                    a = self.schedule.action(t)
+                st.holds += int(self.schedule.holds.sum()) - before
+                if not (np.isfinite(a).all() and (a >= self.schedule.low).all() and (a <= self.schedule.high).all()):
+                    st.invalid += 1  # never expected (the schedule clamps and rejects): send the last safe action
+                    a = self.schedule.last.copy()
+                self.send(a[0] if single else a)
+                st.ticks += 1
+                if self.clock() > scheduled + self.period:
+                    st.overruns += 1
+        except BaseException as e:  # noqa: BLE001 - re-raised below, after the hold
+            error = e
+        finally:
+            if worker is not None:
+                worker.join()
+        if error is not None:
+            if self.schedule.last is not None:
+                try:
+                    self.send(self.schedule.last[0] if single else self.schedule.last)
+                except BaseException:  # noqa: BLE001 - the first error is the one reported
+                    pass
+            raise RuntimeError(f"control loop stopped at tick {st.ticks}: {type(error).__name__}: {error}") \
+                from error
+        return st

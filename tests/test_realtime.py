@@ -1,0 +1,308 @@
+"""Real time (radp_core.realtime): the delay protocol, the action schedule, the stride queue, RTC, the async loop."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+import torch
+from conftest import tiny_policy
+
+from radp_bench.rollout import reaction_steps
+from radp_core import DiffusionPolicySampler, QueueSampler
+from radp_core.realtime import ActionSchedule, AsyncControlLoop, Chunker, LatencyController, Plan, delay_steps
+from radp_guide import MatchPrefix, WorkspaceBox, prefix_weights
+
+LO, HI = np.array([-0.5, -0.5]), np.array([0.5, 0.5])
+
+
+def _policy(horizon=8):
+    p = tiny_policy(horizon=horizon, action_low=tuple(LO), action_high=tuple(HI))
+    p.obs_normalizer.fit(torch.rand(100, 4) * 2 - 1)
+    p.action_normalizer.fit(torch.rand(100, 2) * 2 - 1)
+    return p
+
+
+def _obs_seq(T, B=2, seed=0):
+    return np.random.default_rng(seed).uniform(-1, 1, (T, B, 4))
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+class SlowChunker(Chunker):
+    """A chunker whose every call takes exactly ``k`` periods on a fake clock (and records its ticks)."""
+
+    def __init__(self, *a, clock, k, period, **kw):
+        super().__init__(*a, **kw)
+        self.clock, self.k, self.period, self.calls = clock, k, period, []
+
+    def call(self, window, tick, schedule):
+        self.calls.append(tick)
+        self.clock.t += self.k * self.period
+        return super().call(window, tick, schedule)
+
+
+def test_delay_steps_is_ceil_of_periods_and_validates():
+    assert delay_steps(0.0, 0.0125) == 0
+    assert delay_steps(3 * 0.0125, 0.0125) == 3  # exactly k periods: k, not k + 1 by float error
+    assert delay_steps(3 * 0.0125 + 1e-4, 0.0125) == 4
+    with pytest.raises(ValueError, match="period"):
+        delay_steps(0.1, 0.0)
+    with pytest.raises(ValueError, match="seconds"):
+        delay_steps(math.nan, 0.01)
+
+
+def test_schedule_merges_plans_holds_clamps_and_rejects_non_finite():
+    s = ActionSchedule(LO, HI)
+    s.reset(Plan(0, np.zeros((2, 4, 2)) + 0.1), np.zeros((2, 2)))
+    s.commit(Plan(2, np.full((2, 4, 2), 0.2)), now=1)  # ticks 0 forgotten, 1 kept, 2.. replaced
+    assert np.allclose(s.window(1, 1), 0.1) and np.allclose(s.window(2, 4), 0.2)
+    assert np.isnan(s.window(6, 1)).all()
+    bad = np.full((2, 4, 2), 9.0)
+    bad[1, 0, 0] = np.nan
+    s.commit(Plan(3, bad), now=2)
+    assert np.allclose(s.window(3, 1)[0], 0.5)  # clamped to the bounds
+    assert np.allclose(s.window(3, 1)[1], 0.2) and s.rejected.tolist() == [0, 1]  # env 1 kept its old plan
+    a = s.action(2)
+    assert np.allclose(a, 0.2)
+    held = s.action(100)  # nothing committed: the last executed action is held and counted
+    assert np.allclose(held, s.last) and s.holds.tolist() == [1, 1]
+
+
+@pytest.mark.parametrize("mode", ["queue", "chunk"])
+def test_zero_delay_is_the_synchronous_sampler(mode):
+    p = _policy()
+    obs = _obs_seq(30)
+    make = (lambda: QueueSampler(p, seed=3)) if mode == "queue" else (lambda: DiffusionPolicySampler(p, seed=3))
+    sync = make()
+    sync.reset(torch.as_tensor(obs[0], dtype=torch.float32))
+    ref = [sync.step(torch.as_tensor(o, dtype=torch.float32)).numpy() for o in obs]
+    c = LatencyController(Chunker(make(), mode), LO, HI, 0.01, latency=0)
+    c.reset(obs[0])
+    out = [c.step(o) for o in obs]
+    np.testing.assert_allclose(np.stack(out), np.stack(ref), atol=1e-6)
+
+
+@pytest.mark.parametrize("mode,k", [("queue", 1), ("queue", 2), ("queue", 4), ("chunk", 3), ("chunk", 8)])
+def test_a_policy_taking_k_periods_gets_exactly_k_stale_steps(mode, k):
+    p, period, clock = _policy(), 0.0125, FakeClock()
+    sampler = QueueSampler(p, seed=0) if mode == "queue" else DiffusionPolicySampler(p, seed=0, action_horizon=4)
+    ch = SlowChunker(sampler, mode, clock=clock, k=k, period=period)
+    c = LatencyController(ch, LO, HI, period, latency="measured", clock=clock)
+    obs = _obs_seq(60)
+    c.reset(obs[0])
+    ch.calls.clear()
+    fresh = []
+    for t, o in enumerate(obs):
+        c.step(o)
+        if c.new_plan.all():
+            fresh.append(t)
+    assert set(c.delays[1:]) == {k}  # every call measured at exactly k periods
+    # each plan takes over exactly k ticks after the call that made it
+    assert [t + k for t in ch.calls if t + k < len(obs)] == [t for t in fresh if t > 0]
+    if mode == "queue":  # stride k: one call per k ticks, nothing held
+        assert np.diff(ch.calls).tolist() == [max(k, 1)] * (len(ch.calls) - 1)
+        assert int(c.schedule.holds.sum()) == 0
+
+
+def test_chunk_with_delay_at_least_the_horizon_holds_its_last_action():
+    p = _policy()
+    c = LatencyController(Chunker(DiffusionPolicySampler(p, seed=0), "chunk"), LO, HI, 0.01, latency=8)
+    obs = _obs_seq(40)
+    c.reset(obs[0])
+    acts = np.stack([c.step(o) for o in obs])
+    assert np.isfinite(acts).all() and (acts >= LO).all() and (acts <= HI).all()
+    assert int(c.schedule.holds.min()) > 20  # every new chunk arrives stale: the robot holds
+
+
+def test_stride_queue_levels_chunks_and_validation():
+    p = _policy(horizon=8)
+    q = QueueSampler(p, seed=0, stride=4)
+    q.reset(torch.rand(2, 4))
+    tau = p.tau
+    assert q.levels[0].tolist() == [4 * tau] * 4 + [8 * tau] * 4
+    a = q.step_chunk(torch.rand(2, 4))
+    assert a.shape == (2, 4, 2) and torch.isfinite(a).all()
+    with pytest.raises(RuntimeError, match="step_chunk"):
+        q.step(torch.rand(2, 4))
+    with pytest.raises(ValueError, match="stride"):
+        QueueSampler(p, stride=3)
+    with pytest.raises(ValueError, match="offset"):
+        q.step_chunk(torch.rand(2, 4), offset=8)
+    q.reset(torch.rand(2, 4), stride=1)
+    assert q.levels[0].tolist() == [tau * (h + 1) for h in range(8)]
+
+
+def test_implied_x0_is_x0_for_an_unguided_step_and_x_prev_when_clean():
+    p = _policy()
+    noise = p.noise
+    x = torch.randn(2, 8, 2, dtype=torch.float64)
+    x0 = torch.rand(2, 8, 2, dtype=torch.float64) * 1.8 - 0.9  # inside the clip range of ddim_step
+    k = (p.tau * torch.arange(1, 9)).expand(2, 8)
+    prev = noise.ddim_step(x, x0, k, k - p.tau)
+    est = noise.implied_x0(x, x0, prev, k, k - p.tau)
+    torch.testing.assert_close(est[:, 1:], x0[:, 1:])
+    torch.testing.assert_close(est[:, 0], prev[:, 0])  # slot 0 reached level 0: it is the clean action
+
+
+def test_prefix_weights_follow_rtc():
+    w = prefix_weights(16, 3, 8)
+    assert w[:3].tolist() == [1.0, 1.0, 1.0]
+    assert (w[8:] == 0).all() and (torch.diff(w) <= 1e-12).all() and (w[3:8] > 0).all() and (w[3:8] < 1).all()
+    assert prefix_weights(16, 16, 16).tolist() == [1.0] * 16
+    with pytest.raises(ValueError, match="delay"):
+        prefix_weights(16, 17, 8)
+
+
+def test_match_prefix_gradcheck_float64_and_zero_on_the_prefix():
+    prefix = torch.randn(2, 6, 3, dtype=torch.float64)
+    w = prefix_weights(6, 2, 3).to(torch.float64)
+    term = MatchPrefix(prefix, w, scale=0.1)
+    assert torch.allclose(term(prefix), torch.zeros(2, dtype=torch.float64))
+    x = torch.randn(2, 6, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(term, (x,))
+    with pytest.raises(ValueError, match="weights"):
+        MatchPrefix(prefix, torch.ones(5))
+    (g,) = torch.autograd.grad(term(x).sum(), x)
+    assert (g[:, 3:] == 0).all()  # zero weight: the plan is free there
+
+
+def test_rtc_chunker_sets_the_committed_prefix_and_its_availability():
+    p = _policy()
+    prefix = MatchPrefix(torch.zeros(2, 8, 2), torch.zeros(8))
+    guide = WorkspaceBox([-0.4, -0.4], [0.4, 0.4]) + prefix
+    s = DiffusionPolicySampler(p, guide=guide, seed=0, action_horizon=4)
+    ch = Chunker(s, "rtc", prefix)
+    c = LatencyController(ch, LO, HI, 0.01, latency=2)
+    obs = _obs_seq(12)
+    c.reset(obs[0])
+    for o in obs[:5]:
+        c.step(o)  # the call at tick 4 saw the first plan's ticks 4..7 committed, nothing after
+    assert prefix.weights.shape == (2, 8)
+    assert (prefix.weights[:, :2] == 1).all() and (prefix.weights[:, 4:] == 0).all()
+    np.testing.assert_allclose(prefix.prefix[:, :4].numpy(), c.schedule.window(4, 4), atol=1e-6)
+
+
+def test_chunker_validates_its_sampler_and_mode():
+    p = _policy()
+    with pytest.raises(ValueError, match="mode"):
+        Chunker(QueueSampler(p), "chunk")
+    with pytest.raises(ValueError, match="prefix_term"):
+        Chunker(DiffusionPolicySampler(p), "rtc")
+    with pytest.raises(ValueError, match="latency"):
+        LatencyController(Chunker(QueueSampler(p), "queue"), LO, HI, 0.01, latency=-1)
+
+
+class _Robot:
+    def __init__(self, fail_at=None):
+        self.t, self.sent, self.fail_at = 0, [], fail_at
+
+    def obs(self):
+        self.t += 1
+        return np.full(4, 0.01 * self.t)
+
+    def send(self, a):
+        if self.fail_at is not None and len(self.sent) == self.fail_at:
+            raise OSError("link down")
+        self.sent.append(np.array(a))
+
+
+def test_async_loop_with_a_slow_guide_holds_rate_and_counts_late_plans():
+    p = _policy()
+
+    def slow_guide(traj):  # ~3 periods per call: late for an expected delay of 1
+        time.sleep(0.03)
+        return traj.sum(dim=(1, 2)) * 0.0
+
+    robot = _Robot()
+    s = QueueSampler(p, guide=slow_guide, seed=0)
+    loop = AsyncControlLoop(Chunker(s, "queue"), robot.obs, robot.send, LO, HI, period=0.01, delay=1)
+    st = loop.run(40)
+    sent = np.stack(robot.sent)
+    assert st.ticks == 40 == len(sent) and st.invalid == 0
+    assert np.isfinite(sent).all() and (sent >= LO).all() and (sent <= HI).all()
+    assert st.late_plans >= 3 and st.holds >= 10 and st.calls >= 5
+    assert st.summary()["jitter_ms_p99"] < 50
+
+
+def test_async_loop_hold_policy_discards_late_plans():
+    p = _policy()
+
+    def slow_guide(traj):
+        time.sleep(0.025)
+        return traj.sum(dim=(1, 2)) * 0.0
+
+    robot = _Robot()
+    loop = AsyncControlLoop(Chunker(QueueSampler(p, guide=slow_guide, seed=0), "queue"), robot.obs, robot.send,
+                            LO, HI, period=0.01, delay=1, overrun="hold")
+    st = loop.run(30)
+    assert st.late_plans >= 2 and st.invalid == 0
+    sent = np.stack(robot.sent)
+    assert np.isfinite(sent).all()
+
+
+def test_async_loop_propagates_a_worker_exception_after_holding():
+    p = _policy()
+    calls = {"n": 0}
+
+    def failing_guide(traj):
+        calls["n"] += 1
+        if calls["n"] > 3:
+            raise KeyboardInterrupt  # not caught by the guidance fallback: the worker dies
+        return traj.sum(dim=(1, 2)) * 0.0
+
+    robot = _Robot()
+    loop = AsyncControlLoop(Chunker(QueueSampler(p, guide=failing_guide, seed=0), "queue"), robot.obs, robot.send,
+                            LO, HI, period=0.005, delay=1)
+    with pytest.raises(RuntimeError, match="control loop stopped"):
+        loop.run(200)
+    sent = np.stack(robot.sent)
+    assert len(sent) < 200 and np.isfinite(sent).all()
+    np.testing.assert_allclose(sent[-1], sent[-2])  # the held action was sent once more
+
+
+def test_async_loop_propagates_a_send_error_and_validates():
+    p = _policy()
+    robot = _Robot(fail_at=5)
+    loop = AsyncControlLoop(Chunker(QueueSampler(p, seed=0), "queue"), robot.obs, robot.send, LO, HI, period=0.002,
+                            delay=0)
+    with pytest.raises(RuntimeError, match="OSError"):
+        loop.run(20)
+    with pytest.raises(ValueError, match="overrun"):
+        AsyncControlLoop(Chunker(QueueSampler(p), "queue"), robot.obs, robot.send, LO, HI, 0.01, overrun="skip")
+
+
+def test_reaction_steps_counts_from_margin_entry_to_deviation():
+    cmds = [np.array([0.01 * t, 0.0, 0.0]) for t in range(20)]
+    for t in range(13, 20):
+        cmds[t] = cmds[t] + np.array([0.0, 0.01 * (t - 12), 0.0])  # swerves from step 13 on
+    clear = [1.0] * 10 + [0.01] * 10  # a sphere within the margin from step 10
+    assert reaction_steps(cmds, clear, 0.05, 0.005) == 3.0
+    assert math.isnan(reaction_steps(cmds, [1.0] * 20, 0.05, 0.005))
+
+
+def test_evaluation_runs_every_method_under_a_latency():
+    from toy_point import PointTask  # noqa: F401 - registers point-reach
+
+    from radp_bench.evaluate import EvalConfig, RunConfig, run_episodes, summarize
+
+    policy = tiny_policy(obs_dim=4, action_dim=2, action_low=(-1.5, -1.5), action_high=(1.5, 1.5))
+    for method in ("radp-unguided", "dp", "guided-dp-rtc"):
+        rs = run_episodes(method, policy, [0, 1], RunConfig(batch=2, latency=2, reference=False), task="point-reach")
+        s = summarize(rs)
+        assert s["error_failures"] == 0.0 and s["delay_steps_mean"] == 2.0, (method, [r.failure for r in rs])
+    with pytest.raises(ValueError, match="latency"):
+        RunConfig(latency=-1)
+    with pytest.raises(ValueError, match="guided-dp-rtc needs a latency"):
+        run_episodes("guided-dp-rtc", policy, [0], RunConfig(batch=1), task="point-reach")
+    with pytest.raises(ValueError, match="--latency"):
+        EvalConfig(latency="fast", methods=("expert",))
+    assert EvalConfig(latency="measured", methods=("expert",)).run_latency == "measured"
+    with pytest.raises(ValueError, match="guided-dp-rtc needs --latency"):
+        EvalConfig(methods=("guided-dp-rtc",))
