@@ -36,25 +36,31 @@ class Denoiser:
     def __init__(self, policy: Policy, stats: SamplerStats):
         self.policy, self.stats = policy, stats
         self.noise = policy.noise
+        self.frozen = None  # a frozen TorchScript network for calls without autograd (radp_core.fast)
 
-    def predict(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor) -> torch.Tensor:
-        """x (B, H, D) noisy normalised, levels (B, H), hist (B, N, Do) -> x0 (B, H, D), no autograd."""
+    def predict(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor,
+                features: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
+        """x (B, H, D) noisy normalised, levels (B, H), hist (B, N, Do) -> x0 (B, H, D), no autograd.
+
+        ``features``: the network's ``level_features(levels)``, computed earlier (None: computed now)."""
         self.stats.network_calls += 1
         with torch.inference_mode():
-            return self.policy.predict_x0(x, levels, hist)
+            return self.policy.predict_x0(x, levels, hist, features, self.frozen)
 
-    def predict_with_graph(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor) -> torch.Tensor:
+    def predict_with_graph(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor,
+                           features: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
         """Like :meth:`predict` but recording autograd from ``x`` (which must require grad)."""
         self.stats.network_calls += 1
         with torch.enable_grad():
-            return self.policy.predict_x0(x, levels, hist)
+            return self.policy.predict_x0(x, levels, hist, features)
 
     def step(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor, c0: torch.Tensor, c1: torch.Tensor,
-             guidance: Guidance | None = None) -> DenoiseOutput:
-        """One (guided) DDIM step of the whole sequence x (B, H, D) at ``levels`` with coefficients c0, c1."""
+             guidance: Guidance | None = None, features: tuple[torch.Tensor, ...] | None = None) -> DenoiseOutput:
+        """One (guided) DDIM step of the whole sequence x (B, H, D) at ``levels`` with coefficients c0, c1
+        (``features``: the levels' network features, precomputed; None: computed in the network call)."""
         if guidance is None:
-            x0 = self.predict(x, levels, hist)
+            x0 = self.predict(x, levels, hist, features)
             return DenoiseOutput(x0, self.noise.ddim_apply(x, x0, c0, c1))
-        x0, delta = guidance.correction(self, x, levels, hist, c0)
+        x0, delta = guidance.correction(self, x, levels, hist, c0, features)
         out = self.noise.ddim_apply(x, x0, c0, c1)
         return DenoiseOutput(x0, out if delta is None else out - delta)

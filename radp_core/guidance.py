@@ -67,11 +67,13 @@ class Guidance:
         return cost
 
     def correction(self, denoiser: Denoiser, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor,
-                   c0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+                   c0: torch.Tensor, features: tuple[torch.Tensor, ...] | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """One network call with the guidance gradient.
 
         Args:
-            x: (B, H, D) noisy normalised actions; levels: (B, H); hist: (B, N, Do); c0: (B, H, 1) DDIM coefficient.
+            x: (B, H, D) noisy normalised actions; levels: (B, H); hist: (B, N, Do); c0: (B, H, 1) DDIM coefficient;
+            features: the network's precomputed ``level_features(levels)`` (None: computed in the call).
 
         Returns:
             x0: (B, H, D) predicted clean normalised actions (detached);
@@ -79,9 +81,10 @@ class Guidance:
         """
         if self.gradient == "network":
             xg = x.detach().requires_grad_(True)
-            x0 = denoiser.predict_with_graph(xg, levels, hist)
+            x0 = denoiser.predict_with_graph(xg, levels, hist, features)
         else:
-            x0 = denoiser.predict(x, levels, hist).clone().requires_grad_(True)  # the cost's graph starts at x0
+            # the cost's graph starts at x0
+            x0 = denoiser.predict(x, levels, hist, features).clone().requires_grad_(True)
             xg = x0
         with torch.enable_grad():
             try:

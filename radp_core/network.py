@@ -84,9 +84,10 @@ class _ResBlock(nn.Module):
         self.film_step = nn.Sequential(nn.Mish(), nn.Conv1d(step_dim, 2 * cout, 1))
         self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, step_film: torch.Tensor) -> torch.Tensor:
+        """x (B, Cin, T); cond (B, cond_dim); step_film (B, 2 Cout, T) = ``film_step(step)`` (levels only)."""
         h = self.block1(x)
-        film = self.film_cond(cond).unsqueeze(-1) + self.film_step(step)  # (B, 2C, T)
+        film = self.film_cond(cond).unsqueeze(-1) + step_film  # (B, 2C, T)
         scale, bias = film.chunk(2, dim=1)
         h = self.block2(h * (1 + scale) + bias)
         return h + self.residual(x)
@@ -146,22 +147,42 @@ class ConditionalUnet1D(nn.Module):
         d0 = config.down_dims[0]
         self.final = nn.Sequential(_ConvBlock(d0, d0, k, g), nn.Conv1d(d0, action_dim, 1))
 
-    def forward(self, x: torch.Tensor, levels: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        """x: (B, H, D); levels: (B, H) ints; obs: (B, N, Do) -> (B, H, D)."""
-        cond = self.obs_mlp(obs.flatten(1))
+    def level_features(self, levels: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Everything the network computes from the levels alone: each residual block's step FiLM term
+        ``film_step(step)`` (B, 2 C, T) at its resolution, in the order :meth:`forward` uses them.
+
+        RA-DP's queue keeps its levels from one ``reset`` to the next, so its sampler computes these once
+        (``forward(..., features=...)``); the result is the same as recomputing them."""
         step = self.step_mlp(sinusoidal_embedding(levels, self.config.step_embed_dim)).transpose(1, 2)
+        out = []
+        for (res1, res2, _), step_down in zip(self.down, self.step_down, strict=True):
+            out += [res1.film_step(step), res2.film_step(step)]
+            step = step_down(step)
+        out += [block.film_step(step) for block in self.mid]
+        for (res1, res2, _), step_up in zip(self.up, self.step_up, strict=True):
+            out += [res1.film_step(step), res2.film_step(step)]
+            step = step_up(step)
+        return tuple(out)
+
+    def forward(self, x: torch.Tensor, levels: torch.Tensor, obs: torch.Tensor,
+                features: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
+        """x: (B, H, D); levels: (B, H) ints; obs: (B, N, Do) -> (B, H, D).
+
+        ``features``: :meth:`level_features` of these levels, computed earlier (None: computed here)."""
+        cond = self.obs_mlp(obs.flatten(1))
+        films = iter(self.level_features(levels) if features is None else features)
         h = x.transpose(1, 2)  # (B, D, H)
         skips = []
-        for (res1, res2, downsample), step_down in zip(self.down, self.step_down, strict=True):
-            h = res2(res1(h, cond, step), cond, step)
+        for res1, res2, downsample in self.down:
+            h = res1(h, cond, next(films))
+            h = res2(h, cond, next(films))
             skips.append(h)
             h = downsample(h)
-            step = step_down(step)
         for block in self.mid:
-            h = block(h, cond, step)
-        for (res1, res2, upsample), step_up in zip(self.up, self.step_up, strict=True):
+            h = block(h, cond, next(films))
+        for res1, res2, upsample in self.up:
             h = torch.cat([h, skips.pop()], dim=1)
-            h = res2(res1(h, cond, step), cond, step)
+            h = res1(h, cond, next(films))
+            h = res2(h, cond, next(films))
             h = upsample(h)
-            step = step_up(step)
         return self.final(h).transpose(1, 2)

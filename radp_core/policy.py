@@ -167,17 +167,24 @@ class Policy(nn.Module):
         return obs
 
     # ------------------------------------------------------------------ network
-    def predict_x0(self, x: torch.Tensor, levels: torch.Tensor, obs_hist: torch.Tensor) -> torch.Tensor:
+    def predict_x0(self, x: torch.Tensor, levels: torch.Tensor, obs_hist: torch.Tensor,
+                   features: tuple[torch.Tensor, ...] | None = None, network=None) -> torch.Tensor:
         """Predicted clean actions.
 
         Args:
             x: (B, H, D) noisy normalised actions; levels: (B, H) ints;
-            obs_hist: (B, N, Do) normalised observation history.
+            obs_hist: (B, N, Do) normalised observation history;
+            features: optional ``model.level_features(levels)`` computed earlier (RA-DP's fixed queue levels);
+            network: optional stand-in for ``self.model`` with the same outputs (a frozen TorchScript copy,
+                :func:`radp_core.fast.frozen_network`), called as ``network(x, levels, obs_hist, features)``.
 
         Returns:
             (B, H, D) clean normalised actions (clipped when the schedule says so).
         """
-        out = self.model(x, levels, obs_hist)
+        if network is not None and features is not None:
+            out = network(x, levels, obs_hist, features)
+        else:
+            out = self.model(x, levels, obs_hist) if features is None else self.model(x, levels, obs_hist, features)
         if self.config.prediction == "epsilon":
             out = self.noise.epsilon_to_sample(x, out, levels)
         return self.noise.clip(out)

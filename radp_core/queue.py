@@ -47,6 +47,12 @@ class QueueSampler(SamplerBase):
             candidate (wrapped in :class:`radp_guide.algebra.Tiled` when it is a Term). n = 1 is the paper's sampler.
         stride: s, actions made clean and executed per call, dividing H (1: the paper's sampler; see the module
             docstring).
+        cache_levels: compute what the network derives from the queue's levels alone (the step embeddings and
+            every block's step FiLM term, :meth:`ConditionalUnet1D.level_features`) once per ``reset`` instead of on
+            every tick (the same numbers; False: the reference path that recomputes them).
+        jit: run network calls that need no autograd (no guide, or ``gradient="x0"``) through a frozen,
+            inference-optimised TorchScript copy of the network (:func:`radp_core.fast.frozen_network`; the same
+            numbers to 1e-5; built at the first ``reset``, a few seconds). Needs ``cache_levels``.
 
     Attributes:
         queue: (B, H, D) noisy normalised actions after the latest ``reset``/``step``.
@@ -55,7 +61,8 @@ class QueueSampler(SamplerBase):
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
                  seed: int = 0, gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None,
-                 max_action_change: float | None = None, candidates: int = 1, stride: int = 1):
+                 max_action_change: float | None = None, candidates: int = 1, stride: int = 1,
+                 cache_levels: bool = True, jit: bool = False):
         if isinstance(candidates, bool) or not isinstance(candidates, int) or candidates < 1:
             raise ValueError(f"candidates must be an int >= 1 (queues per environment), got {candidates!r}")
         _check_stride(stride, policy.config.horizon)
@@ -65,6 +72,11 @@ class QueueSampler(SamplerBase):
                          max_action_change=max_action_change)
         self.candidates = candidates
         self.stride = stride
+        self.cache_levels = bool(cache_levels)
+        if jit and not cache_levels:
+            raise ValueError("jit=True needs cache_levels=True (the frozen network takes the level features)")
+        self.jit = bool(jit) and (guide is None or gradient == "x0")
+        self._features: tuple[torch.Tensor, ...] | None = None
         self.chosen: torch.Tensor | None = None  # (B,) the candidate executed at the latest tick
         self.queue: torch.Tensor | None = None
         self.levels: torch.Tensor | None = None
@@ -98,6 +110,13 @@ class QueueSampler(SamplerBase):
         self.queue = queue
         self.levels = (gap * (torch.arange(H, dtype=torch.long) // s + 1)).expand(B, H).contiguous()
         self._c0, self._c1 = noise.ddim_coefficients(self.levels, self.levels - gap, queue)
+        # no_grad (not inference mode): the guided tick records autograd through the network on top of them
+        level_features = getattr(self.policy.model, "level_features", None)  # None: a stand-in network (tests)
+        self._features = level_features(self.levels) if self.cache_levels and level_features else None
+        if self.jit and self.denoiser.frozen is None and self._features is not None:
+            from radp_core.fast import frozen_network
+
+            self.denoiser.frozen = frozen_network(self.policy.model, queue, self.levels, self.history.value)
 
     def step(self, obs: torch.Tensor) -> torch.Tensor:
         """One control tick: obs (B, Do) environment units -> action (B, D) environment units (stride 1)."""
@@ -125,7 +144,8 @@ class QueueSampler(SamplerBase):
             self.history.push(obs.repeat_interleave(n, dim=0) if n > 1 else obs)
         if n > 1:
             self.stats.last_cost = None  # so a guide that raised this tick cannot select by a stale cost
-        out = self.denoiser.step(self.queue, self.levels, self.history.value, self._c0, self._c1, self.guidance)
+        out = self.denoiser.step(self.queue, self.levels, self.history.value, self._c0, self._c1, self.guidance,
+                                 self._features)
         new = out.x_prev
         if offset:  # slots beyond the clean block: the clean estimate this step implies
             est = self.policy.noise.implied_x0(self.queue, out.x0, new, self.levels, self.levels - s * self.tau)
