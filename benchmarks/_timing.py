@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -25,3 +27,13 @@ def median_p95(samples: dict[str, list[float]]) -> dict[str, float]:
         res[k] = statistics.median(v)
         res[k.replace("_ms", "_p95_ms")] = float(np.percentile(v, 95))
     return res
+
+
+def report(out: dict, path: Path | None, skip: tuple[str, ...] = ()) -> None:
+    """Print ``out`` as aligned ``key value`` lines (except ``skip``) and write it as JSON to ``path`` if given."""
+    for k, v in out.items():
+        if k not in skip:
+            print(f"{k:<32}{v:.4g}" if isinstance(v, float) else f"{k:<32}{v}")
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(out, indent=1) + "\n")

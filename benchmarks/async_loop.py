@@ -17,11 +17,11 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
+from _timing import report
 
 from radp_bench.evaluate import build_guide
 from radp_bench.guides import GuideSpec
@@ -83,12 +83,7 @@ def main() -> None:
     out = {"hz": a.hz, "delay": a.delay, "overrun": a.overrun, "threads": a.threads, **total.summary(),
            "episodes": len(episodes), "goal_reached": float(np.mean([e["goal_reached"] for e in episodes])),
            "per_episode": episodes}
-    for k, v in out.items():
-        if k != "per_episode":
-            print(f"{k:<18}{v:.3f}" if isinstance(v, float) else f"{k:<18}{v}")
-    if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(out, indent=1) + "\n")
+    report(out, a.json, skip=("per_episode",))
 
 
 if __name__ == "__main__":

@@ -21,12 +21,11 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import torch
-from _timing import median_p95, timer
+from _timing import median_p95, report, timer
 from torch.utils.flop_counter import FlopCounterMode
 
 from radp_core import Policy, QueueSampler
@@ -105,11 +104,7 @@ def main() -> None:
     for B in a.batches:
         out[f"guided_fast_per_env_b{B}_ms"] = res[f"guided_fast_b{B}_ms"] / B
         out[f"ratio_per_env_b{B}_to_b1"] = out[f"guided_fast_per_env_b{B}_ms"] / res["guided_fast_ms"]
-    for k, v in out.items():
-        print(f"{k:<32}{v:.4g}" if isinstance(v, float) else f"{k:<32}{v}")
-    if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(out, indent=1) + "\n")
+    report(out, a.json)
 
 
 if __name__ == "__main__":
