@@ -1,12 +1,13 @@
 """The asynchronous control loop driving the simulated robot in real time (issue #12): rate, jitter, overruns.
 
-:class:`radp_core.realtime.AsyncControlLoop` ticks at ``--hz`` on this thread, sending each command to the
+:class:`radp_core.realtime.AsyncControlLoop` ticks at ``--hz`` on its control thread, sending each command to the
 reach environment (``radp/ReachObstacle-v0``, ``moving`` scenes: crossing, oncoming and intruding spheres) and
 reading its observation; the guided RA-DP policy (the shipped checkpoint, the whole-arm guide of docs/results.md,
-eta 0.5) runs in a worker thread, its guide refreshed from a scene snapshot taken at each tick. Episodes run back
-to back (a new one when the env terminates or after 500 ticks) until ``--ticks`` ticks in all. Printed and
-written (``--json``): ticks, p50/p99/max tick jitter (actual minus scheduled start), overruns (ticks whose work
-ended after the deadline), late plans, holds, invalid commands (always 0), policy call time, episode outcomes.
+eta 0.5) is computed on the main thread, its guide refreshed from the scene and arm snapshots taken after each
+step. Episodes run back to back (a new one when the env terminates or after 500 ticks) until ``--ticks`` ticks in
+all. Printed and written (``--json``): ticks, p50/p99/max tick jitter (actual minus scheduled start), overruns
+(ticks whose work ended after the deadline), late plans, holds, invalid commands (always 0), policy call time,
+episode outcomes.
 
 Usage::
 
@@ -23,8 +24,7 @@ import numpy as np
 import torch
 from _timing import report
 
-from radp_bench.evaluate import build_guide
-from radp_bench.guides import GuideSpec
+from radp_bench.guides import GuideSpec, SceneGuide
 from radp_bench.task import get_task
 from radp_core import Policy, QueueSampler
 from radp_core.realtime import AsyncControlLoop, Chunker, LoopStats
@@ -50,8 +50,11 @@ def main() -> None:
     episodes, seed = [], a.seed
     while total.ticks < a.ticks:
         obs, _ = env.reset(seed=seed)
-        state = {"obs": obs, "scene": env.scene(), "done": False, "success": False, "collision_steps": 0}
-        guide = build_guide(task, GuideSpec(arm=True, arm_weight=3.0), [env], policy)
+        state = {"obs": obs, "scene": env.scene(), "arm": env.arm_linearization(), "done": False, "success": False,
+                 "collision_steps": 0}
+        # the guide reads snapshots the loop's thread takes after each step (never the env the loop is stepping)
+        guide = SceneGuide(GuideSpec(arm=True, arm_weight=3.0), task, [state["scene"]], env.dt, env.max_speed,
+                           level_weight=policy.noise.signal_rate, arms=lambda state=state: [state["arm"]])
         sampler = QueueSampler(policy, guide=guide.term, step=GuidanceStepConfig(eta=0.5), seed=0,
                                max_action_change=0.02)
 
@@ -63,7 +66,7 @@ def main() -> None:
 
         def send(action, state=state):
             o, _, term, trunc, info = env.step(action)
-            state.update(obs=o, scene=env.scene())
+            state.update(obs=o, scene=env.scene(), arm=env.arm_linearization())
             state["collision_steps"] += int(info["collision"])
             if term or trunc:
                 state.update(done=True, success=bool(info["success"]))

@@ -49,18 +49,28 @@ def _run(out: Path, name: str, **kw) -> dict:
     return json.loads(path.read_text())
 
 
-def schedule(out: Path, measured: dict[Method, int]) -> None:
+def schedule(out: Path, measured: dict[Method, int], parts: tuple[str, ...] = ("tune", "delay", "speed")) -> None:
     tuned = _run(out, "tune_rtc_d8", methods=(Method.GUIDED_DP_RTC,), obstacles=("moving",), episodes=1, seed=10000,
                  latency="8", tune_etas=(0.5, 1.0, 2.0), tune_obstacles=("moving",), tune_metric="strict_success",
                  val_episodes=50, **COMMON)
     rtc_eta = tuned["settings"]["guided-dp-rtc"]["eta"]
     SETTINGS[Method.GUIDED_DP_RTC] = dict(eta_dp=rtc_eta)
+    if "delay" in parts:
+        _delays(out)
+    if "speed" in parts:
+        _speeds(out, measured)
+
+
+def _delays(out: Path) -> None:
     _run(out, "unguided_d0", methods=(Method.RADP_UNGUIDED,), obstacles=("moving",), episodes=100, seed=10000,
          latency="0", **COMMON)
     for d in DELAYS:
         for m in (Method.RADP, Method.GUIDED_DP, Method.GUIDED_DP_RTC):
             _run(out, f"delay_{m.value}_d{d}", methods=(m,), obstacles=("moving",), episodes=100, seed=10000,
                  latency=str(d), **COMMON, **SETTINGS[m])
+
+
+def _speeds(out: Path, measured: dict[Method, int]) -> None:
     for v in SPEEDS:
         for m in (Method.RADP, Method.GUIDED_DP, Method.GUIDED_DP_RTC):
             _run(out, f"speed_{m.value}_v{v}", methods=(m,), obstacles=("oncoming",), obstacle_speed=v, episodes=100,
@@ -113,6 +123,8 @@ def main() -> None:
     ap.add_argument("--measured-radp", type=int, default=2, help="control steps of RA-DP's batch-1 guided tick")
     ap.add_argument("--measured-dp", type=int, default=18, help="control steps of Guided-DP's batch-1 replan")
     ap.add_argument("--plot", action="store_true", help="only draw docs/img/latency_sweep.png from the JSONs")
+    ap.add_argument("--parts", nargs="+", default=["tune", "delay", "speed"], choices=["tune", "delay", "speed"],
+                    help="which parts to run (the tuning always runs first or is read from its JSON)")
     a = ap.parse_args()
     if a.plot:
         plot(a.out)
@@ -120,7 +132,7 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     a.out.mkdir(parents=True, exist_ok=True)
     schedule(a.out, {Method.RADP: a.measured_radp, Method.GUIDED_DP: a.measured_dp,
-                     Method.GUIDED_DP_RTC: a.measured_dp})
+                     Method.GUIDED_DP_RTC: a.measured_dp}, tuple(a.parts))
     plot(a.out)
 
 

@@ -3,7 +3,7 @@
 A robot does not wait for its policy. A call that starts at control tick t on the observation of tick t and
 takes d periods returns at tick t + d; the ticks t .. t + d - 1 execute what was committed before. This module
 is that protocol, shared by the simulated evaluation (:class:`LatencyController`, a fixed or measured d, the world
-stepped by the rollout loop) and deployment (:class:`AsyncControlLoop`, a worker thread and a wall clock): both
+stepped by the rollout loop) and deployment (:class:`AsyncControlLoop`, a control thread and a wall clock): both
 drive the same :class:`Chunker` (how a sampler turns one call into a :class:`Plan`) and the same
 :class:`ActionSchedule` (what executes at each tick).
 
@@ -28,9 +28,12 @@ action bounds: a plan with a non-finite entry is rejected for that environment (
 from __future__ import annotations
 
 import math
+import queue
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
+from concurrent.futures import wait as wait_for
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -354,25 +357,29 @@ class LoopStats:
 
 
 class AsyncControlLoop:
-    """Deployment: a fixed-rate control loop on the calling thread, the policy in a worker thread.
+    """Deployment: a fixed-rate control thread, and the policy computed on the thread that calls :meth:`run`.
 
-    Ticks are scheduled on an absolute time grid (``start + t * period``, so errors do not accumulate). Each tick
-    reads the observation, commits the plan the worker finished (if any), starts the next call when it is due and
-    the worker is free, and sends the schedule's action for the tick, checked finite and inside ``[low, high]``.
+    The control thread ticks on an absolute time grid (``start + t * period``, so errors do not accumulate). Each
+    tick reads the observation, commits a plan the policy finished (if any), requests the next call when it is due
+    and the policy is free, and sends the schedule's action for the tick, checked finite and inside
+    ``[low, high]``. The thread that called :meth:`run` serves the calls (the episode's reset first): all torch
+    work stays on the thread that built the policy (torch's CPU thread pool belongs to its thread; a call
+    measured 15 ms on the thread that loaded the policy took 35-45 ms on a second one, 2 threads, this CPU).
 
-    A call is expected to take ``delay`` periods (with ``delay=0`` the loop waits for it inside the tick: the
-    synchronous case). A plan that is not back by then is **late**: with ``overrun="continue"`` the committed
+    A call is expected to take ``delay`` periods (with ``delay=0`` the control thread waits for it inside the
+    tick: the synchronous case). A plan not back by then is **late**: with ``overrun="continue"`` the committed
     actions go on executing (then the last one is held) and the late plan is committed when it arrives (its
     actions for ticks already past are dropped); with ``overrun="hold"`` the loop holds the last action from the
-    due tick on, discards the late plan and starts a new call. A tick whose own work ends after its deadline
-    (the next tick's start) is an **overrun**. An exception in the worker, ``get_obs`` or ``send`` stops the loop:
-    the last safe action is sent once more and :meth:`run` raises ``RuntimeError`` from it.
+    due tick on, discards the late plan and requests a new call. A tick whose own work ends after its deadline
+    (the next tick's start) is an **overrun**. An exception in the policy, ``get_obs`` or ``send`` stops the loop:
+    the last safe action is sent once more and :meth:`run` raises ``RuntimeError`` from it (as does a
+    ``KeyboardInterrupt`` while it runs, after the same hold).
 
     Args:
         chunker: the method (:class:`Chunker`); get_obs: ``() -> obs`` (Do,) or (B, Do), environment units;
-        send: ``(action (D,) or (B, D)) -> None``; low, high: (D,) action bounds; period: s; delay: int >= 0,
-        expected periods per call; overrun: ``"continue"`` or ``"hold"``; clock, sleep: ``time.perf_counter`` /
-        ``time.sleep`` unless given.
+        send: ``(action (D,) or (B, D)) -> None`` (called on the control thread); low, high: (D,) action bounds;
+        period: s; delay: int >= 0, expected periods per call; overrun: ``"continue"`` or ``"hold"``; clock,
+        sleep: ``time.perf_counter`` / ``time.sleep`` unless given.
     """
 
     def __init__(self, chunker: Chunker, get_obs: Callable[[], np.ndarray], send: Callable[[np.ndarray], None],
@@ -398,38 +405,62 @@ class AsyncControlLoop:
         return (o[None], True) if o.ndim == 1 else (o, False)
 
     def run(self, ticks: int) -> LoopStats:
-        """Run ``ticks`` control ticks (or until :meth:`stop`); returns :attr:`stats` (also on error, then raised)."""
+        """Run ``ticks`` control ticks (or until :meth:`stop`); returns :attr:`stats` (also kept on error)."""
         if isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < 1:
             raise ValueError(f"ticks must be an int >= 1, got {ticks!r}")
         self._stop.clear()
-        self.stats = st = LoopStats()
+        self.stats = LoopStats()
         obs, single = self._read()
         first = self.chunker.reset(obs, self.delay)
         self.schedule.reset(first, first.actions[:, 0])
+        requests: queue.Queue = queue.Queue()
+        errors: list[BaseException] = []
+        control = threading.Thread(target=self._control, args=(ticks, single, requests, errors), daemon=True,
+                                   name="radp-control")
+        control.start()
+        try:
+            while True:
+                try:
+                    item = requests.get(timeout=0.05)
+                except queue.Empty:
+                    if not control.is_alive():
+                        break
+                    continue
+                if item is None:
+                    break
+                fut, window, tick = item
+                if not fut.set_running_or_notify_cancel():
+                    continue
+                t0 = self.clock()
+                try:
+                    plan = self.chunker.call(window, tick, self.schedule)
+                except BaseException as e:  # noqa: BLE001 - handed to the control thread, which stops and holds
+                    fut.set_exception(e)
+                else:
+                    fut.set_result((plan, self.clock() - t0))
+        except BaseException as e:  # noqa: BLE001 - e.g. KeyboardInterrupt while serving: stop, hold, re-raise
+            errors.append(e)
+            self._stop.set()
+        control.join()
+        if errors:
+            e = errors[0]
+            raise RuntimeError(f"control loop stopped at tick {self.stats.ticks}: {type(e).__name__}: {e}") from e
+        return self.stats
+
+    def _control(self, ticks: int, single: bool, requests: queue.Queue, errors: list) -> None:
+        st = self.stats
         next_call = self.chunker.first_call()
-        box: dict = {}
-        worker: threading.Thread | None = None
+        pending: Future | None = None
         due = 0
-        error: BaseException | None = None
 
-        def work(o: np.ndarray, tick: int) -> None:
-            t0 = self.clock()
-            try:
-                box["plan"] = self.chunker.call(o, tick, self.schedule)
-            except BaseException as e:  # noqa: BLE001 - re-raised on the loop's thread
-                box["error"] = e
-            box["seconds"] = self.clock() - t0
-
-        def collect(t: int) -> None:
-            if "error" in box:
-                raise box["error"]
+        def collect(fut: Future, t: int) -> None:
+            plan, seconds = fut.result()  # re-raises the policy's exception here
             st.calls += 1
-            st.call_s.append(box["seconds"])
+            st.call_s.append(seconds)
             late = t > due
             st.late_plans += int(late)
             if not late or self.overrun == "continue":
-                self.schedule.commit(box["plan"], t)
-            box.clear()
+                self.schedule.commit(plan, t)
 
         origin = self.clock()
         try:
@@ -443,19 +474,18 @@ class AsyncControlLoop:
                 st.jitter_s.append(self.clock() - scheduled)
                 obs, _ = self._read()
                 window = self.chunker.observe(obs)
-                if worker is not None and not worker.is_alive():
-                    worker.join()
-                    worker = None
-                    collect(t)
-                holding = worker is not None and self.overrun == "hold" and t >= due
-                if worker is None and t >= next_call:
+                if pending is not None and pending.done():
+                    fut, pending = pending, None
+                    collect(fut, t)
+                holding = pending is not None and self.overrun == "hold" and t >= due
+                if pending is None and t >= next_call:
                     due, next_call = t + self.delay, t + self.chunker.interval()
-                    worker = threading.Thread(target=work, args=(window, t), daemon=True, name="radp-policy")
-                    worker.start()
+                    pending = Future()
+                    requests.put((pending, window, t))
                     if self.delay == 0:  # synchronous: this tick's action comes from this call
-                        worker.join()
-                        worker = None
-                        collect(t)
+                        fut, pending = pending, None
+                        wait_for([fut])
+                        collect(fut, t)
                 before = int(self.schedule.holds.sum())
                 if holding:
                     a = self.schedule.last.copy()
@@ -470,17 +500,14 @@ class AsyncControlLoop:
                 st.ticks += 1
                 if self.clock() > scheduled + self.period:
                     st.overruns += 1
-        except BaseException as e:  # noqa: BLE001 - re-raised below, after the hold
-            error = e
+        except BaseException as e:  # noqa: BLE001 - reported by run(), after the hold below
+            errors.append(e)
         finally:
-            if worker is not None:
-                worker.join()
-        if error is not None:
-            if self.schedule.last is not None:
-                try:
-                    self.send(self.schedule.last[0] if single else self.schedule.last)
-                except BaseException:  # noqa: BLE001 - the first error is the one reported
-                    pass
-            raise RuntimeError(f"control loop stopped at tick {st.ticks}: {type(error).__name__}: {error}") \
-                from error
-        return st
+            requests.put(None)  # the serving thread stops after its current call
+            if pending is not None:
+                wait_for([pending])
+        if errors and self.schedule.last is not None:
+            try:
+                self.send(self.schedule.last[0] if single else self.schedule.last)
+            except BaseException:  # noqa: BLE001 - the first error is the one reported
+                pass
