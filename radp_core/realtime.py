@@ -12,7 +12,8 @@ The methods (:class:`Chunker` ``mode``):
 - ``"queue"`` (RA-DP): the queue sampler with stride ``s = max(d, 1)`` (:class:`~radp_core.queue.QueueSampler`):
   a call at tick t denoises one step of ``s tau`` and returns s clean actions for ticks ``t + d .. t + d + s - 1``;
   the next call starts at ``t + s``, so during a call the previous call's actions execute. d = 0 is the paper's
-  sampler, one action per tick.
+  sampler, one action per tick. With stride s every action is refined by H / s guided calls instead of H, so the
+  guidance step's ``eta`` and ``max_norm`` are multiplied by s (the same guidance per executed action).
 - ``"chunk"`` (DP / Guided-DP, naive asynchronous): a call at tick t plans H actions for ticks ``t .. t + H - 1``;
   the first d are in the past when it returns and are dropped; the next call starts at ``t + max(Ha, d)``.
 - ``"rtc"`` (real-time chunking, Black et al. 2025): as ``"chunk"``, but the plan is guided to match the previous
@@ -34,7 +35,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from concurrent.futures import wait as wait_for
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -178,6 +179,7 @@ class Chunker:
         self.sampler, self.mode, self.prefix_term, self.prepare = sampler, mode, prefix_term, prepare
         self.H = sampler.H
         self.delay = 0
+        self._base_step = None  # the sampler's own guidance step, scaled by the stride at each reset
 
     def stride(self, delay: int) -> int:
         """Queue mode: actions per call for an expected delay (the smallest divisor of H >= max(delay, 1))."""
@@ -216,7 +218,12 @@ class Chunker:
         obs_t = torch.as_tensor(obs, dtype=torch.float32)
         self.window = np.repeat(obs[:, None], self.sampler.history.N, axis=1)
         if self.mode == "queue":
-            self.sampler.reset(obs_t, stride=self.stride(self.delay))
+            stride = self.stride(self.delay)
+            self.sampler.reset(obs_t, stride=stride)
+            g = self.sampler.guidance
+            if g is not None:  # the same guidance per executed action: s times the step for 1/s of the calls
+                base = self._base_step = self._base_step or g.step_config
+                g.step_config = replace(base, eta=base.eta * stride, max_norm=base.max_norm * stride)
             # ticks 0 .. s - 1 (the world waits for them once, as for a chunked method's first plan); the first
             # call then starts at tick s - d (first_call) so that its plan begins at tick s
             return Plan(0, self._run(self.window, 0, None))

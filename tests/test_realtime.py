@@ -306,3 +306,15 @@ def test_evaluation_runs_every_method_under_a_latency():
     assert EvalConfig(latency="measured", methods=("expert",)).run_latency == "measured"
     with pytest.raises(ValueError, match="guided-dp-rtc needs --latency"):
         EvalConfig(methods=("guided-dp-rtc",))
+
+
+def test_stride_scales_the_guidance_step_per_executed_action():
+    from radp_guide import GuidanceStepConfig
+
+    p = _policy()
+    s = QueueSampler(p, guide=WorkspaceBox([-0.4, -0.4], [0.4, 0.4]), step=GuidanceStepConfig(eta=0.5, max_norm=1.0))
+    ch = Chunker(s, "queue")
+    obs = _obs_seq(1)[0]
+    for d, factor in ((4, 4), (2, 2), (0, 1)):  # never compounding over resets
+        ch.reset(obs, d)
+        assert s.guidance.step_config.eta == 0.5 * factor and s.guidance.step_config.max_norm == 1.0 * factor
