@@ -8,6 +8,9 @@ Timed, interleaved in rounds after warm-up, batch 1 unless said (the shipped ``r
   before issue #13) / ``True`` (what depends only on the queue's levels computed once per reset);
 - ``guided_ref`` / ``guided_fast``: the same with the reach guide (``Repel + SpeedLimit``, obstacle next to the
   path so the correction is applied; gradient through the network);
+- ``tick_jit``: the unguided tick through the frozen TorchScript copy (``QueueSampler(jit=True)``);
+- ``guided_x0_ref`` / ``guided_x0_jit``: the guided tick with ``gradient="x0"`` (no backward pass through the
+  network) on the reference path / through the frozen copy;
 - ``guided_fast_bB``: the fast guided tick at batch B (8, 64, 256), reported per environment.
 
 The compute bound: FLOPs of one forward (``torch.utils.flop_counter``; forward + backward ~3x) divided by the
@@ -62,23 +65,27 @@ def main() -> None:
         xg = x.clone().requires_grad_(True)
         torch.autograd.grad(m(xg, lv, hist).sum(), xg)
 
-    def sampler(B, guided, cache):
+    def sampler(B, guided, cache, jit=False, gradient="network"):
         s = QueueSampler(policy, guide=_guide(B) if guided else None, step=GuidanceStepConfig(eta=1.0), seed=0,
-                         cache_levels=cache)
+                         cache_levels=cache, jit=jit, gradient=gradient)
         obs = torch.tensor([[0.0, 0.6, 0.2, 0.1, 0.8, 0.2]]).expand(B, Do).clone()
         s.reset(obs)
         return lambda: s.step(obs)
 
     fns = {"fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd,
            "tick_ref_ms": sampler(1, False, False), "tick_fast_ms": sampler(1, False, True),
-           "guided_ref_ms": sampler(1, True, False), "guided_fast_ms": sampler(1, True, True)}
+           "guided_ref_ms": sampler(1, True, False), "guided_fast_ms": sampler(1, True, True),
+           "tick_jit_ms": sampler(1, False, True, jit=True),
+           "guided_x0_ref_ms": sampler(1, True, False, gradient="x0"),
+           "guided_x0_jit_ms": sampler(1, True, True, jit=True, gradient="x0")}
     batched = {f"guided_fast_b{B}_ms": sampler(B, True, True) for B in a.batches}
     samples: dict[str, list[float]] = {k: [] for k in [*fns, *batched]}
     for f in [*fns.values(), *batched.values()]:
         timer(f, 10)
-    for _ in range(a.rounds):
+    for _ in range(a.rounds):  # batch-1 measurements interleaved in rounds, the batched ones after them
         for k, f in fns.items():
             samples[k] += timer(f, a.ticks)
+    for _ in range(a.rounds):
         for k, f in batched.items():
             samples[k] += timer(f, max(a.ticks // 10, 5))
     res = median_p95(samples)
@@ -97,6 +104,8 @@ def main() -> None:
     out = {"threads": a.threads, "flops_fwd": flops, "gflops_batch256": gflops, "bound_fwd_ms": bound_ms, **res}
     out["ratio_tick_fast_to_fwd"] = res["tick_fast_ms"] / res["fwd_ms"]
     out["ratio_tick_ref_to_fwd"] = res["tick_ref_ms"] / res["fwd_ms"]
+    out["ratio_tick_jit_to_fwd"] = res["tick_jit_ms"] / res["fwd_ms"]
+    out["ratio_guided_x0_jit_to_fwd_bwd"] = res["guided_x0_jit_ms"] / res["fwd_bwd_ms"]
     out["ratio_guided_fast_to_fwd_bwd"] = res["guided_fast_ms"] / res["fwd_bwd_ms"]
     out["ratio_guided_ref_to_fwd_bwd"] = res["guided_ref_ms"] / res["fwd_bwd_ms"]
     out["tick_fast_over_bound"] = res["tick_fast_ms"] / bound_ms
