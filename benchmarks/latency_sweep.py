@@ -77,6 +77,21 @@ def _speeds(out: Path, measured: dict[Method, int]) -> None:
                  seed=10000, latency=str(measured[m]), **COMMON, **SETTINGS[m])
 
 
+def _points(out: Path, prefix: str, kind: str) -> dict[tuple[str, str], list[tuple[float, ...]]]:
+    """{(method, latency): [(x, strict, lo, hi), ...]} from the JSONs named ``prefix_*`` (x: d or speed)."""
+    series: dict[tuple[str, str], list[tuple[float, ...]]] = {}
+    for p in sorted(out.glob(f"{prefix}_*.json")):
+        d = json.loads(p.read_text())
+        for key, r in d["results"].items():
+            m, k = key.split("/")
+            if k != kind:
+                continue
+            x = float(d["latency"]) if prefix == "delay" else float(d["obstacle_speed"])
+            lat = "" if prefix == "delay" else str(d["latency"])
+            series.setdefault((m, lat), []).append((x, r["strict_success"], *r["strict_success_ci95"]))
+    return {k: sorted(v) for k, v in series.items()}
+
+
 def plot(out: Path) -> None:
     import matplotlib
 
@@ -84,20 +99,13 @@ def plot(out: Path) -> None:
     import matplotlib.pyplot as plt
 
     labels = {"radp": "RA-DP", "guided-dp": "Guided-DP (naive async)", "guided-dp-rtc": "Guided-DP + RTC"}
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for key, xs, prefix, kind, ax, xlabel in (
-            ("d", DELAYS, "delay", "moving", axes[0], "inference delay d (control steps of 12.5 ms)"),
-            ("v", SPEEDS, "speed", "oncoming", axes[1], "oncoming sphere speed (m/s), measured latencies")):
-        for m, label in labels.items():
-            pts = []
-            for x in xs:
-                p = out / f"{prefix}_{m}_{key}{x}.json"
-                if p.exists():
-                    r = json.loads(p.read_text())["results"][f"{m}/{kind}"]
-                    pts.append((x, r["strict_success"], *r["strict_success_ci95"]))
-            if not pts:
-                continue
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for prefix, kind, ax, xlabel in (
+            ("delay", "moving", axes[0], "inference delay d (control steps of 12.5 ms)"),
+            ("speed", "oncoming", axes[1], "oncoming sphere speed (m/s)")):
+        for (m, lat), pts in _points(out, prefix, kind).items():
             x, y, lo, hi = zip(*pts, strict=True)
+            label = labels.get(m, m) + (f", d = {lat}" if lat else "")
             ax.errorbar(x, [100 * v for v in y], yerr=[[100 * (a - b) for a, b in zip(y, lo, strict=True)],
                                                       [100 * (b - a) for a, b in zip(y, hi, strict=True)]],
                         marker="o", capsize=3, label=label)
@@ -105,15 +113,43 @@ def plot(out: Path) -> None:
         ax.set_ylabel("strict success (%), 95 % Wilson")
         ax.set_ylim(-3, 103)
         ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
     axes[0].set_xscale("symlog", linthresh=1)
     axes[0].set_xticks(DELAYS, [str(d) for d in DELAYS])
-    axes[0].legend(fontsize=8)
-    axes[0].set_title("moving scenes (100 test seeds per point)")
-    axes[1].set_title("one oncoming sphere")
+    axes[0].set_title("moving scenes, fixed delay (100 test seeds per point)")
+    axes[1].set_title("one oncoming sphere, latencies measured on this CPU")
     fig.tight_layout()
     Path("docs/img").mkdir(parents=True, exist_ok=True)
     fig.savefig("docs/img/latency_sweep.png", dpi=110)
     print("wrote docs/img/latency_sweep.png")
+
+
+def table(out: Path) -> None:
+    """Print the markdown tables of docs/results.md from the JSONs."""
+    labels = {"radp": "RA-DP", "guided-dp": "Guided-DP (naive)", "guided-dp-rtc": "Guided-DP + RTC",
+              "radp-unguided": "RA-DP unguided"}
+    print("| method | obstacle | d (steps) | speed (m/s) | strict success | 95 % CI | tcp coll. | arm coll. | missed | "
+          "success (tcp) | max jump at plan switch (m) | reaction (steps) | jerk x expert |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    rows = []
+    for p in sorted(out.glob("*.json")):
+        if not p.stem.startswith(("delay_", "speed_", "unguided_")):
+            continue
+        d = json.loads(p.read_text())
+        for key, r in d["results"].items():
+            rows.append((p.stem.split("_")[0], key, float(d["latency"]), d["obstacle_speed"], d, r))
+    order = ["radp", "guided-dp", "guided-dp-rtc", "radp-unguided"]
+    rows.sort(key=lambda x: (x[0] != "unguided", x[0], order.index(x[1].split("/")[0]), x[2], x[3]))
+    for _, key, _, _, d, r in rows:
+        m, kind = key.split("/")
+        lo, hi = r["strict_success_ci95"]
+        jump, react = r.get("max_boundary_jump_m", float("nan")), r.get("reaction_steps_mean", float("nan"))
+        speed = d["obstacle_speed"] if kind != "moving" else "0.2-0.6"
+        print(f"| {labels.get(m, m)} | {kind} | {d.get('latency')} | {speed} "
+              f"| {100 * r['strict_success']:.0f} % | {100 * lo:.0f}-{100 * hi:.0f} | "
+              f"{100 * r['strict_tcp_collision']:.0f} % | {100 * r['strict_arm_collision']:.0f} % | "
+              f"{100 * r['strict_goal_missed']:.0f} % | {100 * r['success']:.0f} % | {jump:.3f} | {react:.1f} | "
+              f"{r['jerk_ratio_to_expert']:.1f} |")
 
 
 def main() -> None:
@@ -123,9 +159,13 @@ def main() -> None:
     ap.add_argument("--measured-radp", type=int, default=2, help="control steps of RA-DP's batch-1 guided tick")
     ap.add_argument("--measured-dp", type=int, default=18, help="control steps of Guided-DP's batch-1 replan")
     ap.add_argument("--plot", action="store_true", help="only draw docs/img/latency_sweep.png from the JSONs")
+    ap.add_argument("--table", action="store_true", help="only print the markdown table of the JSONs")
     ap.add_argument("--parts", nargs="+", default=["tune", "delay", "speed"], choices=["tune", "delay", "speed"],
                     help="which parts to run (the tuning always runs first or is read from its JSON)")
     a = ap.parse_args()
+    if a.table:
+        table(a.out)
+        return
     if a.plot:
         plot(a.out)
         return
