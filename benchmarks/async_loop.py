@@ -9,9 +9,13 @@ all. Printed and written (``--json``): ticks, p50/p99/max tick jitter (actual mi
 (ticks whose work ended after the deadline), late plans, holds, invalid commands (always 0), policy call time,
 episode outcomes.
 
+Between two calls the policy thread waits for the next request; torch's OpenMP threads then go to sleep, and
+waking them costs every parallel region of the next call (measured: a 15 ms call took 24 ms in the loop with 2
+threads). ``OMP_WAIT_POLICY=ACTIVE`` keeps them spinning (the call stays at 15 ms; the price is a busy core).
+
 Usage::
 
-    python benchmarks/async_loop.py --ticks 10000 --hz 80 --delay 2 --threads 2 \
+    OMP_WAIT_POLICY=ACTIVE python benchmarks/async_loop.py --ticks 10000 --hz 80 --delay 2 --threads 2 \
         --json docs/data/realtime/async_loop.json
 """
 
