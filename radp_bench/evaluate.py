@@ -323,6 +323,8 @@ def summarize(results: list[EpisodeResult]) -> dict:
         "max_boundary_jump_m": mean([r.max_boundary_jump for r in results]),
         "reaction_steps_mean": mean([r.reaction_steps for r in results]),
         "reaction_episodes": sum(math.isfinite(r.reaction_steps) for r in results),
+        "evade_steps_mean": mean([r.evade_steps for r in results]),
+        "evade_episodes": sum(math.isfinite(r.evade_steps) for r in results),
         "delay_steps_mean": mean([r.delay_steps_mean for r in results]),
     }
 

@@ -24,7 +24,10 @@ Per episode (:class:`EpisodeResult`):
 - ``reaction_steps``: control steps from the first step at which a sphere's surface comes within
   ``reaction_margin`` of the tcp to the first step at which the command deviates by more than
   ``reaction_tolerance`` (action units: 5 mm for tcp targets) from the straight continuation of the two commands
-  before it (nan when no sphere came that close or nothing deviated).
+  before it (nan when no sphere came that close or nothing deviated);
+- ``evade_steps`` (tasks whose actions are tcp targets, 3 numbers): control steps from that same first step to the
+  first step whose command lies farther from the spheres' surfaces than the tcp does (by > 2 mm): the command
+  points away from the sphere (nan when no sphere came that close or no command did).
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ from radp_bench.task import SphereScene, Task, TaskEnv
 from radp_guide.collision import arm_clearance
 
 __all__ = ["EpisodeResult", "SceneBinding", "Controller", "SamplerController", "ExpertController", "rollout",
-           "jerk_stats", "reaction_steps"]
+           "jerk_stats", "reaction_steps", "evade_steps"]
 
 
 @dataclass
@@ -66,6 +69,7 @@ class EpisodeResult:
     max_target_change: float = math.nan
     max_boundary_jump: float = math.nan  # largest change of the command where a new plan took over (latency runs)
     reaction_steps: float = math.nan  # steps from a sphere entering the margin to the command's first deviation
+    evade_steps: float = math.nan  # steps from a sphere entering the margin to the first command pointing away
     delay_steps_mean: float = math.nan  # mean control steps per policy call (latency runs)
     limit_violation_steps: int = 0  # steps with a joint outside its range (envs reporting info["limit_violation"])
     arm_collision_part: str = ""  # the arm shape of the first arm collision (e.g. a finger pad's geom)
@@ -143,6 +147,20 @@ def reaction_steps(commands: Sequence[np.ndarray], clearances: Sequence[float], 
     return float(dev[0]) if len(dev) else math.nan
 
 
+def evade_steps(away: Sequence[tuple[float, float]], margin: float, tolerance: float = 0.002) -> float:
+    """Steps from the first (tcp, command) surface distance pair with the tcp within ``margin`` (m) to the first
+    pair whose command is farther from the spheres than the tcp by more than ``tolerance`` (m); nan if none."""
+    if not len(away):
+        return math.nan
+    d = np.asarray(away, dtype=np.float64)
+    inside = np.flatnonzero(d[:, 0] < margin)
+    if not len(inside):
+        return math.nan
+    e = int(inside[0])
+    out = np.flatnonzero(d[e:, 1] > d[e:, 0] + tolerance)
+    return float(out[0]) if len(out) else math.nan
+
+
 def _arm_clearance(env, scene: SphereScene):
     """The env's exact whole-arm check if it has one, else its capsules (None: the env has no arm)."""
     exact = getattr(env, "arm_clearance", None)
@@ -187,6 +205,7 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
     last_action: list[np.ndarray | None] = [None] * B
     commands: list[list[np.ndarray]] = [[] for _ in range(B)]
     clearances: list[list[float]] = [[] for _ in range(B)]
+    away: list[list[tuple[float, float]]] = [[] for _ in range(B)]  # (tcp, command) surface distance per step
     ticks: list[float] = []
     try:
         if guide is not None and not hasattr(guide, "update"):
@@ -236,6 +255,9 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
             r.limit_violation_steps += int(info.get("limit_violation", False))
             r.min_clearance = min(r.min_clearance, info["clearance"])
             scene = env.scene()
+            if len(scene) and a.shape == (3,):
+                away[i].append((float((np.linalg.norm(scene.centers - ee, axis=1) - scene.radii).min()),
+                                float((np.linalg.norm(scene.centers - a, axis=1) - scene.radii).min())))
             if record:
                 r.trajectory.append([*ee.tolist(), *scene.centers.reshape(-1).tolist()])
             if arm_check and len(scene):
@@ -256,6 +278,7 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
     for i, (r, path, env) in enumerate(zip(res, ee_path, envs, strict=True)):
         r.jerk_mean, r.jerk_p95 = jerk_stats(np.asarray(path), env.dt)
         r.reaction_steps = reaction_steps(commands[i], clearances[i], reaction_margin, reaction_tolerance)
+        r.evade_steps = evade_steps(away[i], reaction_margin)
         if delays:
             r.delay_steps_mean = float(np.mean(delays))
         if r.failure:

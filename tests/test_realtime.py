@@ -318,3 +318,29 @@ def test_stride_scales_the_guidance_step_per_executed_action():
     for d, factor in ((4, 4), (2, 2), (0, 1)):  # never compounding over resets
         ch.reset(obs, d)
         assert s.guidance.step_config.eta == 0.5 * factor and s.guidance.step_config.max_norm == 1.0 * factor
+
+
+def test_evade_steps_counts_until_the_command_points_away():
+    from radp_bench.rollout import evade_steps
+
+    # (tcp, command) distances to the sphere surface: the tcp enters the 5 cm margin at step 2, the command
+    # stays closer than the tcp for two more steps and points away from step 5 on
+    pairs = [(0.2, 0.19), (0.1, 0.09), (0.04, 0.03), (0.03, 0.025), (0.02, 0.021), (0.02, 0.04)]
+    assert evade_steps(pairs, 0.05) == 3.0
+    assert math.isnan(evade_steps([(0.2, 0.1)], 0.05)) and math.isnan(evade_steps([], 0.05))
+
+
+def test_async_loop_on_a_fake_clock_ticks_exactly_on_its_grid():
+    clock = FakeClock()
+
+    def sleep(dt):
+        clock.t += dt
+
+    p = _policy()
+    robot = _Robot()
+    loop = AsyncControlLoop(Chunker(QueueSampler(p, seed=0), "queue"), robot.obs, robot.send, LO, HI, period=0.01,
+                            delay=0, clock=clock, sleep=sleep)
+    st = loop.run(25)
+    assert st.ticks == 25 and st.calls == 24 and st.late_plans == 0 and st.holds == 0  # tick 0 is reset's plan
+    assert max(abs(j) for j in st.jitter_s) < 1e-12 and st.overruns == 0
+    assert abs(clock.t - 0.24) < 1e-9  # the last tick starts at 24 periods, nothing slept beyond the grid
