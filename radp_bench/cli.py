@@ -69,6 +69,9 @@ class TrainArgs:
     """radp: mixed per-action noise levels; dp: one shared level per sequence"""
     out: Path = Path("runs/reach-v3-radp")
     """output folder (metrics.csv, train_state/, policy/)"""
+    mix_ratio: float = 0.6
+    """radp: probability of independent per-action levels in a training batch (else the queue's staircase; the
+    paper's Table III, best 0.6)"""
     prediction: Literal["sample", "epsilon"] = "epsilon"
     """network target: epsilon (what the shipped checkpoints use; the paper's x0 = sample fails on static obstacles,
     docs/results.md)"""
@@ -103,12 +106,25 @@ class TrainArgs:
                 "--num-train-steps")
         _option(lambda: UNetConfig(down_dims=self.down_dims).check_horizon(self.horizon), "--down-dims")
         _option(self.train_config, "--steps/--batch-size/--lr/--checkpoint-every")
+        if not (isinstance(self.mix_ratio, float | int) and 0.0 <= self.mix_ratio <= 1.0):
+            raise ValueError(f"--mix-ratio must be a probability in [0, 1], got {self.mix_ratio}")
+        if self.method == "dp" and self.mix_ratio != 0.6:
+            raise ValueError("--mix-ratio applies to --method radp (DP trains with one shared level per sequence)")
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"--out: {str(self.out)!r} exists and is not a folder")
         if self.export is not None:
             _option(Policy.check_save_target, "--export", self.export)
         if self.resume and not (self.out / "train_state" / "state.safetensors").is_file():
             raise ValueError(f"--resume: {str(self.out)!r} has no train_state/state.safetensors to resume from")
+
+    def policy_config(self, obs_dim: int, action_dim: int, low, high, task: str):
+        """The :class:`~radp_core.PolicyConfig` these options train (dims and bounds from the data and the env)."""
+        from radp_core import PolicyConfig
+
+        return PolicyConfig(obs_dim=obs_dim, action_dim=action_dim, horizon=self.horizon,
+                            n_obs_steps=self.n_obs_steps, noise_levels="mixed" if self.method == "radp" else "shared",
+                            mix_ratio=float(self.mix_ratio), prediction=self.prediction,
+                            action_low=tuple(low), action_high=tuple(high), task=task)
 
     def train_config(self) -> TrainConfig:
         return TrainConfig(steps=self.steps, batch_size=self.batch_size, lr=self.lr, seed=self.seed,
@@ -128,19 +144,14 @@ def train_cmd(args: TrainArgs) -> None:
 
     from radp_bench.data import load_demos
     from radp_bench.task import get_task
-    from radp_core import Policy, PolicyConfig, ScheduleConfig, SequenceDataset, UNetConfig, train
+    from radp_core import Policy, ScheduleConfig, SequenceDataset, UNetConfig, train
 
     if args.threads:
         torch.set_num_threads(args.threads)
     task = get_task(args.task)
     obs, act, ends = load_demos(args.data)
     space = task.make_env().action_space
-    pc = PolicyConfig(
-        obs_dim=obs.shape[1], action_dim=act.shape[1], horizon=args.horizon, n_obs_steps=args.n_obs_steps,
-        noise_levels="mixed" if args.method == "radp" else "shared",
-        prediction=args.prediction,
-        action_low=tuple(space.low.tolist()), action_high=tuple(space.high.tolist()), task=task.name,
-    )
+    pc = args.policy_config(obs.shape[1], act.shape[1], space.low.tolist(), space.high.tolist(), task.name)
     torch.manual_seed(args.seed)  # the initial weights
     policy = Policy(pc, UNetConfig(down_dims=args.down_dims), ScheduleConfig(num_train_steps=args.num_train_steps))
     ds = SequenceDataset(obs, act, ends, args.horizon, args.n_obs_steps)

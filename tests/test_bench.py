@@ -158,6 +158,8 @@ def test_eval_config_validates_before_any_work(tmp_path):
     (["train", "--data", ".", "--horizon", "12"], "--num-train-steps"),
     (["train", "--data", ".", "--steps", "0"], "--steps"),
     (["train", "--data", ".", "--resume", "--out", "/no/such/run"], "--resume"),
+    (["train", "--data", ".", "--mix-ratio", "1.5"], "--mix-ratio"),
+    (["train", "--data", ".", "--method", "dp", "--mix-ratio", "0.2"], "--mix-ratio"),
 ])
 def test_collect_and_train_options_are_validated_before_any_work(argv, flag, tmp_path):
     from radp_bench.cli import main
@@ -165,6 +167,13 @@ def test_collect_and_train_options_are_validated_before_any_work(argv, flag, tmp
     with pytest.raises(SystemExit) as e:
         main(argv)
     assert e.value.code not in (0, None)
+
+
+def test_train_mix_ratio_goes_into_the_policy_config():
+    from radp_bench.cli import TrainArgs
+
+    pc = TrainArgs(data=Path("."), mix_ratio=0.2).policy_config(6, 3, [-1.0] * 3, [1.0] * 3, "reach-v3")
+    assert pc.mix_ratio == 0.2 and pc.noise_levels == "mixed"
 
 
 def test_cli_turns_a_bad_dataset_into_an_error_message(tmp_path, capsys):
