@@ -86,6 +86,8 @@ class TrainArgs:
     lr: float = _TRAIN_DEFAULTS["lr"]
     seed: int = _TRAIN_DEFAULTS["seed"]
     checkpoint_every: int = _TRAIN_DEFAULTS["checkpoint_every"]
+    snapshot_every: int = _TRAIN_DEFAULTS["snapshot_every"]
+    """steps between EMA policies kept in OUT/snapshots/step_NNNNNN, for periodic evaluation (0 = none)"""
     resume: bool = False
     threads: int = 0
     """torch CPU threads (0 = torch's default)"""
@@ -105,7 +107,7 @@ class TrainArgs:
         _option(lambda: ScheduleConfig(num_train_steps=self.num_train_steps).check_horizon(self.horizon),
                 "--num-train-steps")
         _option(lambda: UNetConfig(down_dims=self.down_dims).check_horizon(self.horizon), "--down-dims")
-        _option(self.train_config, "--steps/--batch-size/--lr/--checkpoint-every")
+        _option(self.train_config, "--steps/--batch-size/--lr/--checkpoint-every/--snapshot-every")
         if not (isinstance(self.mix_ratio, float | int) and 0.0 <= self.mix_ratio <= 1.0):
             raise ValueError(f"--mix-ratio must be a probability in [0, 1], got {self.mix_ratio}")
         if self.method == "dp" and self.mix_ratio != 0.6:
@@ -128,7 +130,8 @@ class TrainArgs:
 
     def train_config(self) -> TrainConfig:
         return TrainConfig(steps=self.steps, batch_size=self.batch_size, lr=self.lr, seed=self.seed,
-                           out_dir=str(self.out), resume=self.resume, checkpoint_every=self.checkpoint_every)
+                           out_dir=str(self.out), resume=self.resume, checkpoint_every=self.checkpoint_every,
+                           snapshot_every=self.snapshot_every)
 
 
 def collect_cmd(args: CollectArgs) -> None:

@@ -67,6 +67,8 @@ class TrainConfig:
         grad_clip: max gradient norm.
         seed: seeds weights, data order and noise.
         log_every: steps between metrics rows; checkpoint_every: steps between checkpoints (0 = only at end).
+        snapshot_every: steps between exported EMA policies kept in ``out_dir/snapshots/step_NNNNNN`` (0 = none):
+            for evaluating a run periodically, as the paper does (MetaWorld, Table I).
         out_dir: output folder; resume: continue from ``out_dir/train_state`` if it exists.
         device: ``"cpu"``, ``"cuda"`` or ``"auto"``.
         progress: show a tqdm progress bar (rank 0).
@@ -82,6 +84,7 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 1000
+    snapshot_every: int = 0
     out_dir: str = "runs/train"
     resume: bool = False
     device: str = "auto"
@@ -91,8 +94,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.warmup_steps < 0 or self.checkpoint_every < 0:
-            raise ValueError("warmup_steps and checkpoint_every must be >= 0")
+        if self.warmup_steps < 0 or self.checkpoint_every < 0 or self.snapshot_every < 0:
+            raise ValueError("warmup_steps, checkpoint_every and snapshot_every must be >= 0")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"lr must be a positive finite number, got {self.lr}")
         if not 0.0 <= self.ema_decay < 1.0:
@@ -197,7 +200,7 @@ STATE_NAME = "state.safetensors"
 METRICS_NAME = "metrics.csv"
 _METRICS_HEADER = ["step", "loss", "lr", "seconds"]
 #: TrainConfig fields a resume may change (the rest must match the run being resumed)
-_RESUMABLE = ("steps", "log_every", "checkpoint_every", "out_dir", "resume", "device", "progress")
+_RESUMABLE = ("steps", "log_every", "checkpoint_every", "snapshot_every", "out_dir", "resume", "device", "progress")
 
 
 def _save_state(path: Path, progress: dict, config: TrainConfig, policy: Policy, model, ema, opt, sched,
@@ -382,6 +385,8 @@ def train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Poli
             checkpoint(done)
             if rank == 0:
                 _export(policy, ema, out / "policy")
+        if config.snapshot_every and done % config.snapshot_every == 0 and rank == 0:
+            _export(policy, ema, out / "snapshots" / f"step_{done:06d}")
     bar.close()
     if writer is not None:
         f.close()

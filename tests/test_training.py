@@ -97,3 +97,14 @@ def test_ddp_two_cpu_processes_hold_identical_weights(tmp_path):
     # and the weights moved away from the initialisation
     init = point_reach_policy().state_dict()
     assert any(not torch.equal(init[k], w0[k]) for k in w0 if k.startswith("model."))
+
+
+def test_snapshots_are_exported_every_n_steps_and_load(tmp_path):
+    final = _fit(tmp_path / "s", 12, checkpoint_every=0, snapshot_every=4)
+    snaps = sorted(p.name for p in (tmp_path / "s" / "snapshots").iterdir())
+    assert snaps == ["step_000004", "step_000008", "step_000012"]
+    last = Policy.from_pretrained(tmp_path / "s" / "snapshots" / "step_000012")
+    key = "model.final.1.weight"
+    torch.testing.assert_close(last.state_dict()[key], final.state_dict()[key])
+    with pytest.raises(ValueError, match="snapshot_every"):
+        TrainConfig(snapshot_every=-1)
