@@ -180,6 +180,7 @@ class Chunker:
         self.H = sampler.H
         self.delay = 0
         self._base_step = None  # the sampler's own guidance step, scaled by the stride at each reset
+        self._stride = self._offset = 0  # queue mode: set by reset from the expected delay
 
     def stride(self, delay: int) -> int:
         """Queue mode: actions per call for an expected delay (the smallest divisor of H >= max(delay, 1))."""
@@ -187,13 +188,12 @@ class Chunker:
 
     def first_call(self) -> int:
         """The tick of an episode's first call after :meth:`reset`'s plan (its plan follows that one's end)."""
-        return self.stride(self.delay) - min(self.delay, self.stride(self.delay)) if self.mode == "queue" \
-            else self.interval()
+        return self._stride - min(self.delay, self._stride) if self.mode == "queue" else self.interval()
 
     def interval(self) -> int:
         """Ticks from one call's start to the next one's (for the expected delay set at :meth:`reset`)."""
         if self.mode == "queue":
-            return self.stride(self.delay)
+            return self._stride
         return max(self.sampler.action_horizon, self.delay)
 
     def observe(self, obs: np.ndarray) -> np.ndarray:
@@ -218,23 +218,23 @@ class Chunker:
         obs_t = torch.as_tensor(obs, dtype=torch.float32)
         self.window = np.repeat(obs[:, None], self.sampler.history.N, axis=1)
         if self.mode == "queue":
-            stride = self.stride(self.delay)
-            self.sampler.reset(obs_t, stride=stride)
+            self._stride, self._offset = self.stride(self.delay), min(self.delay, self.H - 1)
+            self.sampler.reset(obs_t, stride=self._stride)
             g = self.sampler.guidance
             if g is not None:  # the same guidance per executed action: s times the step for 1/s of the calls
                 base = self._base_step = self._base_step or g.step_config
-                g.step_config = replace(base, eta=base.eta * stride, max_norm=base.max_norm * stride)
+                g.step_config = replace(base, eta=base.eta * self._stride, max_norm=base.max_norm * self._stride)
             # ticks 0 .. s - 1 (the world waits for them once, as for a chunked method's first plan); the first
             # call then starts at tick s - d (first_call) so that its plan begins at tick s
-            return Plan(0, self._run(self.window, 0, None))
-        self.sampler.reset(obs_t)
+        else:
+            self.sampler.reset(obs_t)
         return Plan(0, self._run(self.window, 0, None))
 
     def call(self, window: np.ndarray, tick: int, schedule: ActionSchedule) -> Plan:
         """One policy call on the history ``window`` (B, N, Do) of ``tick`` (from :meth:`observe`): its plan."""
         if self.prepare is not None:
             self.prepare(window, tick)
-        start = tick + min(self.delay, self.H - 1) if self.mode == "queue" else tick
+        start = tick + self._offset if self.mode == "queue" else tick
         return Plan(start, self._run(window, tick, schedule))
 
     def _run(self, window: np.ndarray, tick: int, schedule: ActionSchedule | None) -> np.ndarray:
@@ -242,8 +242,7 @@ class Chunker:
         self.sampler.history.set(torch.as_tensor(np.repeat(window, n, axis=0) if n > 1 else window,
                                                  dtype=torch.float32))
         if self.mode == "queue":  # the first plan (tick 0, schedule None) starts at its observation's tick
-            offset = 0 if schedule is None else min(self.delay, self.H - 1)
-            return self.sampler.step_chunk(None, offset=offset).numpy()
+            return self.sampler.step_chunk(None, offset=0 if schedule is None else self._offset).numpy()
         if self.mode == "rtc":
             B, D = window.shape[0], self.sampler.D
             if schedule is None:  # the first plan: nothing committed
