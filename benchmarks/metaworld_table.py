@@ -16,21 +16,30 @@ rerun until the table is complete.
 Usage::
 
     python benchmarks/metaworld_table.py --steps 3000 --evals 10 --episodes 50 --threads 2
+    # two processes, one per method, on a 2-core machine (collect first, so they do not both collect):
+    python benchmarks/metaworld_table.py --collect-only
+    python benchmarks/metaworld_table.py --methods radp --threads 1 &
+    python benchmarks/metaworld_table.py --methods dp --threads 1
     python benchmarks/metaworld_table.py --tasks button-press-v3 --steps 20 --evals 2 --episodes 2   # a smoke run
+    # Table III: RA-DP at mix ratios 0.0 ... 1.0 on three easy tasks, two training seeds (same budget)
+    python benchmarks/metaworld_table.py --tasks button-press-v3 drawer-open-v3 reach-v3 \\
+        --mix-ratios 0 0.2 0.4 0.6 0.8 1.0 --train-seeds 0 1
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from radp_bench.evaluate import RunConfig, run_episodes, summarize
+from radp_bench.evaluate import RunConfig, run_episodes, summarize, wilson
 from radp_core import Policy
 
 #: MetaWorld's 50 tasks by difficulty (Seo et al. 2022, as listed by Ze et al. 2024, 3D Diffusion Policy)
@@ -51,58 +60,192 @@ def _radp(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "radp_bench.cli", *args], check=True)
 
 
-def run_one(name: str, method: str, a: argparse.Namespace) -> dict:
-    out_json = a.data_out / f"{name}_{method}.json"
-    if out_json.exists():
-        print(f"[skip] {out_json} exists", flush=True)
-        return json.loads(out_json.read_text())
-    work = a.runs / name
-    demos = work / "demos.zarr"
+def collect(name: str, a: argparse.Namespace) -> Path:
+    """The task's demonstrations, collected once (``radp collect`` writes its dataset atomically)."""
+    demos = a.runs / name / "demos.zarr"
     if not demos.exists():
         _radp("collect", "--task", f"mw-{name}", "--out", str(demos), "--n-episodes", str(a.demos),
               "--episode-len", str(a.episode_len), "--seed", "0")
-    run = work / method
+    return demos
+
+
+def _train_seconds(run: Path) -> float:
+    """Wall time of the training, summed over resumed segments (metrics.csv restarts its clock per segment)."""
+    total, last = 0.0, 0.0
+    with open(run / "metrics.csv") as f:
+        for row in csv.DictReader(f):
+            t = float(row["seconds"])
+            if t < last:
+                total += last
+            last = t
+    return total + last
+
+
+#: the paper's Table I (state observations, 10 demos, %): group means over its 50 tasks
+PAPER_TABLE1 = {"easy": (78.9, 91.0), "medium": (50.6, 50.6), "hard": (68.2, 75.8), "very hard": (55.1, 47.0)}
+#: the paper's Table III (easy tasks, %): RA-DP success by mix ratio
+PAPER_TABLE3 = {0.0: 21.9, 0.2: 56.6, 0.4: 58.6, 0.6: 66.3, 0.8: 62.6, 1.0: 65.4}
+
+#: the training defaults (TrainConfig): the Table I RA-DP run is also Table III's point (0.6, seed 0)
+DEFAULT_MIX, DEFAULT_SEED = 0.6, 0
+
+
+def label(method: str, mix: float = DEFAULT_MIX, seed: int = DEFAULT_SEED) -> str:
+    """Run name: ``radp`` / ``dp`` at the defaults, else ``radp-mix0.2-seed1`` (Table III)."""
+    if method == "dp" or (abs(mix - DEFAULT_MIX) < 1e-9 and seed == DEFAULT_SEED):
+        return method if seed == DEFAULT_SEED else f"{method}-seed{seed}"
+    return f"{method}-mix{mix:.1f}-seed{seed}"
+
+
+def run_one(name: str, method: str, a: argparse.Namespace, mix: float = DEFAULT_MIX,
+            seed: int = DEFAULT_SEED) -> dict:
+    tag = label(method, mix, seed)
+    out_json = a.data_out / f"{name}_{tag}.json"
+    if out_json.exists():
+        print(f"[skip] {out_json} exists", flush=True)
+        return json.loads(out_json.read_text())
+    demos = collect(name, a)
+    run = a.runs / name / tag
     every = max(a.steps // a.evals, 1)
     final = run / "snapshots" / f"step_{a.steps:06d}"
     if not final.exists():
         resume = ["--resume"] if (run / "train_state" / "state.safetensors").is_file() else []
         _radp("train", "--task", f"mw-{name}", "--data", str(demos), "--method", method, "--out", str(run),
-              "--steps", str(a.steps), "--snapshot-every", str(every), "--threads", str(a.threads), *resume)
+              "--steps", str(a.steps), "--batch-size", str(a.batch_size), "--snapshot-every", str(every),
+              "--threads", str(a.threads), "--seed", str(seed),
+              *(["--mix-ratio", str(mix)] if method == "radp" else []), *resume)
+    t0 = time.perf_counter()
     seeds = list(range(10_000, 10_000 + a.episodes))
     evals = []
     for snap in sorted((run / "snapshots").iterdir()):
         policy = Policy.from_pretrained(snap)
         s = summarize(run_episodes("radp-unguided" if method == "radp" else "dp", policy, seeds,
-                                   RunConfig(batch=min(a.episodes, 25), reference=False, arm_check=False),
+                                   RunConfig(batch=min(a.episodes, 50), reference=False, arm_check=False),
                                    task=f"mw-{name}"))
         evals.append({"step": int(snap.name.split("_")[1]), "success": s["success"], "ci95": s["success_ci95"]})
         print(f"[eval] {name} {method} {snap.name}: {s['success']:.2f}", flush=True)
     top5 = sorted((e["success"] for e in evals), reverse=True)[:5]
-    res = {"task": name, "method": method, "demos": a.demos, "steps": a.steps, "episodes": a.episodes,
-           "evals": evals, "top5_mean": float(np.mean(top5)), "final": evals[-1]["success"]}
+    res = {"task": name, "method": method, "mix_ratio": mix if method == "radp" else None, "train_seed": seed,
+           "demos": a.demos, "steps": a.steps, "batch_size": a.batch_size,
+           "episodes": a.episodes, "evals": evals, "top5_mean": float(np.mean(top5)), "final": evals[-1]["success"],
+           "train_seconds": round(_train_seconds(run), 1), "eval_seconds": round(time.perf_counter() - t0, 1),
+           "threads": a.threads}
     a.data_out.mkdir(parents=True, exist_ok=True)
     out_json.write_text(json.dumps(res, indent=1) + "\n")
     return res
 
 
+def _mix(r: dict) -> float:
+    m = r.get("mix_ratio")
+    return DEFAULT_MIX if m is None else float(m)
+
+
+def _load(data: Path) -> dict[tuple[str, str], dict]:
+    return {(r["task"], label(r["method"], _mix(r), r.get("train_seed", DEFAULT_SEED))): r
+            for r in (json.loads(f.read_text()) for f in sorted(data.glob("*.json")))}
+
+
+def report(data: Path, plot: Path | None) -> None:
+    """Print the markdown tables of docs/results.md from the JSON files in ``data`` (and plot Table III)."""
+    runs = _load(data)
+    group_of = {t: g for g, ts in TABLE.items() for t in ts}
+    print("| group | task | RA-DP best-5 mean | RA-DP final | DP best-5 mean | DP final | train min (RA-DP / DP) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    per_group: dict[str, list[tuple[dict, dict]]] = {g: [] for g in TABLE}
+    for task, g in group_of.items():
+        r, d = runs.get((task, "radp")), runs.get((task, "dp"))
+        if r is None or d is None:
+            continue
+        per_group[g].append((r, d))
+        print(f"| {g} | {task} | {100 * r['top5_mean']:.0f} % | {100 * r['final']:.0f} % | "
+              f"{100 * d['top5_mean']:.0f} % | {100 * d['final']:.0f} % | "
+              f"{r.get('train_seconds', 0) / 60:.0f} / {d.get('train_seconds', 0) / 60:.0f} |")
+    print()
+    print("| group | tasks run | RA-DP best-5 / final | DP best-5 / final | paper RA-DP / DP (all the group's tasks) |")
+    print("| --- | --- | --- | --- | --- |")
+    for g, pairs in per_group.items():
+        if not pairs:
+            continue
+        m = {k: 100 * np.mean([(r if k[0] == "r" else d)[k[1:]] for r, d in pairs])
+             for k in ("rtop5_mean", "rfinal", "dtop5_mean", "dfinal")}
+        print(f"| {g} | {len(pairs)} | {m['rtop5_mean']:.1f} / {m['rfinal']:.1f} % | {m['dtop5_mean']:.1f} / "
+              f"{m['dfinal']:.1f} % | {PAPER_TABLE1[g][1]} / {PAPER_TABLE1[g][0]} % |")
+    easy = [(t, r) for (t, _), r in runs.items() if t in TABLE["easy"] and r["method"] == "radp"]
+    has_study = any(tag.startswith("radp-mix") for _, tag in runs)
+    rows = []
+    for mix in sorted({_mix(r) for _, r in easy}) if has_study else []:
+        sel = [r for _, r in easy if abs(_mix(r) - mix) < 1e-9]
+        if not sel:
+            continue
+        k = sum(round(r["final"] * r["episodes"]) for r in sel)
+        n = sum(r["episodes"] for r in sel)
+        top5 = [r["top5_mean"] for r in sel]
+        rows.append((mix, len(sel), np.mean(top5), np.std(top5), k / n, wilson(k, n)))
+    if rows:
+        print()
+        print("| mix ratio | runs (tasks x seeds) | best-5 mean (sd over runs) | final, pooled | 95 % CI | paper |")
+        print("| --- | --- | --- | --- | --- | --- |")
+        for mix, nr, m, sd, f, (lo, hi) in rows:
+            print(f"| {mix:.1f} | {nr} | {100 * m:.1f} % ({100 * sd:.1f}) | {100 * f:.1f} % | "
+                  f"{100 * lo:.0f}-{100 * hi:.0f} % | {PAPER_TABLE3.get(round(mix, 1), float('nan'))} % |")
+        if plot is not None:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+
+            x = [r[0] for r in rows]
+            fig, ax = plt.subplots(figsize=(5, 3.2))
+            ax.errorbar(x, [100 * r[4] for r in rows], yerr=[[100 * (r[4] - r[5][0]) for r in rows],
+                        [100 * (r[5][1] - r[4]) for r in rows]], marker="o", capsize=3, label="final (95 % CI)")
+            ax.plot(x, [100 * r[2] for r in rows], marker="s", label="best-5 mean")
+            ax.plot(list(PAPER_TABLE3), list(PAPER_TABLE3.values()), "k--", marker="x", label="paper, Table III")
+            ax.set(xlabel="mix ratio (share of independent per-action levels)", ylabel="success (%)",
+                   title="RA-DP on easy MetaWorld tasks", ylim=(0, 100))
+            ax.legend(fontsize=8)
+            fig.tight_layout()
+            plot.parent.mkdir(parents=True, exist_ok=True)
+            fig.savefig(plot, dpi=120)
+            print(f"wrote {plot}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--tasks", nargs="+", default=[t for ts in TABLE.values() for t in ts])
+    ap.add_argument("--tasks", nargs="+", default=[t for ts in zip(*TABLE.values(), strict=True) for t in ts],
+                    help="default: the 12 tasks of TABLE, one group after another in turn")
     ap.add_argument("--methods", nargs="+", default=["radp", "dp"], choices=["radp", "dp"])
     ap.add_argument("--demos", type=int, default=10)
     ap.add_argument("--episode-len", type=int, default=200)
     ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--batch-size", type=int, default=256)
     ap.add_argument("--evals", type=int, default=10, help="periodic evaluations per run")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--runs", type=Path, default=Path("runs/metaworld"))
     ap.add_argument("--data-out", type=Path, default=Path("docs/data/metaworld"))
+    ap.add_argument("--collect-only", action="store_true", help="only collect every task's demonstrations")
+    ap.add_argument("--mix-ratios", nargs="+", type=float, default=None,
+                    help="Table III: train RA-DP at each ratio (and each --train-seeds) instead of --methods")
+    ap.add_argument("--train-seeds", nargs="+", type=int, default=[DEFAULT_SEED])
+    ap.add_argument("--report", action="store_true", help="print the tables of docs/results.md from --data-out")
+    ap.add_argument("--plot", type=Path, default=None, help="with --report: the Table III plot")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    for name in a.tasks:
-        for method in a.methods:
-            r = run_one(name, method, a)
-            print(f"[done] {name} {method}: top-5 mean {r['top5_mean']:.2f}, final {r['final']:.2f}", flush=True)
+    if a.report:
+        report(a.data_out, a.plot)
+        return
+    if a.collect_only:
+        for name in a.tasks:
+            print(f"[demos] {collect(name, a)}", flush=True)
+        return
+    if a.mix_ratios is not None:
+        runs = [(name, "radp", mix, seed) for name in a.tasks for seed in a.train_seeds for mix in a.mix_ratios]
+    else:
+        runs = [(name, m, DEFAULT_MIX, seed) for name in a.tasks for m in a.methods for seed in a.train_seeds]
+    for name, method, mix, seed in runs:
+        r = run_one(name, method, a, mix, seed)
+        print(f"[done] {name} {label(method, mix, seed)}: top-5 mean {r['top5_mean']:.2f}, final {r['final']:.2f}",
+              flush=True)
 
 
 if __name__ == "__main__":

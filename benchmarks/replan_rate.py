@@ -13,9 +13,13 @@ Measures (median and p95 over many calls after warm-up, batch 1, interleaved in 
 Replanning frequencies (paper Sec. III-C): RA-DP ``1 / (dp + da)``, DP ``1 / (H dp + Ha da)`` with ``dp`` the
 measured policy compute (RA-DP tick; DP replan / H) and ``Ha`` the action horizon.
 
+With ``--task`` another task's environment (e.g. a MetaWorld checkpoint, ``--task mw-button-press-v3``) gives the
+observation and ``env_step``; the guided measurements need the reach task's obstacle and are skipped there.
+
 Usage::
 
     python benchmarks/replan_rate.py --json out.json [--checkpoint checkpoints/reach-v3-radp] [--threads 2]
+    python benchmarks/replan_rate.py --checkpoint runs/metaworld/button-press-v3/radp/policy --task mw-button-press-v3
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 from _timing import median_p95, timer
 
@@ -51,6 +56,7 @@ def main() -> None:
     ap.add_argument("--action-horizon", type=int, default=8)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--json", default=None, help="write the figures to this file")
+    ap.add_argument("--task", default="reach-v3", help="the task whose environment gives obs and env_step")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -60,11 +66,13 @@ def main() -> None:
     cfg = policy.config
     H, D, Ha = cfg.horizon, cfg.action_dim, args.action_horizon
     from radp_bench.envs import ReachObstacleEnv
+    from radp_bench.task import get_task
 
-    env = ReachObstacleEnv("static")
+    guided = args.task == "reach-v3"
+    env = ReachObstacleEnv("static") if guided else get_task(args.task).make_env("none")
     obs_np, info = env.reset(seed=0)
     obs = torch.tensor(obs_np, dtype=torch.float32).unsqueeze(0)
-    ob = info["obstacle"]
+    ob = info.get("obstacle")
 
     def make_guide():
         g = Repel(Spheres(torch.tensor(ob["center"]).view(1, 3).float(), torch.tensor([ob["radius"]]).float()),
@@ -86,13 +94,13 @@ def main() -> None:
 
     radp = QueueSampler(policy, seed=0)
     radp.reset(obs)
-    radp_g = QueueSampler(policy, guide=make_guide(), seed=0)
+    radp_g = QueueSampler(policy, guide=make_guide() if guided else None, seed=0)
     radp_g.reset(obs)
     dp = DiffusionPolicySampler(policy, action_horizon=Ha, seed=0)
     dp.reset(obs)
-    dp_g = DiffusionPolicySampler(policy, guide=make_guide(), action_horizon=Ha, seed=0)
+    dp_g = DiffusionPolicySampler(policy, guide=make_guide() if guided else None, action_horizon=Ha, seed=0)
     dp_g.reset(obs)
-    env_action = env.tcp
+    env_action = env.tcp if guided else np.zeros(env.action_space.shape, np.float32)
 
     def env_step():
         nonlocal obs_np
@@ -109,6 +117,9 @@ def main() -> None:
         "guided_dp_replan_ms": dp_g.plan,
         "env_step_ms": env_step,
     }
+    if not guided:
+        for k in ("radp_guided_tick_ms", "guided_dp_replan_ms"):
+            del measures[k]
     samples: dict[str, list[float]] = {k: [] for k in measures}
     for fn in measures.values():
         timer(fn, args.warmup)
@@ -122,30 +133,34 @@ def main() -> None:
     res["rf_radp_hz"] = 1e3 / (res["radp_tick_ms"] + da)
     res["rf_dp_hz"] = 1e3 / (res["dp_replan_ms"] + Ha * da)
     res["rf_ratio"] = res["rf_radp_hz"] / res["rf_dp_hz"]
-    res["rf_radp_guided_hz"] = 1e3 / (res["radp_guided_tick_ms"] + da)
-    res["rf_guided_dp_hz"] = 1e3 / (res["guided_dp_replan_ms"] + Ha * da)
-    res["rf_guided_ratio"] = res["rf_radp_guided_hz"] / res["rf_guided_dp_hz"]
-    res["guided_correction_applied"] = radp_g.stats.guided > 0
-    res.update(H=H, Ha=Ha, threads=torch.get_num_threads(), checkpoint=str(args.checkpoint),
+    if guided:
+        res["rf_radp_guided_hz"] = 1e3 / (res["radp_guided_tick_ms"] + da)
+        res["rf_guided_dp_hz"] = 1e3 / (res["guided_dp_replan_ms"] + Ha * da)
+        res["rf_guided_ratio"] = res["rf_radp_guided_hz"] / res["rf_guided_dp_hz"]
+        res["guided_correction_applied"] = radp_g.stats.guided > 0
+    res.update(H=H, Ha=Ha, threads=torch.get_num_threads(), checkpoint=str(args.checkpoint), task=args.task,
                params=sum(p.numel() for p in policy.model.parameters()))
 
     targets = {
         "rf_ratio >= 0.9*H": res["rf_ratio"] >= 0.9 * H,
         "radp_tick <= 1.05*net_fwd": res["radp_tick_ms"] <= 1.05 * res["net_fwd_ms"],
-        "radp_guided_tick <= 1.10*net_fwd_bwd": res["radp_guided_tick_ms"] <= 1.10 * res["net_fwd_bwd_ms"],
     }
+    if guided:
+        targets["radp_guided_tick <= 1.10*net_fwd_bwd"] = res["radp_guided_tick_ms"] <= 1.10 * res["net_fwd_bwd_ms"]
     res["targets_met"] = targets
     print(f"{'measure':<22}{'median ms':>11}{'p95 ms':>10}")
     for k in measures:
         print(f"{k[:-3]:<22}{res[k]:>11.3f}{res[k.replace('_ms', '_p95_ms')]:>10.3f}")
     print(f"RA-DP RF {res['rf_radp_hz']:.1f} Hz, DP RF {res['rf_dp_hz']:.1f} Hz, ratio {res['rf_ratio']:.2f} "
-          f"(target >= {0.9 * H:.1f}); guided: {res['rf_radp_guided_hz']:.1f} vs {res['rf_guided_dp_hz']:.1f} Hz "
-          f"(ratio {res['rf_guided_ratio']:.2f})")
-    print(f"tick/fwd {res['radp_tick_ms'] / res['net_fwd_ms']:.3f} (target <= 1.05); guided tick/fwd+bwd "
-          f"{res['radp_guided_tick_ms'] / res['net_fwd_bwd_ms']:.3f} (target <= 1.10)")
+          f"(target >= {0.9 * H:.1f}); tick/fwd {res['radp_tick_ms'] / res['net_fwd_ms']:.3f} (target <= 1.05)")
+    if guided:
+        print(f"guided: {res['rf_radp_guided_hz']:.1f} vs {res['rf_guided_dp_hz']:.1f} Hz (ratio "
+              f"{res['rf_guided_ratio']:.2f}); guided tick/fwd+bwd "
+              f"{res['radp_guided_tick_ms'] / res['net_fwd_bwd_ms']:.3f} (target <= 1.10)")
     for name, ok in targets.items():
         print(f"  {'PASS' if ok else 'MISS'} {name}")
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
 
 
