@@ -24,6 +24,7 @@ from radp_bench.task import Task, TaskEnv, get_task
 from radp_core import Policy, SamplerName, make_sampler
 from radp_core.atomic import write_text
 from radp_core.guidance import GradientMode
+from radp_core.queue import check_candidates
 from radp_core.realtime import Chunker, LatencyController
 from radp_guide import GuidanceStepConfig, MatchPrefix
 
@@ -83,7 +84,8 @@ class RunConfig:
         batch: environments in lock-step; arm_check: count arm collisions (fcl); record: keep trajectories.
         reference: also run the expert obstacle-free on the same seeds, for path-length and jerk ratios.
         max_action_change: the samplers' slew-rate limit of the executed action (m per tick; None: off).
-        candidates: RA-DP queues per environment with cost-based selection (1: the paper's sampler).
+        candidates: RA-DP queues per environment with cost-based selection (1: the paper's sampler);
+            switch_margin, resample: commitment and resampling among them (:class:`~radp_core.QueueSampler`).
         latency: None (the simulator waits for the policy), an int d >= 0 (every policy call takes d control
             periods while the world runs on; :mod:`radp_core.realtime`) or ``"measured"`` (d from each call's wall
             time); rtc_weight: weight of the prefix-matching term of ``guided-dp-rtc``.
@@ -102,6 +104,8 @@ class RunConfig:
     reference: bool = True
     max_action_change: float | None = None
     candidates: int = 1
+    switch_margin: float = 0.0
+    resample: float | None = None
     latency: int | str | None = None
     rtc_weight: float = 1.0
 
@@ -117,8 +121,7 @@ class RunConfig:
         mc = self.max_action_change
         if mc is not None and not (math.isfinite(mc) and mc > 0):
             raise ValueError(f"max_action_change must be None or a finite number > 0 m per tick, got {mc}")
-        if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 1:
-            raise ValueError(f"candidates must be an int >= 1 (RA-DP queues per environment), got {self.candidates!r}")
+        check_candidates(self.candidates, self.switch_margin, self.resample)
 
 
 def check_latency(latency):
@@ -239,7 +242,8 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
             term = cfg.rtc_weight * prefix if term is None else term + cfg.rtc_weight * prefix
         sampler = make_sampler(method.sampler(True), policy, guide=term, step=step, seed=cfg.sampler_seed,
                                gradient=cfg.gradient, max_action_change=cfg.max_action_change,
-                               candidates=cfg.candidates if method.checkpoint == "radp" else 1)
+                               **(dict(candidates=cfg.candidates, switch_margin=cfg.switch_margin,
+                                       resample=cfg.resample) if method.checkpoint == "radp" else {}))
         controller.inner = _controller(method, sampler, policy, envs, cfg, prefix)
         return guide
 
@@ -370,6 +374,11 @@ class EvalConfig:
     """joint-space tasks: steps ahead the guide sees moving spheres (the arm's lag behind its command)"""
     candidates: int = 1
     """RA-DP queues per environment, executing the one the guide charges least (1: the paper's sampler)"""
+    switch_margin: float = 0.0
+    """with --candidates: keep executing a queue until another's cost is below (1 - m) times its own"""
+    resample: float | None = None
+    """with --candidates: replace a queue charged this many times the executed one's cost by a renoised copy of
+    the executed plan (None: queues stay independent)"""
     latency: str = "none"
     """none (the simulator waits for the policy), N (every policy call takes N control steps while the world runs
     on) or measured (N from each call's wall time); see radp_core.realtime"""
@@ -433,10 +442,10 @@ class EvalConfig:
             if self.tune_metric not in ("success", "strict_success"):
                 raise ValueError(f"--tune-metric must be success or strict_success, got {self.tune_metric!r}")
         try:  # the run options every method shares, validated where they are defined
-            RunConfig(max_action_change=self.max_action_change, candidates=self.candidates, max_norm=self.max_norm,
-                      latency=self.run_latency, rtc_weight=self.rtc_weight)
+            self.run_config()
         except ValueError as e:
-            raise ValueError(f"--max-action-change/--candidates/--max-norm/--latency/--rtc-weight: {e}") from None
+            raise ValueError(f"--max-action-change/--candidates/--switch-margin/--resample/--max-norm/--latency/"
+                             f"--rtc-weight: {e}") from None
         if Method.GUIDED_DP_RTC in self.methods and self.run_latency is None:
             raise ValueError("--methods guided-dp-rtc needs --latency N or measured (without a delay it is guided-dp)")
         if self.gradient not in ("network", "x0"):
@@ -450,6 +459,13 @@ class EvalConfig:
             if m.checkpoint is not None:
                 path = self.radp_checkpoint if m.checkpoint == "radp" else self.dp_checkpoint
                 Policy.read_config(path)  # a missing or broken checkpoint fails now, before any episode
+
+    def run_config(self, **kw) -> RunConfig:
+        """The RunConfig of one evaluation cell: the run options of this config plus ``kw`` (obstacle, guide, ...)."""
+        return RunConfig(obstacle_speed=self.obstacle_speed, batch=self.batch, max_norm=self.max_norm,
+                         gradient=self.gradient, latency=self.run_latency, rtc_weight=self.rtc_weight,
+                         max_action_change=self.max_action_change, candidates=self.candidates,
+                         switch_margin=self.switch_margin, resample=self.resample, **kw)
 
     @property
     def run_latency(self) -> int | str | None:
@@ -494,12 +510,9 @@ def run_eval(cfg: EvalConfig) -> dict:
                 for form in cfg.tune_forms:
                     for eta in cfg.tune_etas:
                         spec = GuideSpec(kind=kind, form=form, level_weight=cfg.level_weight, **arm)
-                        s = [summarize(run_episodes(m, policies[m], val_seeds, RunConfig(
-                            obstacle=o, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
-                            arm_check=cfg.tune_metric == "strict_success", reference=False, max_norm=cfg.max_norm,
-                            gradient=cfg.gradient, latency=cfg.run_latency, rtc_weight=cfg.rtc_weight,
-                            max_action_change=cfg.max_action_change, candidates=cfg.candidates), task))[cfg.tune_metric]
-                            for o in cfg.tune_obstacles]
+                        s = [summarize(run_episodes(m, policies[m], val_seeds, cfg.run_config(
+                            obstacle=o, guide=spec, eta=eta, arm_check=cfg.tune_metric == "strict_success",
+                            reference=False), task))[cfg.tune_metric] for o in cfg.tune_obstacles]
                         grid.append({"guide": kind.value, "form": form.value, "eta": eta, "scores": s})
                         print(f"[tune] {m.value} {kind.value} {form.value} eta={eta}: "
                               f"{' '.join(f'{o} {v:.2f}' for o, v in zip(cfg.tune_obstacles, s, strict=True))}",
@@ -517,6 +530,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     summary: dict = {"task": cfg.task, "test_seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
                      "obstacle_speed": cfg.obstacle_speed, "level_weight": cfg.level_weight.value,
                      "max_action_change": cfg.max_action_change, "candidates": cfg.candidates,
+                     "switch_margin": cfg.switch_margin, "resample": cfg.resample,
                      "max_norm": cfg.max_norm, "gradient": cfg.gradient, "latency": cfg.latency,
                      "rtc_weight": cfg.rtc_weight,
                      "settings": {m.value: _setting_json(*settings[m]) for m in cfg.methods}, "tuning": tuning,
@@ -525,10 +539,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     for m in cfg.methods:
         spec, eta = settings[m]
         for kind in cfg.obstacles:
-            rs = run_episodes(m, policies[m], test_seeds, RunConfig(
-                obstacle=kind, obstacle_speed=cfg.obstacle_speed, guide=spec, eta=eta, batch=cfg.batch,
-                max_norm=cfg.max_norm, gradient=cfg.gradient, latency=cfg.run_latency, rtc_weight=cfg.rtc_weight,
-                max_action_change=cfg.max_action_change, candidates=cfg.candidates), task)
+            rs = run_episodes(m, policies[m], test_seeds, cfg.run_config(obstacle=kind, guide=spec, eta=eta), task)
             s = summary["results"][f"{m.value}/{kind}"] = summarize(rs)
             print(f"[test] {m.value:<14}{kind:<9} strict {s['strict_success']:.2f} "
                   f"[{s['strict_success_ci95'][0]:.2f}, {s['strict_success_ci95'][1]:.2f}] (tcp "

@@ -22,6 +22,8 @@ covers the blocked ones.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from radp_core.guidance import GradientMode, Guide, _takes_levels
@@ -30,7 +32,7 @@ from radp_core.policy import Policy
 from radp_core.sampling import SamplerBase
 from radp_guide.step import GuidanceStepConfig
 
-__all__ = ["QueueSampler"]
+__all__ = ["QueueSampler", "check_candidates"]
 
 
 class QueueSampler(SamplerBase):
@@ -45,6 +47,13 @@ class QueueSampler(SamplerBase):
             guide, each tick executes the first action of the queue whose plan the guide charges least (cost-based
             selection: the queues explore different ways around an obstacle). The guide is evaluated per
             candidate (wrapped in :class:`radp_guide.algebra.Tiled` when it is a Term). n = 1 is the paper's sampler.
+        switch_margin: m in [0, 1), candidates > 1 only: commitment. The executed candidate is kept until another
+            one's cost is below (1 - m) times its own (0: the cheapest plan at every tick).
+        resample: r >= 1 or None, candidates > 1 only: a candidate whose cost exceeds r times the executed one's
+            (and 1e-6) is replaced by a copy of the executed plan noised afresh to the queue's levels
+            (``NoiseSchedule.add_noise`` of the clean estimate this tick implies; the slots at level K new
+            noise): the losing queues restart from the winner, near it but not on it (None: queues stay
+            independent).
         stride: s, actions made clean and executed per call, dividing H (1: the paper's sampler; see the module
             docstring).
         cache_levels: compute what the network derives from the queue's levels alone (the step embeddings and
@@ -62,15 +71,18 @@ class QueueSampler(SamplerBase):
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
                  seed: int = 0, gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None,
                  max_action_change: float | None = None, candidates: int = 1, stride: int = 1,
-                 cache_levels: bool = True, jit: bool = False):
-        if isinstance(candidates, bool) or not isinstance(candidates, int) or candidates < 1:
-            raise ValueError(f"candidates must be an int >= 1 (queues per environment), got {candidates!r}")
+                 cache_levels: bool = True, jit: bool = False, switch_margin: float = 0.0,
+                 resample: float | None = None):
+        check_candidates(candidates, switch_margin, resample)
         _check_stride(stride, policy.config.horizon)
         if candidates > 1 and guide is not None:
             guide = _tile(guide, candidates)
         super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits,
                          max_action_change=max_action_change)
         self.candidates = candidates
+        self.switch_margin = float(switch_margin)
+        self.resample = None if resample is None else float(resample)
+        self.resampled = 0  # candidate queues replaced by a copy of the executed one since construction
         self.stride = stride
         self.cache_levels = bool(cache_levels)
         if jit and not cache_levels:
@@ -96,6 +108,7 @@ class QueueSampler(SamplerBase):
         if self.candidates > 1:
             obs = obs.repeat_interleave(self.candidates, dim=0)
         obs = self._start(obs)
+        self.chosen = None
         B, H, D, s = obs.shape[0], self.H, self.D, self.stride
         gap = s * self.tau  # the level step of one call
         noise = self.policy.noise
@@ -147,24 +160,68 @@ class QueueSampler(SamplerBase):
         out = self.denoiser.step(self.queue, self.levels, self.history.value, self._c0, self._c1, self.guidance,
                                  self._features)
         new = out.x_prev
-        if offset:  # slots beyond the clean block: the clean estimate this step implies
-            est = self.policy.noise.implied_x0(self.queue, out.x0, new, self.levels, self.levels - s * self.tau)
-            est = torch.where((torch.arange(self.H) < s).view(1, -1, 1), new, est)
-        else:
-            est = new
+        implied = None
+        if offset or self.resample is not None:  # the clean estimate this step implies for every slot
+            implied = self.policy.noise.implied_x0(self.queue, out.x0, new, self.levels,
+                                                   self.levels - s * self.tau)
+            implied = torch.where((torch.arange(self.H) < s).view(1, -1, 1), new, implied)
+        est = implied if offset else new
         hi = min(offset + s, self.H)
+        queue = torch.cat([new[:, s:], self._noise(new.shape[0], s, self.D)], dim=1)
         if n == 1:
             head = est[:, offset:hi]
         else:
             B = new.shape[0] // n
             cost = self.stats.last_cost
-            pick = (cost.view(B, n).argmin(dim=1) if cost is not None and cost.shape == (B * n,)
-                    else torch.zeros(B, dtype=torch.long))
+            valid = cost is not None and cost.shape == (B * n,)
+            pick = self._select(cost.view(B, n)) if valid else torch.zeros(B, dtype=torch.long)
             self.chosen = pick
             head = est.view(B, n, *new.shape[1:])[torch.arange(B), pick, offset:hi]
+            if valid and self.resample is not None:
+                queue = self._resample(queue, implied, cost.view(B, n), pick)
         actions = torch.stack([self.output.emit(head[:, i]) for i in range(hi - offset)], dim=1)
-        self.queue = torch.cat([new[:, s:], self._noise(new.shape[0], s, self.D)], dim=1)
+        self.queue = queue
         return actions
+
+    def _select(self, cost: torch.Tensor) -> torch.Tensor:
+        """(B, n) candidate costs -> (B,) the candidate to execute (cheapest, with the commitment margin)."""
+        best = cost.argmin(dim=1)
+        if self.chosen is None or self.switch_margin == 0.0 or self.chosen.shape != best.shape:
+            return best
+        rows = torch.arange(cost.shape[0])
+        keep = cost[rows, best] >= (1.0 - self.switch_margin) * cost[rows, self.chosen]
+        return torch.where(keep, self.chosen, best)
+
+    def _resample(self, queue: torch.Tensor, implied: torch.Tensor, cost: torch.Tensor,
+                  pick: torch.Tensor) -> torch.Tensor:
+        """Replace the candidates charged ``resample`` x more than the executed one by a renoised copy of it."""
+        B, n = cost.shape
+        rows = torch.arange(B)
+        worse = cost > self.resample * cost[rows, pick].unsqueeze(1) + 1e-6  # (B, n); never the executed one
+        if not bool(worse.any()):
+            return queue
+        s, H, D = self.stride, self.H, self.D
+        win = implied.view(B, n, H, D)[rows, pick]  # (B, H, D) the executed plan's clean estimate
+        x0 = torch.cat([win[:, s:], torch.zeros(B, s, D)], dim=1).repeat_interleave(n, dim=0)
+        copy = self.policy.noise.add_noise(x0, self.levels, self._noise(B * n, H, D))
+        copy[:, H - s :] = self._noise(B * n, s, D)
+        mask = worse.reshape(B * n, 1, 1)
+        self.resampled += int(worse.sum())
+        return torch.where(mask, copy.to(queue), queue)
+
+
+def check_candidates(candidates, switch_margin=0.0, resample=None) -> None:
+    """``ValueError`` unless candidates is an int >= 1, switch_margin in [0, 1) and resample None or >= 1 (and
+    the last two only with candidates > 1)."""
+    if isinstance(candidates, bool) or not isinstance(candidates, int) or candidates < 1:
+        raise ValueError(f"candidates must be an int >= 1 (queues per environment), got {candidates!r}")
+    if isinstance(switch_margin, bool) or not (isinstance(switch_margin, int | float) and 0 <= switch_margin < 1):
+        raise ValueError(f"switch_margin must be a number in [0, 1) (relative cost), got {switch_margin!r}")
+    if resample is not None and (isinstance(resample, bool) or not (
+            isinstance(resample, int | float) and math.isfinite(resample) and resample >= 1)):
+        raise ValueError(f"resample must be None or a finite cost ratio >= 1, got {resample!r}")
+    if candidates == 1 and (switch_margin or resample is not None):
+        raise ValueError("switch_margin and resample choose among candidate queues: they need candidates > 1")
 
 
 def _check_stride(stride, H: int) -> int:

@@ -144,3 +144,92 @@ def test_candidate_queues_execute_the_cheapest_plan():
         QueueSampler(p, candidates=0)
     with pytest.raises(ValueError, match="RA-DP queue sampler"):
         make_sampler("guided-dp", p, guide=guide, candidates=2)
+
+
+def _candidate_setup():
+    from conftest import tiny_policy
+
+    p = tiny_policy(action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    p.obs_normalizer.fit(torch.rand(50, 4))
+    p.action_normalizer.fit(torch.rand(50, 2) * 2 - 1)
+    return p, torch.full((3, 4), 0.5)
+
+
+def test_switch_margin_keeps_the_executed_candidate_until_another_is_clearly_cheaper():
+    from radp_core import QueueSampler
+
+    p, obs = _candidate_setup()
+
+    def guide(traj):  # costs close to each other: the cheapest candidate changes from tick to tick
+        return traj[:, :, 0].sum(1) + 100.0
+
+    free, sticky = (QueueSampler(p, guide=guide, seed=1, candidates=4, switch_margin=m) for m in (0.0, 0.5))
+    for s in (free, sticky):
+        s.reset(obs)
+    free_picks, sticky_picks = [], []
+    for _ in range(12):
+        free.step(obs)
+        sticky.step(obs)
+        c = sticky.stats.last_cost.view(3, 4)
+        prev = sticky_picks[-1] if sticky_picks else None
+        if prev is not None:  # switched only where the best was below half the executed one's cost
+            rows = torch.arange(3)
+            switched = sticky.chosen != prev
+            assert bool((c[rows, sticky.chosen][switched] < 0.5 * c[rows, prev][switched]).all())
+        free_picks.append(free.chosen.clone())
+        sticky_picks.append(sticky.chosen.clone())
+        assert torch.equal(free.chosen, free.stats.last_cost.view(3, 4).argmin(1))
+    n_free = sum(int((a != b).sum()) for a, b in zip(free_picks, free_picks[1:], strict=False))
+    n_sticky = sum(int((a != b).sum()) for a, b in zip(sticky_picks, sticky_picks[1:], strict=False))
+    assert n_free > 0 and n_sticky == 0  # costs within 2 % of each other never pass a 50 % margin
+    sticky.reset(obs)
+    assert sticky.chosen is None  # a new episode chooses afresh
+
+
+def test_resample_replaces_expensive_candidates_with_a_renoised_copy_of_the_executed_plan():
+    from radp_core import QueueSampler, make_sampler
+
+    p, obs = _candidate_setup()
+    n, H = 4, p.config.horizon
+
+    def guide(traj):  # candidate quality is the plan's mean x: a spread-out set where most lose by far
+        return (traj[:, :, 0].mean(1) + 1.0) ** 4
+
+    s = QueueSampler(p, guide=guide, seed=2, candidates=n, resample=1.5)
+    s.reset(obs)
+    before = s.queue.clone()
+    s.step(obs)
+    cost = s.stats.last_cost.view(3, n)
+    rows = torch.arange(3)
+    worse = cost > 1.5 * cost[rows, s.chosen].unsqueeze(1) + 1e-6
+    assert s.resampled == int(worse.sum()) > 0
+    q = s.queue.view(3, n, H, -1)
+    ref = QueueSampler(p, guide=guide, seed=2, candidates=n)  # the same ticks without resampling
+    ref.reset(obs)
+    torch.testing.assert_close(ref.queue, before)
+    ref.step(obs)
+    kept = ~worse
+    torch.testing.assert_close(q[kept], ref.queue.view(3, n, H, -1)[kept])  # the others are untouched
+    # the replacement itself: the executed plan's clean estimate, shifted by the stride, noised to the levels
+    implied = torch.randn(3 * n, H, 2)
+    cost = torch.tensor([[1.0, 5.0, 1.2, 9.0]] * 3)
+    pick = torch.zeros(3, dtype=torch.long)
+    s._noise = lambda *shape: torch.zeros(*shape)  # noise-free draw: the copy is sqrt(abar) * estimate
+    out = s._resample(before, implied, cost, pick)
+    abar = p.noise.alpha_bar[s.levels[0]].view(1, H, 1)
+    win = implied.view(3, n, H, 2)[:, 0]
+    want = (abar[:, :-1].sqrt() * win[:, 1:]).float()
+    o = out.view(3, n, H, 2)
+    for j, replaced in enumerate([False, True, False, True]):  # 5 and 9 > 1.5 x 1.0; 1.2 is not
+        if replaced:
+            torch.testing.assert_close(o[:, j, :-1], want)
+            assert torch.equal(o[:, j, -1], torch.zeros(3, 2))  # the slot at level K: fresh noise
+        else:
+            assert torch.equal(o[:, j], before.view(3, n, H, 2)[:, j])
+    for bad in ({"switch_margin": 1.0}, {"switch_margin": -0.1}, {"resample": 0.5}, {"resample": float("nan")}):
+        with pytest.raises(ValueError, match="switch_margin|resample"):
+            QueueSampler(p, candidates=2, **bad)
+    with pytest.raises(ValueError, match="need candidates > 1"):
+        QueueSampler(p, switch_margin=0.2)
+    with pytest.raises(ValueError, match="RA-DP queue sampler"):
+        make_sampler("guided-dp", p, guide=guide, resample=2.0)

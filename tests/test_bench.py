@@ -146,6 +146,11 @@ def test_eval_config_validates_before_any_work(tmp_path):
         EvalConfig(tune_etas=(1.0,), val_episodes=100, seed=50)
     with pytest.raises(ValueError, match="does not exist"):
         EvalConfig(radp_checkpoint=tmp_path / "nothing")
+    with pytest.raises(ValueError, match="--switch-margin.*need candidates > 1"):
+        EvalConfig(switch_margin=0.3)
+    with pytest.raises(ValueError, match="--resample"):
+        EvalConfig(candidates=4, resample=0.5)
+    assert EvalConfig(candidates=4, switch_margin=0.3, resample=2.0).run_config().resample == 2.0
     out = subprocess.run([sys.executable, "-m", "radp_bench.cli", "eval", "--obstacles", "static", "dynamc"],
                          capture_output=True, text=True)
     assert out.returncode != 0 and "--obstacles" in out.stderr
