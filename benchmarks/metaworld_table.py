@@ -15,7 +15,7 @@ rerun until the table is complete.
 
 Usage::
 
-    python benchmarks/metaworld_table.py --steps 3000 --evals 10 --episodes 50 --threads 2
+    python benchmarks/metaworld_table.py --threads 2    # the table's budget: 2000 steps at batch 64, 10 evaluations
     # two processes, one per method, on a 2-core machine (collect first, so they do not both collect):
     python benchmarks/metaworld_table.py --collect-only
     python benchmarks/metaworld_table.py --methods radp --threads 1 &
@@ -216,8 +216,8 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=["radp", "dp"], choices=["radp", "dp"])
     ap.add_argument("--demos", type=int, default=10)
     ap.add_argument("--episode-len", type=int, default=200)
-    ap.add_argument("--steps", type=int, default=3000)
-    ap.add_argument("--batch-size", type=int, default=256)
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--evals", type=int, default=10, help="periodic evaluations per run")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--threads", type=int, default=2)
