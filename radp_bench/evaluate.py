@@ -83,7 +83,8 @@ class RunConfig:
         gradient: guidance gradient mode; sampler_seed: the sampler's noise seed.
         batch: environments in lock-step; arm_check: count arm collisions (fcl); record: keep trajectories.
         reference: also run the expert obstacle-free on the same seeds, for path-length and jerk ratios.
-        max_action_change: the samplers' slew-rate limit of the executed action (m per tick; None: off).
+        max_action_change: the samplers' slew-rate limit of the executed action (m per tick; None: off);
+            max_action_accel: its second-order limit (m per tick^2; None: off).
         candidates: RA-DP queues per environment with cost-based selection (1: the paper's sampler);
             switch_margin, resample: commitment and resampling among them (:class:`~radp_core.QueueSampler`).
         latency: None (the simulator waits for the policy), an int d >= 0 (every policy call takes d control
@@ -103,6 +104,7 @@ class RunConfig:
     record: bool = False
     reference: bool = True
     max_action_change: float | None = None
+    max_action_accel: float | None = None
     candidates: int = 1
     switch_margin: float = 0.0
     resample: float | None = None
@@ -121,6 +123,9 @@ class RunConfig:
         mc = self.max_action_change
         if mc is not None and not (math.isfinite(mc) and mc > 0):
             raise ValueError(f"max_action_change must be None or a finite number > 0 m per tick, got {mc}")
+        ma = self.max_action_accel
+        if ma is not None and not (math.isfinite(ma) and ma > 0):
+            raise ValueError(f"max_action_accel must be None or a finite number > 0 m per tick^2, got {ma}")
         check_candidates(self.candidates, self.switch_margin, self.resample)
 
 
@@ -228,7 +233,8 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
     rtc = method is Method.GUIDED_DP_RTC
     if not guided and not rtc:
         sampler = make_sampler(method.sampler(False), policy, step=step, seed=cfg.sampler_seed,
-                               gradient=cfg.gradient, max_action_change=cfg.max_action_change)
+                               gradient=cfg.gradient, max_action_change=cfg.max_action_change,
+                               max_action_accel=cfg.max_action_accel)
         return rollout(task, envs, seeds, _controller(method, sampler, policy, envs, cfg), **opts)
     controller = _Deferred()
 
@@ -240,10 +246,11 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
             H, D = policy.config.horizon, policy.config.action_dim
             prefix = MatchPrefix(torch.zeros(len(envs), H, D), torch.zeros(H))
             term = cfg.rtc_weight * prefix if term is None else term + cfg.rtc_weight * prefix
+        radp_only = (dict(candidates=cfg.candidates, switch_margin=cfg.switch_margin, resample=cfg.resample)
+                     if method.checkpoint == "radp" else {})
         sampler = make_sampler(method.sampler(True), policy, guide=term, step=step, seed=cfg.sampler_seed,
                                gradient=cfg.gradient, max_action_change=cfg.max_action_change,
-                               **(dict(candidates=cfg.candidates, switch_margin=cfg.switch_margin,
-                                       resample=cfg.resample) if method.checkpoint == "radp" else {}))
+                               max_action_accel=cfg.max_action_accel, **radp_only)
         controller.inner = _controller(method, sampler, policy, envs, cfg, prefix)
         return guide
 
@@ -364,6 +371,8 @@ class EvalConfig:
     """the arm term's weight"""
     max_action_change: float | None = None
     """slew-rate limit of the executed action, metres per tick (None: off)"""
+    max_action_accel: float | None = None
+    """second-order limit of the executed action: the change of its change, metres per tick^2 (None: off)"""
     max_norm: float = 1.0
     """cap of one guidance step's norm, in normalised action units (the Polyak step's max_norm)"""
     gradient: GradientMode = "network"
@@ -444,8 +453,8 @@ class EvalConfig:
         try:  # the run options every method shares, validated where they are defined
             self.run_config()
         except ValueError as e:
-            raise ValueError(f"--max-action-change/--candidates/--switch-margin/--resample/--max-norm/--latency/"
-                             f"--rtc-weight: {e}") from None
+            raise ValueError(f"--max-action-change/--max-action-accel/--candidates/--switch-margin/--resample/"
+                             f"--max-norm/--latency/--rtc-weight: {e}") from None
         if Method.GUIDED_DP_RTC in self.methods and self.run_latency is None:
             raise ValueError("--methods guided-dp-rtc needs --latency N or measured (without a delay it is guided-dp)")
         if self.gradient not in ("network", "x0"):
@@ -464,7 +473,8 @@ class EvalConfig:
         """The RunConfig of one evaluation cell: the run options of this config plus ``kw`` (obstacle, guide, ...)."""
         return RunConfig(obstacle_speed=self.obstacle_speed, batch=self.batch, max_norm=self.max_norm,
                          gradient=self.gradient, latency=self.run_latency, rtc_weight=self.rtc_weight,
-                         max_action_change=self.max_action_change, candidates=self.candidates,
+                         max_action_change=self.max_action_change, max_action_accel=self.max_action_accel,
+                         candidates=self.candidates,
                          switch_margin=self.switch_margin, resample=self.resample, **kw)
 
     @property
@@ -529,7 +539,8 @@ def run_eval(cfg: EvalConfig) -> dict:
     test_seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
     summary: dict = {"task": cfg.task, "test_seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
                      "obstacle_speed": cfg.obstacle_speed, "level_weight": cfg.level_weight.value,
-                     "max_action_change": cfg.max_action_change, "candidates": cfg.candidates,
+                     "max_action_change": cfg.max_action_change, "max_action_accel": cfg.max_action_accel,
+                     "candidates": cfg.candidates,
                      "switch_margin": cfg.switch_margin, "resample": cfg.resample,
                      "max_norm": cfg.max_norm, "gradient": cfg.gradient, "latency": cfg.latency,
                      "rtc_weight": cfg.rtc_weight,

@@ -18,25 +18,32 @@ class ActionOutput:
     A non-finite entry (never expected) is replaced by the previous action's entry (or the centre of the bounds
     on the first tick) and counted in ``stats.repaired_actions``; with ``max_change`` the change from the
     previous action is limited to that Euclidean norm (a slew-rate limit on the command: a guided plan that
-    swings does not make the executed motion jerk; counted in ``stats.limited_actions``); then every action is
-    clamped to ``[lo, hi]``.
+    swings does not make the executed motion jerk; counted in ``stats.limited_actions``); with ``max_accel`` the
+    change of that change, ``||(a_t - a_{t-1}) - (a_{t-1} - a_{t-2})||``, is limited first (a second-order
+    limit: the command cannot reverse its direction from one tick to the next; the first action of an episode
+    counts as at rest; counted there too); then every action is clamped to ``[lo, hi]`` (which wins over both).
 
     Args:
         actions: the action normaliser's :class:`AffineMap`; lo, hi: (D,) bounds in environment units;
-        max_change: None, or the largest change of the action per tick (environment units, > 0).
+        max_change: None, or the largest change of the action per tick (environment units, > 0);
+        max_accel: None, or the largest change of that change per tick (environment units per tick^2, > 0).
     """
 
     def __init__(self, actions: AffineMap, lo: torch.Tensor, hi: torch.Tensor, stats: SamplerStats,
-                 max_change: float | None = None):
+                 max_change: float | None = None, max_accel: float | None = None):
         if max_change is not None and not (math.isfinite(max_change) and max_change > 0):
             raise ValueError(f"max_action_change must be None or a finite number > 0 (environment units per tick), "
                              f"got {max_change}")
+        if max_accel is not None and not (math.isfinite(max_accel) and max_accel > 0):
+            raise ValueError(f"max_action_accel must be None or a finite number > 0 (environment units per "
+                             f"tick^2), got {max_accel}")
         self.actions, self.lo, self.hi, self.stats = actions, lo, hi, stats
-        self.max_change = max_change
+        self.max_change, self.max_accel = max_change, max_accel
         self.last: torch.Tensor | None = None
+        self.before_last: torch.Tensor | None = None
 
     def reset(self) -> None:
-        self.last = None
+        self.last = self.before_last = None
 
     def emit(self, a_norm: torch.Tensor) -> torch.Tensor:
         """(B, D) normalised -> (B, D) environment units, finite and inside the action bounds."""
@@ -46,14 +53,22 @@ class ActionOutput:
             self.stats.repaired_actions += int(bad.sum())
             fallback = self.last if self.last is not None else (self.lo + self.hi) / 2
             a = torch.where(bad, fallback.expand_as(a), a)
+        if self.max_accel is not None and self.before_last is not None and self.before_last.shape == a.shape:
+            a = self._limit(a, 2 * self.last - self.before_last, self.max_accel)  # from the constant-velocity one
         if self.max_change is not None and self.last is not None:
-            step = a - self.last
-            norm = step.norm(dim=-1, keepdim=True)
-            over = norm > self.max_change
-            if bool(over.any()):
-                self.stats.limited_actions += int(over.sum())
-                a = torch.where(over, self.last + step * (self.max_change / norm.clamp_min(1e-12)), a)
+            a = self._limit(a, self.last, self.max_change)
         a = torch.clamp(a, self.lo, self.hi)
-        self.last = a
+        # the first action of an episode starts at rest: the second may differ from it by max_accel only
+        self.before_last, self.last = (self.last if self.last is not None else a), a
         self.stats.ticks += 1
         return a
+
+    def _limit(self, a: torch.Tensor, origin: torch.Tensor, cap: float) -> torch.Tensor:
+        """(B, D) ``a``, moved to within ``cap`` of ``origin`` where it is farther (counted in ``limited_actions``)."""
+        step = a - origin
+        norm = step.norm(dim=-1, keepdim=True)
+        over = norm > cap
+        if not bool(over.any()):
+            return a
+        self.stats.limited_actions += int(over.sum())
+        return torch.where(over, origin + step * (cap / norm.clamp_min(1e-12)), a)

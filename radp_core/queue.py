@@ -70,7 +70,8 @@ class QueueSampler(SamplerBase):
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
                  seed: int = 0, gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None,
-                 max_action_change: float | None = None, candidates: int = 1, stride: int = 1,
+                 max_action_change: float | None = None, max_action_accel: float | None = None,
+                 candidates: int = 1, stride: int = 1,
                  cache_levels: bool = True, jit: bool = False, switch_margin: float = 0.0,
                  resample: float | None = None):
         check_candidates(candidates, switch_margin, resample)
@@ -78,7 +79,7 @@ class QueueSampler(SamplerBase):
         if candidates > 1 and guide is not None:
             guide = _tile(guide, candidates)
         super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits,
-                         max_action_change=max_action_change)
+                         max_action_change=max_action_change, max_action_accel=max_action_accel)
         self.candidates = candidates
         self.switch_margin = float(switch_margin)
         self.resample = None if resample is None else float(resample)

@@ -55,7 +55,8 @@ class SamplerBase:
         gradient: ``"network"`` (the paper) or ``"x0"``, see :class:`~radp_core.guidance.Guidance`.
         obs_limits: :class:`~radp_core.history.ObservationLimits` (warning / error beyond the training range).
         max_action_change: optional slew-rate limit of the executed action (environment units per tick), see
-            :class:`~radp_core.action_output.ActionOutput`.
+            :class:`~radp_core.action_output.ActionOutput`; max_action_accel: its second-order limit (environment
+            units per tick^2).
 
     Attributes:
         history, denoiser, guidance (None without a guide), output: the parts; stats: their shared counters.
@@ -63,7 +64,7 @@ class SamplerBase:
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
                  seed: int = 0, gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None,
-                 max_action_change: float | None = None):
+                 max_action_change: float | None = None, max_action_accel: float | None = None):
         check_gradient_mode(gradient)  # also without a guide: a typo is an error, not a silent default
         self.policy = policy.eval()
         self.policy.requires_grad_(False)
@@ -74,7 +75,8 @@ class SamplerBase:
         self.history = ObservationHistory(policy, self.stats, obs_limits)
         self.denoiser = Denoiser(policy, self.stats)
         self.guidance = None if guide is None else Guidance(guide, step, gradient, actions, self.stats)
-        self.output = ActionOutput(actions, *policy.action_bounds(), self.stats, max_change=max_action_change)
+        self.output = ActionOutput(actions, *policy.action_bounds(), self.stats, max_change=max_action_change,
+                                   max_accel=max_action_accel)
         self.generator = torch.Generator().manual_seed(seed)
 
     @property

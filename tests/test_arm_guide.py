@@ -103,6 +103,40 @@ def test_max_action_change_limits_the_command_slew_rate():
         QueueSampler(p, max_action_change=0.0)
 
 
+def test_max_action_accel_limits_the_change_of_the_commands_change():
+    from conftest import tiny_policy
+
+    from radp_core import QueueSampler, make_sampler
+
+    p = tiny_policy(action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    p.obs_normalizer.fit(torch.rand(50, 4))
+    p.action_normalizer.fit(torch.rand(50, 2) * 2 - 1)
+    obs = torch.full((3, 4), 0.5)
+
+    def run(**kw):
+        s = QueueSampler(p, seed=0, **kw)
+        s.reset(obs)
+        return torch.stack([s.step(obs) for _ in range(16)]), s
+
+    def second_difference(a):
+        return (a[2:] - 2 * a[1:-1] + a[:-2]).norm(dim=-1).max().item()
+
+    free, _ = run()
+    acc, s = run(max_action_accel=0.005)
+    both, _ = run(max_action_accel=0.005, max_action_change=0.004)
+    assert second_difference(free) > 0.005  # not vacuous
+    assert second_difference(acc) <= 0.005 + 1e-6 and s.stats.limited_actions > 0
+    assert (both[1:] - both[:-1]).norm(dim=-1).max().item() <= 0.004 + 1e-6  # the slew limit still holds
+    assert bool((acc.abs() <= 1.0).all()) and bool(torch.isfinite(acc).all())
+    s.reset(obs)
+    assert s.output.last is None and s.output.before_last is None  # a new episode starts unconstrained
+    g = make_sampler("dp", p, max_action_accel=0.01)
+    assert g.output.max_accel == 0.01
+    for bad in (0.0, -1.0, float("inf")):
+        with pytest.raises(ValueError, match="max_action_accel"):
+            QueueSampler(p, max_action_accel=bad)
+
+
 def test_tiled_charges_each_candidate_with_its_environments_data():
     from radp_guide import Tiled, Waypoint
 
