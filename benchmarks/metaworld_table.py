@@ -23,7 +23,7 @@ Usage::
     python benchmarks/metaworld_table.py --tasks button-press-v3 --steps 20 --evals 2 --episodes 2   # a smoke run
     # Table III: RA-DP at mix ratios 0.0 ... 1.0 on three easy tasks, two training seeds (same budget)
     python benchmarks/metaworld_table.py --tasks button-press-v3 drawer-open-v3 reach-v3 \\
-        --mix-ratios 0 0.2 0.4 0.6 0.8 1.0 --train-seeds 0 1
+        --mix-ratios 0 0.2 0.4 0.6 0.8 1.0 --train-seeds 0 1 --eval-last 1
 """
 
 from __future__ import annotations
@@ -117,7 +117,8 @@ def run_one(name: str, method: str, a: argparse.Namespace, mix: float = DEFAULT_
     t0 = time.perf_counter()
     seeds = list(range(10_000, 10_000 + a.episodes))
     evals = []
-    for snap in sorted((run / "snapshots").iterdir()):
+    snaps = sorted((run / "snapshots").iterdir())
+    for snap in snaps[-a.eval_last:] if a.eval_last else snaps:
         policy = Policy.from_pretrained(snap)
         s = summarize(run_episodes("radp-unguided" if method == "radp" else "dp", policy, seeds,
                                    RunConfig(batch=min(a.episodes, 50), reference=False, arm_check=False),
@@ -179,8 +180,9 @@ def report(data: Path, plot: Path | None) -> None:
             continue
         k = sum(round(r["final"] * r["episodes"]) for r in sel)
         n = sum(r["episodes"] for r in sel)
-        top5 = [r["top5_mean"] for r in sel]
-        rows.append((mix, len(sel), np.mean(top5), np.std(top5), k / n, wilson(k, n)))
+        top5 = [r["top5_mean"] for r in sel if len(r["evals"]) >= 5]  # only runs evaluated periodically
+        rows.append((mix, len(sel), np.mean(top5) if top5 else float("nan"), np.std(top5) if top5 else float("nan"),
+                     k / n, wilson(k, n)))
     if rows:
         print()
         print("| mix ratio | runs (tasks x seeds) | best-5 mean (sd over runs) | final, pooled | 95 % CI | paper |")
@@ -198,7 +200,8 @@ def report(data: Path, plot: Path | None) -> None:
             fig, ax = plt.subplots(figsize=(5, 3.2))
             ax.errorbar(x, [100 * r[4] for r in rows], yerr=[[100 * (r[4] - r[5][0]) for r in rows],
                         [100 * (r[5][1] - r[4]) for r in rows]], marker="o", capsize=3, label="final (95 % CI)")
-            ax.plot(x, [100 * r[2] for r in rows], marker="s", label="best-5 mean")
+            if all(np.isfinite(r[2]) for r in rows):
+                ax.plot(x, [100 * r[2] for r in rows], marker="s", label="best-5 mean")
             ax.plot(list(PAPER_TABLE3), list(PAPER_TABLE3.values()), "k--", marker="x", label="paper, Table III")
             ax.set(xlabel="mix ratio (share of independent per-action levels)", ylabel="success (%)",
                    title="RA-DP on easy MetaWorld tasks", ylim=(0, 100))
@@ -219,6 +222,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--evals", type=int, default=10, help="periodic evaluations per run")
+    ap.add_argument("--eval-last", type=int, default=0,
+                    help="evaluate only the last N snapshots (0: all; Table III: 1, the final policy)")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--runs", type=Path, default=Path("runs/metaworld"))
