@@ -6,6 +6,14 @@ never seen. Beyond ``error`` (default 10, i.e. 4.5 training ranges past the edge
 wrong units (millimetres for metres give ~10^3) or garbage (1e30 would otherwise silently give the centre of the
 action box). Beyond ``warn`` (default 1.5) a ``RuntimeWarning`` (once per sampler) and the counter
 ``stats.obs_out_of_range`` (entries): a robot pushed off the demonstrated region by guidance does get there.
+
+The error is judged on a half-range of at least ``floor`` (default 0.25) times the feature's magnitude and at
+least ``min_half_range`` (default 0.2 environment units): a feature that barely moved in the demonstrations (a
+gripper that stayed open, range [0.9966, 1]; a ball's quaternion that stayed near identity, x in [-0.04, 0.03])
+would otherwise turn a legitimate change (the gripper 2 % closed, the ball rolling to x = -0.35; a quaternion
+component may go anywhere in [-1, 1]) into "10 training ranges off" and stop the episode. With the floors an
+error needs a value at least 2 units and 2.5 magnitudes from the range's centre; millimetres for metres (10^3)
+still are.
 """
 
 from __future__ import annotations
@@ -28,15 +36,24 @@ class ObservationLimits:
 
     Attributes:
         warn: beyond this a warning and ``stats.obs_out_of_range`` count; error: beyond this ``ValueError``
-        (``inf`` disables either).
+        (``inf`` disables either); floor: for the error, each feature's half-range is taken as at least this
+        fraction of its largest training magnitude ``max(|low|, |high|)`` (dimensionless, >= 0) and at least
+        ``min_half_range`` (environment units, >= 0); both 0: the raw training range.
     """
 
     warn: float = 1.5
     error: float = 10.0
+    floor: float = 0.25
+    min_half_range: float = 0.2
 
     def __post_init__(self) -> None:
         if not (self.warn > 0 and self.error >= self.warn) or math.isnan(self.warn + self.error):
             raise ValueError(f"ObservationLimits needs 0 < warn <= error, got warn={self.warn}, error={self.error}")
+        if not (math.isfinite(self.floor) and self.floor >= 0):
+            raise ValueError(f"ObservationLimits.floor must be a finite fraction >= 0, got {self.floor}")
+        if not (math.isfinite(self.min_half_range) and self.min_half_range >= 0):
+            raise ValueError(f"ObservationLimits.min_half_range must be a finite number >= 0 (environment units), "
+                             f"got {self.min_half_range}")
 
 
 class ObservationHistory:
@@ -58,6 +75,10 @@ class ObservationHistory:
         self.limits = limits or ObservationLimits()
         self.value: torch.Tensor | None = None
         self._warned = False
+        lo, hi = policy.obs_normalizer.low.float(), policy.obs_normalizer.high.float()
+        self._center = (lo + hi) / 2  # (Do,) environment units
+        half = torch.maximum((hi - lo) / 2, self.limits.floor * torch.maximum(lo.abs(), hi.abs()))
+        self._half = half.clamp_min(self.limits.min_half_range)
 
     @property
     def batch_size(self) -> int:
@@ -68,15 +89,18 @@ class ObservationHistory:
         y = self.normalizer.normalize(obs)
         mag = y.abs()
         worst = float(mag.max()) if mag.numel() else 0.0
-        if worst > self.limits.error:
-            env, feat = divmod(int(mag.argmax()), y.shape[1])
-            lo, hi = self.policy.obs_normalizer.low[feat].item(), self.policy.obs_normalizer.high[feat].item()
-            raise ValueError(
-                f"{name}[{env}, {feat}] = {obs[env, feat].item():.6g} is far outside the policy's training range "
-                f"[{lo:.4g}, {hi:.4g}] for that feature (normalised {y[env, feat].item():.3g}, limit "
-                f"{self.limits.error:g}): observations must be in the environment units the policy was trained in "
-                "(metres, not millimetres)"
-            )
+        if worst > self.limits.error:  # on the floored range (module docstring)
+            off = ((obs - self._center) / self._half.clamp_min(1e-12)).abs()
+            off = torch.where(self._half > 0, off, torch.zeros_like(off))  # constant at 0: sent to 0, never off
+            if float(off.max()) > self.limits.error:
+                env, feat = divmod(int(off.argmax()), y.shape[1])
+                lo, hi = self.policy.obs_normalizer.low[feat].item(), self.policy.obs_normalizer.high[feat].item()
+                raise ValueError(
+                    f"{name}[{env}, {feat}] = {obs[env, feat].item():.6g} is far outside the policy's training "
+                    f"range [{lo:.4g}, {hi:.4g}] for that feature ({off[env, feat].item():.3g} half-ranges from its "
+                    f"centre, limit {self.limits.error:g}): observations must be in the environment units the "
+                    "policy was trained in (metres, not millimetres)"
+                )
         if worst > self.limits.warn:
             n = int((mag > self.limits.warn).sum())
             self.stats.obs_out_of_range += n

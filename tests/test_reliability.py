@@ -244,6 +244,28 @@ def test_observations_far_outside_the_training_range_are_errors_and_near_ones_wa
         ObservationLimits(warn=2.0, error=1.0)
 
 
+def test_a_feature_that_barely_moved_in_training_is_judged_on_a_floored_range():
+    p = tiny_policy(obs_dim=4, action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    data = torch.rand(100, 4)
+    data[:, 3] = 0.9966 + 0.0034 * torch.rand(100)  # a gripper that stayed open: range [0.9966, 1]
+    p.obs_normalizer.fit(data)
+    p.action_normalizer.fit(torch.rand(100, 2) * 2 - 1)
+    s = QueueSampler(p, seed=0)
+    s.reset(torch.tensor([[0.5, 0.5, 0.5, 0.998]]))
+    with pytest.warns(RuntimeWarning, match="obs_out_of_range"):  # -10.6 normalised: a warning, not an error
+        a = s.step(torch.tensor([[0.5, 0.5, 0.5, 0.98]]))
+    assert torch.isfinite(a).all() and s.stats.obs_out_of_range > 0
+    with pytest.raises(ValueError, match=r"obs\[0, 3\].*half-ranges.*millimetres"):
+        s.step(torch.tensor([[0.5, 0.5, 0.5, 980.0]]))  # a unit error on that feature is still caught
+    strict = QueueSampler(p, seed=0, obs_limits=ObservationLimits(floor=0.0, min_half_range=0.0))  # raw range
+    with pytest.raises(ValueError, match="training range"):
+        strict.reset(torch.tensor([[0.5, 0.5, 0.5, 0.98]]))
+    with pytest.raises(ValueError, match="floor"):
+        ObservationLimits(floor=-0.1)
+    with pytest.raises(ValueError, match="min_half_range"):
+        ObservationLimits(min_half_range=float("nan"))
+
+
 def test_env_needs_reset_and_pays_the_success_reward_once():
     env = ReachObstacleEnv("none")
     with pytest.raises(gym.error.ResetNeeded, match="before the first step"):
