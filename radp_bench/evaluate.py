@@ -79,7 +79,8 @@ class RunConfig:
     Attributes:
         obstacle: the task's obstacle kind; obstacle_speed: m/s.
         guide: the obstacle guide (used by guided methods where there are obstacles).
-        eta, max_norm: the Polyak step (:class:`~radp_guide.step.GuidanceStepConfig`).
+        eta, max_norm, guide_iters: the Polyak step and the steps per denoising call
+            (:class:`~radp_guide.step.GuidanceStepConfig`: ``eta``, ``max_norm``, ``iters``).
         gradient: guidance gradient mode; sampler_seed: the sampler's noise seed.
         batch: environments in lock-step; arm_check: count arm collisions (fcl); record: keep trajectories.
         reference: also run the expert obstacle-free on the same seeds, for path-length and jerk ratios.
@@ -97,6 +98,7 @@ class RunConfig:
     guide: GuideSpec = field(default_factory=GuideSpec)
     eta: float = 1.0
     max_norm: float = 1.0
+    guide_iters: int = 1
     gradient: GradientMode = "network"
     sampler_seed: int = 0
     batch: int = 50
@@ -119,7 +121,7 @@ class RunConfig:
             raise ValueError(f"obstacle_speed must be a finite speed >= 0 m/s, got {self.obstacle_speed}")
         if not isinstance(self.batch, int) or self.batch < 1:
             raise ValueError(f"batch must be an int >= 1 (environments in lock-step), got {self.batch!r}")
-        GuidanceStepConfig(eta=self.eta, max_norm=self.max_norm)  # validates both
+        _ = self.step_config  # validates eta, max_norm, guide_iters
         mc = self.max_action_change
         if mc is not None and not (math.isfinite(mc) and mc > 0):
             raise ValueError(f"max_action_change must be None or a finite number > 0 m per tick, got {mc}")
@@ -127,6 +129,11 @@ class RunConfig:
         if ma is not None and not (math.isfinite(ma) and ma > 0):
             raise ValueError(f"max_action_accel must be None or a finite number > 0 m per tick^2, got {ma}")
         check_candidates(self.candidates, self.switch_margin, self.resample)
+
+    @property
+    def step_config(self) -> GuidanceStepConfig:
+        """The samplers' guidance step: eta, max_norm, iters = guide_iters."""
+        return GuidanceStepConfig(eta=self.eta, max_norm=self.max_norm, iters=self.guide_iters)
 
 
 def check_latency(latency):
@@ -229,7 +236,7 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
                 on_step=on_step)
     if method is Method.EXPERT:
         return rollout(task, envs, seeds, ExpertController(task), **opts)
-    step = GuidanceStepConfig(eta=cfg.eta, max_norm=cfg.max_norm)
+    step = cfg.step_config
     rtc = method is Method.GUIDED_DP_RTC
     if not guided and not rtc:
         sampler = make_sampler(method.sampler(False), policy, step=step, seed=cfg.sampler_seed,
@@ -375,6 +382,8 @@ class EvalConfig:
     """second-order limit of the executed action: the change of its change, metres per tick^2 (None: off)"""
     max_norm: float = 1.0
     """cap of one guidance step's norm, in normalised action units (the Polyak step's max_norm)"""
+    guide_iters: int = 1
+    """guidance steps per denoising call, the cost re-evaluated after each (1: the paper's single step)"""
     gradient: GradientMode = "network"
     """guidance gradient through the network (the paper) or w.r.t. the predicted clean actions (x0)"""
     joint_swept: int = 6
@@ -454,7 +463,7 @@ class EvalConfig:
             self.run_config()
         except ValueError as e:
             raise ValueError(f"--max-action-change/--max-action-accel/--candidates/--switch-margin/--resample/"
-                             f"--max-norm/--latency/--rtc-weight: {e}") from None
+                             f"--max-norm/--guide-iters/--latency/--rtc-weight: {e}") from None
         if Method.GUIDED_DP_RTC in self.methods and self.run_latency is None:
             raise ValueError("--methods guided-dp-rtc needs --latency N or measured (without a delay it is guided-dp)")
         if self.gradient not in ("network", "x0"):
@@ -472,6 +481,7 @@ class EvalConfig:
     def run_config(self, **kw) -> RunConfig:
         """The RunConfig of one evaluation cell: the run options of this config plus ``kw`` (obstacle, guide, ...)."""
         return RunConfig(obstacle_speed=self.obstacle_speed, batch=self.batch, max_norm=self.max_norm,
+                         guide_iters=self.guide_iters,
                          gradient=self.gradient, latency=self.run_latency, rtc_weight=self.rtc_weight,
                          max_action_change=self.max_action_change, max_action_accel=self.max_action_accel,
                          candidates=self.candidates,
@@ -542,7 +552,8 @@ def run_eval(cfg: EvalConfig) -> dict:
                      "max_action_change": cfg.max_action_change, "max_action_accel": cfg.max_action_accel,
                      "candidates": cfg.candidates,
                      "switch_margin": cfg.switch_margin, "resample": cfg.resample,
-                     "max_norm": cfg.max_norm, "gradient": cfg.gradient, "latency": cfg.latency,
+                     "max_norm": cfg.max_norm, "guide_iters": cfg.guide_iters, "gradient": cfg.gradient,
+                     "latency": cfg.latency,
                      "rtc_weight": cfg.rtc_weight,
                      "settings": {m.value: _setting_json(*settings[m]) for m in cfg.methods}, "tuning": tuning,
                      "results": {}}

@@ -69,23 +69,45 @@ class Guidance:
     def correction(self, denoiser: Denoiser, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor,
                    c0: torch.Tensor, features: tuple[torch.Tensor, ...] | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """One network call with the guidance gradient.
+        """One network call with the guidance gradient (``step.iters`` guidance steps).
 
         Args:
             x: (B, H, D) noisy normalised actions; levels: (B, H); hist: (B, N, Do); c0: (B, H, 1) DDIM coefficient;
             features: the network's precomputed ``level_features(levels)`` (None: computed in the call).
 
         Returns:
-            x0: (B, H, D) predicted clean normalised actions (detached);
+            x0: (B, H, D) predicted clean normalised actions at ``x`` (detached);
             delta: (B, H, D) correction to subtract from the DDIM update, or None if nothing was applied.
+
+        With ``iters`` > 1 the cost and gradient are taken again after each step, where the steps so far moved
+        the sequence (``"x0"``: the predicted clean actions, no further network call; ``"network"``: the noisy
+        sequence, one more forward and backward pass per step), and the steps are summed. ``stats`` count the
+        first step; ``stats.last_cost`` is the cost of the unguided prediction.
         """
-        if self.gradient == "network":
-            xg = x.detach().requires_grad_(True)
-            x0 = denoiser.predict_with_graph(xg, levels, hist, features)
-        else:
-            # the cost's graph starts at x0
-            x0 = denoiser.predict(x, levels, hist, features).clone().requires_grad_(True)
-            xg = x0
+        x0 = None
+        if self.gradient == "x0":
+            x0 = denoiser.predict(x, levels, hist, features)
+        total = None
+        for i in range(self.step_config.iters):
+            shift = 0.0 if total is None else total
+            if self.gradient == "network":
+                xg = (x - shift).detach().requires_grad_(True)
+                pred = denoiser.predict_with_graph(xg, levels, hist, features)
+                if i == 0:
+                    x0 = pred.detach()
+            else:
+                # the cost's graph starts at x0
+                pred = xg = (x0 - shift).clone().requires_grad_(True)
+            res = self._step(pred, xg, levels, first=i == 0)
+            if res is None:
+                break
+            total = res if total is None else total + res
+        if total is None:
+            return x0.detach(), None
+        return x0.detach(), (total if self.gradient == "network" else c0 * total)
+
+    def _step(self, x0: torch.Tensor, xg: torch.Tensor, levels: torch.Tensor, first: bool) -> torch.Tensor | None:
+        """One guidance step: the cost of x0 (B, H, D), its gradient w.r.t. xg -> the step (B, H, D) or None."""
         with torch.enable_grad():
             try:
                 cost = self.cost(self.actions.unnormalize(x0), levels)
@@ -95,20 +117,19 @@ class Guidance:
             except Exception as e:  # noqa: BLE001 - the control loop must never crash on a bad guide
                 reason = f"guide raised {type(e).__name__}: {e}"
                 if not self.stats.skipped[reason]:
-                    warnings.warn(f"guidance skipped this tick: {reason}", RuntimeWarning, stacklevel=4)
-                self.stats.skipped[reason] += x.shape[0]
-                return x0.detach(), None
+                    warnings.warn(f"guidance skipped this tick: {reason}", RuntimeWarning, stacklevel=5)
+                self.stats.skipped[reason] += x0.shape[0]
+                return None
         cost = cost.detach()
-        self.stats.last_cost = cost
         res = guidance_step(cost, grad, self.step_config)
         n_applied = int(res.applied.sum())
-        self.stats.guided += n_applied
-        if n_applied < x.shape[0]:
-            for code in res.reason[~res.applied].tolist():
-                self.stats.skipped[SKIP_REASONS[code]] += 1
-        if not n_applied:
-            return x0.detach(), None
-        return x0.detach(), (res.delta if self.gradient == "network" else c0 * res.delta)
+        if first:
+            self.stats.last_cost = cost
+            self.stats.guided += n_applied
+            if n_applied < x0.shape[0]:
+                for code in res.reason[~res.applied].tolist():
+                    self.stats.skipped[SKIP_REASONS[code]] += 1
+        return res.delta if n_applied else None
 
 
 def _takes_levels(fn: Callable) -> bool:

@@ -47,6 +47,10 @@ class GuidanceStepConfig:
         max_norm: cap on ``||delta_b||`` per batch element, in the queue's (normalised) units; ``inf`` disables.
         min_grad_norm: no step when ``||g_b||`` is at or below this.
         min_cost: no step when ``f_b`` is at or below this (0 for compact-support costs).
+        iters: guidance steps per denoising call (>= 1). With more than one, the cost and its gradient are
+            evaluated again where the previous steps moved the sequence and the steps add up (the correction
+            approaches the nearest zero of a compact-support cost instead of one linearised step towards it);
+            each step is capped at ``max_norm`` on its own. 1: the paper's single step.
     """
 
     eta: float = 1.0
@@ -54,6 +58,7 @@ class GuidanceStepConfig:
     max_norm: float = 1.0
     min_grad_norm: float = 1e-8
     min_cost: float = 0.0
+    iters: int = 1
 
     def __post_init__(self) -> None:
         self.eta = nonnegative(self.eta, "eta", "dimensionless (polyak) or squared queue units (literal)")
@@ -62,6 +67,8 @@ class GuidanceStepConfig:
         self.max_norm = positive(self.max_norm, "max_norm", "queue units; inf disables the cap", allow_inf=True)
         self.min_grad_norm = nonnegative(self.min_grad_norm, "min_grad_norm", "cost per queue unit")
         self.min_cost = nonnegative(self.min_cost, "min_cost", "cost units")
+        if isinstance(self.iters, bool) or not isinstance(self.iters, int) or self.iters < 1:
+            raise ValueError(f"iters must be an int >= 1 (guidance steps per denoising call), got {self.iters!r}")
 
 
 class StepResult(NamedTuple):

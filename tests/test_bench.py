@@ -151,6 +151,9 @@ def test_eval_config_validates_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="--resample"):
         EvalConfig(candidates=4, resample=0.5)
     assert EvalConfig(candidates=4, switch_margin=0.3, resample=2.0).run_config().resample == 2.0
+    with pytest.raises(ValueError, match="--guide-iters.*iters must be an int >= 1"):
+        EvalConfig(guide_iters=0)
+    assert EvalConfig(guide_iters=3).run_config().step_config.iters == 3
     out = subprocess.run([sys.executable, "-m", "radp_bench.cli", "eval", "--obstacles", "static", "dynamc"],
                          capture_output=True, text=True)
     assert out.returncode != 0 and "--obstacles" in out.stderr

@@ -241,3 +241,72 @@ def test_gradient_modes_differ_through_a_real_network():
     torch.testing.assert_close(deltas["network"], polyak(g_x), rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(deltas["x0"], c0 * polyak(g_x0), rtol=1e-4, atol=1e-6)
     assert not torch.allclose(deltas["network"], deltas["x0"], atol=1e-3)
+
+
+def _correction(p, guide, cfg, mode, B=2, seed=0):
+    from radp_core.denoiser import Denoiser
+    from radp_core.guidance import Guidance
+    from radp_core.sampling import SamplerStats
+
+    g = torch.Generator().manual_seed(seed)
+    H, D = p.config.horizon, p.config.action_dim
+    x = torch.randn(B, H, D, generator=g)
+    levels = (p.tau * torch.arange(1, H + 1)).expand(B, H)
+    hist = torch.randn(B, p.config.n_obs_steps, p.config.obs_dim, generator=g)
+    c0, _ = p.noise.ddim_coefficients(levels, levels - p.tau, x)
+    stats = SamplerStats()
+    x0, delta = Guidance(guide, cfg, mode, p.action_normalizer.frozen(), stats).correction(
+        Denoiser(p, stats), x, levels, hist, c0)
+    return x, x0, delta, c0, stats
+
+
+def test_guide_iters_repeat_the_step_where_the_previous_one_moved_the_plan():
+    """iters=k in x0 mode is k Polyak steps, each from the cost and gradient at the point the previous ones
+    reached (computed by hand); the last cost is the unguided prediction's; iters=1 is the single step."""
+    from radp_guide.step import guidance_step
+
+    torch.manual_seed(0)
+    p = _policy().eval().requires_grad_(False)
+    actions = p.action_normalizer.frozen()
+    wall = 0.3  # a compact-support cost: every action's first coordinate pushed below 0.3 m
+
+    def guide(traj):
+        return torch.relu(traj[..., 0] - wall).pow(2).sum(-1)
+
+    one = GuidanceStepConfig(eta=1.0, max_norm=100.0)
+    x, x0, d1, c0, _ = _correction(p, guide, one, "x0")
+    _, _, d3, _, stats = _correction(p, guide, GuidanceStepConfig(eta=1.0, max_norm=100.0, iters=3), "x0")
+    y, total = x0.clone(), torch.zeros_like(x0)
+    for i in range(3):
+        yg = y.clone().requires_grad_(True)
+        with torch.enable_grad():
+            f = guide(actions.unnormalize(yg))
+            (g,) = torch.autograd.grad(f.sum(), yg)
+        step = guidance_step(f.detach(), g, one).delta
+        if i == 0:
+            torch.testing.assert_close(d1, c0 * step)
+            torch.testing.assert_close(stats.last_cost, f.detach())
+        total, y = total + step, y - step
+    torch.testing.assert_close(d3, c0 * total)
+    # more steps: the corrected prediction is closer to the cost's zero set than after one step
+    cost = lambda d: guide(actions.unnormalize(x0 - d / c0)).sum()  # noqa: E731
+    assert cost(d3) < 0.5 * cost(d1) and cost(d1) < guide(actions.unnormalize(x0)).sum()
+    assert stats.guided == int((stats.last_cost > 0).sum()) >= 1  # the first step counts, once per element
+
+
+def test_guide_iters_through_the_network_cost_one_pass_each_and_validate():
+    p = _policy()
+    p.model = CountingNet(p.model)
+    target = torch.tensor([0.4, -0.4])
+
+    def guide(traj):
+        return (traj - target).pow(2).sum((-1, -2))
+
+    _, _, d, _, _ = _correction(p, guide, GuidanceStepConfig(eta=0.5, iters=4), "network")
+    assert p.model.calls == 4 and all(p.model.grad_modes) and torch.isfinite(d).all()
+    s = make_sampler("radp", p, guide=guide, step=GuidanceStepConfig(eta=0.5, iters=2), seed=0)
+    out = _run(s, n=3)
+    assert torch.isfinite(out).all() and out.abs().max() <= 0.5
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="iters must be an int >= 1"):
+            GuidanceStepConfig(iters=bad)
