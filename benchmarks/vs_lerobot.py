@@ -15,7 +15,10 @@ Measurements (milliseconds, median and p95 over all rounds):
 - ``radp_dp_replan``: ``DiffusionPolicySampler.plan`` (our DP, 16 DDIM steps, 8 actions executed);
 - ``radp_tick`` / ``radp_tick_jit`` / ``radp_guided_tick``: one RA-DP ``QueueSampler.step`` (one denoising step,
   one action executed) eager, TorchScript (``jit=True``), and guided (``Repel + SpeedLimit``, the correction
-  applied at every tick);
+  applied at every tick, gradient through the network as in the paper);
+- ``radp_guided_x0_jit_tick``: the same guided tick with the gradient w.r.t. the predicted clean actions
+  (``gradient="x0"``, no backward pass through the network, so the frozen network serves it; the Panda task's
+  setting; a different gradient from the paper's);
 - the same radp measurements inside LeRobot's venv (``radp@lerobot-venv``: radp from this checkout on the torch
   that LeRobot pins), so a torch version difference can be told apart from a library difference.
 
@@ -88,19 +91,25 @@ def _radp_measures():
              + 0.5 * SpeedLimit(v_max=0.01, dt=0.0125, current=obs[0, :3]))
     tick, tick_jit = QueueSampler(policy, seed=0), QueueSampler(policy, seed=0, jit=True)
     guided = QueueSampler(policy, guide=guide, seed=0)
+    # the gradient w.r.t. the predicted clean actions (no backward pass through the network), frozen network
+    guided_x0 = QueueSampler(policy, guide=guide, seed=0, gradient="x0", jit=True)
     dp = DiffusionPolicySampler(policy, action_horizon=N_ACT, seed=0)
-    for s in (tick, tick_jit, guided, dp):
+    for s in (tick, tick_jit, guided, guided_x0, dp):
         s.reset(obs)
     assert dp.plan().shape[-2] >= N_ACT
 
     def checked_guided():
         guided.step(obs)
 
+    def checked_guided_x0():
+        guided_x0.step(obs)
+
     info = {"library": "radp", "torch": torch.__version__, "ddim_steps_dp": DDIM_STEPS,
             "params": sum(p.numel() for p in policy.model.parameters())}
     measures = {"radp_dp_replan_ms": dp.plan, "radp_tick_ms": lambda: tick.step(obs),
-                "radp_tick_jit_ms": lambda: tick_jit.step(obs), "radp_guided_tick_ms": checked_guided}
-    return measures, info | {"_guided": guided}
+                "radp_tick_jit_ms": lambda: tick_jit.step(obs), "radp_guided_tick_ms": checked_guided,
+                "radp_guided_x0_jit_tick_ms": checked_guided_x0}
+    return measures, info | {"_guided": guided, "_guided_x0": guided_x0}
 
 
 def worker(kind: str, threads: int, warmup: int) -> None:
@@ -112,11 +121,12 @@ def worker(kind: str, threads: int, warmup: int) -> None:
 
     torch.set_num_threads(threads)
     measures, info = _lerobot_measures() if kind == "lerobot" else _radp_measures()
-    guided = info.pop("_guided", None)
+    guided, guided_x0 = info.pop("_guided", None), info.pop("_guided_x0", None)
     for fn in measures.values():
         timer(fn, warmup)
     if guided is not None:
         info["guided_ticks_corrected"] = int(guided.stats.guided)
+        info["guided_x0_ticks_corrected"] = int(guided_x0.stats.guided)
     info["threads"] = torch.get_num_threads()
     print(json.dumps(info), flush=True)
     for line in sys.stdin:
@@ -181,7 +191,8 @@ def main() -> None:
         rows += [(f"{name}: DP replan", name, "radp_dp_replan_ms", N_ACT),
                  (f"{name}: RA-DP tick", name, "radp_tick_ms", 1),
                  (f"{name}: RA-DP tick (jit)", name, "radp_tick_jit_ms", 1),
-                 (f"{name}: RA-DP guided tick", name, "radp_guided_tick_ms", 1)]
+                 (f"{name}: RA-DP guided tick", name, "radp_guided_tick_ms", 1),
+                 (f"{name}: RA-DP guided tick, x0 grad (jit)", name, "radp_guided_x0_jit_tick_ms", 1)]
     print(f"{'call':<36}{'torch':>14}{'median ms':>11}{'p95 ms':>9}{'ms/action':>11}{'LeRobot replan / this':>23}")
     table = []
     for label, name, key, per in rows:
@@ -193,7 +204,11 @@ def main() -> None:
     res["table"] = table
     ratio = lr / res["radp"]["radp_guided_tick_ms"]
     res["target_guided_tick_20x_faster_than_lerobot_replan"] = ratio >= 20
-    print(f"{'PASS' if ratio >= 20 else 'MISS'} RA-DP guided tick >= 20x faster than LeRobot's replan: {ratio:.1f}x")
+    print(f"{'PASS' if ratio >= 20 else 'MISS'} RA-DP guided tick (gradient through the network, the paper's) "
+          f">= 20x faster than LeRobot's replan: {ratio:.1f}x")
+    x0 = lr / res["radp"]["radp_guided_x0_jit_tick_ms"]
+    res["guided_x0_jit_tick_over_lerobot_replan"] = x0
+    print(f"(the guided tick with the gradient w.r.t. x0 and the frozen network: {x0:.1f}x)")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(res, indent=1) + "\n")
