@@ -146,9 +146,44 @@ def _load(data: Path) -> dict[tuple[str, str], dict]:
             for r in (json.loads(f.read_text()) for f in sorted(data.glob("*.json")))}
 
 
-def report(data: Path, plot: Path | None) -> None:
-    """Print the markdown tables of docs/results.md from the JSON files in ``data`` (and plot Table III)."""
+def plot_table1(runs: dict, path: Path) -> None:
+    """Per task of :data:`TABLE` run by both methods: final success (bars, 95 % Wilson intervals) and the mean
+    of the best five evaluations (markers), RA-DP beside DP."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [t for ts in TABLE.values() for t in ts if (t, "radp") in runs and (t, "dp") in runs]
+    x = np.arange(len(tasks))
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.75 * len(tasks) + 2), 3.4))
+    for dx, method, name, color in ((-0.2, "radp", "RA-DP", "tab:blue"), (0.2, "dp", "DP", "tab:orange")):
+        rs = [runs[(t, method)] for t in tasks]
+        final = np.array([100 * r["final"] for r in rs])
+        ci = np.array([wilson(round(r["final"] * r["episodes"]), r["episodes"]) for r in rs]) * 100
+        ax.bar(x + dx, final, 0.4, color=color, alpha=0.8, label=f"{name} final",
+               yerr=[final - ci[:, 0], ci[:, 1] - final], capsize=2, error_kw={"lw": 0.8})
+        ax.plot(x + dx, [100 * r["top5_mean"] for r in rs], "k_", ms=10, mew=2)
+    ax.plot([], [], "k_", ms=10, mew=2, label="best-5 mean")
+    group_of = {t: g for g, ts in TABLE.items() for t in ts}
+    ax.set_xticks(x, [f"{t.removesuffix('-v3')}\n({group_of[t]})" for t in tasks], fontsize=7)
+    ax.set_yticks(range(0, 101, 20))
+    ax.set(ylabel="success (%)", ylim=(0, 122),
+           title="MetaWorld, 10 demos, 2000 steps at batch 64, 50 test episodes per evaluation")
+    ax.title.set_fontsize(9)
+    ax.legend(fontsize=8, ncols=3, loc="upper center")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    print(f"wrote {path}")
+
+
+def report(data: Path, plot: Path | None, plot1: Path | None = None) -> None:
+    """Print the markdown tables of docs/results.md from the JSON files in ``data`` (plot Table I to ``plot1``,
+    Table III to ``plot``)."""
     runs = _load(data)
+    if plot1 is not None:
+        plot_table1(runs, plot1)
     group_of = {t: g for g, ts in TABLE.items() for t in ts}
     print("| group | task | RA-DP best-5 mean | RA-DP final | DP best-5 mean | DP final | train min (RA-DP / DP) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
@@ -234,10 +269,11 @@ def main() -> None:
     ap.add_argument("--train-seeds", nargs="+", type=int, default=[DEFAULT_SEED])
     ap.add_argument("--report", action="store_true", help="print the tables of docs/results.md from --data-out")
     ap.add_argument("--plot", type=Path, default=None, help="with --report: the Table III plot")
+    ap.add_argument("--plot-table1", type=Path, default=None, help="with --report: the per-task Table I plot")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     if a.report:
-        report(a.data_out, a.plot)
+        report(a.data_out, a.plot, a.plot_table1)
         return
     if a.collect_only:
         for name in a.tasks:
