@@ -197,15 +197,22 @@ def report(data: Path, plot: Path | None, plot1: Path | None = None) -> None:
               f"{100 * d['top5_mean']:.0f} % | {100 * d['final']:.0f} % | "
               f"{r.get('train_seconds', 0) / 60:.0f} / {d.get('train_seconds', 0) / 60:.0f} |")
     print()
-    print("| group | tasks run | RA-DP best-5 / final | DP best-5 / final | paper RA-DP / DP (all the group's tasks) |")
-    print("| --- | --- | --- | --- | --- |")
+    print("| group | tasks run | RA-DP best-5 / final | DP best-5 / final | final, pooled episodes: 95 % CI RA-DP / DP "
+          "| paper RA-DP / DP (all the group's tasks) |")
+    print("| --- | --- | --- | --- | --- | --- |")
+
+    def pooled(rs):
+        lo, hi = wilson(sum(round(r["final"] * r["episodes"]) for r in rs), sum(r["episodes"] for r in rs))
+        return f"{100 * lo:.0f}-{100 * hi:.0f} %"
+
     for g, pairs in per_group.items():
         if not pairs:
             continue
         m = {k: 100 * np.mean([(r if k[0] == "r" else d)[k[1:]] for r, d in pairs])
              for k in ("rtop5_mean", "rfinal", "dtop5_mean", "dfinal")}
         print(f"| {g} | {len(pairs)} | {m['rtop5_mean']:.1f} / {m['rfinal']:.1f} % | {m['dtop5_mean']:.1f} / "
-              f"{m['dfinal']:.1f} % | {PAPER_TABLE1[g][1]} / {PAPER_TABLE1[g][0]} % |")
+              f"{m['dfinal']:.1f} % | {pooled([r for r, _ in pairs])} / {pooled([d for _, d in pairs])} | "
+              f"{PAPER_TABLE1[g][1]} / {PAPER_TABLE1[g][0]} % |")
     easy = [(t, r) for (t, _), r in runs.items() if t in TABLE["easy"] and r["method"] == "radp"]
     has_study = any(tag.startswith("radp-mix") for _, tag in runs)
     rows = []
