@@ -146,6 +146,17 @@ def _load(data: Path) -> dict[tuple[str, str], dict]:
             for r in (json.loads(f.read_text()) for f in sorted(data.glob("*.json")))}
 
 
+#: task -> its difficulty group in :data:`TABLE`
+GROUP_OF = {t: g for g, ts in TABLE.items() for t in ts}
+
+
+def pooled_final(rs: list[dict]) -> tuple[float, tuple[float, float]]:
+    """The final policies' success pooled over the runs' episodes: (rate, 95 % Wilson interval)."""
+    k = sum(round(r["final"] * r["episodes"]) for r in rs)
+    n = sum(r["episodes"] for r in rs)
+    return k / n, wilson(k, n)
+
+
 def plot_table1(runs: dict, path: Path) -> None:
     """Per task of :data:`TABLE` run by both methods: final success (bars, 95 % Wilson intervals) and the mean
     of the best five evaluations (markers), RA-DP beside DP."""
@@ -160,13 +171,12 @@ def plot_table1(runs: dict, path: Path) -> None:
     for dx, method, name, color in ((-0.2, "radp", "RA-DP", "tab:blue"), (0.2, "dp", "DP", "tab:orange")):
         rs = [runs[(t, method)] for t in tasks]
         final = np.array([100 * r["final"] for r in rs])
-        ci = np.array([wilson(round(r["final"] * r["episodes"]), r["episodes"]) for r in rs]) * 100
+        ci = np.array([pooled_final([r])[1] for r in rs]) * 100
         ax.bar(x + dx, final, 0.4, color=color, alpha=0.8, label=f"{name} final",
                yerr=[final - ci[:, 0], ci[:, 1] - final], capsize=2, error_kw={"lw": 0.8})
         ax.plot(x + dx, [100 * r["top5_mean"] for r in rs], "k_", ms=10, mew=2)
     ax.plot([], [], "k_", ms=10, mew=2, label="best-5 mean")
-    group_of = {t: g for g, ts in TABLE.items() for t in ts}
-    ax.set_xticks(x, [f"{t.removesuffix('-v3')}\n({group_of[t]})" for t in tasks], fontsize=7)
+    ax.set_xticks(x, [f"{t.removesuffix('-v3')}\n({GROUP_OF[t]})" for t in tasks], fontsize=7)
     ax.set_yticks(range(0, 101, 20))
     ax.set(ylabel="success (%)", ylim=(0, 122),
            title="MetaWorld, 10 demos, 2000 steps at batch 64, 50 test episodes per evaluation")
@@ -184,11 +194,10 @@ def report(data: Path, plot: Path | None, plot1: Path | None = None) -> None:
     runs = _load(data)
     if plot1 is not None:
         plot_table1(runs, plot1)
-    group_of = {t: g for g, ts in TABLE.items() for t in ts}
     print("| group | task | RA-DP best-5 mean | RA-DP final | DP best-5 mean | DP final | train min (RA-DP / DP) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     per_group: dict[str, list[tuple[dict, dict]]] = {g: [] for g in TABLE}
-    for task, g in group_of.items():
+    for task, g in GROUP_OF.items():
         r, d = runs.get((task, "radp")), runs.get((task, "dp"))
         if r is None or d is None:
             continue
@@ -202,7 +211,7 @@ def report(data: Path, plot: Path | None, plot1: Path | None = None) -> None:
     print("| --- | --- | --- | --- | --- | --- |")
 
     def pooled(rs):
-        lo, hi = wilson(sum(round(r["final"] * r["episodes"]) for r in rs), sum(r["episodes"] for r in rs))
+        lo, hi = pooled_final(rs)[1]
         return f"{100 * lo:.0f}-{100 * hi:.0f} %"
 
     for g, pairs in per_group.items():
@@ -220,11 +229,9 @@ def report(data: Path, plot: Path | None, plot1: Path | None = None) -> None:
         sel = [r for _, r in easy if abs(_mix(r) - mix) < 1e-9]
         if not sel:
             continue
-        k = sum(round(r["final"] * r["episodes"]) for r in sel)
-        n = sum(r["episodes"] for r in sel)
         top5 = [r["top5_mean"] for r in sel if len(r["evals"]) >= 5]  # only runs evaluated periodically
         rows.append((mix, len(sel), np.mean(top5) if top5 else float("nan"), np.std(top5) if top5 else float("nan"),
-                     k / n, wilson(k, n)))
+                     *pooled_final(sel)))
     if rows:
         print()
         print("| mix ratio | runs (tasks x seeds) | best-5 mean (sd over runs) | final, pooled | 95 % CI | paper |")
