@@ -95,12 +95,19 @@ class Controller(Protocol):
 
     def step(self, obs: np.ndarray) -> np.ndarray: ...
 
+    # optional: ``bad_observations(obs (B, Do)) -> (B,) bool``, the rows ``step`` would reject; :func:`rollout`
+    # then ends only those episodes and goes on with the others
+
 
 class SamplerController:
     """A :class:`radp_core.sampling.Sampler` (torch, float32) as a numpy :class:`Controller`."""
 
     def __init__(self, sampler):
         self.sampler = sampler
+
+    def bad_observations(self, obs: np.ndarray) -> np.ndarray:
+        """(B, Do) env units -> (B,) bool: rows with NaN / inf or far outside the training range."""
+        return self.sampler.history.bad(obs).numpy()
 
     def reset(self, obs: np.ndarray) -> None:
         self.sampler.reset(torch.as_tensor(obs, dtype=torch.float32))
@@ -215,6 +222,7 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
         for r in res:
             r.failure = _error(e)
         return res
+    screen = getattr(controller, "bad_observations", None)  # after the reset: a deferred controller exists now
     for _t in range(max(env.max_episode_steps for env in envs)):
         if guide is not None:
             guide.update([env.scene() for env in envs], obs)
@@ -236,9 +244,19 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
             except Exception as e:  # noqa: BLE001
                 r.failure, active[i] = _error(e), False
                 continue
+            r.steps += 1
+            if screen is not None:  # a row the controller would reject ends this episode only; obs[i] stays valid
+                try:
+                    bad = bool(np.asarray(screen(np.asarray(o)[None]))[0])
+                except Exception as e:  # noqa: BLE001
+                    r.failure, active[i] = _error(e), False
+                    continue
+                if bad:
+                    r.failure, active[i] = (f"error: ValueError: obs[{i}] rejected by the policy at step {r.steps}: "
+                                            "NaN, inf or far outside its training range"), False
+                    continue
             obs[i] = o
             ee = task.part(o, "ee")
-            r.steps += 1
             r.path_length += float(np.linalg.norm(ee - ee_path[i][-1]))
             ee_path[i].append(ee.copy())
             a = np.asarray(actions[i], dtype=np.float64)

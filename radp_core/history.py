@@ -84,14 +84,32 @@ class ObservationHistory:
     def batch_size(self) -> int:
         return 0 if self.value is None else self.value.shape[0]
 
+    def _off(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, Do) half-ranges of the floored training range from its centre (module docstring), >= 0."""
+        off = ((obs - self._center) / self._half.clamp_min(1e-12)).abs()
+        return torch.where(self._half > 0, off, torch.zeros_like(off))  # constant at 0: sent to 0, never off
+
+    def bad(self, obs) -> torch.Tensor:
+        """Which environments' observations a step would reject: obs (B, Do) environment units -> (B,) bool.
+
+        True where a row holds NaN or inf or a feature beyond ``limits.error`` (the rule :meth:`push` raises on),
+        so a batch evaluation can end only those episodes and go on with the others. A wrong shape still raises
+        ``ValueError`` (it is no single environment's fault)."""
+        obs = torch.as_tensor(obs, dtype=torch.float32)
+        Do = self.policy.config.obs_dim
+        if obs.ndim != 2 or obs.shape[1] != Do:
+            raise ValueError(f"obs must have shape (B, obs_dim={Do}) in environment units, got {tuple(obs.shape)}")
+        finite = torch.isfinite(obs).all(dim=1)
+        far = (self._off(torch.where(torch.isfinite(obs), obs, self._center)) > self.limits.error).any(dim=1)
+        return ~finite | far
+
     def _normalize(self, obs: torch.Tensor, name: str) -> torch.Tensor:
         obs = self.policy.check_obs(obs, name)
         y = self.normalizer.normalize(obs)
         mag = y.abs()
         worst = float(mag.max()) if mag.numel() else 0.0
         if worst > self.limits.error:  # on the floored range (module docstring)
-            off = ((obs - self._center) / self._half.clamp_min(1e-12)).abs()
-            off = torch.where(self._half > 0, off, torch.zeros_like(off))  # constant at 0: sent to 0, never off
+            off = self._off(obs)
             if float(off.max()) > self.limits.error:
                 env, feat = divmod(int(off.argmax()), y.shape[1])
                 lo, hi = self.policy.obs_normalizer.low[feat].item(), self.policy.obs_normalizer.high[feat].item()

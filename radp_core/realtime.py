@@ -306,6 +306,11 @@ class LatencyController:
         self.new_plan = np.zeros(len(obs), dtype=bool)
         self._fresh = True
 
+    def bad_observations(self, obs: np.ndarray) -> np.ndarray:
+        """obs (B, Do) environment units -> (B,) bool: the rows a call would reject (NaN, inf, far outside the
+        policy's training range; :meth:`ObservationHistory.bad`)."""
+        return self.chunker.sampler.history.bad(obs).numpy()
+
     def step(self, obs: np.ndarray) -> np.ndarray:
         """One control tick: obs (B, Do) of this tick -> the action (B, D) executed at it (environment units)."""
         t = self.tick

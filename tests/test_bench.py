@@ -205,3 +205,70 @@ def test_shipped_radp_avoids_a_static_obstacle_it_never_saw():
                                                                      arm_check=False)))
     assert unguided["collided_episodes"] == 1.0
     assert guided["success"] >= 0.75 and guided["mean_min_clearance_m"] > 0
+
+
+class _CorruptAt:
+    """A reach env whose observation turns bad (``value``) from step ``k`` on; everything else delegated."""
+
+    def __init__(self, env, k: int, value: float):
+        self.env, self.k, self.value, self.n = env, k, value, 0
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, **kw):
+        self.n = 0
+        return self.env.reset(**kw)
+
+    def step(self, action):
+        o, r, term, trunc, info = self.env.step(action)
+        self.n += 1
+        if self.n >= self.k:
+            o = o.copy()
+            o[1] = self.value
+        return o, r, term, trunc, info
+
+
+@pytest.mark.parametrize("value", [float("nan"), 700.0])  # NaN, and millimetres where metres are expected
+def test_one_bad_observation_ends_only_its_episode(value):
+    """Screened by the controller (:meth:`ObservationHistory.bad`) before the batched call."""
+    from radp_bench.rollout import SamplerController, rollout
+    from radp_core import QueueSampler
+
+    task = get_task("reach-v3")
+    policy = tiny_policy(obs_dim=6, action_dim=3)
+
+    def run(corrupt: bool):
+        envs = [task.make_env("none", max_episode_steps=30) for _ in range(3)]
+        if corrupt:
+            envs[1] = _CorruptAt(envs[1], 5, value)
+        sampler = QueueSampler(policy, seed=0)
+        return rollout(task, envs, [0, 1, 2], SamplerController(sampler), arm_check=False)
+
+    healthy, hit = run(False), run(True)
+    assert hit[1].failure.startswith("error: ValueError: obs[1] rejected") and hit[1].steps == 5
+    assert not hit[1].success and hit[1].strict_failure == hit[1].failure
+    for i in (0, 2):  # the other episodes run to their end exactly as without the bad environment
+        assert not hit[i].failure.startswith("error") and hit[i].steps == healthy[i].steps == 30
+        assert hit[i].path_length == healthy[i].path_length and hit[i].jerk_mean == healthy[i].jerk_mean
+
+
+def test_a_bad_observation_ends_only_its_episode_through_run_episodes_guided_and_delayed(monkeypatch):
+    """The same through the evaluation's own controllers: guided (built after the reset) and under a latency."""
+    policy = tiny_policy(obs_dim=6, action_dim=3)
+    cls = type(get_task("reach-v3"))
+    make = cls.make_env
+    made = []
+
+    def corrupt_second(self, *a, **kw):
+        made.append(1)
+        env = make(self, *a, **{**kw, "max_episode_steps": 20})
+        return _CorruptAt(env, 4, float("inf")) if len(made) == 2 else env
+
+    monkeypatch.setattr(cls, "make_env", corrupt_second)
+    for latency in (None, 1):
+        made.clear()
+        cfg = RunConfig(obstacle="static", guide=GuideSpec(level_weight="none"), batch=3, latency=latency)
+        rs = run_episodes("radp", policy, [0, 1, 2], cfg)
+        assert rs[1].failure.startswith("error: ValueError: obs[1] rejected"), (latency, rs[1].failure)
+        assert [r.steps for r in rs] == [20, 4, 20] and not any(r.failure.startswith("error") for r in rs[::2])

@@ -285,3 +285,23 @@ def test_env_needs_reset_and_pays_the_success_reward_once():
     holding.reset(seed=0)
     out = [holding.step(goal) for _ in range(80)]
     assert not any(o[2] for o in out) and out[-1][1] == 1.0
+
+
+def test_history_bad_flags_exactly_the_rows_a_step_rejects():
+    s = _sampler()
+    s.reset(torch.full((4, 4), 0.5))
+    rows = torch.tensor([[0.5, 0.5, 0.5, 0.5], [0.5, float("nan"), 0.5, 0.5], [0.5, 0.5, 500.0, 0.5],
+                         [0.5, 0.5, 0.5, 1.6]])  # fine, NaN, millimetres, beyond warn only
+    assert s.history.bad(rows).tolist() == [False, True, True, False]
+    for row in rows:  # agrees with what a step raises on, row by row
+        one = _sampler()
+        one.reset(torch.full((1, 4), 0.5))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            if s.history.bad(row[None])[0]:
+                with pytest.raises(ValueError):
+                    one.step(row[None])
+            else:
+                one.step(row[None])
+    with pytest.raises(ValueError, match=r"shape \(B, obs_dim=4\)"):
+        s.history.bad(torch.zeros(4, 3))
