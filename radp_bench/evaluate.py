@@ -376,6 +376,10 @@ class EvalConfig:
     """metres: the arm term's hinge margin"""
     arm_weight: float = 1.0
     """the arm term's weight"""
+    smooth_weight: float = 0.0
+    """weight of the smoothness term on the plan (AccelLimit from the measured tcp; GuideSpec.smooth_weight; 0: off)"""
+    smooth_accel: float = 5.0
+    """m/s^2: the smoothness term's free acceleration (GuideSpec.smooth_accel)"""
     max_action_change: float | None = None
     """slew-rate limit of the executed action, metres per tick (None: off)"""
     max_action_accel: float | None = None
@@ -470,9 +474,11 @@ class EvalConfig:
             raise ValueError(f"--gradient must be network or x0, got {self.gradient!r}")
         try:
             GuideSpec(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight,
-                      joint_swept=self.joint_swept, joint_lead=self.joint_lead)
+                      joint_swept=self.joint_swept, joint_lead=self.joint_lead, smooth_weight=self.smooth_weight,
+                      smooth_accel=self.smooth_accel)
         except ValueError as e:
-            raise ValueError(f"--arm-margin/--arm-weight/--joint-swept/--joint-lead: {e}") from None
+            raise ValueError(f"--arm-margin/--arm-weight/--joint-swept/--joint-lead/--smooth-weight/--smooth-accel: "
+                             f"{e}") from None
         for m in self.methods:
             if m.checkpoint is not None:
                 path = self.radp_checkpoint if m.checkpoint == "radp" else self.dp_checkpoint
@@ -516,7 +522,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     policies = {m: None if m.checkpoint is None else Policy.from_pretrained(checkpoints[m.checkpoint])
                 for m in cfg.methods}
     arm = dict(arm=cfg.arm_guide, arm_margin=cfg.arm_margin, arm_weight=cfg.arm_weight, joint_swept=cfg.joint_swept,
-               joint_lead=cfg.joint_lead)
+               joint_lead=cfg.joint_lead, smooth_weight=cfg.smooth_weight, smooth_accel=cfg.smooth_accel)
     base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, level_weight=cfg.level_weight, **arm)
     settings = {m: (base, cfg.eta(m)) for m in cfg.methods}
     tuning = {}
@@ -581,4 +587,6 @@ def _setting_json(spec: GuideSpec, eta: float) -> dict:
         out.update(arm=True)
     out.update(arm_margin=spec.arm_margin, arm_weight=spec.arm_weight, level_weight=spec.level_weight.value,
                joint_swept=spec.joint_swept, joint_lead=spec.joint_lead)
+    if spec.smooth_weight > 0:
+        out.update(smooth_weight=spec.smooth_weight, smooth_accel=spec.smooth_accel)
     return out

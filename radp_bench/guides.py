@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from radp_bench.task import ArmLinearization, SphereScene, Task
-from radp_guide import ArmRepel, LinearizedArm, Repel, RepelPath, RepelSwept, Spheres, Term
+from radp_guide import AccelLimit, ArmRepel, LinearizedArm, Repel, RepelPath, RepelSwept, Spheres, Term
 
 __all__ = ["ObstacleGuide", "RepelForm", "LevelWeight", "GuideSpec", "SceneGuide", "JointSceneGuide"]
 
@@ -67,6 +67,10 @@ class GuideSpec:
             have their segment from the measured configuration checked (``JointCollision(swept=)``; 0: off);
             joint_lead: steps the guide sees moving spheres ahead of now (the arm reaches a commanded
             configuration about this many steps after the command: lag compensation; 0: off).
+        smooth_weight: Cartesian tasks (:class:`SceneGuide`): weight of a smoothness term on the plan,
+            :class:`~radp_guide.motion.AccelLimit` of the planned targets continued from the measured tcp of this
+            tick and the last (slots ``current``, ``previous``); 0: off. smooth_accel: that term's ``a_max``, m/s^2
+            (the plan's finite-difference acceleration is free below it).
     """
 
     kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT
@@ -78,6 +82,8 @@ class GuideSpec:
     arm_weight: float = 1.0
     joint_swept: int = 6
     joint_lead: int = 0
+    smooth_weight: float = 0.0
+    smooth_accel: float = 5.0
 
     def __post_init__(self) -> None:
         for name, enum in (("kind", ObstacleGuide), ("form", RepelForm), ("level_weight", LevelWeight)):
@@ -90,9 +96,11 @@ class GuideSpec:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"GuideSpec.{name} must be an int >= 0, got {v!r}")
-        for name in ("margin", "arm_margin", "arm_weight"):
+        for name in ("margin", "arm_margin", "arm_weight", "smooth_accel"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"GuideSpec.{name} must be a finite number > 0, got {getattr(self, name)}")
+        if not (np.isfinite(self.smooth_weight) and self.smooth_weight >= 0):
+            raise ValueError(f"GuideSpec.smooth_weight must be a finite weight >= 0 (0: off), got {self.smooth_weight}")
 
 
 def _stack_scenes(scenes: Sequence[SphereScene], M: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -148,6 +156,11 @@ class SceneGuide:
         if self.arms is not None:
             term = term + ArmRepel(sph, LinearizedArm(**self._arm_data()), margin=spec.arm_margin,
                                    omega=spec.arm_weight, name="arm")
+        self._last_ee: torch.Tensor | None = None
+        if spec.smooth_weight > 0:
+            z = torch.zeros(self.B, 3)
+            term = term + spec.smooth_weight * AccelLimit(spec.smooth_accel, dt, current=z, previous=z.clone(),
+                                                          name="smooth")
         if spec.level_weight is LevelWeight.SIGNAL:
             if level_weight is None:
                 raise ValueError("GuideSpec.level_weight='signal' needs the policy's signal rate (level_weight=)")
@@ -173,6 +186,11 @@ class SceneGuide:
             arm = self._arm_data()
             arm["arm_radii"] = arm.pop("radii")
             self.term.update(**arm)
+        if self.spec.smooth_weight > 0:  # the plan continues the tcp's motion: this tick's and the last position
+            ee = torch.as_tensor(self.task.part(obs, "ee"), dtype=torch.float32)
+            prev = ee if self._last_ee is None or self._last_ee.shape != ee.shape else self._last_ee
+            self.term.update(current=ee, previous=prev)
+            self._last_ee = ee.clone()
 
 
 class JointSceneGuide:
@@ -201,6 +219,9 @@ class JointSceneGuide:
                  limit_margin: float = 0.05, swept: int = 0, lead_steps: int = 0):
         from radp_guide import JointCollision, JointLimits, SpeedLimit
 
+        if spec.smooth_weight > 0:
+            raise ValueError("GuideSpec.smooth_weight is a term on Cartesian tcp targets; a joint-space task's guide "
+                             "has none (use 0)")
         self.spec, self.task, self.swept, self.lead = spec, task, swept, lead_steps * dt
         self.B, self.M = len(scenes), max(1, max(len(s) for s in scenes))
         f32 = torch.float32

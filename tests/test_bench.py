@@ -126,6 +126,40 @@ def test_guide_reads_radii_from_the_scene():
     assert 0 < float(cost[0]) < 1 < float(cost[1])
 
 
+def test_smoothness_term_continues_the_measured_tcp_motion():
+    task = get_task("reach-v3")
+    envs = [task.make_env("none") for _ in range(2)]
+    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, [0, 1], strict=True)])
+    spec = GuideSpec(kind="point", level_weight="none", smooth_weight=2.0, smooth_accel=5.0)
+    guide = SceneGuide(spec, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed)
+    smooth = next(t for t in guide.term.leaves() if t.name == "smooth")
+    ee = torch.tensor(task.part(obs, "ee"), dtype=torch.float32)
+    guide.update([e.scene() for e in envs], obs)  # first tick: at rest (previous = current)
+    assert torch.equal(smooth.current, ee) and torch.equal(smooth.previous, ee)
+    dt, v = envs[0].dt, torch.tensor([0.0, 0.2, 0.0])  # 0.2 m/s in +y
+    steps = torch.arange(1, 17, dtype=torch.float32).view(1, -1, 1)
+    obs2 = obs.copy()
+    obs2[:, :3] += (v * dt).numpy()  # the tcp moved one step at v
+    guide.update([e.scene() for e in envs], obs2)
+    ee2 = torch.tensor(task.part(obs2, "ee"), dtype=torch.float32)
+    assert torch.equal(smooth.previous, ee) and torch.equal(smooth.current, ee2)
+    steady = ee2[:, None] + steps * v * dt  # the same velocity on: zero acceleration, free
+    assert float(guide.term(steady).abs().max()) < 1e-6
+    stop = ee2[:, None].expand(-1, 16, -1)  # stopping dead: 0.2 m/s in one step is 16 m/s^2 > 5
+    zig = steady + torch.tensor([0.01, 0.0, 0.0]) * (-1) ** steps  # a 1 cm zig-zag
+    assert float(guide.term(stop).min()) > 0 and float(guide.term(zig).min()) > float(guide.term(stop).max())
+    off = SceneGuide(GuideSpec(kind="point", level_weight="none"), task, [e.scene() for e in envs], dt, 0.8)
+    assert [t.name for t in off.term.leaves() if t.name == "smooth"] == []  # weight 0: no term at all
+    with pytest.raises(ValueError, match="smooth_weight"):
+        GuideSpec(smooth_weight=-1.0)
+    with pytest.raises(ValueError, match="smooth_accel"):
+        GuideSpec(smooth_accel=0.0)
+    with pytest.raises(ValueError, match="--smooth-weight"):
+        EvalConfig(smooth_weight=float("nan"))
+    rs = run_episodes("radp", tiny_policy(obs_dim=6, action_dim=3), [0], RunConfig(obstacle="static", guide=spec))
+    assert not rs[0].failure.startswith("error") and rs[0].steps > 0  # through the sampler, every tick
+
+
 def test_eval_config_validates_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="--obstacles"):
         EvalConfig(obstacles=("static", "dynamc"))
