@@ -229,15 +229,18 @@ def report(data: Path, plot: Path | None, plot1: Path | None = None) -> None:
         sel = [r for _, r in easy if abs(_mix(r) - mix) < 1e-9]
         if not sel:
             continue
-        top5 = [r["top5_mean"] for r in sel if len(r["evals"]) >= 5]  # only runs evaluated periodically
-        rows.append((mix, len(sel), np.mean(top5) if top5 else float("nan"), np.std(top5) if top5 else float("nan"),
-                     *pooled_final(sel)))
+        per_task = {t: [r["final"] for _, r in sorted(((r.get("train_seed", DEFAULT_SEED), r) for tt, r in easy
+                                                        if tt == t and abs(_mix(r) - mix) < 1e-9),
+                                                       key=lambda sr: sr[0])] for t in TABLE["easy"]}
+        rows.append((mix, len(sel), per_task, *pooled_final(sel)))
     if rows:
         print()
-        print("| mix ratio | runs (tasks x seeds) | best-5 mean (sd over runs) | final, pooled | 95 % CI | paper |")
-        print("| --- | --- | --- | --- | --- | --- |")
-        for mix, nr, m, sd, f, (lo, hi) in rows:
-            print(f"| {mix:.1f} | {nr} | {100 * m:.1f} % ({100 * sd:.1f}) | {100 * f:.1f} % | "
+        print("| mix ratio | runs (tasks x seeds) | " + " | ".join(f"{t} (final, per seed)" for t in TABLE["easy"])
+              + " | final, pooled | 95 % CI | paper |")
+        print("| --- | --- | " + " | ".join("---" for _ in TABLE["easy"]) + " | --- | --- | --- |")
+        for mix, nr, per_task, f, (lo, hi) in rows:
+            cells = [" / ".join(f"{100 * v:.0f}" for v in vs) + " %" if vs else "-" for vs in per_task.values()]
+            print(f"| {mix:.1f} | {nr} | " + " | ".join(cells) + f" | {100 * f:.1f} % | "
                   f"{100 * lo:.0f}-{100 * hi:.0f} % | {PAPER_TABLE3.get(round(mix, 1), float('nan'))} % |")
         if plot is not None:
             import matplotlib
@@ -246,14 +249,17 @@ def report(data: Path, plot: Path | None, plot1: Path | None = None) -> None:
             import matplotlib.pyplot as plt
 
             x = [r[0] for r in rows]
-            fig, ax = plt.subplots(figsize=(5, 3.2))
-            ax.errorbar(x, [100 * r[4] for r in rows], yerr=[[100 * (r[4] - r[5][0]) for r in rows],
-                        [100 * (r[5][1] - r[4]) for r in rows]], marker="o", capsize=3, label="final (95 % CI)")
-            if all(np.isfinite(r[2]) for r in rows):
-                ax.plot(x, [100 * r[2] for r in rows], marker="s", label="best-5 mean")
+            fig, ax = plt.subplots(figsize=(5.5, 3.4))
+            ax.errorbar(x, [100 * r[3] for r in rows], yerr=[[max(0.0, 100 * (r[3] - r[4][0])) for r in rows],
+                        [max(0.0, 100 * (r[4][1] - r[3])) for r in rows]], marker="o", capsize=3,
+                        label="ours: final, pooled (95 % CI)")
+            for t in TABLE["easy"]:
+                pts = [(r[0], 100 * np.mean(r[2][t])) for r in rows if r[2][t]]
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=".", lw=0.8, alpha=0.7,
+                        label=f"{t} (mean over seeds)")
             ax.plot(list(PAPER_TABLE3), list(PAPER_TABLE3.values()), "k--", marker="x", label="paper, Table III")
             ax.set(xlabel="mix ratio (share of independent per-action levels)", ylabel="success (%)",
-                   title="RA-DP on easy MetaWorld tasks", ylim=(0, 100))
+                   title="RA-DP on easy MetaWorld tasks", ylim=(0, 104))
             ax.legend(fontsize=8)
             fig.tight_layout()
             plot.parent.mkdir(parents=True, exist_ok=True)
