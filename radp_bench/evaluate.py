@@ -394,6 +394,8 @@ class EvalConfig:
     """joint-space tasks: leading planned configurations whose segment from the measured one is also checked"""
     joint_lead: int = 0
     """joint-space tasks: steps ahead the guide sees moving spheres (the arm's lag behind its command)"""
+    joint_servo: bool = False
+    """joint-space tasks: charge the configurations the arm will pass (servo model), not the commands"""
     candidates: int = 1
     """RA-DP queues per environment, executing the one the guide charges least (1: the paper's sampler)"""
     switch_margin: float = 0.0
@@ -475,7 +477,7 @@ class EvalConfig:
         try:
             GuideSpec(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight,
                       joint_swept=self.joint_swept, joint_lead=self.joint_lead, smooth_weight=self.smooth_weight,
-                      smooth_accel=self.smooth_accel)
+                      smooth_accel=self.smooth_accel, joint_servo=self.joint_servo)
         except ValueError as e:
             raise ValueError(f"--arm-margin/--arm-weight/--joint-swept/--joint-lead/--smooth-weight/--smooth-accel: "
                              f"{e}") from None
@@ -522,7 +524,8 @@ def run_eval(cfg: EvalConfig) -> dict:
     policies = {m: None if m.checkpoint is None else Policy.from_pretrained(checkpoints[m.checkpoint])
                 for m in cfg.methods}
     arm = dict(arm=cfg.arm_guide, arm_margin=cfg.arm_margin, arm_weight=cfg.arm_weight, joint_swept=cfg.joint_swept,
-               joint_lead=cfg.joint_lead, smooth_weight=cfg.smooth_weight, smooth_accel=cfg.smooth_accel)
+               joint_lead=cfg.joint_lead, smooth_weight=cfg.smooth_weight, smooth_accel=cfg.smooth_accel,
+               joint_servo=cfg.joint_servo)
     base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, level_weight=cfg.level_weight, **arm)
     settings = {m: (base, cfg.eta(m)) for m in cfg.methods}
     tuning = {}
@@ -589,4 +592,6 @@ def _setting_json(spec: GuideSpec, eta: float) -> dict:
                joint_swept=spec.joint_swept, joint_lead=spec.joint_lead)
     if spec.smooth_weight > 0:
         out.update(smooth_weight=spec.smooth_weight, smooth_accel=spec.smooth_accel)
+    if spec.joint_servo:
+        out.update(joint_servo=True)
     return out

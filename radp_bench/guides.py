@@ -66,7 +66,11 @@ class GuideSpec:
         joint_swept: joint-space tasks (:class:`JointSceneGuide`): how many leading planned configurations also
             have their segment from the measured configuration checked (``JointCollision(swept=)``; 0: off);
             joint_lead: steps the guide sees moving spheres ahead of now (the arm reaches a commanded
-            configuration about this many steps after the command: lag compensation; 0: off).
+            configuration about this many steps after the command: lag compensation; 0: off); joint_servo:
+            joint-space tasks: charge the configurations the arm will pass, predicted from the planned commands by
+            the task's servo model (:class:`~radp_guide.motion.ServoModel` from the measured positions of this
+            step and the last), instead of the commands themselves (it models the lag that ``joint_swept`` and
+            ``joint_lead`` approximate: use it with both at 0).
         smooth_weight: Cartesian tasks (:class:`SceneGuide`): weight of a smoothness term on the plan,
             :class:`~radp_guide.motion.AccelLimit` of the planned targets continued from the measured tcp of this
             tick and the last (slots ``current``, ``previous``); 0: off. smooth_accel: that term's ``a_max``, m/s^2
@@ -84,6 +88,7 @@ class GuideSpec:
     joint_lead: int = 0
     smooth_weight: float = 0.0
     smooth_accel: float = 5.0
+    joint_servo: bool = False
 
     def __post_init__(self) -> None:
         for name, enum in (("kind", ObstacleGuide), ("form", RepelForm), ("level_weight", LevelWeight)):
@@ -216,19 +221,27 @@ class JointSceneGuide:
 
     def __init__(self, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], fk, link_spheres: dict,
                  v_max, dt: float, low, high, level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                 limit_margin: float = 0.05, swept: int = 0, lead_steps: int = 0):
-        from radp_guide import JointCollision, JointLimits, SpeedLimit
+                 limit_margin: float = 0.05, swept: int = 0, lead_steps: int = 0, servo=None):
+        from radp_guide import JointCollision, JointLimits, ServoModel, SpeedLimit
 
         if spec.smooth_weight > 0:
             raise ValueError("GuideSpec.smooth_weight is a term on Cartesian tcp targets; a joint-space task's guide "
                              "has none (use 0)")
+        if spec.joint_servo and servo is None:
+            raise ValueError("GuideSpec.joint_servo needs the task's servo coefficients (servo=(a, b))")
         self.spec, self.task, self.swept, self.lead = spec, task, swept, lead_steps * dt
         self.B, self.M = len(scenes), max(1, max(len(s) for s in scenes))
         f32 = torch.float32
         sph = Spheres(*_sphere_slots(scenes, self.M).values(), dt=dt)
         J = len(np.asarray(low).reshape(-1))
-        term: Term = (JointCollision(sph, fk=fk, link_spheres=link_spheres, margin=spec.arm_margin,
-                                     omega=spec.arm_weight, swept=swept, measured=torch.zeros(self.B, J))
+        collide: Term = JointCollision(sph, fk=fk, link_spheres=link_spheres, margin=spec.arm_margin,
+                                       omega=spec.arm_weight, swept=swept, measured=torch.zeros(self.B, J))
+        self.servo, self._last_q = None, None
+        if spec.joint_servo:
+            self.servo = ServoModel(torch.as_tensor(np.asarray(servo[0]), dtype=f32),
+                                    torch.as_tensor(np.asarray(servo[1]), dtype=f32), measured=torch.zeros(self.B, J))
+            collide = collide.through(self.servo)
+        term: Term = (collide
                       + SpeedLimit(torch.as_tensor(np.asarray(v_max), dtype=f32), dt, dim=J, per_axis=True,
                                    current=torch.zeros(self.B, J), name="speed")
                       + JointLimits(torch.as_tensor(np.asarray(low), dtype=f32),
@@ -244,6 +257,8 @@ class JointSceneGuide:
         """The Panda's guide: its pytorch-kinematics chain and the spheres fitted to its collision meshes."""
         from radp_bench.envs.franka_reach import (
             CONTROL_DT,
+            FRANKA_SERVO_A,
+            FRANKA_SERVO_B,
             FRANKA_VMAX,
             franka_chain,
             franka_link_spheres,
@@ -254,11 +269,16 @@ class JointSceneGuide:
         low, high = joint_ranges()
         return cls(spec, task, scenes, ForwardKinematics(franka_chain(), link="panda0_link7"), franka_link_spheres(),
                    FRANKA_VMAX, CONTROL_DT, low, high, level_weight, swept=spec.joint_swept,
-                   lead_steps=spec.joint_lead)
+                   lead_steps=spec.joint_lead, servo=(FRANKA_SERVO_A, FRANKA_SERVO_B))
 
     def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
         """Write the B scenes into the sphere slots and the last commands of obs (B, Do) into ``current``."""
         f32 = torch.float32
+        if self.servo is not None:  # where the arm is now and was one step ago (at rest on the first tick)
+            q = torch.as_tensor(self.task.part(obs, "q"), dtype=f32)
+            prev = q if self._last_q is None or self._last_q.shape != q.shape else self._last_q
+            self.servo.set_state(q, prev)
+            self._last_q = q.clone()
         self.term.update(**_sphere_slots(scenes, self.M, self.lead),
                          current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32),
                          **({"measured": torch.as_tensor(self.task.part(obs, "q"), dtype=f32)} if self.swept else {}))

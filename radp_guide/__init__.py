@@ -14,6 +14,7 @@ from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obst
     RepelPath,
     RepelSwept,
     Scaled,
+    ServoModel,
     SpeedLimit,
     Spheres,
     Sum,
@@ -40,6 +41,7 @@ __all__ = [
     "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "JointLimits", "LinkSpheres", "MatchPrefix", "Repel",
     "RepelPath",
     "RepelSwept",
-    "Scaled", "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Tiled", "Waypoint", "WorkspaceBox",
+    "Scaled", "ServoModel",
+    "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Tiled", "Waypoint", "WorkspaceBox",
     "guidance_step", "prefix_weights", "sawyer_chain",
 ]

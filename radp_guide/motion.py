@@ -1,4 +1,5 @@
-"""Motion terms: finite-difference speed and acceleration limits along the trajectory.
+"""Motion terms: finite-difference speed and acceleration limits along the trajectory, and a servo model of where
+a position-controlled arm goes given its commands (:class:`ServoModel`, a map for ``Through``).
 
 Both may include the state now (slot ``current``, and for :class:`AccelLimit` also ``previous``, the state one
 step ago) so the first planned step is limited relative to where the robot is.
@@ -12,7 +13,7 @@ from radp_guide._checks import as_data, integer, positive
 from radp_guide.algebra import Term
 from radp_guide.geometry import EPS, dist, squared_hinge
 
-__all__ = ["SpeedLimit", "AccelLimit"]
+__all__ = ["SpeedLimit", "AccelLimit", "ServoModel"]
 
 
 def _state(value, name: str, dim: int) -> torch.Tensor | None:
@@ -110,3 +111,64 @@ class AccelLimit(Term):
         return squared_hinge(a - self.a_max, self.a_max)
 
 
+
+
+class ServoModel:
+    """Where a position-controlled arm will be, given the commands it is about to receive: a map for
+    :class:`~radp_guide.algebra.Through` (``JointCollision(...).through(servo)`` charges the configurations the
+    arm passes, not the commands it is sent).
+
+    Per joint a second-order linear servo, ``q_{h+1} = q_h + a (c_h - q_h) + b (q_h - q_{h-1})``: ``a`` the
+    fraction of the command error closed per step, ``b`` the share of the last step's motion carried on. At a
+    constant command velocity v the arm trails its command by ``v (1 - b) / a`` (``(1 - b) / a`` steps). From the
+    measured positions of this step and the last (``set_state(measured, previous)``, (J,) or (B, J), radians or
+    the commands' units), commands (B, H, J) -> positions (B, H, J) at steps 1 .. H (the position reached after
+    each command). Linear in the commands, so exact to differentiate; stable coefficients are required
+    (``ValueError`` otherwise).
+
+    Args:
+        a: (J,) or scalar, 0 < a; b: (J,) or scalar, 0 <= b < 1 (dimensionless); the pair must be stable
+            (both roots of ``z^2 - (1 - a + b) z + b`` inside the unit circle).
+    """
+
+    def __init__(self, a, b, measured=None, previous=None):
+        self.a = as_data(a, "a").reshape(-1)
+        self.b = as_data(b, "b").reshape(-1)
+        if self.a.shape != self.b.shape and 1 not in (self.a.numel(), self.b.numel()):
+            raise ValueError(f"a and b must have the same shape (J,) or be scalars, got {tuple(self.a.shape)} and "
+                             f"{tuple(self.b.shape)}")
+        if not bool((self.a > 0).all()) or not bool(((self.b >= 0) & (self.b < 1)).all()):
+            raise ValueError(f"ServoModel needs a > 0 and 0 <= b < 1 (dimensionless), got a={self.a.tolist()}, "
+                             f"b={self.b.tolist()}")
+        if not bool(((1 - self.a + self.b).abs() < 1 + self.b).all()):
+            raise ValueError(f"ServoModel coefficients are unstable (|1 - a + b| must be < 1 + b): "
+                             f"a={self.a.tolist()}, b={self.b.tolist()}")
+        J = max(self.a.numel(), self.b.numel())
+        self.in_dim = J if J > 1 else None
+        self.measured = self.previous = None
+        if measured is not None:
+            self.set_state(measured, previous)
+
+    def set_state(self, measured, previous=None) -> None:
+        """The measured positions now and one step ago ((J,) or (B, J); ``previous=None``: at rest)."""
+        q = as_data(measured, "measured")
+        p = q if previous is None else as_data(previous, "previous")
+        J = self.in_dim or q.shape[-1]
+        for name, v in (("measured", q), ("previous", p)):
+            if v.ndim not in (1, 2) or v.shape[-1] != J:
+                raise ValueError(f"{name} must be ({J},) or (B, {J}) joint positions, got {tuple(v.shape)}")
+        if p.shape != q.shape:
+            raise ValueError(f"previous {tuple(p.shape)} and measured {tuple(q.shape)} must have the same shape")
+        self.measured, self.previous = q, p
+
+    def __call__(self, cmd: torch.Tensor) -> torch.Tensor:
+        if self.measured is None:
+            raise ValueError("ServoModel: call set_state(measured, previous) before mapping a plan")
+        B, H, J = cmd.shape
+        a, b = self.a.to(cmd), self.b.to(cmd)
+        q, q_prev = self.measured.to(cmd).expand(B, J), self.previous.to(cmd).expand(B, J)
+        out = []
+        for h in range(H):
+            q, q_prev = q + a * (cmd[:, h] - q) + b * (q - q_prev), q
+            out.append(q)
+        return torch.stack(out, dim=1)

@@ -9,12 +9,12 @@ whole-arm repulsion in :mod:`radp_guide.arm`.
 from radp_guide.algebra import Scaled, Sum, Term, Through, Tiled, Weight
 from radp_guide.arm import ArmRepel, LinearizedArm, dls_gains
 from radp_guide.geometry import Spheres
-from radp_guide.motion import AccelLimit, SpeedLimit
+from radp_guide.motion import AccelLimit, ServoModel, SpeedLimit
 from radp_guide.obstacles import Repel, RepelPath, RepelSwept, SphereCost
 from radp_guide.targets import JointLimits, MatchPrefix, Waypoint, WorkspaceBox, prefix_weights
 
 __all__ = [
     "Term", "Sum", "Scaled", "Spheres", "SphereCost", "Repel", "RepelPath", "RepelSwept", "Waypoint", "SpeedLimit",
     "AccelLimit", "WorkspaceBox", "Through", "Weight", "ArmRepel", "LinearizedArm", "dls_gains", "Tiled",
-    "JointLimits", "MatchPrefix", "prefix_weights",
+    "JointLimits", "MatchPrefix", "prefix_weights", "ServoModel",
 ]

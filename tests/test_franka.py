@@ -9,21 +9,25 @@ import torch
 from radp_bench.envs.franka_reach import (
     CONTROL_DT,
     FRANKA_JOINTS,
+    FRANKA_SERVO_A,
+    FRANKA_SERVO_B,
     FRANKA_VMAX,
     READY,
     FrankaReachEnv,
+    fit_servo,
     franka_chain,
     franka_expert,
     franka_ik,
     franka_link_spheres,
     franka_model,
     joint_ranges,
+    servo_data,
 )
 from radp_bench.envs.mujoco_shapes import BodyShapes, fitted_spheres, surface_points
 from radp_bench.guides import GuideSpec, JointSceneGuide
 from radp_bench.rollout import ExpertController, rollout
 from radp_bench.task import get_task
-from radp_guide import ForwardKinematics, JointCollision, JointLimits, LinkSpheres, Spheres
+from radp_guide import ForwardKinematics, JointCollision, JointLimits, LinkSpheres, ServoModel, Spheres
 
 
 @pytest.fixture(scope="module")
@@ -262,3 +266,52 @@ def test_env_rejects_bad_options_and_arguments(env):
         FrankaReachEnv("static", scene={"n_max": 2})
     with pytest.raises(ValueError, match="max_episode_steps"):
         FrankaReachEnv(max_episode_steps=0)
+
+
+def test_servo_model_of_the_panda_is_the_fit_and_predicts_where_the_arm_goes():
+    """The shipped coefficients are the fit (rerun here); on other episodes the model predicts the configuration 16
+    steps ahead from the commands to a small fraction of how far the commands are from it (the lag)."""
+    a, b = fit_servo()  # the shipped numbers are this fit, rounded to 3 decimals
+    assert np.abs(a - FRANKA_SERVO_A).max() < 6e-4 and np.abs(b - FRANKA_SERVO_B).max() < 6e-4
+    q, c = servo_data(seeds=range(100, 104))
+    servo = ServoModel(torch.tensor(FRANKA_SERVO_A), torch.tensor(FRANKA_SERVO_B))
+    H, err_model, err_cmd = 16, [], []
+    for t in range(1, len(q) - H - 1):
+        if not (np.isfinite(q[t - 1 : t + H + 1]).all() and np.isfinite(c[t : t + H]).all()):
+            continue
+        servo.set_state(torch.tensor(q[t]), torch.tensor(q[t - 1]))
+        pred = servo(torch.tensor(c[t : t + H])[None])[0].numpy()
+        err_model.append(np.abs(pred - q[t + 1 : t + H + 1]).max())
+        err_cmd.append(np.abs(c[t : t + H] - q[t + 1 : t + H + 1]).max())
+    assert len(err_model) > 100
+    assert np.mean(err_model) < 0.015 and np.mean(err_model) < 0.2 * np.mean(err_cmd)  # rad, worst joint
+
+
+def test_joint_scene_guide_with_the_servo_charges_the_predicted_configurations(env):
+    task = get_task("franka-reach")
+    obs, _ = env.reset(seed=5, options={"goal": np.array([0.5, 0.0, 0.4])})
+    from radp_bench.task import SphereScene
+
+    scene = SphereScene(env.hand[None] + [[0.0, 0.0, 0.06]], np.array([0.05]), np.zeros((1, 3)))
+    spec = GuideSpec(level_weight="none", joint_servo=True, joint_swept=0)
+    g = JointSceneGuide.for_franka(spec, task, [scene])
+    g.update([scene], obs[None])
+    q_now = torch.tensor(obs[:7], dtype=torch.float32)
+    assert torch.equal(g.servo.measured[0], q_now) and torch.equal(g.servo.previous[0], q_now)  # at rest
+    plain = JointSceneGuide.for_franka(GuideSpec(level_weight="none", joint_swept=0), task, [scene])
+    plain.update([scene], obs[None])
+    away = q_now.clone()
+    away[0] += 0.6  # a plan that jumps the base 0.6 rad away: the commands clear the sphere, the lagging arm not
+    plan = away.view(1, 1, 7).repeat(1, 16, 1)
+    collide = [t for t in plain.term.leaves() if t.name == "joint_collision"][0]  # the same sphere data
+    assert float(collide(plan).sum()) == 0.0  # the commands are clear of the sphere ...
+    mapped = float(collide(g.servo(plan)).sum())
+    assert mapped > 0  # ... the configurations the arm passes on its way there are not
+    diff = float(g.term(plan).sum() - plain.term(plan).sum())  # speed and joint-limit terms: the same in both
+    assert diff == pytest.approx(mapped, rel=1e-5)
+    obs2 = obs.copy()
+    obs2[:7] += 0.01
+    g.update([scene], obs2[None])  # the last step's position becomes previous
+    assert torch.equal(g.servo.previous[0], q_now)
+    with pytest.raises(ValueError, match="smooth_weight"):
+        JointSceneGuide.for_franka(GuideSpec(level_weight="none", smooth_weight=1.0), task, [scene])

@@ -413,3 +413,37 @@ def test_breakdown_names_the_leaves_whatever_the_nesting(data):
     for k in ref:
         torch.testing.assert_close(bd[k], ref[k])
     torch.testing.assert_close(sum(bd.values()), nested(x))
+
+
+def test_servo_model_matches_its_recursion_steady_lag_and_gradcheck_float64():
+    from radp_guide import ServoModel
+
+    a = torch.tensor([0.1, 0.2, 0.05], dtype=torch.float64)
+    b = torch.tensor([0.3, 0.0, 0.6], dtype=torch.float64)
+    q0, qm1 = torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64), torch.tensor([0.09, -0.2, 0.31], dtype=torch.float64)
+    servo = ServoModel(a, b, measured=q0, previous=qm1)
+    cmd = torch.randn(2, 6, 3, dtype=torch.float64)
+    out = servo(cmd)
+    q, p = q0.expand(2, 3).clone(), qm1.expand(2, 3).clone()  # the recursion written out
+    for h in range(6):
+        q, p = q + a * (cmd[:, h] - q) + b * (q - p), q
+        assert torch.allclose(out[:, h], q)
+    # a command ramp at v per step, from a start already moving at v: the arm trails by v (1 - b) / a
+    v = 0.01
+    lag = v * (1 - b) / a
+    start = torch.zeros(3, dtype=torch.float64)
+    steady = ServoModel(a, b, measured=start - lag, previous=start - lag - v)
+    ramp = (torch.arange(1, 401, dtype=torch.float64) * v).view(1, -1, 1).expand(1, 400, 3) - v
+    trail = ramp[0, -1] - steady(ramp)[0, -1]
+    # the error before a command is the lag; the step it causes moves the arm v closer: lag - v behind after it
+    assert torch.allclose(trail, lag - v, atol=1e-9)
+    x = torch.randn(1, 5, 3, dtype=torch.float64, requires_grad=True)
+    torch.autograd.gradcheck(servo, (x,))
+    with pytest.raises(ValueError, match="a > 0"):
+        ServoModel(torch.tensor([0.0]), torch.tensor([0.1]))
+    with pytest.raises(ValueError, match="unstable"):
+        ServoModel(torch.tensor([2.5]), torch.tensor([0.1]))
+    with pytest.raises(ValueError, match="set_state"):
+        ServoModel(a, b)(cmd)
+    with pytest.raises(ValueError, match=r"measured must be \(3,\)"):
+        servo.set_state(torch.zeros(4))

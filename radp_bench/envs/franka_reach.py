@@ -54,7 +54,8 @@ from radp_guide.collision import Clearance
 
 __all__ = ["FrankaReachEnv", "FrankaReachTask", "franka_model", "franka_chain_mjcf", "franka_chain", "joint_ranges",
            "franka_ik", "franka_expert",
-           "franka_link_spheres", "FRANKA_JOINTS", "FRANKA_VMAX", "READY", "CONTROL_DT", "SUBSTEPS",
+           "franka_link_spheres", "fit_servo", "servo_data",
+           "FRANKA_SERVO_A", "FRANKA_SERVO_B", "FRANKA_JOINTS", "FRANKA_VMAX", "READY", "CONTROL_DT", "SUBSTEPS",
            "MAX_EPISODE_STEPS", "GOAL_LOW", "GOAL_HIGH", "FRANKA_SCENES", "ARM_FRAMES", "OBSTACLE_KINDS"]
 
 FRANKA_JOINTS = tuple(f"robot:panda0_joint{i}" for i in range(1, 8))
@@ -279,6 +280,53 @@ def franka_link_spheres() -> dict[str, tuple[np.ndarray, np.ndarray]]:
         out[f][0].append(local)
         out[f][1].append(r)
     return {f: (np.concatenate(v[0]), np.concatenate(v[1])) for f, v in out.items() if v[0]}
+
+
+def servo_data(seeds=range(8), steps: int = 150, noise: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Joint trajectories of the Panda following commands: the expert's motion from obstacle-free resets, on odd
+    seeds with Gaussian noise of ``noise`` rad per joint added to every command (swerves the expert never makes).
+
+    Returns:
+        q (T, 7) measured joint positions and c (T, 7) the commands applied at each step (after the env's
+        velocity and range limits), NaN rows separating episodes: ``q[t + 1]`` is where command ``c[t]`` took the
+        arm from ``q[t]``."""
+    env = FrankaReachEnv("none")
+    Q, C = [], []
+    for seed in seeds:
+        obs, _ = env.reset(seed=int(seed))
+        rng = np.random.default_rng(int(seed))
+        for _ in range(steps):
+            a = franka_expert(obs) + (rng.normal(0.0, noise, 7) if int(seed) % 2 else 0.0)
+            Q.append(obs[:7].copy())
+            obs, _, term, trunc, _ = env.step(a)
+            C.append(obs[7:14].copy())
+            if term or trunc:
+                break
+        Q.append(obs[:7].copy())
+        C.append(np.full(7, np.nan))
+        Q.append(np.full(7, np.nan))
+        C.append(np.full(7, np.nan))
+    return np.array(Q), np.array(C)
+
+
+#: the Panda's position servo per joint as :class:`~radp_guide.motion.ServoModel` coefficients (a, b), from
+#: ``python -c "from radp_bench.envs.franka_reach import fit_servo; print(fit_servo())"`` (the fit is rerun and
+#: compared in ``tests/test_franka.py``); the arm trails a steady command by (1 - b) / a = 4.6-6.8 steps
+FRANKA_SERVO_A = np.array([0.116, 0.053, 0.105, 0.110, 0.187, 0.180, 0.214])
+FRANKA_SERVO_B = np.array([0.261, 0.640, 0.322, 0.308, 0.127, 0.177, 0.011])
+
+
+def fit_servo(seeds=range(8)) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares of ``q_{t+1} - q_t = a (c_t - q_t) + b (q_t - q_{t-1})`` per joint on :func:`servo_data`:
+    returns ``(a (7,), b (7,))``, dimensionless."""
+    q, c = servo_data(seeds)
+    prev, now, nxt = q[:-2], q[1:-1], q[2:]
+    ok = np.isfinite(prev).all(1) & np.isfinite(now).all(1) & np.isfinite(nxt).all(1) & np.isfinite(c[1:-1]).all(1)
+    a, b = np.zeros(7), np.zeros(7)
+    for j in range(7):
+        X = np.stack([c[1:-1][ok, j] - now[ok, j], now[ok, j] - prev[ok, j]], axis=1)
+        a[j], b[j] = np.linalg.lstsq(X, nxt[ok, j] - now[ok, j], rcond=None)[0]
+    return a, b
 
 
 def _goal_option(goal) -> np.ndarray:
