@@ -380,6 +380,8 @@ class EvalConfig:
     """weight of the smoothness term on the plan (AccelLimit from the measured tcp; GuideSpec.smooth_weight; 0: off)"""
     smooth_accel: float = 5.0
     """m/s^2: the smoothness term's free acceleration (GuideSpec.smooth_accel)"""
+    smooth_anchor: bool = False
+    """the smoothness term also charges the first targets' acceleration from the measured tcp motion"""
     max_action_change: float | None = None
     """slew-rate limit of the executed action, metres per tick (None: off)"""
     max_action_accel: float | None = None
@@ -394,8 +396,9 @@ class EvalConfig:
     """joint-space tasks: leading planned configurations whose segment from the measured one is also checked"""
     joint_lead: int = 0
     """joint-space tasks: steps ahead the guide sees moving spheres (the arm's lag behind its command)"""
-    joint_servo: bool = False
-    """joint-space tasks: charge the configurations the arm will pass (servo model), not the commands"""
+    joint_servo: Literal["off", "replace", "add"] = "off"
+    """joint-space tasks: charge the configurations the arm will pass (servo model) instead of / as well as the
+    commands (GuideSpec.joint_servo)"""
     candidates: int = 1
     """RA-DP queues per environment, executing the one the guide charges least (1: the paper's sampler)"""
     switch_margin: float = 0.0
@@ -477,7 +480,8 @@ class EvalConfig:
         try:
             GuideSpec(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight,
                       joint_swept=self.joint_swept, joint_lead=self.joint_lead, smooth_weight=self.smooth_weight,
-                      smooth_accel=self.smooth_accel, joint_servo=self.joint_servo)
+                      smooth_accel=self.smooth_accel, smooth_anchor=self.smooth_anchor,
+                      joint_servo=self.joint_servo)
         except ValueError as e:
             raise ValueError(f"--arm-margin/--arm-weight/--joint-swept/--joint-lead/--smooth-weight/--smooth-accel: "
                              f"{e}") from None
@@ -525,7 +529,7 @@ def run_eval(cfg: EvalConfig) -> dict:
                 for m in cfg.methods}
     arm = dict(arm=cfg.arm_guide, arm_margin=cfg.arm_margin, arm_weight=cfg.arm_weight, joint_swept=cfg.joint_swept,
                joint_lead=cfg.joint_lead, smooth_weight=cfg.smooth_weight, smooth_accel=cfg.smooth_accel,
-               joint_servo=cfg.joint_servo)
+               smooth_anchor=cfg.smooth_anchor, joint_servo=cfg.joint_servo)
     base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, level_weight=cfg.level_weight, **arm)
     settings = {m: (base, cfg.eta(m)) for m in cfg.methods}
     tuning = {}
@@ -591,7 +595,7 @@ def _setting_json(spec: GuideSpec, eta: float) -> dict:
     out.update(arm_margin=spec.arm_margin, arm_weight=spec.arm_weight, level_weight=spec.level_weight.value,
                joint_swept=spec.joint_swept, joint_lead=spec.joint_lead)
     if spec.smooth_weight > 0:
-        out.update(smooth_weight=spec.smooth_weight, smooth_accel=spec.smooth_accel)
-    if spec.joint_servo:
-        out.update(joint_servo=True)
+        out.update(smooth_weight=spec.smooth_weight, smooth_accel=spec.smooth_accel, smooth_anchor=spec.smooth_anchor)
+    if spec.joint_servo != "off":
+        out.update(joint_servo=spec.joint_servo)
     return out

@@ -67,14 +67,17 @@ class GuideSpec:
             have their segment from the measured configuration checked (``JointCollision(swept=)``; 0: off);
             joint_lead: steps the guide sees moving spheres ahead of now (the arm reaches a commanded
             configuration about this many steps after the command: lag compensation; 0: off); joint_servo:
-            joint-space tasks: charge the configurations the arm will pass, predicted from the planned commands by
-            the task's servo model (:class:`~radp_guide.motion.ServoModel` from the measured positions of this
-            step and the last), instead of the commands themselves (it models the lag that ``joint_swept`` and
-            ``joint_lead`` approximate: use it with both at 0).
+            joint-space tasks: ``"replace"``: charge the configurations the arm will pass, predicted from the
+            planned commands by the task's servo model (:class:`~radp_guide.motion.ServoModel` from the measured
+            positions of this step and the last), instead of the commands themselves (it models the lag that
+            ``joint_swept`` and ``joint_lead`` approximate: use it with both at 0); ``"add"``: charge both (the
+            lead, if any, then moves the spheres of both terms); ``"off"`` (default): the commands only.
         smooth_weight: Cartesian tasks (:class:`SceneGuide`): weight of a smoothness term on the plan,
-            :class:`~radp_guide.motion.AccelLimit` of the planned targets continued from the measured tcp of this
-            tick and the last (slots ``current``, ``previous``); 0: off. smooth_accel: that term's ``a_max``, m/s^2
-            (the plan's finite-difference acceleration is free below it).
+            :class:`~radp_guide.motion.AccelLimit` of the planned targets; 0: off. smooth_accel: that term's
+            ``a_max``, m/s^2 (the plan's finite-difference acceleration is free below it). smooth_anchor: also
+            charge the first targets' acceleration from the measured tcp of this tick and the last (slots
+            ``current``, ``previous``); without it only the plan's own second differences are charged (the queue
+            carries a smooth plan from tick to tick).
     """
 
     kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT
@@ -88,7 +91,8 @@ class GuideSpec:
     joint_lead: int = 0
     smooth_weight: float = 0.0
     smooth_accel: float = 5.0
-    joint_servo: bool = False
+    smooth_anchor: bool = False
+    joint_servo: str = "off"
 
     def __post_init__(self) -> None:
         for name, enum in (("kind", ObstacleGuide), ("form", RepelForm), ("level_weight", LevelWeight)):
@@ -97,6 +101,9 @@ class GuideSpec:
             except ValueError:
                 raise ValueError(f"GuideSpec.{name} must be one of {[e.value for e in enum]}, "
                                  f"got {getattr(self, name)!r}") from None
+        if self.joint_servo not in ("off", "replace", "add"):
+            raise ValueError(f"GuideSpec.joint_servo must be one of ['off', 'replace', 'add'], "
+                             f"got {self.joint_servo!r}")
         for name in ("joint_swept", "joint_lead"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
@@ -163,9 +170,10 @@ class SceneGuide:
                                    omega=spec.arm_weight, name="arm")
         self._last_ee: torch.Tensor | None = None
         if spec.smooth_weight > 0:
-            z = torch.zeros(self.B, 3)
-            term = term + spec.smooth_weight * AccelLimit(spec.smooth_accel, dt, current=z, previous=z.clone(),
-                                                          name="smooth")
+            z = torch.zeros(self.B, 3) if spec.smooth_anchor else None
+            smooth = AccelLimit(spec.smooth_accel, dt, current=z, previous=None if z is None else z.clone(),
+                                name="smooth", free_start=not spec.smooth_anchor)
+            term = term + spec.smooth_weight * smooth
         if spec.level_weight is LevelWeight.SIGNAL:
             if level_weight is None:
                 raise ValueError("GuideSpec.level_weight='signal' needs the policy's signal rate (level_weight=)")
@@ -191,7 +199,7 @@ class SceneGuide:
             arm = self._arm_data()
             arm["arm_radii"] = arm.pop("radii")
             self.term.update(**arm)
-        if self.spec.smooth_weight > 0:  # the plan continues the tcp's motion: this tick's and the last position
+        if self.spec.smooth_weight > 0 and self.spec.smooth_anchor:  # from the tcp now and one tick ago
             ee = torch.as_tensor(self.task.part(obs, "ee"), dtype=torch.float32)
             prev = ee if self._last_ee is None or self._last_ee.shape != ee.shape else self._last_ee
             self.term.update(current=ee, previous=prev)
@@ -227,7 +235,7 @@ class JointSceneGuide:
         if spec.smooth_weight > 0:
             raise ValueError("GuideSpec.smooth_weight is a term on Cartesian tcp targets; a joint-space task's guide "
                              "has none (use 0)")
-        if spec.joint_servo and servo is None:
+        if spec.joint_servo != "off" and servo is None:
             raise ValueError("GuideSpec.joint_servo needs the task's servo coefficients (servo=(a, b))")
         self.spec, self.task, self.swept, self.lead = spec, task, swept, lead_steps * dt
         self.B, self.M = len(scenes), max(1, max(len(s) for s in scenes))
@@ -237,10 +245,13 @@ class JointSceneGuide:
         collide: Term = JointCollision(sph, fk=fk, link_spheres=link_spheres, margin=spec.arm_margin,
                                        omega=spec.arm_weight, swept=swept, measured=torch.zeros(self.B, J))
         self.servo, self._last_q = None, None
-        if spec.joint_servo:
+        if spec.joint_servo != "off":
             self.servo = ServoModel(torch.as_tensor(np.asarray(servo[0]), dtype=f32),
                                     torch.as_tensor(np.asarray(servo[1]), dtype=f32), measured=torch.zeros(self.B, J))
-            collide = collide.through(self.servo)
+            mapped = collide.through(self.servo) if spec.joint_servo == "replace" else JointCollision(
+                sph, fk=fk, link_spheres=link_spheres, margin=spec.arm_margin, omega=spec.arm_weight,
+                name="joint_collision_servo").through(self.servo)
+            collide = mapped if spec.joint_servo == "replace" else collide + mapped
         term: Term = (collide
                       + SpeedLimit(torch.as_tensor(np.asarray(v_max), dtype=f32), dt, dim=J, per_axis=True,
                                    current=torch.zeros(self.B, J), name="speed")

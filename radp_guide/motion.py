@@ -86,23 +86,36 @@ class AccelLimit(Term):
     """Penalise finite-difference acceleration above ``a_max``.
 
     ``a_h = ||x_h - 2 x_{h-1} + x_{h-2}|| / dt^2`` with ``x_{-1}`` = slot ``current`` and ``x_{-2}`` = slot
-    ``previous`` (the state one step ago), cost ``(relu(a_h - a_max) / a_max)^2``.
+    ``previous`` (the state one step ago), cost ``(relu(a_h - a_max) / a_max)^2``. Without those states the plan
+    starts at rest at ``x_0``; with ``free_start=True`` (no states allowed) only the plan's own second differences
+    are charged, ``h >= 2`` (the first two steps cost 0): a smoothness term that does not hold the plan to the
+    robot's present motion.
     """
 
     slots = ("current", "previous")
 
-    def __init__(self, a_max: float, dt: float, dim: int = 3, current=None, previous=None, name: str | None = None):
+    def __init__(self, a_max: float, dt: float, dim: int = 3, current=None, previous=None, name: str | None = None,
+                 free_start: bool = False):
         super().__init__(name)
         self.dim = integer(dim, "dim")
         self.a_max = positive(a_max, "a_max", "trajectory units per second^2")
         self.dt = positive(dt, "dt", "seconds per step")
         self.current = _state(current, "current", self.dim)
         self.previous = _state(previous, "previous", self.dim)
+        self.free_start = bool(free_start)
+        if self.free_start:
+            if current is not None or previous is not None:
+                raise ValueError("AccelLimit(free_start=True) charges the plan alone: give no current / previous")
+            self.slots = ()
 
     def _set(self, key, value):
         setattr(self, key, _state(value, key, self.dim))
 
     def _cost(self, traj):
+        if self.free_start:
+            acc = traj[:, 2:] - 2 * traj[:, 1:-1] + traj[:, :-2]
+            a = (acc.pow(2).sum(-1) + EPS**2).sqrt() / self.dt**2
+            return torch.nn.functional.pad(squared_hinge(a - self.a_max, self.a_max), (2, 0))
         cur = self.current
         prev = self.previous if self.previous is not None else cur
         x = _prepend(traj, prev, cur)

@@ -130,7 +130,7 @@ def test_smoothness_term_continues_the_measured_tcp_motion():
     task = get_task("reach-v3")
     envs = [task.make_env("none") for _ in range(2)]
     obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, [0, 1], strict=True)])
-    spec = GuideSpec(kind="point", level_weight="none", smooth_weight=2.0, smooth_accel=5.0)
+    spec = GuideSpec(kind="point", level_weight="none", smooth_weight=2.0, smooth_accel=5.0, smooth_anchor=True)
     guide = SceneGuide(spec, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed)
     smooth = next(t for t in guide.term.leaves() if t.name == "smooth")
     ee = torch.tensor(task.part(obs, "ee"), dtype=torch.float32)
@@ -148,6 +148,10 @@ def test_smoothness_term_continues_the_measured_tcp_motion():
     stop = ee2[:, None].expand(-1, 16, -1)  # stopping dead: 0.2 m/s in one step is 16 m/s^2 > 5
     zig = steady + torch.tensor([0.01, 0.0, 0.0]) * (-1) ** steps  # a 1 cm zig-zag
     assert float(guide.term(stop).min()) > 0 and float(guide.term(zig).min()) > float(guide.term(stop).max())
+    free = SceneGuide(GuideSpec(kind="point", level_weight="none", smooth_weight=2.0, smooth_accel=5.0), task,
+                      [e.scene() for e in envs], dt, 0.8)
+    free.update([e.scene() for e in envs], obs2)  # nothing to anchor: stopping dead costs nothing, zig-zags do
+    assert float(free.term(stop).abs().max()) == 0.0 and float(free.term(zig).min()) > 0
     off = SceneGuide(GuideSpec(kind="point", level_weight="none"), task, [e.scene() for e in envs], dt, 0.8)
     assert [t.name for t in off.term.leaves() if t.name == "smooth"] == []  # weight 0: no term at all
     with pytest.raises(ValueError, match="smooth_weight"):

@@ -293,7 +293,7 @@ def test_joint_scene_guide_with_the_servo_charges_the_predicted_configurations(e
     from radp_bench.task import SphereScene
 
     scene = SphereScene(env.hand[None] + [[0.0, 0.0, 0.06]], np.array([0.05]), np.zeros((1, 3)))
-    spec = GuideSpec(level_weight="none", joint_servo=True, joint_swept=0)
+    spec = GuideSpec(level_weight="none", joint_servo="replace", joint_swept=0)
     g = JointSceneGuide.for_franka(spec, task, [scene])
     g.update([scene], obs[None])
     q_now = torch.tensor(obs[:7], dtype=torch.float32)
@@ -313,5 +313,10 @@ def test_joint_scene_guide_with_the_servo_charges_the_predicted_configurations(e
     obs2[:7] += 0.01
     g.update([scene], obs2[None])  # the last step's position becomes previous
     assert torch.equal(g.servo.previous[0], q_now)
+    both = JointSceneGuide.for_franka(GuideSpec(level_weight="none", joint_servo="add", joint_swept=0), task, [scene])
+    both.update([scene], obs[None])
+    assert float(both.term(plan).sum()) == pytest.approx(float(plain.term(plan).sum()) + mapped, rel=1e-5)
     with pytest.raises(ValueError, match="smooth_weight"):
         JointSceneGuide.for_franka(GuideSpec(level_weight="none", smooth_weight=1.0), task, [scene])
+    with pytest.raises(ValueError, match="joint_servo"):
+        GuideSpec(joint_servo="yes")

@@ -447,3 +447,18 @@ def test_servo_model_matches_its_recursion_steady_lag_and_gradcheck_float64():
         ServoModel(a, b)(cmd)
     with pytest.raises(ValueError, match=r"measured must be \(3,\)"):
         servo.set_state(torch.zeros(4))
+
+
+def test_accel_limit_free_start_charges_only_the_plans_own_second_differences():
+    x = torch.randn(2, 7, 3, dtype=torch.float64, requires_grad=True)
+    term = AccelLimit(0.5, 0.1, free_start=True)
+    xd = x.detach()
+    c = term.per_step(xd)
+    acc = (xd[:, 2:] - 2 * xd[:, 1:-1] + xd[:, :-2]).norm(dim=-1) / 0.1**2
+    want = torch.relu(acc - 0.5).div(0.5).pow(2)
+    assert torch.allclose(c[:, 2:], want, atol=1e-9) and float(c[:, :2].abs().max()) == 0.0
+    assert float(term(xd + torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)).sum()) == pytest.approx(
+        float(term(xd).sum()))  # where the plan starts does not matter
+    torch.autograd.gradcheck(lambda t: term(t), (x,))
+    with pytest.raises(ValueError, match="free_start"):
+        AccelLimit(0.5, 0.1, current=torch.zeros(3), free_start=True)
