@@ -30,19 +30,24 @@ from radp_bench.task import get_task
 from radp_core import DiffusionPolicySampler, Policy, QueueSampler
 from radp_guide import GuidanceStepConfig
 
-#: task -> (RA-DP checkpoint, DP checkpoint, obstacle kind, guide spec and gradient mode of its docs/results.md runs)
+#: task (``+variant``: another guide for it) -> (RA-DP checkpoint, DP checkpoint, obstacle kind, guide spec and
+#: gradient mode of its docs/results.md runs)
 SETUPS = {
     "reach-v3": ("checkpoints/reach-v3-radp", "checkpoints/reach-v3-dp", "scene",
                  GuideSpec(arm=True, arm_weight=3.0), "network"),
     "franka-reach": ("checkpoints/franka-reach-radp", "checkpoints/franka-reach-dp", "moving",
                      GuideSpec(arm_margin=0.03, level_weight="none", joint_swept=6, joint_lead=8), "x0"),
+    # the same guide with the servo-predicted configurations charged as well (--joint-servo add)
+    "franka-reach+servo": ("checkpoints/franka-reach-radp", "checkpoints/franka-reach-dp", "moving",
+                           GuideSpec(arm_margin=0.03, level_weight="none", joint_swept=6, joint_lead=8,
+                                     joint_servo="add"), "x0"),
 }
 
 
 
 def _measures(task_name: str, seed: int) -> dict:
     radp_ckpt, dp_ckpt, kind, spec, gradient = SETUPS[task_name]
-    task = get_task(task_name)
+    task = get_task(task_name.split("+")[0])
     radp, dp = Policy.from_pretrained(radp_ckpt), Policy.from_pretrained(dp_ckpt)
     for p in (radp, dp):
         p.requires_grad_(False)
@@ -95,11 +100,11 @@ def main() -> None:
             for k, fn in m.items():
                 samples[t][k] += timer(fn, max(args.ticks // 16, 5) if "replan" in k else args.ticks)
     out = {"threads": torch.get_num_threads(), "batch": 1, "tasks": {}}
-    print(f"{'task':<14}{'measure':<22}{'median ms':>10}{'p95 ms':>9}")
+    print(f"{'task':<20}{'measure':<22}{'median ms':>10}{'p95 ms':>9}")
     for t, ks in samples.items():
         res = out["tasks"][t] = median_p95(ks)
         for k in ks:
-            print(f"{t:<14}{k:<22}{res[k]:>10.2f}{res[k.replace('_ms', '_p95_ms')]:>9.2f}")
+            print(f"{t:<20}{k:<22}{res[k]:>10.2f}{res[k.replace('_ms', '_p95_ms')]:>9.2f}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
