@@ -3,12 +3,16 @@
 The RA-DP policy in ``checkpoints/franka-reach-radp`` commands 7 joint targets; the whole-arm guide is one line
 of the DSL, forward kinematics of every planned configuration included::
 
+    servo = ServoModel(FRANKA_SERVO_A, FRANKA_SERVO_B)   # where the lagging arm goes, given the commands
     guide = (JointCollision(obstacles, fk, link_spheres=spheres, margin=0.03, swept=6, measured=q)
+             + JointCollision(obstacles, fk, link_spheres=spheres, margin=0.03).through(servo)
              + SpeedLimit(FRANKA_VMAX, dt, dim=7, per_axis=True) + JointLimits(low, high))
 
-(``swept=6`` also checks the segments from the measured configuration ``q`` to the first 6 planned ones; moving
-spheres are handed to the guide ``--lead`` steps ahead, the arm's lag behind its command; the settings of
-``radp eval`` in docs/results.md).
+(the first term charges the planned commands, ``swept=6`` also the segments from the measured configuration ``q``
+to the first 6 of them; the second charges the configurations the arm will pass on its way, predicted by a model
+of its position servo from the measured positions now and one step ago; moving spheres are handed to the guide
+``--lead`` steps ahead, the arm's lag behind its command; the settings of ``radp eval --joint-servo add`` in
+docs/results.md).
 
 Run: ``python examples/franka_avoid.py [--seed 20007] [--obstacle static] [--out-dir runs/franka_avoid]``.
 Runs the same episode unguided and guided, prints both outcomes, and writes ``franka_avoid.gif`` (the guided
@@ -26,6 +30,8 @@ import numpy as np
 import torch
 
 from radp_bench.envs.franka_reach import (
+    FRANKA_SERVO_A,
+    FRANKA_SERVO_B,
     FRANKA_VMAX,
     franka_chain,
     franka_link_spheres,
@@ -35,7 +41,15 @@ from radp_bench.envs.mujoco_shapes import BodyShapes
 from radp_bench.rollout import SamplerController, rollout
 from radp_bench.task import get_task
 from radp_core import Policy, QueueSampler
-from radp_guide import ForwardKinematics, GuidanceStepConfig, JointCollision, JointLimits, SpeedLimit, Spheres
+from radp_guide import (
+    ForwardKinematics,
+    GuidanceStepConfig,
+    JointCollision,
+    JointLimits,
+    ServoModel,
+    SpeedLimit,
+    Spheres,
+)
 from radp_guide.collision import RigidShapes
 
 #: parts of the arm whose clearance is plotted: label -> bodies
@@ -70,9 +84,13 @@ def run(policy, task, obstacle: str, seed: int, guided: bool, eta: float, lead: 
     fk = ForwardKinematics(franka_chain(), link="panda0_link7")
     low, high = joint_ranges()
     q = torch.tensor(task.part(obs, "q")).float()
-    guide = (JointCollision(obstacles, fk, link_spheres=franka_link_spheres(), margin=0.03, swept=6, measured=q)
+    spheres = franka_link_spheres()
+    servo = ServoModel(torch.tensor(FRANKA_SERVO_A).float(), torch.tensor(FRANKA_SERVO_B).float(), measured=q)
+    guide = (JointCollision(obstacles, fk, link_spheres=spheres, margin=0.03, swept=6, measured=q)
+             + JointCollision(obstacles, fk, link_spheres=spheres, margin=0.03).through(servo)
              + SpeedLimit(FRANKA_VMAX, env.dt, dim=7, per_axis=True)
              + JointLimits(low, high))
+    last_q = [q]
     sampler = QueueSampler(policy, guide=guide if guided else None, step=GuidanceStepConfig(eta=eta), seed=0,
                            gradient="x0")
 
@@ -80,9 +98,11 @@ def run(policy, task, obstacle: str, seed: int, guided: bool, eta: float, lead: 
         def update(self, scenes, obs):
             s = scenes[0]
             ahead = s.centers + s.velocities * lead * env.dt
+            q_now = torch.tensor(task.part(obs, "q")).float()
             guide.update(centers=torch.tensor(ahead).float(), velocities=torch.tensor(s.velocities).float(),
-                         current=torch.tensor(task.part(obs, "command")).float(),
-                         measured=torch.tensor(task.part(obs, "q")).float())
+                         current=torch.tensor(task.part(obs, "command")).float(), measured=q_now)
+            servo.set_state(q_now, last_q[0])
+            last_q[0] = q_now
 
     parts, clearances = PartClearance(env), []
 
