@@ -90,7 +90,7 @@ def run(policy, task, obstacle: str, seed: int, guided: bool, eta: float, lead: 
              + JointCollision(obstacles, fk, link_spheres=spheres, margin=0.03).through(servo)
              + SpeedLimit(FRANKA_VMAX, env.dt, dim=7, per_axis=True)
              + JointLimits(low, high))
-    last_q = [q]
+    last_q = [q.reshape(1, 7)]
     sampler = QueueSampler(policy, guide=guide if guided else None, step=GuidanceStepConfig(eta=eta), seed=0,
                            gradient="x0")
 
@@ -98,7 +98,7 @@ def run(policy, task, obstacle: str, seed: int, guided: bool, eta: float, lead: 
         def update(self, scenes, obs):
             s = scenes[0]
             ahead = s.centers + s.velocities * lead * env.dt
-            q_now = torch.tensor(task.part(obs, "q")).float()
+            q_now = torch.tensor(task.part(obs, "q")).float().reshape(1, 7)
             guide.update(centers=torch.tensor(ahead).float(), velocities=torch.tensor(s.velocities).float(),
                          current=torch.tensor(task.part(obs, "command")).float(), measured=q_now)
             servo.set_state(q_now, last_q[0])
