@@ -248,10 +248,12 @@ class JointSceneGuide:
         if spec.joint_servo != "off":
             self.servo = ServoModel(torch.as_tensor(np.asarray(servo[0]), dtype=f32),
                                     torch.as_tensor(np.asarray(servo[1]), dtype=f32), measured=torch.zeros(self.B, J))
-            mapped = collide.through(self.servo) if spec.joint_servo == "replace" else JointCollision(
-                sph, fk=fk, link_spheres=link_spheres, margin=spec.arm_margin, omega=spec.arm_weight,
-                name="joint_collision_servo").through(self.servo)
-            collide = mapped if spec.joint_servo == "replace" else collide + mapped
+            if spec.joint_servo == "replace":
+                collide = collide.through(self.servo)
+            else:
+                collide = collide + JointCollision(sph, fk=fk, link_spheres=link_spheres, margin=spec.arm_margin,
+                                                   omega=spec.arm_weight,
+                                                   name="joint_collision_servo").through(self.servo)
         term: Term = (collide
                       + SpeedLimit(torch.as_tensor(np.asarray(v_max), dtype=f32), dt, dim=J, per_axis=True,
                                    current=torch.zeros(self.B, J), name="speed")
@@ -285,11 +287,11 @@ class JointSceneGuide:
     def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
         """Write the B scenes into the sphere slots and the last commands of obs (B, Do) into ``current``."""
         f32 = torch.float32
+        q = torch.as_tensor(self.task.part(obs, "q"), dtype=f32)
         if self.servo is not None:  # where the arm is now and was one step ago (at rest on the first tick)
-            q = torch.as_tensor(self.task.part(obs, "q"), dtype=f32)
             prev = q if self._last_q is None or self._last_q.shape != q.shape else self._last_q
             self.servo.set_state(q, prev)
             self._last_q = q.clone()
         self.term.update(**_sphere_slots(scenes, self.M, self.lead),
                          current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32),
-                         **({"measured": torch.as_tensor(self.task.part(obs, "q"), dtype=f32)} if self.swept else {}))
+                         **({"measured": q} if self.swept else {}))

@@ -179,6 +179,22 @@ def _arm_clearance(env, scene: SphereScene):
     return arm_clearance(arm.points, arm.radii, scene.centers, scene.radii.tolist())
 
 
+def _screen(screen, rows: list) -> list:
+    """The controller's verdict per observation row: False (accepted), True (rejected) or the exception checking
+    that row raised. One batched call; row by row only if the batch itself cannot be checked (rows of different
+    shapes)."""
+    try:
+        return [bool(b) for b in np.asarray(screen(np.stack([np.asarray(o) for o in rows])))]
+    except Exception:  # noqa: BLE001 - find the row(s) at fault
+        out = []
+        for o in rows:
+            try:
+                out.append(bool(np.asarray(screen(np.asarray(o)[None]))[0]))
+            except Exception as e:  # noqa: BLE001
+                out.append(e)
+        return out
+
+
 def _error(e: Exception) -> str:
     return f"error: {type(e).__name__}: {e}"
 
@@ -235,26 +251,26 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
             break
         ticks.append((time.perf_counter() - t0) * 1e3)
         new_plan = getattr(controller, "new_plan", None)
+        stepped = {}
         for i in np.flatnonzero(active):
-            r, env = res[i], envs[i]
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    o, _, term, trunc, info = env.step(actions[i])
+                    stepped[i] = envs[i].step(actions[i])
             except Exception as e:  # noqa: BLE001
-                r.failure, active[i] = _error(e), False
+                res[i].failure, active[i] = _error(e), False
                 continue
-            r.steps += 1
-            if screen is not None:  # a row the controller would reject ends this episode only; obs[i] stays valid
-                try:
-                    bad = bool(np.asarray(screen(np.asarray(o)[None]))[0])
-                except Exception as e:  # noqa: BLE001
-                    r.failure, active[i] = _error(e), False
-                    continue
-                if bad:
-                    r.failure, active[i] = (f"error: ValueError: obs[{i}] rejected by the policy at step {r.steps}: "
-                                            "NaN, inf or far outside its training range"), False
-                    continue
+            res[i].steps += 1
+        if screen is not None and stepped:  # a row the controller would reject ends that episode only
+            for i, verdict in zip(list(stepped), _screen(screen, [o for o, *_ in stepped.values()]), strict=True):
+                if verdict is not False:
+                    res[i].failure = _error(verdict) if isinstance(verdict, Exception) else (
+                        f"error: ValueError: obs[{i}] rejected by the policy at step {res[i].steps}: NaN, inf or "
+                        "far outside its training range")
+                    active[i] = False
+                    del stepped[i]  # obs[i] keeps its last accepted row
+        for i, (o, _, term, trunc, info) in stepped.items():
+            r, env = res[i], envs[i]
             obs[i] = o
             ee = task.part(o, "ee")
             r.path_length += float(np.linalg.norm(ee - ee_path[i][-1]))

@@ -124,8 +124,6 @@ class AccelLimit(Term):
         return squared_hinge(a - self.a_max, self.a_max)
 
 
-
-
 class ServoModel:
     """Where a position-controlled arm will be, given the commands it is about to receive: a map for
     :class:`~radp_guide.algebra.Through` (``JointCollision(...).through(servo)`` charges the configurations the
