@@ -4,7 +4,9 @@ the arm (MuJoCo Jacobians of K arm spheres) and the ArmRepel cost + gradient thr
     python benchmarks/arm_guide_cost.py [--batch 1 50] [--ticks 200] [--threads 1]
 
 Prints JSON: per batch size, milliseconds per tick (median and p95) of ``arm_linearization`` for the whole batch,
-of ``SceneGuide.update`` with the arm term, and of the guide's cost and its gradient w.r.t. a (B, 16, 3) plan.
+of ``SceneGuide.update`` with the arm term, of the guide's cost and its gradient w.r.t. a (B, 16, 3) plan, and
+of the safety filter (``GuideSpec(shield=True)``, tcp + arm spheres) on a (B, 3) command, both for a command that
+passes (the common case) and for one it has to project (aimed at the nearest sphere's centre).
 Run it alone (no other job on the machine).
 """
 
@@ -39,13 +41,13 @@ def main() -> None:
     for B in args.batch:
         envs = [task.make_env("scene") for _ in range(B)]
         obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
-        spec = GuideSpec(arm=True)
+        spec = GuideSpec(arm=True, shield=True)
         def arms(envs=envs):
             return [e.arm_linearization() for e in envs]
 
         guide = SceneGuide(spec, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed,
                            level_weight=lambda lv: torch.ones(lv.shape), arms=arms)
-        lin, upd, cost = [], [], []
+        lin, upd, cost, keep, cut = [], [], [], [], []
         plan = torch.as_tensor(obs[:, None, :3], dtype=torch.float32).repeat(1, 16, 1)
         levels = torch.ones(B, 16, dtype=torch.long)
         for _ in range(args.ticks):
@@ -59,9 +61,19 @@ def main() -> None:
             t0 = time.perf_counter()
             (g,) = torch.autograd.grad(guide.term(x, levels).sum(), x)
             cost.append((time.perf_counter() - t0) * 1e3)
+            ee = torch.as_tensor(obs[:, :3], dtype=torch.float32)
+            t0 = time.perf_counter()
+            guide.shield(ee.clone())  # stay: safe where nothing moves into the arm
+            keep.append((time.perf_counter() - t0) * 1e3)
+            into = torch.as_tensor(np.stack([e.scene().centers[0] for e in envs]), dtype=torch.float32)
+            t0 = time.perf_counter()
+            guide.shield(into)
+            cut.append((time.perf_counter() - t0) * 1e3)
         K = len(envs[0].arm_linearization().radii)
         out["results"][str(B)] = {"arm_spheres": K, "spheres_max": guide.M, "arm_linearization": _stats(lin),
-                                  "scene_guide_update": _stats(upd), "guide_cost_and_grad": _stats(cost)}
+                                  "scene_guide_update": _stats(upd), "guide_cost_and_grad": _stats(cost),
+                                  "shield_pass": _stats(keep), "shield_project": _stats(cut),
+                                  "shield_projected_commands": guide.shield.filtered}
     print(json.dumps(out, indent=2))
 
 

@@ -257,7 +257,8 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
                      if method.checkpoint == "radp" else {})
         sampler = make_sampler(method.sampler(True), policy, guide=term, step=step, seed=cfg.sampler_seed,
                                gradient=cfg.gradient, max_action_change=cfg.max_action_change,
-                               max_action_accel=cfg.max_action_accel, **radp_only)
+                               max_action_accel=cfg.max_action_accel,
+                               action_filter=getattr(guide, "shield", None), **radp_only)
         controller.inner = _controller(method, sampler, policy, envs, cfg, prefix)
         return guide
 
@@ -344,6 +345,7 @@ def summarize(results: list[EpisodeResult]) -> dict:
         "evade_steps_mean": mean([r.evade_steps for r in results]),
         "evade_episodes": sum(math.isfinite(r.evade_steps) for r in results),
         "delay_steps_mean": mean([r.delay_steps_mean for r in results]),
+        "shield_step_fraction": sum(r.shield_steps for r in results) / max(1, sum(r.steps for r in results)),
     }
 
 
@@ -382,6 +384,12 @@ class EvalConfig:
     """m/s^2: the smoothness term's free acceleration (GuideSpec.smooth_accel)"""
     smooth_anchor: bool = False
     """the smoothness term also charges the first targets' acceleration from the measured tcp motion"""
+    shield: bool = False
+    """filter every executed command with the control-barrier safety filter (GuideSpec.shield; Cartesian tasks)"""
+    shield_margin: float = 0.01
+    """metres the safety filter keeps beyond every sphere surface"""
+    shield_gamma: float = 0.3
+    """the safety filter's barrier decay rate per step, in (0, 1] (smaller: a slower approach)"""
     max_action_change: float | None = None
     """slew-rate limit of the executed action, metres per tick (None: off)"""
     max_action_accel: float | None = None
@@ -481,7 +489,8 @@ class EvalConfig:
             GuideSpec(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight,
                       joint_swept=self.joint_swept, joint_lead=self.joint_lead, smooth_weight=self.smooth_weight,
                       smooth_accel=self.smooth_accel, smooth_anchor=self.smooth_anchor,
-                      joint_servo=self.joint_servo)
+                      joint_servo=self.joint_servo, shield=self.shield, shield_margin=self.shield_margin,
+                      shield_gamma=self.shield_gamma)
         except ValueError as e:
             raise ValueError(f"--arm-margin/--arm-weight/--joint-swept/--joint-lead/--smooth-weight/--smooth-accel: "
                              f"{e}") from None
@@ -529,7 +538,8 @@ def run_eval(cfg: EvalConfig) -> dict:
                 for m in cfg.methods}
     arm = dict(arm=cfg.arm_guide, arm_margin=cfg.arm_margin, arm_weight=cfg.arm_weight, joint_swept=cfg.joint_swept,
                joint_lead=cfg.joint_lead, smooth_weight=cfg.smooth_weight, smooth_accel=cfg.smooth_accel,
-               smooth_anchor=cfg.smooth_anchor, joint_servo=cfg.joint_servo)
+               smooth_anchor=cfg.smooth_anchor, joint_servo=cfg.joint_servo, shield=cfg.shield,
+               shield_margin=cfg.shield_margin, shield_gamma=cfg.shield_gamma)
     base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, level_weight=cfg.level_weight, **arm)
     settings = {m: (base, cfg.eta(m)) for m in cfg.methods}
     tuning = {}
@@ -598,4 +608,6 @@ def _setting_json(spec: GuideSpec, eta: float) -> dict:
         out.update(smooth_weight=spec.smooth_weight, smooth_accel=spec.smooth_accel, smooth_anchor=spec.smooth_anchor)
     if spec.joint_servo != "off":
         out.update(joint_servo=spec.joint_servo)
+    if spec.shield:
+        out.update(shield=True, shield_margin=spec.shield_margin, shield_gamma=spec.shield_gamma)
     return out

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from radp_bench.task import ArmLinearization, SphereScene, Task
-from radp_guide import AccelLimit, ArmRepel, LinearizedArm, Repel, RepelPath, RepelSwept, Spheres, Term
+from radp_guide import AccelLimit, ArmRepel, LinearizedArm, Repel, RepelPath, RepelSwept, SafetyFilter, Spheres, Term
 
 __all__ = ["ObstacleGuide", "RepelForm", "LevelWeight", "GuideSpec", "SceneGuide", "JointSceneGuide"]
 
@@ -78,6 +78,10 @@ class GuideSpec:
             charge the first targets' acceleration from the measured tcp of this tick and the last (slots
             ``current``, ``previous``); without it only the plan's own second differences are charged (the queue
             carries a smooth plan from tick to tick).
+        shield: Cartesian tasks: also filter every executed command with a control-barrier safety filter
+            (:class:`~radp_guide.shield.SafetyFilter`, :attr:`SceneGuide.shield`): the tcp and, with ``arm``, every
+            arm sphere of the same linearised arm, kept ``shield_margin`` metres clear of the scene's spheres one
+            step ahead, each gap shrinking by at most the fraction ``shield_gamma`` (in (0, 1]) per step.
     """
 
     kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT
@@ -93,6 +97,9 @@ class GuideSpec:
     smooth_accel: float = 5.0
     smooth_anchor: bool = False
     joint_servo: str = "off"
+    shield: bool = False
+    shield_margin: float = 0.01
+    shield_gamma: float = 0.3
 
     def __post_init__(self) -> None:
         for name, enum in (("kind", ObstacleGuide), ("form", RepelForm), ("level_weight", LevelWeight)):
@@ -111,6 +118,11 @@ class GuideSpec:
         for name in ("margin", "arm_margin", "arm_weight", "smooth_accel"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"GuideSpec.{name} must be a finite number > 0, got {getattr(self, name)}")
+        if not (np.isfinite(self.shield_margin) and self.shield_margin >= 0):
+            raise ValueError(f"GuideSpec.shield_margin must be a finite number >= 0 metres, got {self.shield_margin}")
+        if not (np.isfinite(self.shield_gamma) and 0 < self.shield_gamma <= 1):
+            raise ValueError(f"GuideSpec.shield_gamma must be in (0, 1] (the barrier's decay rate per step), "
+                             f"got {self.shield_gamma}")
         if not (np.isfinite(self.smooth_weight) and self.smooth_weight >= 0):
             raise ValueError(f"GuideSpec.smooth_weight must be a finite weight >= 0 (0: off), got {self.smooth_weight}")
 
@@ -147,6 +159,9 @@ class SceneGuide:
 
     Attributes:
         term: the DSL expression (a :class:`~radp_guide.algebra.Term`), the samplers' ``guide``.
+        shield: with ``spec.shield``, the :class:`~radp_guide.shield.SafetyFilter` of the executed command (the
+            samplers' ``action_filter``), sharing the term's spheres and arm map (refreshed by :meth:`update`);
+            else None.
     """
 
     def __init__(self, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], dt: float, max_speed: float,
@@ -165,9 +180,15 @@ class SceneGuide:
             term = term + RepelSwept(sph, **kw)
         elif spec.kind is K.POINT_SIGHT:
             term = term + RepelSwept(sph, anchor=torch.zeros(self.B, 3), anchor_speed=max_speed, **kw)
+        arm_map = None
         if self.arms is not None:
-            term = term + ArmRepel(sph, LinearizedArm(**self._arm_data()), margin=spec.arm_margin,
-                                   omega=spec.arm_weight, name="arm")
+            arm_map = LinearizedArm(**self._arm_data())
+            term = term + ArmRepel(sph, arm_map, margin=spec.arm_margin, omega=spec.arm_weight, name="arm")
+        self.shield = None
+        if spec.shield:
+            self.shield = SafetyFilter(sph, bodies=() if arm_map is None else (arm_map,), margin=spec.shield_margin,
+                                       gamma=spec.shield_gamma, max_step=max_speed * dt,
+                                       current=torch.zeros(self.B, 3))
         self._last_ee: torch.Tensor | None = None
         if spec.smooth_weight > 0:
             z = torch.zeros(self.B, 3) if spec.smooth_anchor else None
@@ -191,6 +212,8 @@ class SceneGuide:
     def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
         """Write the scenes of the B environments and, per kind, the ee or the goal of obs (B, Do) into the slots."""
         self.term.update(**_sphere_slots(scenes, self.M))
+        if self.shield is not None:
+            self.shield.set(current=torch.as_tensor(self.task.part(obs, "ee"), dtype=torch.float32))
         if self.spec.kind is ObstacleGuide.PATH:
             self.term.update(current=torch.as_tensor(self.task.part(obs, "ee"), dtype=torch.float32))
         elif self.spec.kind is ObstacleGuide.POINT_SIGHT:
@@ -235,6 +258,9 @@ class JointSceneGuide:
         if spec.smooth_weight > 0:
             raise ValueError("GuideSpec.smooth_weight is a term on Cartesian tcp targets; a joint-space task's guide "
                              "has none (use 0)")
+        if spec.shield:
+            raise ValueError("GuideSpec.shield filters Cartesian tcp commands; a joint-space task's guide has no "
+                             "safety filter (use False)")
         if spec.joint_servo != "off" and servo is None:
             raise ValueError("GuideSpec.joint_servo needs the task's servo coefficients (servo=(a, b))")
         self.spec, self.task, self.swept, self.lead = spec, task, swept, lead_steps * dt

@@ -76,6 +76,7 @@ class EpisodeResult:
     reference_path_length: float = math.nan  # the expert's, obstacle-free, same seed (evaluate.run_episodes)
     reference_jerk_mean: float = math.nan
     steps: int = 0
+    shield_steps: int = 0  # steps whose command the guide's safety filter changed (GuideSpec.shield)
     tick_ms: float = 0.0
     tick_ms_mean: float = 0.0
     tick_ms_p95: float = 0.0
@@ -250,6 +251,8 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
                 res[i].failure = _error(e)
             break
         ticks.append((time.perf_counter() - t0) * 1e3)
+        shield = getattr(guide, "shield", None)
+        changed = None if shield is None else shield.last_changed.numpy()
         new_plan = getattr(controller, "new_plan", None)
         stepped = {}
         for i in np.flatnonzero(active):
@@ -261,6 +264,8 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
                 res[i].failure, active[i] = _error(e), False
                 continue
             res[i].steps += 1
+            if changed is not None and changed.shape == (B,):
+                res[i].shield_steps += int(changed[i])
         if screen is not None and stepped:  # a row the controller would reject ends that episode only
             for i, verdict in zip(list(stepped), _screen(screen, [o for o, *_ in stepped.values()]), strict=True):
                 if verdict is not False:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -21,23 +22,32 @@ class ActionOutput:
     swings does not make the executed motion jerk; counted in ``stats.limited_actions``); with ``max_accel`` the
     change of that change, ``||(a_t - a_{t-1}) - (a_{t-1} - a_{t-2})||``, is limited first (a second-order
     limit: the command cannot reverse its direction from one tick to the next; the first action of an episode
-    counts as at rest; counted there too); then every action is clamped to ``[lo, hi]`` (which wins over both).
+    counts as at rest; counted there too); with ``action_filter`` (e.g. :class:`radp_guide.shield.SafetyFilter`)
+    the limited action is then passed through that function, (B, D) -> (B, D) environment units (a safety filter
+    wins over the slew limits; a non-finite result is an error); then every action is clamped to ``[lo, hi]``
+    (which wins over all).
 
     Args:
         actions: the action normaliser's :class:`AffineMap`; lo, hi: (D,) bounds in environment units;
         max_change: None, or the largest change of the action per tick (environment units, > 0);
-        max_accel: None, or the largest change of that change per tick (environment units per tick^2, > 0).
+        max_accel: None, or the largest change of that change per tick (environment units per tick^2, > 0);
+        action_filter: None, or a function (B, D) -> (B, D) of environment-unit actions.
     """
 
     def __init__(self, actions: AffineMap, lo: torch.Tensor, hi: torch.Tensor, stats: SamplerStats,
-                 max_change: float | None = None, max_accel: float | None = None):
+                 max_change: float | None = None, max_accel: float | None = None,
+                 action_filter: Callable[[torch.Tensor], torch.Tensor] | None = None):
         if max_change is not None and not (math.isfinite(max_change) and max_change > 0):
             raise ValueError(f"max_action_change must be None or a finite number > 0 (environment units per tick), "
                              f"got {max_change}")
         if max_accel is not None and not (math.isfinite(max_accel) and max_accel > 0):
             raise ValueError(f"max_action_accel must be None or a finite number > 0 (environment units per "
                              f"tick^2), got {max_accel}")
+        if action_filter is not None and not callable(action_filter):
+            raise ValueError(f"action_filter must be None or a function (B, D) -> (B, D) of actions in environment "
+                             f"units, got {type(action_filter).__name__}")
         self.actions, self.lo, self.hi, self.stats = actions, lo, hi, stats
+        self.action_filter = action_filter
         self.max_change, self.max_accel = max_change, max_accel
         self.last: torch.Tensor | None = None
         self.before_last: torch.Tensor | None = None
@@ -57,6 +67,12 @@ class ActionOutput:
             a = self._limit(a, 2 * self.last - self.before_last, self.max_accel)  # from the constant-velocity one
         if self.max_change is not None and self.last is not None:
             a = self._limit(a, self.last, self.max_change)
+        if self.action_filter is not None:
+            filtered = self.action_filter(a)
+            if filtered.shape != a.shape or not bool(torch.isfinite(filtered).all()):
+                raise ValueError(f"action_filter must return finite actions of shape {tuple(a.shape)} (environment "
+                                 f"units), got shape {tuple(filtered.shape)}")
+            a = filtered.to(a.dtype)
         a = torch.clamp(a, self.lo, self.hi)
         # the first action of an episode starts at rest: the second may differ from it by max_accel only
         self.before_last, self.last = (self.last if self.last is not None else a), a

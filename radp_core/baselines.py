@@ -32,9 +32,10 @@ class DiffusionPolicySampler(SamplerBase):
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
                  action_horizon: int = 8, seed: int = 0, gradient: GradientMode = "network",
                  obs_limits: ObservationLimits | None = None, max_action_change: float | None = None,
-                 max_action_accel: float | None = None):
+                 max_action_accel: float | None = None, action_filter=None):
         super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits,
-                         max_action_change=max_action_change, max_action_accel=max_action_accel)
+                         max_action_change=max_action_change, max_action_accel=max_action_accel,
+                         action_filter=action_filter)
         if not isinstance(action_horizon, int) or not 1 <= action_horizon <= self.H:
             raise ValueError(f"action_horizon must be an int in [1, H={self.H}], got {action_horizon!r}")
         self.action_horizon = action_horizon

@@ -73,13 +73,14 @@ class QueueSampler(SamplerBase):
                  max_action_change: float | None = None, max_action_accel: float | None = None,
                  candidates: int = 1, stride: int = 1,
                  cache_levels: bool = True, jit: bool = False, switch_margin: float = 0.0,
-                 resample: float | None = None):
+                 resample: float | None = None, action_filter=None):
         check_candidates(candidates, switch_margin, resample)
         _check_stride(stride, policy.config.horizon)
         if candidates > 1 and guide is not None:
             guide = _tile(guide, candidates)
         super().__init__(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits,
-                         max_action_change=max_action_change, max_action_accel=max_action_accel)
+                         max_action_change=max_action_change, max_action_accel=max_action_accel,
+                         action_filter=action_filter)
         self.candidates = candidates
         self.switch_margin = float(switch_margin)
         self.resample = None if resample is None else float(resample)

@@ -30,11 +30,12 @@ def make_sampler(name: SamplerName | str, policy: Policy, guide: Guide | None = 
                  step: GuidanceStepConfig | None = None, action_horizon: int = 8, seed: int = 0,
                  gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None,
                  max_action_change: float | None = None, candidates: int = 1, switch_margin: float = 0.0,
-                 resample: float | None = None, max_action_accel: float | None = None) -> SamplerBase:
+                 resample: float | None = None, max_action_accel: float | None = None,
+                 action_filter=None) -> SamplerBase:
     """Build a sampler by name: ``"radp"`` (queue, guided when ``guide`` is given), ``"dp"`` (unguided
     baseline, ``guide`` ignored) or ``"guided-dp"`` (DP with guidance at every DDIM step). ``candidates``: queues
     per environment of the RA-DP sampler (:class:`QueueSampler`, with its ``switch_margin`` and ``resample``); the
-    DP samplers take 1 only."""
+    DP samplers take 1 only. ``action_filter``: applied to every executed action (all three samplers)."""
     try:
         name = SamplerName(name)
     except ValueError:
@@ -44,14 +45,14 @@ def make_sampler(name: SamplerName | str, policy: Policy, guide: Guide | None = 
     if name is SamplerName.RADP:
         return QueueSampler(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits,
                             max_action_change=max_action_change, max_action_accel=max_action_accel,
-                            candidates=candidates,
+                            action_filter=action_filter, candidates=candidates,
                             switch_margin=switch_margin, resample=resample)
     if name is SamplerName.DP:
         return DiffusionPolicySampler(policy, guide=None, action_horizon=action_horizon, seed=seed,
                                       obs_limits=obs_limits, max_action_change=max_action_change,
-                                      max_action_accel=max_action_accel)
+                                      max_action_accel=max_action_accel, action_filter=action_filter)
     if guide is None:
         raise ValueError("sampler 'guided-dp' needs a guide")
     return DiffusionPolicySampler(policy, guide=guide, step=step, action_horizon=action_horizon, seed=seed,
                                   gradient=gradient, obs_limits=obs_limits, max_action_change=max_action_change,
-                                  max_action_accel=max_action_accel)
+                                  max_action_accel=max_action_accel, action_filter=action_filter)

@@ -56,7 +56,8 @@ class SamplerBase:
         obs_limits: :class:`~radp_core.history.ObservationLimits` (warning / error beyond the training range).
         max_action_change: optional slew-rate limit of the executed action (environment units per tick), see
             :class:`~radp_core.action_output.ActionOutput`; max_action_accel: its second-order limit (environment
-            units per tick^2).
+            units per tick^2); action_filter: a function applied to each executed action after those limits
+            (environment units, (B, D) -> (B, D)), e.g. :class:`radp_guide.shield.SafetyFilter`.
 
     Attributes:
         history, denoiser, guidance (None without a guide), output: the parts; stats: their shared counters.
@@ -64,7 +65,8 @@ class SamplerBase:
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
                  seed: int = 0, gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None,
-                 max_action_change: float | None = None, max_action_accel: float | None = None):
+                 max_action_change: float | None = None, max_action_accel: float | None = None,
+                 action_filter=None):
         check_gradient_mode(gradient)  # also without a guide: a typo is an error, not a silent default
         self.policy = policy.eval()
         self.policy.requires_grad_(False)
@@ -76,7 +78,7 @@ class SamplerBase:
         self.denoiser = Denoiser(policy, self.stats)
         self.guidance = None if guide is None else Guidance(guide, step, gradient, actions, self.stats)
         self.output = ActionOutput(actions, *policy.action_bounds(), self.stats, max_change=max_action_change,
-                                   max_accel=max_action_accel)
+                                   max_accel=max_action_accel, action_filter=action_filter)
         self.generator = torch.Generator().manual_seed(seed)
 
     @property

@@ -3,6 +3,7 @@
 Depends on torch (and pytorch-kinematics / python-fcl for the arm); never imports radp_core or radp_bench.
 """
 
+from radp_guide.shield import SafetyFilter
 from radp_guide.step import GuidanceStepConfig, StepResult, guidance_step
 from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obstacles, motion, targets
     AccelLimit,
@@ -41,7 +42,7 @@ __all__ = [
     "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "JointLimits", "LinkSpheres", "MatchPrefix", "Repel",
     "RepelPath",
     "RepelSwept",
-    "Scaled", "ServoModel",
+    "SafetyFilter", "Scaled", "ServoModel",
     "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Tiled", "Waypoint", "WorkspaceBox",
     "guidance_step", "prefix_weights", "sawyer_chain",
 ]

@@ -1,0 +1,181 @@
+"""A safety filter on the executed end-effector command: a discrete-time control barrier function (CBF).
+
+Guidance shapes the plan, but nothing guarantees that the one command executed now keeps the arm clear: the
+step is a normalised gradient step on a summed cost, and a plan that is still moving away from a sphere's
+surface may already have committed the next command into it. :class:`SafetyFilter` checks the command that is
+about to be executed, and where it would break a barrier it replaces it by the nearest command that does not.
+
+For every protected point k (the end-effector itself and, through a body map such as
+:class:`~radp_guide.arm.LinearizedArm`, every arm sphere) and every obstacle sphere j, the barrier is the surface
+gap minus a margin, ``h_kj = ||p_k - c_j|| - r_k - R_j - margin`` (metres). A command with end-effector
+displacement ``d`` (m, from the end-effector now) is safe when, with the point moved to ``p_k + J_k d`` (``J_k``
+the body map's (3, 3) Jacobian) and the sphere to where it is one step later (``c_j + v_j dt``),
+
+    n_kj . (p_k + J_k d - c_j - v_j dt) - r_k - R_j - margin >= (1 - gamma) h_kj          (n_kj: unit, c_j -> p_k)
+
+the linearised form of the discrete CBF condition ``h(t+1) >= (1 - gamma) h(t)`` (``0 < gamma <= 1``; it lets
+a gap shrink by at most the fraction gamma per step, so a point approaches a surface geometrically and never
+crosses it; the left side is a lower bound of the new gap, so the linearisation is conservative in the
+distance). With ``max_step`` the displacement is first clipped per axis to what the robot executes in one step
+(MetaWorld's ``action_scale``), and the filtered displacement must stay inside that box too.
+
+The filtered displacement solves ``min ||d - d_cmd||^2`` subject to these half-spaces: a three-variable quadratic
+programme, solved per environment by semismooth Newton on its exact-penalty form (``rho`` times the squared
+violations): the active set changes a few times, then each iteration is one (3, 3) solve; the result is the
+exact projection up to violations of order ``1 / rho``. Where no displacement satisfies every barrier (a
+sphere closes faster than the arm can retreat, or spheres on both sides), the result is the least-violating
+compromise. Commands already safe pass through untouched (bit for bit).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+
+from radp_guide._checks import as_data, integer, nonnegative, positive
+from radp_guide.geometry import Spheres
+
+__all__ = ["SafetyFilter"]
+
+
+class SafetyFilter:
+    """Project an executed end-effector command onto the set that keeps every protected point clear.
+
+    Args:
+        spheres: the obstacle :class:`~radp_guide.geometry.Spheres` (shared with the guide: its slots are
+            refreshed wherever the guide's are); their ``dt`` is the control period (s).
+        bodies: maps ``traj (B, H, 3) m -> (points (B, H, K, 3) m, radii broadcastable to (B, 1, K) m)``, e.g.
+            :class:`~radp_guide.arm.LinearizedArm` (shared with the guide's arm term); linearised here by finite
+            differences of ``jac_step`` metres (exact for a linear map).
+        point_radius: metres of the end-effector point itself (0: the point; None: the point is not protected).
+        margin: metres kept beyond every surface; gamma: the CBF decay rate in (0, 1] (smaller: slower approach).
+        max_step: None, or the largest end-effector displacement per axis in one step (m).
+        current: (B, 3) or (3,) the end-effector now (m), slot ``current``, refreshed every tick.
+        iters: Newton iterations at most; rho: the penalty weight (dimensionless, > 0).
+
+    Attributes:
+        filtered: commands changed since construction; infeasible: of those, ones left violating a barrier
+            by more than 1 mm; last_changed: (B,) bool, which rows the latest call changed.
+    """
+
+    slots = ("current",)
+
+    def __init__(self, spheres: Spheres, bodies: Sequence[Callable] = (), point_radius: float | None = 0.0,
+                 margin: float = 0.01, gamma: float = 0.3, max_step: float | None = None, current=None,
+                 iters: int = 20, rho: float = 1e6, jac_step: float = 0.01):
+        if not isinstance(spheres, Spheres):
+            raise ValueError(f"SafetyFilter needs a Spheres obstacle set, got {type(spheres).__name__}")
+        if any(not callable(b) for b in bodies):
+            raise ValueError("bodies must be callable maps traj (B, H, 3) -> (points (B, H, K, 3), radii)")
+        if point_radius is None and not bodies:
+            raise ValueError("SafetyFilter protects nothing: give bodies or a point_radius (metres)")
+        self.spheres, self.bodies = spheres, list(bodies)
+        self.point_radius = None if point_radius is None else nonnegative(point_radius, "point_radius", "metres")
+        self.margin = nonnegative(margin, "margin", "metres")
+        self.gamma = positive(gamma, "gamma", "dimensionless CBF rate in (0, 1]")
+        if self.gamma > 1:
+            raise ValueError(f"gamma must be in (0, 1] (dimensionless CBF rate), got {gamma}")
+        self.max_step = None if max_step is None else positive(max_step, "max_step", "metres per axis per step")
+        self.iters = integer(iters, "iters")
+        self.rho = positive(rho, "rho", "dimensionless penalty weight")
+        self.jac_step = positive(jac_step, "jac_step", "metres")
+        self.current: torch.Tensor | None = None
+        if current is not None:
+            self.set(current=current)
+        self.filtered = self.infeasible = 0
+        self.last_changed = torch.zeros(0, dtype=torch.bool)
+
+    def set(self, current=None) -> None:
+        """Replace the end-effector position now, (B, 3) or (3,) metres."""
+        if current is not None:
+            c = as_data(current, "current")
+            if c.ndim not in (1, 2) or c.shape[-1] != 3:
+                raise ValueError(f"current must have shape (3,) or (B, 3) in metres, got {tuple(c.shape)}")
+            self.current = c
+
+    def _points(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Protected points (B, H, K, 3) and radii (B, K) for end-effector positions x (B, H, 3)."""
+        pts, rad = [], []
+        B, H = x.shape[:2]
+        if self.point_radius is not None:
+            pts.append(x.unsqueeze(2))
+            rad.append(torch.full((B, 1), self.point_radius, dtype=x.dtype))
+        for body in self.bodies:
+            p, r = body(x)
+            pts.append(p.to(x.dtype))
+            rad.append(r.to(x.dtype).reshape(-1, p.shape[2]).expand(B, p.shape[2]))
+        return torch.cat(pts, 2), torch.cat(rad, 1)
+
+    def barriers(self, command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The linear barrier constraints ``A d >= b`` on the displacement, and the displacement asked for.
+
+        Args: command (B, 3) m. Returns: A (B, C, 3), b (B, C) m, d_cmd (B, 3) m (clipped to ``max_step``).
+        """
+        if self.current is None:
+            raise ValueError("SafetyFilter.current (the end-effector now, (B, 3) m) was never set")
+        f64 = torch.float64
+        a = command.to(f64)
+        B = a.shape[0]
+        x0 = self.current.to(f64).expand(B, 3)
+        d = a - x0
+        if self.max_step is not None:
+            d = d.clamp(-self.max_step, self.max_step)
+        probe = x0.unsqueeze(1) + torch.cat([torch.zeros(1, 3, dtype=f64), self.jac_step * torch.eye(3, dtype=f64)])
+        p, r = self._points(probe)  # (B, 4, K, 3), (B, K)
+        p0 = p[:, 0]
+        jac = (p[:, 1:] - p0.unsqueeze(1)).permute(0, 2, 3, 1) / self.jac_step  # (B, K, 3 xyz, 3 d)
+        c, v = self.spheres.centers.to(f64), self.spheres.velocities.to(f64)
+        R = self.spheres.radii.to(f64)
+        if c.ndim == 2:
+            c, v, R = c.unsqueeze(0), v.unsqueeze(0), R.unsqueeze(0)
+        c, v, R = c.expand(B, -1, -1), v.expand(B, -1, -1), R.expand(B, -1)
+        c1 = c + v * self.spheres.dt  # (B, M, 3) one step later
+        gap = r.unsqueeze(2) + R.unsqueeze(1) + self.margin  # (B, K, M)
+        h_now = (p0.unsqueeze(2) - c.unsqueeze(1)).norm(dim=-1) - gap
+        rel = p0.unsqueeze(2) - c1.unsqueeze(1)  # (B, K, M, 3)
+        n = rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        A = torch.einsum("bkmi,bkij->bkmj", n, jac)  # (B, K, M, 3)
+        b = (1 - self.gamma) * h_now + gap - (n * rel).sum(-1)
+        return A.reshape(B, -1, 3), b.reshape(B, -1), d
+
+    def __call__(self, command: torch.Tensor) -> torch.Tensor:
+        """(B, 3) commanded end-effector targets (m) -> (B, 3) the nearest safe ones (unchanged where safe)."""
+        if command.ndim != 2 or command.shape[-1] != 3:
+            raise ValueError(f"command must have shape (B, 3) in metres, got {tuple(command.shape)}")
+        A, b, d_cmd = self.barriers(command)
+        unsafe = ((A @ d_cmd.unsqueeze(-1)).squeeze(-1) < b).any(-1)
+        self.last_changed = unsafe
+        if not bool(unsafe.any()):
+            return command
+        A, b, d_cmd = A[unsafe], b[unsafe], d_cmd[unsafe]
+        d = self._project(A, b, d_cmd)
+        worst = (b - (A @ d.unsqueeze(-1)).squeeze(-1)).amax(-1)
+        self.filtered += int(unsafe.sum())
+        self.infeasible += int((worst > 1e-3).sum())
+        out = command.clone()
+        x0 = self.current.to(torch.float64).expand(command.shape[0], 3)[unsafe]
+        out[unsafe] = (x0 + d).to(command.dtype)
+        return out
+
+    def _project(self, A: torch.Tensor, b: torch.Tensor, d_cmd: torch.Tensor) -> torch.Tensor:
+        """Semismooth Newton on ``||d - d_cmd||^2 + rho (||relu(b - A d)||^2 + box violations^2)``: (n, 3)."""
+        eye = torch.eye(3, dtype=A.dtype)
+        s, rho = self.max_step, self.rho
+        d = d_cmd.clone()
+        active = None
+        for _ in range(self.iters):
+            act = (A @ d.unsqueeze(-1)).squeeze(-1) < b  # (n, C)
+            hi = d > s if s is not None else torch.zeros_like(d, dtype=torch.bool)
+            lo = d < -s if s is not None else hi
+            key = torch.cat([act, hi, lo], -1)
+            if active is not None and torch.equal(key, active):
+                break
+            active = key
+            Aa = A * act.unsqueeze(-1)
+            box = (hi | lo).to(A.dtype)
+            lhs = eye + rho * (Aa.transpose(1, 2) @ Aa) + rho * torch.diag_embed(box)
+            bound = torch.where(hi, s or 0.0, torch.where(lo, -(s or 0.0), 0.0))
+            rhs = d_cmd + rho * (Aa.transpose(1, 2) @ (b * act).unsqueeze(-1)).squeeze(-1) + rho * box * bound
+            d = torch.linalg.solve(lhs, rhs)
+        return d

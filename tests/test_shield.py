@@ -1,0 +1,219 @@
+"""The control-barrier safety filter of the executed command (radp_guide.shield, issue #10)."""
+
+import itertools
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from radp_guide import LinearizedArm, SafetyFilter, Spheres
+
+warnings.filterwarnings("ignore")
+D64 = torch.float64
+DT = 0.0125
+
+
+def _gap(p, sph):
+    """Surface gap (m) of point p (3,) to the nearest sphere."""
+    return float(((p - sph.centers.reshape(-1, 3)).norm(dim=-1) - sph.radii.reshape(-1)).min())
+
+
+def test_a_safe_command_passes_through_untouched():
+    sph = Spheres(torch.tensor([[0.0, 0.5, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64), dt=DT)
+    f = SafetyFilter(sph, margin=0.01, gamma=0.3, max_step=0.01, current=torch.zeros(2, 3, dtype=D64))
+    cmd = torch.tensor([[0.0, 0.02, 0.0], [0.01, -0.3, 0.2]], dtype=D64)
+    assert f(cmd) is cmd and f.filtered == 0
+
+
+def test_one_barrier_projects_onto_its_half_space_and_keeps_the_tangential_motion():
+    # sphere ahead on +y; the point 5 mm outside the margin; a command 1 cm ahead and 5 mm sideways
+    sph = Spheres(torch.tensor([[0.0, 0.1, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64), dt=DT)
+    f = SafetyFilter(sph, margin=0.01, gamma=0.3, max_step=0.01, current=torch.tensor([[0.0, 0.035, 0.0]], dtype=D64))
+    out = f(torch.tensor([[0.005, 0.045, 0.0]], dtype=D64))[0]
+    # h = 0.005; the new gap may shrink to 0.7 h = 0.0035 -> y <= 0.0365; x untouched (tangential)
+    torch.testing.assert_close(out, torch.tensor([0.005, 0.0365, 0.0], dtype=D64), atol=1e-6, rtol=0)
+    assert f.filtered == 1 and f.infeasible == 0
+
+
+def _qp_reference(A, b, d_cmd, s):
+    """min ||d - d_cmd||^2 s.t. A d >= b, |d_i| <= s, by enumerating active sets (KKT), numpy float64."""
+    G = np.concatenate([A, np.eye(3), -np.eye(3)])
+    h = np.concatenate([b, -s * np.ones(3), -s * np.ones(3)])
+    best, best_val = None, np.inf
+    for k in range(4):
+        for S in itertools.combinations(range(len(G)), k):
+            Gs, hs = G[list(S)], h[list(S)]
+            if k:
+                try:
+                    lam = np.linalg.solve(Gs @ Gs.T, hs - Gs @ d_cmd)
+                except np.linalg.LinAlgError:
+                    continue
+                if (lam < -1e-12).any():
+                    continue
+                d = d_cmd + Gs.T @ lam
+            else:
+                d = d_cmd.copy()
+            if (G @ d >= h - 1e-9).all() and np.sum((d - d_cmd) ** 2) < best_val:
+                best, best_val = d, np.sum((d - d_cmd) ** 2)
+    return best
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000))
+def test_the_projection_is_the_qp_optimum_with_several_spheres(seed):
+    rng = np.random.default_rng(seed)
+    M = int(rng.integers(1, 4))
+    centers = rng.uniform(-0.08, 0.08, (M, 3))
+    radii = rng.uniform(0.02, 0.05, M)
+    far = np.linalg.norm(centers, axis=1) - radii
+    if far.min() < 0.012:  # the point must start outside every margin for a well-posed problem
+        return
+    sph = Spheres(torch.tensor(centers), torch.tensor(radii), torch.tensor(rng.uniform(-0.3, 0.3, (M, 3))), dt=DT)
+    f = SafetyFilter(sph, margin=0.01, gamma=float(rng.uniform(0.1, 1.0)), max_step=0.01,
+                     current=torch.zeros(1, 3, dtype=D64), rho=1e9, iters=50)
+    cmd = torch.tensor(rng.uniform(-0.02, 0.02, (1, 3)))
+    A, b, d_cmd = f.barriers(cmd)
+    ref = _qp_reference(A[0].numpy(), b[0].numpy(), d_cmd[0].numpy(), 0.01)
+    if ref is None:  # infeasible: the filter still returns a finite compromise
+        assert torch.isfinite(f(cmd)).all()
+        return
+    executed = f(cmd)[0].clamp(-0.01, 0.01)  # the displacement the robot executes (from the origin)
+    torch.testing.assert_close(executed, torch.tensor(ref), atol=2e-5, rtol=0)
+
+
+def test_a_point_driven_into_a_static_sphere_never_crosses_its_margin():
+    sph = Spheres(torch.tensor([[0.0, 0.1, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64), dt=DT)
+    x = torch.zeros(1, 3, dtype=D64)
+    f = SafetyFilter(sph, margin=0.01, gamma=0.3, max_step=0.01, current=x)
+    gaps = []
+    for _ in range(40):  # the command pulls straight through the centre every step
+        f.set(current=x)
+        a = f(torch.tensor([[0.0, 0.2, 0.0]], dtype=D64))
+        x = x + (a - x).clamp(-0.01, 0.01)  # the robot executes at most 1 cm per axis
+        gaps.append(_gap(x[0], sph) - 0.01)
+    assert min(gaps) >= -1e-6  # never inside the margin
+    assert gaps[-1] < 1e-3  # and it did approach: not a filter that freezes everything
+    assert all(g1 >= 0.7 * g0 - 1e-6 for g0, g1 in zip(gaps, gaps[1:], strict=False))  # shrinks by <= gamma
+
+
+def test_a_point_at_rest_retreats_from_an_oncoming_sphere():
+    v = torch.tensor([[0.0, -0.5, 0.0]], dtype=D64)  # 0.5 m/s towards the point: 6.25 mm per step < 1 cm
+    sph = Spheres(torch.tensor([[0.0, 0.15, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64), v, dt=DT)
+    x = torch.zeros(1, 3, dtype=D64)
+    f = SafetyFilter(sph, margin=0.01, gamma=0.3, max_step=0.01, current=x)
+    for _ in range(60):
+        f.set(current=x)
+        a = f(x.clone())  # the command: stay where you are
+        x = x + (a - x).clamp(-0.01, 0.01)
+        sph.set(centers=sph.centers + sph.velocities * DT)
+        assert _gap(x[0], sph) >= 0.0
+    assert float(x[0, 1]) < -0.2  # it moved out of the way
+
+
+def test_body_points_are_protected_through_the_arm_map():
+    # one arm sphere 10 cm below the tcp that moves half as far as the tcp (gain 0.5 I); the obstacle next to it
+    arm = LinearizedArm(torch.tensor([[[0.0, 0.0, -0.1]]], dtype=D64), 0.5 * torch.eye(3, dtype=D64).expand(1, 1, 3, 3),
+                        torch.zeros(1, 3, dtype=D64), torch.tensor([0.02], dtype=D64))
+    sph = Spheres(torch.tensor([[0.0, 0.065, -0.1]], dtype=D64), torch.tensor([0.03], dtype=D64), dt=DT)
+    f = SafetyFilter(sph, bodies=(arm,), point_radius=None, margin=0.01, gamma=1.0, max_step=0.02,
+                     current=torch.zeros(1, 3, dtype=D64))
+    out = f(torch.tensor([[0.0, 0.02, 0.0]], dtype=D64))[0]
+    # the arm sphere's gap is 0.065 - 0.05 - 0.01 = 5 mm; gamma 1: it may close fully: it moves 5 mm, the tcp 10 mm
+    torch.testing.assert_close(out, torch.tensor([0.0, 0.01, 0.0], dtype=D64), atol=1e-6, rtol=0)
+
+
+def test_bad_arguments_are_value_errors_naming_them():
+    sph = Spheres(torch.zeros(1, 3), torch.tensor([0.05]))
+    with pytest.raises(ValueError, match="gamma"):
+        SafetyFilter(sph, gamma=1.5)
+    with pytest.raises(ValueError, match="margin"):
+        SafetyFilter(sph, margin=-0.01)
+    with pytest.raises(ValueError, match="protects nothing"):
+        SafetyFilter(sph, point_radius=None)
+    with pytest.raises(ValueError, match="Spheres"):
+        SafetyFilter(object())
+    with pytest.raises(ValueError, match="never set"):
+        SafetyFilter(sph)(torch.zeros(1, 3))
+    f = SafetyFilter(sph, current=torch.zeros(3))
+    with pytest.raises(ValueError, match=r"command must have shape \(B, 3\)"):
+        f(torch.zeros(1, 2))
+    with pytest.raises(ValueError, match="current"):
+        f.set(current=torch.zeros(1, 4))
+
+
+def test_the_sampler_applies_the_filter_after_the_slew_limit_and_rejects_a_broken_one():
+    from conftest import tiny_policy
+
+    from radp_core import QueueSampler
+
+    p = tiny_policy(action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    p.obs_normalizer.fit(torch.rand(50, 4))
+    p.action_normalizer.fit(torch.rand(50, 2) * 2 - 1)
+    obs = torch.full((3, 4), 0.5)
+    seen = []
+
+    def halve(a):
+        seen.append(a.clone())
+        return a / 2
+
+    s = QueueSampler(p, seed=0, max_action_change=0.01, action_filter=halve)
+    s.reset(obs)
+    out = s.step(obs)
+    torch.testing.assert_close(out, seen[0] / 2)
+    s2 = QueueSampler(p, seed=0, action_filter=lambda a: a * float("nan"))
+    s2.reset(obs)
+    with pytest.raises(ValueError, match="action_filter"):
+        s2.step(obs)
+    with pytest.raises(ValueError, match="action_filter"):
+        QueueSampler(p, action_filter=3)
+
+
+def test_the_scene_guide_builds_the_shield_on_its_own_spheres_and_arm():
+    from radp_bench.guides import GuideSpec, SceneGuide
+    from radp_bench.task import get_task
+
+    task = get_task("reach-v3")
+    envs = [task.make_env("static") for _ in range(2)]
+    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, [0, 1], strict=True)])
+    arms = lambda: [env.arm_linearization() for env in envs]  # noqa: E731
+    spec = GuideSpec(kind="point", level_weight="none", arm=True, shield=True, shield_margin=0.01, shield_gamma=0.5)
+    guide = SceneGuide(spec, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed, arms=arms)
+    guide.update([e.scene() for e in envs], obs)
+    sh = guide.shield
+    assert sh.spheres is next(t for t in guide.term.leaves() if t.name == "arm").obstacles  # shared slots
+    assert torch.equal(sh.current, torch.tensor(task.part(obs, "ee"), dtype=torch.float32))
+    assert sh.max_step == pytest.approx(envs[0].max_speed * envs[0].dt)
+    assert len(sh.bodies) == 1 and sh.bodies[0] is next(t for t in guide.term.leaves() if t.name == "arm").arm
+    # the tcp alone (no arm term): a command at the sphere's centre from right in front of it is cut; away passes
+    spec = GuideSpec(kind="point", level_weight="none", shield=True, shield_margin=0.01, shield_gamma=0.5)
+    sh = SceneGuide(spec, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed).shield
+    c = torch.tensor(np.stack([e.scene().centers[0] for e in envs]), dtype=torch.float32)
+    r = float(envs[0].scene().radii[0])
+    ee = c - torch.tensor([0.0, r + 0.015, 0.0])
+    sh.set(current=ee)
+    cut = sh(c.clone())
+    assert bool(((cut - ee)[:, 1] < 0.006).all()) and sh.filtered == 2
+    away = ee - torch.tensor([0.0, 0.01, 0.0])
+    assert sh(away) is away or torch.equal(sh(away), away)
+    assert SceneGuide(GuideSpec(kind="point", level_weight="none"), task, [e.scene() for e in envs], envs[0].dt,
+                      envs[0].max_speed).shield is None
+    with pytest.raises(ValueError, match="shield_gamma"):
+        GuideSpec(shield=True, shield_gamma=0.0)
+    with pytest.raises(ValueError, match="shield_margin"):
+        GuideSpec(shield=True, shield_margin=-1.0)
+
+
+def test_an_evaluation_with_the_shield_counts_the_steps_it_changed():
+    from conftest import tiny_policy
+
+    from radp_bench.evaluate import RunConfig, run_episodes, summarize
+    from radp_bench.guides import GuideSpec
+
+    spec = GuideSpec(kind="point", level_weight="none", shield=True, shield_margin=0.3, shield_gamma=0.05)
+    rs = run_episodes("radp", tiny_policy(obs_dim=6, action_dim=3), [0, 1], RunConfig(obstacle="static", guide=spec))
+    assert all(not r.failure.startswith("error") and r.steps > 0 for r in rs)
+    # a 30 cm margin around a sphere on the path: the untrained policy's commands are changed on some steps
+    assert sum(r.shield_steps for r in rs) > 0 and 0 < summarize(rs)["shield_step_fraction"] <= 1
