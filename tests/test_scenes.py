@@ -120,3 +120,14 @@ def test_scene_config_rejects_bad_sweep_window_and_segments():
     with pytest.raises(ValueError, match="sweep_segments"):
         SceneConfig(sweep_segments=(3, 1))
     SceneConfig(sweep_window=(0.25, 0.75), sweep_segments=(2, 4))
+
+
+def test_goal_pose_clearance_is_the_arm_at_the_goal_against_the_spheres():
+    from radp_bench.envs.reach_obstacle import ReachObstacleEnv
+
+    env = ReachObstacleEnv("static")
+    env.reset(seed=3)
+    env._set_spheres(env.goal[None], [0.05], np.zeros((1, 3)))  # around the tcp and the claws at the goal
+    assert env.goal_pose_clearance() == -1.0
+    env._set_spheres(env.goal[None] + [0.0, 0.0, 1.5], [0.03], np.zeros((1, 3)))  # far above the whole arm
+    assert env.goal_pose_clearance() > 0.3

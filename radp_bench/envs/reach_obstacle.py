@@ -292,6 +292,17 @@ class ReachObstacleEnv(SphereEnv):
             frames.append(sh.arm().points)
         return np.stack(tcp), np.stack(frames)
 
+    def goal_pose_clearance(self) -> float:
+        """Metres between the whole arm holding at this episode's goal (the expert's obstacle-free pose, in the
+        shadow env) and the spheres where they are now; -1.0 when they intersect: a static sphere with a negative
+        value makes strict success impossible for a controller that moves only the tcp (the hand's orientation
+        is fixed, so the arm's pose at the goal is the expert's)."""
+        self.expert_rollout(self.episode_seed)
+        sh = self._shadow
+        sh._set_spheres(self._centers.copy(), self._radii.copy(), np.zeros_like(self._centers))
+        c = sh.arm_clearance(cutoff=1.0)
+        return -1.0 if c.collision or c.error else float(c.distance)
+
     def _place_scene(self, seed: int) -> None:
         tcp, frames = self.expert_rollout(seed)
         if self._arm_shapes is None:
