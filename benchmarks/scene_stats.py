@@ -7,9 +7,10 @@
 
 Prints JSON: the share of scenes with 1-4 spheres, of placements and motions per sphere, and radius quantiles.
 With ``--feasibility`` (reach task, any obstacle kind): per seed, the whole arm's clearance to the spheres at the
-reset (0: touching before the first action: strict success impossible) and between the arm holding at the goal
-(the expert's pose) and the spheres as placed at the reset (intersecting: impossible for a static sphere), and the
-share of seeds with each; ``feasible`` is the share with neither (a ceiling of strict success for static spheres).
+reset (-1: in contact before the first action; strict success then needs the first step to leave the contact)
+and between the arm holding at the goal (the expert's pose) and the spheres as placed at the reset (-1:
+intersecting; success needs only the tcp within 5 cm of the goal, so a pose short of it may still be clear), and
+the share of seeds with each. Neither is an exact feasibility verdict; both mark the hardest seeds.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ def main() -> None:
                           "share_touching_at_reset": float((st <= 0).mean()),
                           "share_goal_pose_intersecting": float((g < 0).mean()),
                           "share_goal_pose_within_2cm": float((g < 0.02).mean()),
-                          "feasible": float(((st > 0) & (g >= 0)).mean()),
+                          "share_neither": float(((st > 0) & (g >= 0)).mean()),
                           "touching_at_reset": [s for s, v in start.items() if v <= 0],
                           "goal_pose_intersecting": [s for s, v in goal.items() if v < 0],
                           "start_clearance_m": start, "goal_pose_clearance_m": goal}, indent=1))

@@ -294,9 +294,8 @@ class ReachObstacleEnv(SphereEnv):
 
     def goal_pose_clearance(self) -> float:
         """Metres between the whole arm holding at this episode's goal (the expert's obstacle-free pose, in the
-        shadow env) and the spheres where they are now; -1.0 when they intersect: a static sphere with a negative
-        value makes strict success impossible for a controller that moves only the tcp (the hand's orientation
-        is fixed, so the arm's pose at the goal is the expert's)."""
+        shadow env) and the spheres where they are now; -1.0 when they intersect. Not a feasibility verdict:
+        success needs the tcp within 5 cm of the goal, and a pose short of the goal may be clear."""
         self.expert_rollout(self.episode_seed)
         sh = self._shadow
         sh._set_spheres(self._centers.copy(), self._radii.copy(), np.zeros_like(self._centers))
