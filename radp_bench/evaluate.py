@@ -372,6 +372,8 @@ class EvalConfig:
     """obstacle guide, see radp_bench.guides.GuideSpec (the same for every method)"""
     level_weight: LevelWeight = LevelWeight.SIGNAL
     """weight each action's guidance cost by sqrt(alpha_bar) of its noise level (uniform, so inert, for DP)"""
+    repel_margin: float = 0.05
+    """metres: the tcp terms' hinge margin (Repel and line of sight; GuideSpec.margin)"""
     arm_guide: bool = False
     """also keep the whole arm clear (ArmRepel through the arm's linearised kinematics; GuideSpec.arm)"""
     arm_margin: float = 0.03
@@ -486,14 +488,15 @@ class EvalConfig:
         if self.gradient not in ("network", "x0"):
             raise ValueError(f"--gradient must be network or x0, got {self.gradient!r}")
         try:
-            GuideSpec(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight,
-                      joint_swept=self.joint_swept, joint_lead=self.joint_lead, smooth_weight=self.smooth_weight,
+            GuideSpec(margin=self.repel_margin, arm=self.arm_guide, arm_margin=self.arm_margin,
+                      arm_weight=self.arm_weight, joint_swept=self.joint_swept, joint_lead=self.joint_lead,
+                      smooth_weight=self.smooth_weight,
                       smooth_accel=self.smooth_accel, smooth_anchor=self.smooth_anchor,
                       joint_servo=self.joint_servo, shield=self.shield, shield_margin=self.shield_margin,
                       shield_gamma=self.shield_gamma)
         except ValueError as e:
-            raise ValueError(f"--arm-margin/--arm-weight/--joint-swept/--joint-lead/--smooth-weight/--smooth-accel: "
-                             f"{e}") from None
+            raise ValueError(f"--repel-margin/--arm-margin/--arm-weight/--joint-swept/--joint-lead/--smooth-weight/"
+                             f"--smooth-accel: {e}") from None
         for m in self.methods:
             if m.checkpoint is not None:
                 path = self.radp_checkpoint if m.checkpoint == "radp" else self.dp_checkpoint
@@ -540,7 +543,8 @@ def run_eval(cfg: EvalConfig) -> dict:
                joint_lead=cfg.joint_lead, smooth_weight=cfg.smooth_weight, smooth_accel=cfg.smooth_accel,
                smooth_anchor=cfg.smooth_anchor, joint_servo=cfg.joint_servo, shield=cfg.shield,
                shield_margin=cfg.shield_margin, shield_gamma=cfg.shield_gamma)
-    base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, level_weight=cfg.level_weight, **arm)
+    base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, margin=cfg.repel_margin, level_weight=cfg.level_weight,
+                     **arm)
     settings = {m: (base, cfg.eta(m)) for m in cfg.methods}
     tuning = {}
     if cfg.tune_etas:
@@ -599,7 +603,7 @@ def run_eval(cfg: EvalConfig) -> dict:
 
 
 def _setting_json(spec: GuideSpec, eta: float) -> dict:
-    out = {"eta": eta, "form": spec.form.value, "guide": spec.kind.value}
+    out = {"eta": eta, "form": spec.form.value, "guide": spec.kind.value, "margin": spec.margin}
     if spec.arm:
         out.update(arm=True)
     out.update(arm_margin=spec.arm_margin, arm_weight=spec.arm_weight, level_weight=spec.level_weight.value,

@@ -176,6 +176,8 @@ def test_eval_config_validates_before_any_work(tmp_path):
         EvalConfig(out=tmp_path)
     with pytest.raises(ValueError, match="--arm-margin"):
         EvalConfig(arm_guide=True, arm_margin=-0.01)
+    with pytest.raises(ValueError, match="--repel-margin.*GuideSpec.margin"):
+        EvalConfig(repel_margin=0.0)
     with pytest.raises(ValueError, match="--tune-obstacles"):
         EvalConfig(tune_etas=(0.5,), val_episodes=10, tune_obstacles=("scene", "wall"))
     with pytest.raises(ValueError, match="unknown task"):
