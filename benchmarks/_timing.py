@@ -37,3 +37,18 @@ def report(out: dict, path: Path | None, skip: tuple[str, ...] = ()) -> None:
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(out, indent=1) + "\n")
+
+
+def queue_inputs(checkpoint: str):
+    """The frozen policy of ``checkpoint`` (eval mode, no parameter gradients) and one batch-1 network input at
+    RA-DP's queue levels: ``(policy, network, levels (1, H), x (1, H, D) noise, history (1, N, Do) noise)``."""
+    import torch
+
+    from radp_core import Policy
+
+    policy = Policy.from_pretrained(checkpoint).eval()
+    policy.requires_grad_(False)
+    c = policy.config
+    levels = (policy.tau * torch.arange(1, c.horizon + 1)).unsqueeze(0)
+    return (policy, policy.model, levels, torch.randn(1, c.horizon, c.action_dim),
+            torch.randn(1, c.n_obs_steps, c.obs_dim))

@@ -28,10 +28,10 @@ import time
 from pathlib import Path
 
 import torch
-from _timing import median_p95, report, timer
+from _timing import median_p95, queue_inputs, report, timer
 from torch.utils.flop_counter import FlopCounterMode
 
-from radp_core import Policy, QueueSampler
+from radp_core import QueueSampler
 from radp_guide import GuidanceStepConfig, Repel, SpeedLimit, Spheres
 
 
@@ -50,12 +50,8 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    policy = Policy.from_pretrained(a.checkpoint).eval()
-    policy.requires_grad_(False)
-    m, H, D, Do, N = (policy.model, policy.config.horizon, policy.config.action_dim, policy.config.obs_dim,
-                      policy.config.n_obs_steps)
-    lv = (policy.tau * torch.arange(1, H + 1)).unsqueeze(0)
-    x, hist = torch.randn(1, H, D), torch.randn(1, N, Do)
+    policy, m, lv, x, hist = queue_inputs(a.checkpoint)
+    (_, H, D), (_, N, Do) = x.shape, hist.shape
 
     def fwd():
         with torch.inference_mode():
