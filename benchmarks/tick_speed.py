@@ -11,14 +11,17 @@ Timed, interleaved in rounds after warm-up, batch 1 unless said (the shipped ``r
 - ``tick_jit``: the unguided tick through the frozen TorchScript copy (``QueueSampler(jit=True)``);
 - ``guided_x0_ref`` / ``guided_x0_jit``: the guided tick with ``gradient="x0"`` (no backward pass through the
   network) on the reference path / through the frozen copy;
-- ``guided_fast_bB``: the fast guided tick at batch B (8, 64, 256), reported per environment.
+- ``guided_fast_bB``: the fast guided tick at batch B (8, 64, 256), reported per environment;
+- with ``--compile``: ``guided_compiled``, the guided tick with ``QueueSampler(compile=True)`` (gradient through
+  the compiled GEMM copy of the network, :func:`radp_core.fast.compiled_network`; compiled before timing, the
+  compile time reported as ``compile_s``), at batch 1 and at the ``--batches``.
 
 The compute bound: FLOPs of one forward (``torch.utils.flop_counter``; forward + backward ~3x) divided by the
 GFLOP/s the same network reaches in this run at batch 256 (forward, no autograd).
 
 Usage::
 
-    python benchmarks/tick_speed.py --threads 2 --json docs/data/perf/tick_speed.json
+    python benchmarks/tick_speed.py --threads 2 --json docs/data/perf/tick_speed.json [--compile]
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--batches", type=int, nargs="+", default=[8, 64, 256])
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--compile", action="store_true", help="also time the compiled guided tick (compiles first)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     policy, m, lv, x, hist = queue_inputs(a.checkpoint)
@@ -61,9 +65,9 @@ def main() -> None:
         xg = x.clone().requires_grad_(True)
         torch.autograd.grad(m(xg, lv, hist).sum(), xg)
 
-    def sampler(B, guided, cache, jit=False, gradient="network"):
+    def sampler(B, guided, cache, jit=False, gradient="network", compile=False):
         s = QueueSampler(policy, guide=_guide(B) if guided else None, step=GuidanceStepConfig(eta=1.0), seed=0,
-                         cache_levels=cache, jit=jit, gradient=gradient)
+                         cache_levels=cache, jit=jit, gradient=gradient, compile=compile)
         obs = torch.tensor([[0.0, 0.6, 0.2, 0.1, 0.8, 0.2]]).expand(B, Do).clone()
         s.reset(obs)
         return lambda: s.step(obs)
@@ -75,6 +79,15 @@ def main() -> None:
            "guided_x0_ref_ms": sampler(1, True, False, gradient="x0"),
            "guided_x0_jit_ms": sampler(1, True, True, jit=True, gradient="x0")}
     batched = {f"guided_fast_b{B}_ms": sampler(B, True, True) for B in a.batches}
+    compile_s = None
+    if a.compile:
+        t0 = time.perf_counter()
+        fns["guided_compiled_ms"] = sampler(1, True, True, compile=True)
+        fns["guided_compiled_ms"]()  # the first tick compiles
+        compile_s = time.perf_counter() - t0
+        for B in a.batches:
+            batched[f"guided_compiled_b{B}_ms"] = sampler(B, True, True, compile=True)
+            batched[f"guided_compiled_b{B}_ms"]()
     samples: dict[str, list[float]] = {k: [] for k in [*fns, *batched]}
     for f in [*fns.values(), *batched.values()]:
         timer(f, 10)
@@ -109,6 +122,14 @@ def main() -> None:
     for B in a.batches:
         out[f"guided_fast_per_env_b{B}_ms"] = res[f"guided_fast_b{B}_ms"] / B
         out[f"ratio_per_env_b{B}_to_b1"] = out[f"guided_fast_per_env_b{B}_ms"] / res["guided_fast_ms"]
+    if a.compile:
+        out["compile_s"] = compile_s
+        out["ratio_guided_compiled_to_fwd_bwd"] = res["guided_compiled_ms"] / res["fwd_bwd_ms"]
+        out["guided_compiled_over_bound"] = res["guided_compiled_ms"] / (3 * bound_ms)
+        for B in a.batches:
+            out[f"guided_compiled_per_env_b{B}_ms"] = res[f"guided_compiled_b{B}_ms"] / B
+            out[f"ratio_compiled_per_env_b{B}_to_b1"] = (out[f"guided_compiled_per_env_b{B}_ms"]
+                                                        / res["guided_compiled_ms"])
     report(out, a.json)
 
 

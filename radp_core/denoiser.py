@@ -37,6 +37,7 @@ class Denoiser:
         self.policy, self.stats = policy, stats
         self.noise = policy.noise
         self.frozen = None  # a frozen TorchScript network for calls without autograd (radp_core.fast)
+        self.compiled = None  # a compiled network for calls with autograd (radp_core.fast.compiled_network)
 
     def predict(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor,
                 features: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
@@ -52,7 +53,7 @@ class Denoiser:
         """Like :meth:`predict` but recording autograd from ``x`` (which must require grad)."""
         self.stats.network_calls += 1
         with torch.enable_grad():
-            return self.policy.predict_x0(x, levels, hist, features)
+            return self.policy.predict_x0(x, levels, hist, features, self.compiled)
 
     def step(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor, c0: torch.Tensor, c1: torch.Tensor,
              guidance: Guidance | None = None, features: tuple[torch.Tensor, ...] | None = None) -> DenoiseOutput:

@@ -62,6 +62,10 @@ class QueueSampler(SamplerBase):
         jit: run network calls that need no autograd (no guide, or ``gradient="x0"``) through a frozen,
             inference-optimised TorchScript copy of the network (:func:`radp_core.fast.frozen_network`; the same
             numbers to 1e-5; built at the first ``reset``, a few seconds). Needs ``cache_levels``.
+        compile: run the network calls that need autograd (a guide with ``gradient="network"``) through a
+            compiled copy whose convolutions are GEMMs (:func:`radp_core.fast.compiled_network`; the same
+            numbers and gradients to 1e-5). The first tick per batch size compiles it, which takes tens of
+            seconds; needs ``cache_levels``, a C++ compiler and torch's inductor.
 
     Attributes:
         queue: (B, H, D) noisy normalised actions after the latest ``reset``/``step``.
@@ -73,7 +77,7 @@ class QueueSampler(SamplerBase):
                  max_action_change: float | None = None, max_action_accel: float | None = None,
                  candidates: int = 1, stride: int = 1,
                  cache_levels: bool = True, jit: bool = False, switch_margin: float = 0.0,
-                 resample: float | None = None, action_filter=None):
+                 resample: float | None = None, action_filter=None, compile: bool = False):
         check_candidates(candidates, switch_margin, resample)
         _check_stride(stride, policy.config.horizon)
         if candidates > 1 and guide is not None:
@@ -90,6 +94,9 @@ class QueueSampler(SamplerBase):
         if jit and not cache_levels:
             raise ValueError("jit=True needs cache_levels=True (the frozen network takes the level features)")
         self.jit = bool(jit) and (guide is None or gradient == "x0")
+        if compile and not cache_levels:
+            raise ValueError("compile=True needs cache_levels=True (the compiled network takes the level features)")
+        self.compile = bool(compile) and guide is not None and gradient == "network"
         self._features: tuple[torch.Tensor, ...] | None = None
         self.chosen: torch.Tensor | None = None  # (B,) the candidate executed at the latest tick
         self.queue: torch.Tensor | None = None
@@ -132,6 +139,10 @@ class QueueSampler(SamplerBase):
             from radp_core.fast import frozen_network
 
             self.denoiser.frozen = frozen_network(self.policy.model, queue, self.levels, self.history.value)
+        if self.compile and self.denoiser.compiled is None and self._features is not None:
+            from radp_core.fast import compiled_network
+
+            self.denoiser.compiled = compiled_network(self.policy.model)
 
     def step(self, obs: torch.Tensor) -> torch.Tensor:
         """One control tick: obs (B, Do) environment units -> action (B, D) environment units (stride 1)."""
