@@ -5,7 +5,8 @@ only for batch > 1, large inputs or kernels wider than 3 in both spatial dims. T
 in rounds after warm-up, for each distinct (C_in, C_out, T) kernel-5 convolution of the shipped network:
 
 - ``conv1d``: ``F.conv1d`` (the network's path); ``mkldnn``: ``torch.mkldnn_convolution`` forced;
-  ``gemm``: im2col (``unfold``) and one ``addmm`` with the weight pre-transposed, the same arithmetic;
+  ``gemm``: :class:`radp_core.fast.GemmConv1d`, im2col (``unfold``) and one ``addmm`` with the weight
+  pre-transposed, the same arithmetic;
 - each forward alone and forward + backward w.r.t. the input (autograd; the guided tick's pattern);
 
 and, for the whole network, the eager forward + backward against ``torch.compile`` (inductor) of the same
@@ -26,11 +27,7 @@ import torch
 import torch.nn.functional as F
 from _timing import median_p95, queue_inputs, report, timer
 
-
-def _im2col(x: torch.Tensor, k: int, p: int) -> torch.Tensor:
-    """(B, C, T) -> (B T, C k): the receptive fields of a stride-1 convolution, zero-padded by p."""
-    B, C, T = x.shape
-    return F.pad(x, (p, p)).unfold(2, k, 1).permute(0, 2, 1, 3).reshape(B * T, C * k)
+from radp_core.fast import GemmConv1d
 
 
 def _conv_shapes(model: torch.nn.Module, x: torch.Tensor, levels: torch.Tensor, obs: torch.Tensor):
@@ -64,13 +61,11 @@ def main() -> None:
 
     fns, out = {}, {"threads": a.threads}
     for (cin, cout, T), conv in sorted(_conv_shapes(m, x, lv, hist).items()):
-        w, b = conv.weight, conv.bias
-        k, p = conv.kernel_size[0], conv.padding[0]
-        wt = w.reshape(cout, -1).t().contiguous()
+        w, b, p = conv.weight, conv.bias, conv.padding[0]
+        gemm = GemmConv1d(conv)
         xi = torch.randn(1, cin, T)
         name = f"{cin}x{cout}xT{T}"
-        ref = F.conv1d(xi, w, b, padding=p)
-        out[f"{name}_gemm_max_abs_diff"] = float((torch.addmm(b, _im2col(xi, k, p), wt).t()[None] - ref).abs().max())
+        out[f"{name}_gemm_max_abs_diff"] = float((gemm(xi) - F.conv1d(xi, w, b, padding=p)).abs().max())
 
         def fb(f, xi=xi):
             def run():
@@ -80,9 +75,6 @@ def main() -> None:
 
         def conv1d(z, w=w, b=b, p=p):
             return F.conv1d(z, w, b, padding=p)
-
-        def gemm(z, wt=wt, b=b, k=k, p=p, T=T):
-            return torch.addmm(b, _im2col(z, k, p), wt).reshape(1, T, -1)
 
         def mkl(z, w=w, b=b, p=p):
             return torch.mkldnn_convolution(z, w, b, [p], [1], [1], 1)

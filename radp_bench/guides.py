@@ -212,10 +212,11 @@ class SceneGuide:
     def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
         """Write the scenes of the B environments and, per kind, the ee or the goal of obs (B, Do) into the slots."""
         self.term.update(**_sphere_slots(scenes, self.M))
+        ee = torch.as_tensor(self.task.part(obs, "ee"), dtype=torch.float32)
         if self.shield is not None:
-            self.shield.set(current=torch.as_tensor(self.task.part(obs, "ee"), dtype=torch.float32))
+            self.shield.set(current=ee)
         if self.spec.kind is ObstacleGuide.PATH:
-            self.term.update(current=torch.as_tensor(self.task.part(obs, "ee"), dtype=torch.float32))
+            self.term.update(current=ee)
         elif self.spec.kind is ObstacleGuide.POINT_SIGHT:
             self.term.update(anchor=torch.as_tensor(self.task.part(obs, "goal"), dtype=torch.float32))
         if self.arms is not None:
@@ -223,7 +224,6 @@ class SceneGuide:
             arm["arm_radii"] = arm.pop("radii")
             self.term.update(**arm)
         if self.spec.smooth_weight > 0 and self.spec.smooth_anchor:  # from the tcp now and one tick ago
-            ee = torch.as_tensor(self.task.part(obs, "ee"), dtype=torch.float32)
             prev = ee if self._last_ee is None or self._last_ee.shape != ee.shape else self._last_ee
             self.term.update(current=ee, previous=prev)
             self._last_ee = ee.clone()
