@@ -12,12 +12,14 @@ Timed, interleaved in rounds after warm-up, batch 1 unless said (the shipped ``r
 - ``guided_x0_ref`` / ``guided_x0_jit``: the guided tick with ``gradient="x0"`` (no backward pass through the
   network) on the reference path / through the frozen copy;
 - ``guided_fast_bB``: the fast guided tick at batch B (8, 64, 256), reported per environment;
-- with ``--compile``: ``guided_compiled``, the guided tick with ``QueueSampler(compile=True)`` (gradient through
-  the compiled GEMM copy of the network, :func:`radp_core.fast.compiled_network`; compiled before timing, the
-  compile time reported as ``compile_s``), at batch 1 and at the ``--batches``.
+- with ``--compile``: ``guided_compiled``, the guided tick with ``QueueSampler(compile=True)`` (network, guide,
+  gradient and guidance step as one compiled graph, :func:`radp_core.fast.compile_tick`; compiled before timing,
+  the compile time reported as ``compile_s``), at batch 1 and at the ``--batches``; ``tick_compiled``, the
+  unguided tick with ``compile=True`` (the compiled GEMM copy of the network), batch 1.
 
-The compute bound: FLOPs of one forward (``torch.utils.flop_counter``; forward + backward ~3x) divided by the
-GFLOP/s the same network reaches in this run at batch 256 (forward, no autograd).
+The compute bound: FLOPs of one call (``torch.utils.flop_counter``: the forward for the unguided tick, the
+forward + backward w.r.t. the input, ~1.9x the forward, for the guided one) divided by the GFLOP/s the same
+network reaches in this run at batch 256 (forward, no autograd).
 
 Usage::
 
@@ -83,10 +85,14 @@ def main() -> None:
     if a.compile:
         t0 = time.perf_counter()
         fns["guided_compiled_ms"] = sampler(1, True, True, compile=True)
-        fns["guided_compiled_ms"]()  # the first tick compiles
+        fns["guided_compiled_ms"]()  # the first tick is eager, the second compiles
+        fns["guided_compiled_ms"]()
         compile_s = time.perf_counter() - t0
+        fns["tick_compiled_ms"] = sampler(1, False, True, compile=True)
+        fns["tick_compiled_ms"]()
         for B in a.batches:
             batched[f"guided_compiled_b{B}_ms"] = sampler(B, True, True, compile=True)
+            batched[f"guided_compiled_b{B}_ms"]()
             batched[f"guided_compiled_b{B}_ms"]()
     samples: dict[str, list[float]] = {k: [] for k in [*fns, *batched]}
     for f in [*fns.values(), *batched.values()]:
@@ -101,6 +107,10 @@ def main() -> None:
     with FlopCounterMode(display=False) as fc:
         m(x, lv, hist)
     flops = fc.get_total_flops()
+    xg = x.clone().requires_grad_(True)
+    with FlopCounterMode(display=False) as fc:  # the backward w.r.t. the input only (frozen weights): ~1x more
+        m(xg, lv, hist).sum().backward()
+    flops_fwd_bwd = fc.get_total_flops()
     xb, lb, hb = torch.randn(256, H, D), lv.expand(256, H), torch.randn(256, N, Do)
     with torch.inference_mode():
         m(xb, lb, hb)
@@ -110,7 +120,9 @@ def main() -> None:
         big = (time.perf_counter() - t0) / 5
     gflops = 256 * flops / big / 1e9
     bound_ms = flops / (gflops * 1e9) * 1e3
-    out = {"threads": a.threads, "flops_fwd": flops, "gflops_batch256": gflops, "bound_fwd_ms": bound_ms, **res}
+    bound_fb_ms = flops_fwd_bwd / (gflops * 1e9) * 1e3
+    out = {"threads": a.threads, "flops_fwd": flops, "flops_fwd_bwd": flops_fwd_bwd, "gflops_batch256": gflops,
+           "bound_fwd_ms": bound_ms, "bound_fwd_bwd_ms": bound_fb_ms, **res}
     out["ratio_tick_fast_to_fwd"] = res["tick_fast_ms"] / res["fwd_ms"]
     out["ratio_tick_ref_to_fwd"] = res["tick_ref_ms"] / res["fwd_ms"]
     out["ratio_tick_jit_to_fwd"] = res["tick_jit_ms"] / res["fwd_ms"]
@@ -118,14 +130,16 @@ def main() -> None:
     out["ratio_guided_fast_to_fwd_bwd"] = res["guided_fast_ms"] / res["fwd_bwd_ms"]
     out["ratio_guided_ref_to_fwd_bwd"] = res["guided_ref_ms"] / res["fwd_bwd_ms"]
     out["tick_fast_over_bound"] = res["tick_fast_ms"] / bound_ms
-    out["guided_fast_over_bound"] = res["guided_fast_ms"] / (3 * bound_ms)
+    out["guided_fast_over_bound"] = res["guided_fast_ms"] / bound_fb_ms
     for B in a.batches:
         out[f"guided_fast_per_env_b{B}_ms"] = res[f"guided_fast_b{B}_ms"] / B
         out[f"ratio_per_env_b{B}_to_b1"] = out[f"guided_fast_per_env_b{B}_ms"] / res["guided_fast_ms"]
     if a.compile:
         out["compile_s"] = compile_s
         out["ratio_guided_compiled_to_fwd_bwd"] = res["guided_compiled_ms"] / res["fwd_bwd_ms"]
-        out["guided_compiled_over_bound"] = res["guided_compiled_ms"] / (3 * bound_ms)
+        out["ratio_tick_compiled_to_fwd"] = res["tick_compiled_ms"] / res["fwd_ms"]
+        out["tick_compiled_over_bound"] = res["tick_compiled_ms"] / bound_ms
+        out["guided_compiled_over_bound"] = res["guided_compiled_ms"] / bound_fb_ms
         for B in a.batches:
             out[f"guided_compiled_per_env_b{B}_ms"] = res[f"guided_compiled_b{B}_ms"] / B
             out[f"ratio_compiled_per_env_b{B}_to_b1"] = (out[f"guided_compiled_per_env_b{B}_ms"]

@@ -37,7 +37,7 @@ class Denoiser:
         self.policy, self.stats = policy, stats
         self.noise = policy.noise
         self.frozen = None  # a frozen TorchScript network for calls without autograd (radp_core.fast)
-        self.compiled = None  # a compiled network for calls with autograd (radp_core.fast.compiled_network)
+        self.compiled = None  # a compiled network (radp_core.fast.compile_tick of its GEMM copy); before frozen
 
     def predict(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor,
                 features: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
@@ -45,8 +45,9 @@ class Denoiser:
 
         ``features``: the network's ``level_features(levels)``, computed earlier (None: computed now)."""
         self.stats.network_calls += 1
+        network = self.compiled if self.compiled is not None else self.frozen
         with torch.inference_mode():
-            return self.policy.predict_x0(x, levels, hist, features, self.frozen)
+            return self.policy.predict_x0(x, levels, hist, features, network)
 
     def predict_with_graph(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor,
                            features: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:

@@ -20,7 +20,7 @@ import torch
 
 from radp_core.normalizer import AffineMap
 from radp_core.stats import SamplerStats
-from radp_guide.step import SKIP_REASONS, GuidanceStepConfig, guidance_step
+from radp_guide.step import SKIP_REASONS, GuidanceStepConfig, StepResult, guidance_step
 
 if TYPE_CHECKING:
     from radp_core.denoiser import Denoiser
@@ -57,6 +57,11 @@ class Guidance:
         self.guide, self.gradient, self.actions, self.stats = guide, check_gradient_mode(gradient), actions, stats
         self.step_config = step or GuidanceStepConfig()
         self._takes_levels = _takes_levels(guide)
+        # a compiled f(x, levels, hist, features) -> (x0, cost, StepResult) for gradient="network" (fuse())
+        self.fused: Callable | None = None
+        # the first call takes the eager path, so lazy caches (the guide's, the schedule's) fill outside the graph
+        self._fused_warm = False
+        self.fused_calls = 0  # corrections the compiled function made
 
     def cost(self, traj: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
         """traj (B, H, D) environment units -> (B,) cost, shape-checked."""
@@ -84,6 +89,11 @@ class Guidance:
         sequence, one more forward and backward pass per step), and the steps are summed. ``stats`` count the
         first step; ``stats.last_cost`` is the cost of the unguided prediction.
         """
+        if self.fused is not None and features is not None and self.step_config.iters == 1 and self._fused_warm:
+            out = self._correction_fused(denoiser, x, levels, hist, features)
+            if out is not None:
+                return out
+        self._fused_warm = True
         x0 = None
         if self.gradient == "x0":
             x0 = denoiser.predict(x, levels, hist, features)
@@ -115,21 +125,57 @@ class Guidance:
                 if grad is None:
                     grad = torch.zeros_like(xg)
             except Exception as e:  # noqa: BLE001 - the control loop must never crash on a bad guide
-                reason = f"guide raised {type(e).__name__}: {e}"
-                if not self.stats.skipped[reason]:
-                    warnings.warn(f"guidance skipped this tick: {reason}", RuntimeWarning, stacklevel=5)
-                self.stats.skipped[reason] += x0.shape[0]
+                self._skip_all(f"guide raised {type(e).__name__}: {e}", x0.shape[0])
                 return None
         cost = cost.detach()
-        res = guidance_step(cost, grad, self.step_config)
+        return self._record(cost, guidance_step(cost, grad, self.step_config), first)
+
+    def _skip_all(self, reason: str, n: int) -> None:
+        if not self.stats.skipped[reason]:
+            warnings.warn(f"guidance skipped this tick: {reason}", RuntimeWarning, stacklevel=6)
+        self.stats.skipped[reason] += n
+
+    def _record(self, cost: torch.Tensor, res: StepResult, first: bool) -> torch.Tensor | None:
+        """Count a step's outcome in ``stats`` (the first step of a call) -> its delta, or None if none applied."""
         n_applied = int(res.applied.sum())
         if first:
             self.stats.last_cost = cost
             self.stats.guided += n_applied
-            if n_applied < x0.shape[0]:
+            if n_applied < cost.shape[0]:
                 for code in res.reason[~res.applied].tolist():
                     self.stats.skipped[SKIP_REASONS[code]] += 1
         return res.delta if n_applied else None
+
+    # ------------------------------------------------------------------ the fused, compiled correction
+    def fusable(self, policy, network) -> Callable:
+        """The whole ``gradient="network"`` correction as one function of tensors, for :func:`radp_core.fast.
+        compile_tick`: ``f(x, levels, hist, features) -> (x0, cost, StepResult)``, the network (``network``, a
+        stand-in for ``policy.model`` called with the features), the guide's cost and its gradient
+        (``torch.func.grad``, no autograd tape) and the guidance step; the same numbers as :meth:`correction`."""
+
+        def correction(x, levels, hist, features):
+            def objective(xx):
+                x0 = policy.predict_x0(xx, levels, hist, features, network)
+                cost = self.cost(self.actions.unnormalize(x0), levels)
+                return cost.sum(), (x0, cost)
+
+            grad, (x0, cost) = torch.func.grad(objective, has_aux=True)(x)
+            return x0, cost, guidance_step(cost, grad, self.step_config)
+
+        return correction
+
+    def _correction_fused(self, denoiser: Denoiser, x, levels, hist, features):
+        try:
+            with torch.no_grad():
+                x0, cost, res = self.fused(x, levels, hist, features)
+        except Exception as e:  # noqa: BLE001 - a guide the compiler cannot take (or one that raises): eager path
+            warnings.warn(f"the compiled guided tick failed ({type(e).__name__}: {e}); using the eager path from "
+                          "now on", RuntimeWarning, stacklevel=5)
+            self.fused = None
+            return None
+        denoiser.stats.network_calls += 1
+        self.fused_calls += 1
+        return x0, self._record(cost, res, first=True)
 
 
 def _takes_levels(fn: Callable) -> bool:

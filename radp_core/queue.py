@@ -62,10 +62,14 @@ class QueueSampler(SamplerBase):
         jit: run network calls that need no autograd (no guide, or ``gradient="x0"``) through a frozen,
             inference-optimised TorchScript copy of the network (:func:`radp_core.fast.frozen_network`; the same
             numbers to 1e-5; built at the first ``reset``, a few seconds). Needs ``cache_levels``.
-        compile: run the network calls that need autograd (a guide with ``gradient="network"``) through a
-            compiled copy whose convolutions are GEMMs (:func:`radp_core.fast.compiled_network`; the same
-            numbers and gradients to 1e-5). The first tick per batch size compiles it, which takes tens of
-            seconds; needs ``cache_levels``, a C++ compiler and torch's inductor.
+        compile: run the tick's network calls through a compiled copy of the network whose convolutions are
+            GEMMs (:func:`radp_core.fast.gemm_network`, :func:`radp_core.fast.compile_tick`; used instead of
+            ``jit``), and the guided tick's correction (a guide with ``gradient="network"``) as one compiled
+            function (:meth:`Guidance.fusable`: the network, the guide's cost, its gradient by
+            ``torch.func.grad`` and the guidance step); the same numbers to 1e-5. The copy is a snapshot of the
+            weights at the first ``reset``. The first ticks per batch size compile (tens of seconds); a guide
+            the compiler cannot take falls back to the compiled network with eager autograd (one warning).
+            Needs ``cache_levels``, a C++ compiler and torch's inductor.
 
     Attributes:
         queue: (B, H, D) noisy normalised actions after the latest ``reset``/``step``.
@@ -96,7 +100,7 @@ class QueueSampler(SamplerBase):
         self.jit = bool(jit) and (guide is None or gradient == "x0")
         if compile and not cache_levels:
             raise ValueError("compile=True needs cache_levels=True (the compiled network takes the level features)")
-        self.compile = bool(compile) and guide is not None and gradient == "network"
+        self.compile = bool(compile)
         self._features: tuple[torch.Tensor, ...] | None = None
         self.chosen: torch.Tensor | None = None  # (B,) the candidate executed at the latest tick
         self.queue: torch.Tensor | None = None
@@ -140,9 +144,13 @@ class QueueSampler(SamplerBase):
 
             self.denoiser.frozen = frozen_network(self.policy.model, queue, self.levels, self.history.value)
         if self.compile and self.denoiser.compiled is None and self._features is not None:
-            from radp_core.fast import compiled_network
+            from radp_core.fast import WithFeatures, compile_tick, gemm_network
 
-            self.denoiser.compiled = compiled_network(self.policy.model)
+            net = gemm_network(self.policy.model)
+            # the network alone: unguided and x0-gradient ticks (inference), iters > 1 and the fallback (autograd)
+            self.denoiser.compiled = compile_tick(WithFeatures(net), B)
+            if self.guidance is not None and self.guidance.gradient == "network":
+                self.guidance.fused = compile_tick(self.guidance.fusable(self.policy, net), B)
 
     def step(self, obs: torch.Tensor) -> torch.Tensor:
         """One control tick: obs (B, Do) environment units -> action (B, D) environment units (stride 1)."""

@@ -130,7 +130,9 @@ class NoiseSchedule:
         """alpha_bar cast to (device, dtype), once per pair (the sampler's hot path)."""
         table = self._tables.get((device, dtype))
         if table is None:
-            table = self._tables[(device, dtype)] = self.alpha_bar.to(device=device, dtype=dtype)
+            table = self.alpha_bar.to(device=device, dtype=dtype)
+            if not torch.compiler.is_compiling():  # traced into a graph: a constant there, no state to store
+                self._tables[(device, dtype)] = table
         return table
 
     def _abar(self, k: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

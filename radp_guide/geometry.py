@@ -98,10 +98,14 @@ class Spheres:
         if c.ndim == 2:
             c, v = c.unsqueeze(0), v.unsqueeze(0)
         key = (H, like.dtype, like.device)
-        if getattr(self, "_t_key", None) != key:  # the horizon's time offsets, cached (hot path)
-            self._t_key = key
-            self._t = (self.dt * torch.arange(1, H + 1, dtype=like.dtype, device=like.device)).view(1, H, 1, 1)
-        centers = c.unsqueeze(1) + v.unsqueeze(1) * self._t
+        if torch.compiler.is_compiling():  # traced into a graph: a constant there, and no state to store
+            t = (self.dt * torch.arange(1, H + 1, dtype=like.dtype, device=like.device)).view(1, H, 1, 1)
+        else:
+            if getattr(self, "_t_key", None) != key:  # the horizon's time offsets, cached (eager hot path)
+                self._t_key = key
+                self._t = (self.dt * torch.arange(1, H + 1, dtype=like.dtype, device=like.device)).view(1, H, 1, 1)
+            t = self._t
+        centers = c.unsqueeze(1) + v.unsqueeze(1) * t
         r = self.radii.to(like)
         r = r.unsqueeze(0) if r.ndim == 1 else r
         return centers, r.unsqueeze(1)
