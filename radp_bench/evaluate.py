@@ -392,6 +392,8 @@ class EvalConfig:
     """metres the safety filter keeps beyond every sphere surface"""
     shield_gamma: float = 0.3
     """the safety filter's barrier decay rate per step, in (0, 1] (smaller: a slower approach)"""
+    shield_smoothing: float = 0.0
+    """the safety filter's low-pass of the executed displacement: the previous one's weight, in [0, 1) (0: off)"""
     max_action_change: float | None = None
     """slew-rate limit of the executed action, metres per tick (None: off)"""
     max_action_accel: float | None = None
@@ -493,10 +495,10 @@ class EvalConfig:
                       smooth_weight=self.smooth_weight,
                       smooth_accel=self.smooth_accel, smooth_anchor=self.smooth_anchor,
                       joint_servo=self.joint_servo, shield=self.shield, shield_margin=self.shield_margin,
-                      shield_gamma=self.shield_gamma)
+                      shield_gamma=self.shield_gamma, shield_smoothing=self.shield_smoothing)
         except ValueError as e:
             raise ValueError(f"--repel-margin/--arm-margin/--arm-weight/--joint-swept/--joint-lead/--smooth-weight/"
-                             f"--smooth-accel: {e}") from None
+                             f"--smooth-accel/--shield-*: {e}") from None
         for m in self.methods:
             if m.checkpoint is not None:
                 path = self.radp_checkpoint if m.checkpoint == "radp" else self.dp_checkpoint
@@ -542,7 +544,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     arm = dict(arm=cfg.arm_guide, arm_margin=cfg.arm_margin, arm_weight=cfg.arm_weight, joint_swept=cfg.joint_swept,
                joint_lead=cfg.joint_lead, smooth_weight=cfg.smooth_weight, smooth_accel=cfg.smooth_accel,
                smooth_anchor=cfg.smooth_anchor, joint_servo=cfg.joint_servo, shield=cfg.shield,
-               shield_margin=cfg.shield_margin, shield_gamma=cfg.shield_gamma)
+               shield_margin=cfg.shield_margin, shield_gamma=cfg.shield_gamma, shield_smoothing=cfg.shield_smoothing)
     base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, margin=cfg.repel_margin, level_weight=cfg.level_weight,
                      **arm)
     settings = {m: (base, cfg.eta(m)) for m in cfg.methods}
@@ -613,5 +615,6 @@ def _setting_json(spec: GuideSpec, eta: float) -> dict:
     if spec.joint_servo != "off":
         out.update(joint_servo=spec.joint_servo)
     if spec.shield:
-        out.update(shield=True, shield_margin=spec.shield_margin, shield_gamma=spec.shield_gamma)
+        out.update(shield=True, shield_margin=spec.shield_margin, shield_gamma=spec.shield_gamma,
+                   shield_smoothing=spec.shield_smoothing)
     return out

@@ -81,7 +81,9 @@ class GuideSpec:
         shield: Cartesian tasks: also filter every executed command with a control-barrier safety filter
             (:class:`~radp_guide.shield.SafetyFilter`, :attr:`SceneGuide.shield`): the tcp and, with ``arm``, every
             arm sphere of the same linearised arm, kept ``shield_margin`` metres clear of the scene's spheres one
-            step ahead, each gap shrinking by at most the fraction ``shield_gamma`` (in (0, 1]) per step.
+            step ahead, each gap shrinking by at most the fraction ``shield_gamma`` (in (0, 1]) per step;
+            ``shield_smoothing`` (in [0, 1)) blends each executed displacement with the previous one before the
+            barriers (:class:`~radp_guide.shield.SafetyFilter`'s ``smoothing``; 0: off).
     """
 
     kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT
@@ -100,6 +102,7 @@ class GuideSpec:
     shield: bool = False
     shield_margin: float = 0.01
     shield_gamma: float = 0.3
+    shield_smoothing: float = 0.0
 
     def __post_init__(self) -> None:
         for name, enum in (("kind", ObstacleGuide), ("form", RepelForm), ("level_weight", LevelWeight)):
@@ -123,6 +126,9 @@ class GuideSpec:
         if not (np.isfinite(self.shield_gamma) and 0 < self.shield_gamma <= 1):
             raise ValueError(f"GuideSpec.shield_gamma must be in (0, 1] (the barrier's decay rate per step), "
                              f"got {self.shield_gamma}")
+        if not (np.isfinite(self.shield_smoothing) and 0 <= self.shield_smoothing < 1):
+            raise ValueError(f"GuideSpec.shield_smoothing must be in [0, 1) (the previous executed displacement's "
+                             f"weight), got {self.shield_smoothing}")
         if not (np.isfinite(self.smooth_weight) and self.smooth_weight >= 0):
             raise ValueError(f"GuideSpec.smooth_weight must be a finite weight >= 0 (0: off), got {self.smooth_weight}")
 
@@ -188,6 +194,7 @@ class SceneGuide:
         if spec.shield:
             self.shield = SafetyFilter(sph, bodies=() if arm_map is None else (arm_map,), margin=spec.shield_margin,
                                        gamma=spec.shield_gamma, max_step=max_speed * dt,
+                                       smoothing=spec.shield_smoothing,
                                        current=torch.zeros(self.B, 3))
         self._last_ee: torch.Tensor | None = None
         if spec.smooth_weight > 0:

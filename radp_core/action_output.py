@@ -53,7 +53,10 @@ class ActionOutput:
         self.before_last: torch.Tensor | None = None
 
     def reset(self) -> None:
+        """A new episode: forget the previous actions (and the action filter's state, if it has a ``reset``)."""
         self.last = self.before_last = None
+        if callable(getattr(self.action_filter, "reset", None)):
+            self.action_filter.reset()
 
     def emit(self, a_norm: torch.Tensor) -> torch.Tensor:
         """(B, D) normalised -> (B, D) environment units, finite and inside the action bounds."""

@@ -51,6 +51,10 @@ class SafetyFilter:
         point_radius: metres of the end-effector point itself (0: the point; None: the point is not protected).
         margin: metres kept beyond every surface; gamma: the CBF decay rate in (0, 1] (smaller: slower approach).
         max_step: None, or the largest end-effector displacement per axis in one step (m).
+        smoothing: in [0, 1): before the barriers, the displacement asked for is blended with the one this filter
+            let through at the previous call, ``d = (1 - smoothing) d_cmd + smoothing d_prev`` (a first-order
+            low-pass filter of the executed velocity; 0: off). The barriers still win: the blended command is
+            what gets projected. ``reset()`` forgets ``d_prev`` (a new episode).
         current: (B, 3) or (3,) the end-effector now (m), slot ``current``, refreshed every tick.
         iters: Newton iterations at most; rho: the penalty weight (dimensionless, > 0).
 
@@ -63,7 +67,7 @@ class SafetyFilter:
 
     def __init__(self, spheres: Spheres, bodies: Sequence[Callable] = (), point_radius: float | None = 0.0,
                  margin: float = 0.01, gamma: float = 0.3, max_step: float | None = None, current=None,
-                 iters: int = 20, rho: float = 1e6, jac_step: float = 0.01):
+                 iters: int = 20, rho: float = 1e6, jac_step: float = 0.01, smoothing: float = 0.0):
         if not isinstance(spheres, Spheres):
             raise ValueError(f"SafetyFilter needs a Spheres obstacle set, got {type(spheres).__name__}")
         if any(not callable(b) for b in bodies):
@@ -80,6 +84,10 @@ class SafetyFilter:
         self.iters = integer(iters, "iters")
         self.rho = positive(rho, "rho", "dimensionless penalty weight")
         self.jac_step = positive(jac_step, "jac_step", "metres")
+        self.smoothing = nonnegative(smoothing, "smoothing", "dimensionless weight in [0, 1)")
+        if self.smoothing >= 1:
+            raise ValueError(f"smoothing must be in [0, 1) (the previous displacement's weight), got {smoothing}")
+        self._prev_d: torch.Tensor | None = None  # (B, 3) m, the displacement let through at the last call
         self.current: torch.Tensor | None = None
         if current is not None:
             self.set(current=current)
@@ -139,10 +147,31 @@ class SafetyFilter:
         b = (1 - self.gamma) * h_now + gap - (n * rel).sum(-1)
         return A.reshape(B, -1, 3), b.reshape(B, -1), d
 
+    def reset(self) -> None:
+        """Forget the previous displacement (``smoothing``): the next call starts a new episode."""
+        self._prev_d = None
+
     def __call__(self, command: torch.Tensor) -> torch.Tensor:
-        """(B, 3) commanded end-effector targets (m) -> (B, 3) the nearest safe ones (unchanged where safe)."""
+        """(B, 3) commanded end-effector targets (m) -> (B, 3) the nearest safe ones (unchanged where safe and
+        ``smoothing`` is 0)."""
         if command.ndim != 2 or command.shape[-1] != 3:
             raise ValueError(f"command must have shape (B, 3) in metres, got {tuple(command.shape)}")
+        if self.smoothing > 0:
+            out = self._filter(self._smoothed(command))
+            self._prev_d = (out - self.current.to(out.dtype).expand(out.shape[0], 3)).detach()
+            return out
+        return self._filter(command)
+
+    def _smoothed(self, command: torch.Tensor) -> torch.Tensor:
+        if self.current is None:
+            raise ValueError("SafetyFilter.current (the end-effector now, (B, 3) m) was never set")
+        prev = self._prev_d
+        if prev is None or prev.shape != command.shape:
+            return command
+        x0 = self.current.to(command.dtype).expand(command.shape[0], 3)
+        return x0 + (1 - self.smoothing) * (command - x0) + self.smoothing * prev.to(command.dtype)
+
+    def _filter(self, command: torch.Tensor) -> torch.Tensor:
         A, b, d_cmd = self.barriers(command)
         unsafe = ((A @ d_cmd.unsqueeze(-1)).squeeze(-1) < b).any(-1)
         self.last_changed = unsafe

@@ -142,6 +142,38 @@ def test_bad_arguments_are_value_errors_naming_them():
         f(torch.zeros(1, 2))
     with pytest.raises(ValueError, match="current"):
         f.set(current=torch.zeros(1, 4))
+    for bad in (1.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="smoothing"):
+            SafetyFilter(sph, smoothing=bad)
+
+
+def test_smoothing_low_passes_the_executed_displacement_and_the_barriers_still_win():
+    far = Spheres(torch.tensor([[0.0, 5.0, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64), dt=DT)
+    x = torch.zeros(1, 3, dtype=D64)
+    f = SafetyFilter(far, margin=0.01, gamma=0.3, max_step=0.01, current=x, smoothing=0.75)
+    flip = torch.tensor([[0.008, 0.0, 0.0]], dtype=D64)
+    d = []
+    for t in range(12):  # a command whose displacement flips sign every step (the jitter smoothing is for)
+        f.set(current=x)
+        a = f(x + (flip if t % 2 == 0 else -flip))
+        d.append(float((a - x)[0, 0]))
+        x = a
+    assert d[0] == pytest.approx(0.008)  # no previous displacement yet: passed through
+    assert d[1] == pytest.approx(0.25 * -0.008 + 0.75 * 0.008)  # the blend of the formula
+    # the alternation is damped towards its steady amplitude, 0.25 / 1.75 of the command's, but still follows it
+    assert max(abs(v) for v in d[8:]) < 0.3 * 0.008
+    assert 0.05 * 0.008 < abs(d[-1]) < 0.2 * 0.008 and d[-1] * d[-2] < 0
+    f.reset()
+    f.set(current=x)
+    assert float((f(x + flip) - x)[0, 0]) == pytest.approx(0.008)  # a new episode starts from the command
+    # next to a sphere the smoothed command is still projected: the point never crosses the margin
+    sph = Spheres(torch.tensor([[0.0, 0.1, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64), dt=DT)
+    x = torch.zeros(1, 3, dtype=D64)
+    f = SafetyFilter(sph, margin=0.01, gamma=0.3, max_step=0.01, current=x, smoothing=0.9)
+    for _ in range(40):
+        f.set(current=x)
+        x = x + (f(torch.tensor([[0.0, 0.2, 0.0]], dtype=D64)) - x).clamp(-0.01, 0.01)
+        assert _gap(x[0], sph) - 0.01 >= -1e-6
 
 
 def test_the_sampler_applies_the_filter_after_the_slew_limit_and_rejects_a_broken_one():
