@@ -219,6 +219,11 @@ def test_the_scene_guide_builds_the_shield_on_its_own_spheres_and_arm():
     assert torch.equal(sh.current, torch.tensor(task.part(obs, "ee"), dtype=torch.float32))
     assert sh.max_step == pytest.approx(envs[0].max_speed * envs[0].dt)
     assert len(sh.bodies) == 1 and sh.bodies[0] is next(t for t in guide.term.leaves() if t.name == "arm").arm
+    assert sh.smoothing == 0.0
+    smooth = GuideSpec(kind="point", level_weight="none", shield=True, shield_smoothing=0.9)
+    assert SceneGuide(smooth, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed).shield.smoothing == 0.9
+    with pytest.raises(ValueError, match="shield_smoothing"):
+        GuideSpec(shield=True, shield_smoothing=1.0)
     # the tcp alone (no arm term): a command at the sphere's centre from right in front of it is cut; away passes
     spec = GuideSpec(kind="point", level_weight="none", shield=True, shield_margin=0.01, shield_gamma=0.5)
     sh = SceneGuide(spec, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed).shield
