@@ -31,7 +31,7 @@ import torch
 from _timing import median_p95, queue_inputs, report, timer
 from tick_speed import _guide
 
-from radp_core.fast import WithFeatures, compile_tick, gemm_network
+from radp_core.fast import WithFeatures, compile_tick, compiled_network, gemm_network
 from radp_core.guidance import Guidance
 from radp_core.stats import SamplerStats
 from radp_guide import GuidanceStepConfig
@@ -63,7 +63,7 @@ def main() -> None:
                                                   options={"cpp_wrapper": True}),
         "gemm_cpp_wrapper_1thread": lambda: torch.compile(WithFeatures(gemm_network(net)), dynamic=False,
                                                           options={"cpp_wrapper": True, "cpp.threads": 1}),
-        "compile_tick_network": lambda: compile_tick(WithFeatures(gemm_network(net))),
+        "compile_tick_network": lambda: compiled_network(net),
     }
     ref = fwd_bwd(net)()
     fns = {"fwd_bwd_eager_ms": fwd_bwd(net)}

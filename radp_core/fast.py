@@ -151,7 +151,7 @@ def gemm_network(model: ConditionalUnet1D) -> ConditionalUnet1D:
     return out
 
 
-# Inductor options, each measured on this project's CPU (benchmarks/tick_speed.py --compile): the C++ wrapper
+# Inductor options, each measured on this project's CPU (benchmarks/compile_options.py): the C++ wrapper
 # (the graph's kernels and GEMM calls are sequenced in C++, not Python), one thread in the generated elementwise
 # kernels (at batch 1 an OpenMP parallel region costs more than the kernel; the GEMMs keep torch's threads), and
 # no guards on nn.Modules (the compiled functions close over private, frozen module copies that nothing changes,

@@ -98,13 +98,12 @@ class Spheres:
         if c.ndim == 2:
             c, v = c.unsqueeze(0), v.unsqueeze(0)
         key = (H, like.dtype, like.device)
-        if torch.compiler.is_compiling():  # traced into a graph: a constant there, and no state to store
-            t = (self.dt * torch.arange(1, H + 1, dtype=like.dtype, device=like.device)).view(1, H, 1, 1)
-        else:
-            if getattr(self, "_t_key", None) != key:  # the horizon's time offsets, cached (eager hot path)
-                self._t_key = key
-                self._t = (self.dt * torch.arange(1, H + 1, dtype=like.dtype, device=like.device)).view(1, H, 1, 1)
+        if getattr(self, "_t_key", None) == key:  # the horizon's time offsets, cached (hot path)
             t = self._t
+        else:
+            t = (self.dt * torch.arange(1, H + 1, dtype=like.dtype, device=like.device)).view(1, H, 1, 1)
+            if not torch.compiler.is_compiling():  # traced into a graph: a constant there, no state to store
+                self._t_key, self._t = key, t
         centers = c.unsqueeze(1) + v.unsqueeze(1) * t
         r = self.radii.to(like)
         r = r.unsqueeze(0) if r.ndim == 1 else r

@@ -120,12 +120,10 @@ class SafetyFilter:
 
         Args: command (B, 3) m. Returns: A (B, C, 3), b (B, C) m, d_cmd (B, 3) m (clipped to ``max_step``).
         """
-        if self.current is None:
-            raise ValueError("SafetyFilter.current (the end-effector now, (B, 3) m) was never set")
         f64 = torch.float64
         a = command.to(f64)
         B = a.shape[0]
-        x0 = self.current.to(f64).expand(B, 3)
+        x0 = self._now(B, f64)
         d = a - x0
         if self.max_step is not None:
             d = d.clamp(-self.max_step, self.max_step)
@@ -147,6 +145,12 @@ class SafetyFilter:
         b = (1 - self.gamma) * h_now + gap - (n * rel).sum(-1)
         return A.reshape(B, -1, 3), b.reshape(B, -1), d
 
+    def _now(self, B: int, dtype: torch.dtype) -> torch.Tensor:
+        """The end-effector now as (B, 3) metres in ``dtype``; ``ValueError`` if it was never set."""
+        if self.current is None:
+            raise ValueError("SafetyFilter.current (the end-effector now, (B, 3) m) was never set")
+        return self.current.to(dtype).expand(B, 3)
+
     def reset(self) -> None:
         """Forget the previous displacement (``smoothing``): the next call starts a new episode."""
         self._prev_d = None
@@ -156,20 +160,14 @@ class SafetyFilter:
         ``smoothing`` is 0)."""
         if command.ndim != 2 or command.shape[-1] != 3:
             raise ValueError(f"command must have shape (B, 3) in metres, got {tuple(command.shape)}")
-        if self.smoothing > 0:
-            out = self._filter(self._smoothed(command))
-            self._prev_d = (out - self.current.to(out.dtype).expand(out.shape[0], 3)).detach()
-            return out
-        return self._filter(command)
-
-    def _smoothed(self, command: torch.Tensor) -> torch.Tensor:
-        if self.current is None:
-            raise ValueError("SafetyFilter.current (the end-effector now, (B, 3) m) was never set")
-        prev = self._prev_d
-        if prev is None or prev.shape != command.shape:
-            return command
-        x0 = self.current.to(command.dtype).expand(command.shape[0], 3)
-        return x0 + (1 - self.smoothing) * (command - x0) + self.smoothing * prev.to(command.dtype)
+        if self.smoothing == 0:
+            return self._filter(command)
+        x0, prev = self._now(command.shape[0], command.dtype), self._prev_d
+        if prev is not None and prev.shape == command.shape:
+            command = x0 + (1 - self.smoothing) * (command - x0) + self.smoothing * prev.to(command.dtype)
+        out = self._filter(command)
+        self._prev_d = (out - x0).detach()
+        return out
 
     def _filter(self, command: torch.Tensor) -> torch.Tensor:
         A, b, d_cmd = self.barriers(command)
@@ -183,7 +181,7 @@ class SafetyFilter:
         self.filtered += int(unsafe.sum())
         self.infeasible += int((worst > 1e-3).sum())
         out = command.clone()
-        x0 = self.current.to(torch.float64).expand(command.shape[0], 3)[unsafe]
+        x0 = self._now(command.shape[0], torch.float64)[unsafe]
         out[unsafe] = (x0 + d).to(command.dtype)
         return out
 
