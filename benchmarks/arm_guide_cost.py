@@ -1,7 +1,8 @@
 """Cost per control tick of arm-aware guidance on the reach task (issue #10): the environment's linearisation of
 the arm (MuJoCo Jacobians of K arm spheres) and the ArmRepel cost + gradient through LinearizedArm.
 
-    python benchmarks/arm_guide_cost.py [--batch 1 50] [--ticks 200] [--threads 1]
+    python benchmarks/arm_guide_cost.py [--batch 1 50] [--ticks 200] [--threads 1] [--arm-spheres fitted]
+        [--arm-min-gain 0.5]
 
 Prints JSON: per batch size, milliseconds per tick (median and p95) of ``arm_linearization`` for the whole batch,
 of ``SceneGuide.update`` with the arm term, of the guide's cost and its gradient w.r.t. a (B, 16, 3) plan, and
@@ -33,17 +34,21 @@ def main() -> None:
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 50])
     ap.add_argument("--ticks", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--arm-spheres", choices=["enclosing", "fitted"], default="enclosing",
+                    help="the arm's spheres (GuideSpec.arm_spheres)")
+    ap.add_argument("--arm-min-gain", type=float, default=0.0, help="GuideSpec.arm_min_gain (0: off)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
     task = get_task("reach-v3")
-    out = {"threads": args.threads, "results": {}}
+    out = {"threads": args.threads, "arm_spheres": args.arm_spheres, "arm_min_gain": args.arm_min_gain, "results": {}}
     for B in args.batch:
         envs = [task.make_env("scene") for _ in range(B)]
         obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
-        spec = GuideSpec(arm=True, shield=True)
+        spec = GuideSpec(arm=True, shield=True, arm_spheres=args.arm_spheres, arm_min_gain=args.arm_min_gain)
+
         def arms(envs=envs):
-            return [e.arm_linearization() for e in envs]
+            return [e.arm_linearization(spheres=args.arm_spheres) for e in envs]
 
         guide = SceneGuide(spec, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed,
                            level_weight=lambda lv: torch.ones(lv.shape), arms=arms)
@@ -69,7 +74,7 @@ def main() -> None:
             t0 = time.perf_counter()
             guide.shield(into)
             cut.append((time.perf_counter() - t0) * 1e3)
-        K = len(envs[0].arm_linearization().radii)
+        K = len(envs[0].arm_linearization(spheres=args.arm_spheres).radii)
         out["results"][str(B)] = {"arm_spheres": K, "spheres_max": guide.M, "arm_linearization": _stats(lin),
                                   "scene_guide_update": _stats(upd), "guide_cost_and_grad": _stats(cost),
                                   "shield_pass": _stats(keep), "shield_project": _stats(cut),

@@ -219,7 +219,8 @@ def build_guide(task: Task, spec: GuideSpec, envs: list[TaskEnv], policy: Policy
     or the Cartesian :class:`SceneGuide`, weighted by ``policy.noise.signal_rate``; ``.term`` is the DSL term."""
     guide = task.guide(spec, envs, policy.noise.signal_rate)
     if guide is None:
-        arms = (lambda: [env.arm_linearization() for env in envs]) if spec.arm else None
+        kw = {} if spec.arm_spheres == "enclosing" else {"spheres": spec.arm_spheres}
+        arms = (lambda: [env.arm_linearization(**kw) for env in envs]) if spec.arm else None
         guide = SceneGuide(spec, task, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
                            level_weight=policy.noise.signal_rate, arms=arms)
     return guide
@@ -380,6 +381,15 @@ class EvalConfig:
     """metres: the arm term's hinge margin"""
     arm_weight: float = 1.0
     """the arm term's weight"""
+    arm_spheres: Literal["enclosing", "fitted"] = "enclosing"
+    """the spheres that stand for the arm in the arm term and the safety filter: bounding-box slabs (enclosing) or
+    spheres fitted to the meshes (fitted: tighter; GuideSpec.arm_spheres)"""
+    sight_beyond_goal: bool = False
+    """point+sight: each sphere charges the line of sight to the goal only beyond what the goal itself costs (a
+    sphere next to the goal is then not a cost no plan can remove; GuideSpec.sight_beyond_goal)"""
+    arm_min_gain: float = 0.0
+    """leave out of the arm term and the safety filter the (arm sphere, obstacle) pairs the tcp moves apart by less
+    than this gain (the shoulder, the head; GuideSpec.arm_min_gain; 0: off)"""
     smooth_weight: float = 0.0
     """weight of the smoothness term on the plan (AccelLimit from the measured tcp; GuideSpec.smooth_weight; 0: off)"""
     smooth_accel: float = 5.0
@@ -490,19 +500,25 @@ class EvalConfig:
         if self.gradient not in ("network", "x0"):
             raise ValueError(f"--gradient must be network or x0, got {self.gradient!r}")
         try:
-            GuideSpec(margin=self.repel_margin, arm=self.arm_guide, arm_margin=self.arm_margin,
-                      arm_weight=self.arm_weight, joint_swept=self.joint_swept, joint_lead=self.joint_lead,
-                      smooth_weight=self.smooth_weight,
-                      smooth_accel=self.smooth_accel, smooth_anchor=self.smooth_anchor,
-                      joint_servo=self.joint_servo, shield=self.shield, shield_margin=self.shield_margin,
-                      shield_gamma=self.shield_gamma, shield_smoothing=self.shield_smoothing)
+            GuideSpec(margin=self.repel_margin, **self.guide_options())
         except ValueError as e:
-            raise ValueError(f"--repel-margin/--arm-margin/--arm-weight/--joint-swept/--joint-lead/--smooth-weight/"
-                             f"--smooth-accel/--shield-*: {e}") from None
+            raise ValueError(f"--repel-margin/--arm-margin/--arm-weight/--arm-min-gain/--joint-swept/--joint-lead/"
+                             f"--smooth-weight/--smooth-accel/--shield-*: {e}") from None
         for m in self.methods:
             if m.checkpoint is not None:
                 path = self.radp_checkpoint if m.checkpoint == "radp" else self.dp_checkpoint
                 Policy.read_config(path)  # a missing or broken checkpoint fails now, before any episode
+
+    def guide_options(self) -> dict:
+        """The GuideSpec fields set by these options, except the guide's kind, form, margin and level weight."""
+        return dict(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight,
+                    arm_min_gain=self.arm_min_gain, sight_beyond_goal=self.sight_beyond_goal,
+                    arm_spheres=self.arm_spheres,
+                    joint_swept=self.joint_swept, joint_lead=self.joint_lead,
+                    smooth_weight=self.smooth_weight, smooth_accel=self.smooth_accel,
+                    smooth_anchor=self.smooth_anchor, joint_servo=self.joint_servo, shield=self.shield,
+                    shield_margin=self.shield_margin, shield_gamma=self.shield_gamma,
+                    shield_smoothing=self.shield_smoothing)
 
     def run_config(self, **kw) -> RunConfig:
         """The RunConfig of one evaluation cell: the run options of this config plus ``kw`` (obstacle, guide, ...)."""
@@ -541,10 +557,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     checkpoints = {"radp": cfg.radp_checkpoint, "dp": cfg.dp_checkpoint}
     policies = {m: None if m.checkpoint is None else Policy.from_pretrained(checkpoints[m.checkpoint])
                 for m in cfg.methods}
-    arm = dict(arm=cfg.arm_guide, arm_margin=cfg.arm_margin, arm_weight=cfg.arm_weight, joint_swept=cfg.joint_swept,
-               joint_lead=cfg.joint_lead, smooth_weight=cfg.smooth_weight, smooth_accel=cfg.smooth_accel,
-               smooth_anchor=cfg.smooth_anchor, joint_servo=cfg.joint_servo, shield=cfg.shield,
-               shield_margin=cfg.shield_margin, shield_gamma=cfg.shield_gamma, shield_smoothing=cfg.shield_smoothing)
+    arm = cfg.guide_options()
     base = GuideSpec(kind=cfg.guide, form=cfg.repel_form, margin=cfg.repel_margin, level_weight=cfg.level_weight,
                      **arm)
     settings = {m: (base, cfg.eta(m)) for m in cfg.methods}
@@ -608,6 +621,12 @@ def _setting_json(spec: GuideSpec, eta: float) -> dict:
     out = {"eta": eta, "form": spec.form.value, "guide": spec.kind.value, "margin": spec.margin}
     if spec.arm:
         out.update(arm=True)
+    if spec.arm_min_gain > 0:
+        out.update(arm_min_gain=spec.arm_min_gain)
+    if spec.sight_beyond_goal:
+        out.update(sight_beyond_goal=True)
+    if spec.arm_spheres != "enclosing":
+        out.update(arm_spheres=spec.arm_spheres)
     out.update(arm_margin=spec.arm_margin, arm_weight=spec.arm_weight, level_weight=spec.level_weight.value,
                joint_swept=spec.joint_swept, joint_lead=spec.joint_lead)
     if spec.smooth_weight > 0:

@@ -54,7 +54,9 @@ class GuideSpec:
         kind: ``POINT`` = :class:`~radp_guide.obstacles.Repel` on the planned targets; ``POINT_SIGHT`` (default)
             adds :class:`~radp_guide.obstacles.RepelSwept` with ``anchor`` = the goal: the segments from every
             planned target to the goal must clear the spheres too, moving along with them at the end-effector's
-            maximum speed; ``PATH`` = :class:`~radp_guide.obstacles.RepelPath` on the polyline from the current
+            maximum speed (``sight_beyond_goal``: each sphere charges only what a segment costs beyond the goal's own
+            cost, ``RepelSwept(beyond_anchor=True)``, so a sphere next to the goal is not a cost no plan can
+            remove); ``PATH`` = :class:`~radp_guide.obstacles.RepelPath` on the polyline from the current
             end-effector through the targets; ``POINT_SWEPT`` adds the fan of ``RepelSwept`` segments from the
             next target.
         form: the repulsion's form; margin: metres.
@@ -62,7 +64,12 @@ class GuideSpec:
         arm: also keep the whole arm clear (:class:`~radp_guide.arm.ArmRepel` through
             :class:`~radp_guide.arm.LinearizedArm`: spheres enclosing every arm geom, moved with the planned
             targets by the arm's linearised kinematics, refreshed every tick from the environment's
-            ``arm_linearization()``); arm_margin: metres of that term's hinge; arm_weight: its weight.
+            ``arm_linearization()``); arm_margin: metres of that term's hinge; arm_weight: its weight;
+            arm_min_gain: in [0, 1), the ``min_gain`` of that term and of the safety filter: (arm sphere, obstacle)
+            pairs the tcp's displacement moves apart by less than this gain (the shoulder, the head) are left out
+            (:class:`~radp_guide.arm.ArmRepel`, :class:`~radp_guide.shield.SafetyFilter`; 0: off; Cartesian tasks).
+            arm_spheres: which spheres stand for the arm, the environment's ``arm_linearization(spheres=...)``:
+            ``"enclosing"`` (default, bounding-box slabs) or ``"fitted"`` (fitted to the meshes: tighter).
         joint_swept: joint-space tasks (:class:`JointSceneGuide`): how many leading planned configurations also
             have their segment from the measured configuration checked (``JointCollision(swept=)``; 0: off);
             joint_lead: steps the guide sees moving spheres ahead of now (the arm reaches a commanded
@@ -93,6 +100,9 @@ class GuideSpec:
     arm: bool = False
     arm_margin: float = 0.03
     arm_weight: float = 1.0
+    arm_min_gain: float = 0.0
+    sight_beyond_goal: bool = False
+    arm_spheres: str = "enclosing"
     joint_swept: int = 6
     joint_lead: int = 0
     smooth_weight: float = 0.0
@@ -111,6 +121,8 @@ class GuideSpec:
             except ValueError:
                 raise ValueError(f"GuideSpec.{name} must be one of {[e.value for e in enum]}, "
                                  f"got {getattr(self, name)!r}") from None
+        if self.arm_spheres not in ("enclosing", "fitted"):
+            raise ValueError(f"GuideSpec.arm_spheres must be one of ['enclosing', 'fitted'], got {self.arm_spheres!r}")
         if self.joint_servo not in ("off", "replace", "add"):
             raise ValueError(f"GuideSpec.joint_servo must be one of ['off', 'replace', 'add'], "
                              f"got {self.joint_servo!r}")
@@ -121,6 +133,9 @@ class GuideSpec:
         for name in ("margin", "arm_margin", "arm_weight", "smooth_accel"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"GuideSpec.{name} must be a finite number > 0, got {getattr(self, name)}")
+        if not (np.isfinite(self.arm_min_gain) and 0 <= self.arm_min_gain < 1):
+            raise ValueError(f"GuideSpec.arm_min_gain must be in [0, 1) (dimensionless gain; 0: off), "
+                             f"got {self.arm_min_gain}")
         if not (np.isfinite(self.shield_margin) and self.shield_margin >= 0):
             raise ValueError(f"GuideSpec.shield_margin must be a finite number >= 0 metres, got {self.shield_margin}")
         if not (np.isfinite(self.shield_gamma) and 0 < self.shield_gamma <= 1):
@@ -185,16 +200,18 @@ class SceneGuide:
         if spec.kind is K.POINT_SWEPT:
             term = term + RepelSwept(sph, **kw)
         elif spec.kind is K.POINT_SIGHT:
-            term = term + RepelSwept(sph, anchor=torch.zeros(self.B, 3), anchor_speed=max_speed, **kw)
+            term = term + RepelSwept(sph, anchor=torch.zeros(self.B, 3), anchor_speed=max_speed,
+                                     beyond_anchor=spec.sight_beyond_goal, **kw)
         arm_map = None
         if self.arms is not None:
             arm_map = LinearizedArm(**self._arm_data())
-            term = term + ArmRepel(sph, arm_map, margin=spec.arm_margin, omega=spec.arm_weight, name="arm")
+            term = term + ArmRepel(sph, arm_map, margin=spec.arm_margin, omega=spec.arm_weight, name="arm",
+                                      min_gain=spec.arm_min_gain)
         self.shield = None
         if spec.shield:
             self.shield = SafetyFilter(sph, bodies=() if arm_map is None else (arm_map,), margin=spec.shield_margin,
                                        gamma=spec.shield_gamma, max_step=max_speed * dt,
-                                       smoothing=spec.shield_smoothing,
+                                       smoothing=spec.shield_smoothing, min_gain=spec.arm_min_gain,
                                        current=torch.zeros(self.B, 3))
         self._last_ee: torch.Tensor | None = None
         if spec.smooth_weight > 0:
@@ -268,6 +285,9 @@ class JointSceneGuide:
         if spec.shield:
             raise ValueError("GuideSpec.shield filters Cartesian tcp commands; a joint-space task's guide has no "
                              "safety filter (use False)")
+        if spec.arm_min_gain > 0:
+            raise ValueError("GuideSpec.arm_min_gain applies to the linearised arm of a Cartesian task; a joint-space "
+                             "task's forward kinematics moves every link exactly (use 0)")
         if spec.joint_servo != "off" and servo is None:
             raise ValueError("GuideSpec.joint_servo needs the task's servo coefficients (servo=(a, b))")
         self.spec, self.task, self.swept, self.lead = spec, task, swept, lead_steps * dt

@@ -21,11 +21,11 @@ from collections.abc import Callable
 
 import torch
 
-from radp_guide._checks import as_data, positive
+from radp_guide._checks import as_data, nonnegative, positive
 from radp_guide.algebra import Term
 from radp_guide.geometry import Spheres, dist, squared_hinge
 
-__all__ = ["ArmRepel", "LinearizedArm", "dls_gains"]
+__all__ = ["ArmRepel", "LinearizedArm", "dls_gains", "controllable"]
 
 _SPHERE_SLOTS = Spheres.SLOTS
 
@@ -42,6 +42,23 @@ def dls_gains(point_jacobians: torch.Tensor, tcp_jacobian: torch.Tensor, damping
     eye = torch.eye(J6.shape[-2], dtype=J6.dtype, device=J6.device)
     pinv = J6.transpose(-1, -2) @ torch.linalg.inv(J6 @ J6.transpose(-1, -2) + damping**2 * eye)  # (B, n, 6)
     return point_jacobians @ pinv[..., :3].unsqueeze(1)
+
+
+def controllable(points: torch.Tensor, centers: torch.Tensor, gains: torch.Tensor, min_gain: float) -> torch.Tensor:
+    """Which (arm point, obstacle) pairs the end-effector can separate: ``||n_kj^T G_k|| >= min_gain``.
+
+    Args:
+        points: (B, H, K, 3) arm points (m); centers: (b, H, M, 3) obstacle centres (m); gains: (K, 3, 3) or
+        (b, K, 3, 3), d point / d end-effector (dimensionless); min_gain: dimensionless.
+
+    Returns: (B, H, K, M) float mask (1: charged), computed without gradient.
+    """
+    with torch.no_grad():
+        g = gains.to(points)
+        g = (g.unsqueeze(0) if g.ndim == 3 else g).expand(points.shape[0], -1, -1, -1)  # (B, K, 3, 3)
+        rel = points.unsqueeze(3) - centers.unsqueeze(2)  # (B, H, K, M, 3)
+        n = rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        return (torch.einsum("bhkmi,bkij->bhkmj", n, g).norm(dim=-1) >= min_gain).to(points.dtype)
 
 
 class LinearizedArm:
@@ -100,10 +117,18 @@ class ArmRepel(Term):
         arm: a map ``traj (B, H, D) -> (points (B, H, K, 3) m, radii broadcastable to (B, 1, K) m)``, e.g.
             :class:`LinearizedArm`; its ``slots`` (if any) are this term's slots too;
         margin: metres; omega: weight (dimensionless).
+        min_gain: dimensionless, 0 (default) charges every pair. Above 0, a pair (arm sphere k, obstacle j) is
+            charged only where the end-effector can move that sphere away from that obstacle:
+            ``||n_kj^T G_k|| >= min_gain``, with ``n_kj`` the unit vector from the obstacle to the arm sphere and
+            ``G_k`` the map's gain (``arm.gains``, (B, K, 3, 3), e.g. :class:`LinearizedArm`; the map must have
+            them). The Polyak step divides the cost by its gradient's norm, so a pair the end-effector can hardly
+            move (the shoulder, the head: gains near 0) asks for a huge end-effector displacement on every tick and
+            sends the hand far away without clearing that pair; such pairs are better left to the task. The mask
+            is piecewise constant (no gradient flows through it).
     """
 
     def __init__(self, spheres: Spheres, arm: Callable, margin: float = 0.05, omega: float = 1.0,
-                 name: str | None = None):
+                 name: str | None = None, min_gain: float = 0.0):
         super().__init__(name)
         if not isinstance(spheres, Spheres):
             raise ValueError(f"{type(self).__name__} needs a Spheres obstacle set, got {type(spheres).__name__}")
@@ -112,6 +137,9 @@ class ArmRepel(Term):
         self.obstacles, self.arm = spheres, arm
         self.margin = positive(margin, "margin", "metres")
         self.omega = positive(omega, "omega", "dimensionless")
+        self.min_gain = nonnegative(min_gain, "min_gain", "dimensionless gain, 0: off")
+        if self.min_gain > 0 and not hasattr(arm, "gains"):
+            raise ValueError("ArmRepel(min_gain > 0) needs an arm map with gains (B, K, 3, 3), e.g. LinearizedArm")
         self.dim = getattr(arm, "in_dim", None)
         self.slots = (*_SPHERE_SLOTS, *getattr(arm, "slots", ()))
 
@@ -141,4 +169,7 @@ class ArmRepel(Term):
         p, r = self.arm(traj)  # (B, H, K, 3), (b, 1, K)
         c, R = self.obstacles.predicted(H, traj)  # (b, H, M, 3), (b, 1, M)
         s = dist(p.unsqueeze(3), c.unsqueeze(2)) - r.unsqueeze(-1) - R.unsqueeze(2)  # (B, H, K, M)
-        return self.omega * squared_hinge(self.margin - s, self.margin).sum((-1, -2))
+        cost = squared_hinge(self.margin - s, self.margin)
+        if self.min_gain > 0:
+            cost = cost * controllable(p, c, self.arm.gains, self.min_gain)
+        return self.omega * cost.sum((-1, -2))

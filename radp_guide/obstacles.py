@@ -39,12 +39,14 @@ class SphereCost:
 
     def __call__(self, x: torch.Tensor, centers: torch.Tensor, radii: torch.Tensor) -> torch.Tensor:
         """x (..., 1, 3) against centres (..., M, 3), radii broadcastable to (..., M) -> (...) summed over M."""
+        return self.omega * self.per_sphere(x, centers, radii).sum(-1)
+
+    def per_sphere(self, x: torch.Tensor, centers: torch.Tensor, radii: torch.Tensor) -> torch.Tensor:
+        """The unweighted cost of each sphere: x (..., 1 or M, 3), centres (..., M, 3) -> (..., M)."""
         if self.form == "metric":
-            cost = squared_hinge(self.margin - (dist(x, centers) - radii), self.margin)
-        else:
-            d2 = (x - centers).pow(2).sum(-1)
-            cost = torch.sigmoid(-self.lam * (d2 - radii.pow(2)))
-        return self.omega * cost.sum(-1)
+            return squared_hinge(self.margin - (dist(x, centers) - radii), self.margin)
+        d2 = (x - centers).pow(2).sum(-1)
+        return torch.sigmoid(-self.lam * (d2 - radii.pow(2)))
 
 
 class _SphereTerm(Term):
@@ -148,6 +150,11 @@ class RepelSwept(_SphereTerm):
       it the sphere is frozen at its step-h position, which overstates a sphere that is about to cross and
       leave the line.
 
+      With ``beyond_anchor=True`` each sphere charges only what the segment costs beyond what the anchor itself
+      costs, ``relu(cost(segment) - cost(anchor))``: a goal within ``margin`` of a sphere (a sphere next to the
+      goal) otherwise gives every segment a cost that no plan can remove, and the Polyak step, which sizes the
+      step as if the cost could reach zero (``eta * f / ||g||``), then pushes the plan away on every tick.
+
     A point-wise repulsion pushes each action radially away from the sphere, which for a path heading straight
     at an obstacle is straight back: the classic potential-field deadlock. The gradient of a segment's clearance
     is perpendicular to the segment wherever its closest point is interior, so it steers sideways, around the
@@ -159,9 +166,15 @@ class RepelSwept(_SphereTerm):
     _point_slots = ("anchor",)
 
     def __init__(self, spheres: Spheres, form: str = "metric", margin: float = 0.05, omega: float | None = None,
-                 lam: float = 50.0, anchor=None, anchor_speed: float | None = None, name: str | None = None):
+                 lam: float = 50.0, anchor=None, anchor_speed: float | None = None, name: str | None = None,
+                 beyond_anchor: bool = False):
         super().__init__(spheres, form, margin, omega, lam, name)
         self.anchor_speed = None if anchor_speed is None else positive(anchor_speed, "anchor_speed", "m/s")
+        if not isinstance(beyond_anchor, bool):
+            raise ValueError(f"beyond_anchor must be a bool, got {beyond_anchor!r}")
+        if beyond_anchor and anchor is None:
+            raise ValueError("beyond_anchor=True needs an anchor ((3,) or (B, 3) metres)")
+        self.beyond_anchor = beyond_anchor
         if anchor is not None:
             self._set("anchor", anchor)
 
@@ -179,7 +192,11 @@ class RepelSwept(_SphereTerm):
             v = (v.unsqueeze(0) if v.ndim == 2 else v).unsqueeze(1)  # (b, 1, M, 3)
             travel = dist(end, x).unsqueeze(-1) / self.anchor_speed  # (B, H, 1, 1) seconds
             end = end - v * travel  # (B, H, M, 3)
-        return self._segment_cost(x, end, centers, radii)
+        if not self.beyond_anchor:
+            return self._segment_cost(x, end, centers, radii)
+        cost = self.sphere_cost.per_sphere
+        seg = cost(closest_on_segment(x, end, centers), centers, radii)  # (B, H, M)
+        return self.sphere_cost.omega * (seg - cost(end, centers, radii)).clamp_min(0).sum(-1)
 
 
 class RepelPath(_SphereTerm):

@@ -38,6 +38,8 @@ from radp_guide.geometry import Spheres
 
 __all__ = ["SafetyFilter"]
 
+_FREE = -1e9  # metres: the bound of a dropped barrier (``0 . d >= _FREE`` always holds)
+
 
 class SafetyFilter:
     """Project an executed end-effector command onto the set that keeps every protected point clear.
@@ -56,6 +58,12 @@ class SafetyFilter:
             low-pass filter of the executed velocity; 0: off). The barriers still win: the blended command is
             what gets projected. ``reset()`` forgets ``d_prev`` (a new episode).
         current: (B, 3) or (3,) the end-effector now (m), slot ``current``, refreshed every tick.
+        min_gain: dimensionless, 0 (default): every barrier is kept. Above 0, a barrier whose row ``n_kj^T J_k``
+            has a norm below ``min_gain`` is dropped: an end-effector displacement of norm ``||d||`` moves that
+            point at most ``min_gain ||d||`` away from that sphere (the shoulder, the head), so its barrier cannot be
+            met by the end-effector, and as a "least-violating compromise" it would drive the displacement to
+            ``max_step`` along that row on every step without clearing the point. The end-effector point itself
+            (``J = I``) is always kept.
         iters: Newton iterations at most; rho: the penalty weight (dimensionless, > 0).
 
     Attributes:
@@ -67,7 +75,8 @@ class SafetyFilter:
 
     def __init__(self, spheres: Spheres, bodies: Sequence[Callable] = (), point_radius: float | None = 0.0,
                  margin: float = 0.01, gamma: float = 0.3, max_step: float | None = None, current=None,
-                 iters: int = 20, rho: float = 1e6, jac_step: float = 0.01, smoothing: float = 0.0):
+                 iters: int = 20, rho: float = 1e6, jac_step: float = 0.01, smoothing: float = 0.0,
+                 min_gain: float = 0.0):
         if not isinstance(spheres, Spheres):
             raise ValueError(f"SafetyFilter needs a Spheres obstacle set, got {type(spheres).__name__}")
         if any(not callable(b) for b in bodies):
@@ -85,6 +94,10 @@ class SafetyFilter:
         self.rho = positive(rho, "rho", "dimensionless penalty weight")
         self.jac_step = positive(jac_step, "jac_step", "metres")
         self.smoothing = nonnegative(smoothing, "smoothing", "dimensionless weight in [0, 1)")
+        self.min_gain = nonnegative(min_gain, "min_gain", "dimensionless gain, 0: off")
+        if self.min_gain >= 1:
+            raise ValueError(f"min_gain must be in [0, 1) (dimensionless; the end-effector's own barriers have "
+                             f"gain 1), got {min_gain}")
         if self.smoothing >= 1:
             raise ValueError(f"smoothing must be in [0, 1) (the previous displacement's weight), got {smoothing}")
         self._prev_d: torch.Tensor | None = None  # (B, 3) m, the displacement let through at the last call
@@ -143,6 +156,10 @@ class SafetyFilter:
         n = rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
         A = torch.einsum("bkmi,bkij->bkmj", n, jac)  # (B, K, M, 3)
         b = (1 - self.gamma) * h_now + gap - (n * rel).sum(-1)
+        if self.min_gain > 0:  # a dropped barrier: A = 0 and a bound no displacement can break
+            weak = A.norm(dim=-1) < self.min_gain
+            A = torch.where(weak.unsqueeze(-1), 0.0, A)
+            b = torch.where(weak, _FREE, b)
         return A.reshape(B, -1, 3), b.reshape(B, -1), d
 
     def _now(self, B: int, dtype: torch.dtype) -> torch.Tensor:

@@ -75,7 +75,7 @@ def test_linearised_arm_predicts_mujoco_after_executing_the_targets():
     still = np.linalg.norm(after.centers - before.centers, axis=1)  # the error of assuming the arm stays put
     m = env.mujoco_env.model
     hand_bodies = [m.body(n).id for n in ("hand", "rightclaw", "rightpad", "leftclaw", "leftpad")]
-    hand = np.isin(m.geom_bodyid[env._arm_spheres[2]], hand_bodies)  # spheres of the hand and fingers
+    hand = np.isin(m.geom_bodyid[env._arm_spheres["enclosing"][2]], hand_bodies)  # spheres of the hand and fingers
     assert hand.sum() >= 5
     assert np.linalg.norm(moved) > 0.08
     assert err[hand].max() < 0.005  # hand and fingers: translated with the tcp, to 5 mm
@@ -267,3 +267,51 @@ def test_resample_replaces_expensive_candidates_with_a_renoised_copy_of_the_exec
         QueueSampler(p, switch_margin=0.2)
     with pytest.raises(ValueError, match="RA-DP queue sampler"):
         make_sampler("guided-dp", p, guide=guide, resample=2.0)
+
+
+def test_min_gain_leaves_out_the_pairs_the_tcp_cannot_separate():
+    # arm sphere 0 moves one-to-one with the tcp, sphere 1 (a shoulder) hardly at all; one obstacle touches each
+    B = 1
+    base = torch.tensor([[[0.0, 0.0, 0.0], [0.0, -0.3, 0.0]]], dtype=D64)
+    gains = torch.stack([torch.eye(3, dtype=D64), 0.05 * torch.eye(3, dtype=D64)]).expand(B, 2, 3, 3)
+    arm = LinearizedArm(base, gains, torch.zeros(B, 3, dtype=D64), torch.full((2,), 0.02, dtype=D64))
+    sph = Spheres(torch.tensor([[0.0, 0.05, 0.0], [0.0, -0.25, 0.0]], dtype=D64), torch.tensor([0.02, 0.02], dtype=D64))
+    traj = torch.zeros(B, 2, 3, dtype=D64, requires_grad=True)
+    full, masked = ArmRepel(sph, arm, margin=0.03), ArmRepel(sph, arm, margin=0.03, min_gain=0.25)
+    only_tcp = ArmRepel(sph, LinearizedArm(base[:, :1], gains[:, :1], torch.zeros(B, 3, dtype=D64),
+                                           torch.full((1,), 0.02, dtype=D64)), margin=0.03)
+    torch.testing.assert_close(masked(traj), only_tcp(traj))  # the shoulder's pair is out, the hand's stays
+    assert float(full(traj)) > float(masked(traj)) > 0
+    assert torch.autograd.gradcheck(lambda x: masked(x), (traj,))
+    with pytest.raises(ValueError, match="gains"):
+        ArmRepel(sph, lambda x: (x.unsqueeze(2), torch.ones(1)), min_gain=0.1)
+
+
+def test_fitted_arm_spheres_cover_every_sawyer_geom_and_are_tighter():
+    """The "fitted" arm spheres: every surface point of every arm geom (meshes' hulls and cylinders sampled) lies
+    inside a sphere of its own geom, and the spheres are smaller than the bounding-box ones."""
+    from radp_bench.envs import ReachObstacleEnv
+    from radp_bench.envs.mujoco_shapes import enclosing_spheres, fitted_spheres, surface_points
+
+    env = ReachObstacleEnv("none")
+    env.reset(seed=0)
+    fit, box = env.arm_linearization(spheres="fitted"), env.arm_linearization()
+    assert len(fit.radii) > len(box.radii) and fit.radii.max() < 0.6 * box.radii.max()
+    theta = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    for shape in env._arm_shapes.shapes.shapes:
+        c, r = fitted_spheres(shape, 6)
+        if shape.kind == "cylinder":
+            rad, h = shape.params
+            z = np.linspace(-h, h, 15)
+            pts = np.stack(np.broadcast_arrays(rad * np.cos(theta)[:, None], rad * np.sin(theta)[:, None],
+                                               z[None]), -1).reshape(-1, 3)
+            assert r.max() < np.hypot(np.sqrt(2) * rad, h / len(r))  # tighter than the box's slabs
+        elif shape.kind == "convex":
+            pts = surface_points(shape, per_triangle=5)
+        else:
+            assert np.allclose(r, enclosing_spheres(shape)[1])  # boxes: the box's own slabs
+            continue
+        inside = (np.linalg.norm(pts[:, None] - c[None], axis=-1) - r[None] <= 1e-9).any(1)
+        assert inside.mean() > 0.995, shape.name
+    with pytest.raises(ValueError, match="spheres"):
+        env.arm_linearization(spheres="boxes")

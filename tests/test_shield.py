@@ -254,3 +254,54 @@ def test_an_evaluation_with_the_shield_counts_the_steps_it_changed():
     assert all(not r.failure.startswith("error") and r.steps > 0 for r in rs)
     # a 30 cm margin around a sphere on the path: the untrained policy's commands are changed on some steps
     assert sum(r.shield_steps for r in rs) > 0 and 0 < summarize(rs)["shield_step_fraction"] <= 1
+
+
+def _weak_arm(gain):
+    """One arm sphere 30 cm behind the tcp that moves ``gain`` times as far as the tcp (a shoulder-like link)."""
+    g = gain * torch.eye(3, dtype=D64).expand(1, 1, 3, 3)
+    return LinearizedArm(torch.tensor([[[0.0, -0.3, 0.0]]], dtype=D64), g, torch.zeros(1, 3, dtype=D64),
+                         torch.tensor([0.05], dtype=D64))
+
+
+def test_min_gain_drops_a_barrier_the_end_effector_cannot_meet():
+    # an obstacle closing on the shoulder-like sphere along y, which the tcp can hardly move
+    sph = Spheres(torch.tensor([[0.0, -0.2, 0.0]], dtype=D64), torch.tensor([0.04], dtype=D64),
+                  torch.tensor([[0.0, -0.3, 0.0]], dtype=D64), dt=DT)
+    cmd = torch.tensor([[0.0, 0.005, 0.0]], dtype=D64)  # towards the goal, 5 mm
+    kw = dict(bodies=(_weak_arm(0.05),), margin=0.01, gamma=0.3, max_step=0.01)
+    out = SafetyFilter(sph, current=torch.zeros(1, 3, dtype=D64), **kw)(cmd)
+    # without it the command is thrown away: the least-violating compromise is the largest step back, every step
+    torch.testing.assert_close(out, torch.tensor([[0.0, -0.01, 0.0]], dtype=D64), atol=5e-4, rtol=0)
+    kept = SafetyFilter(sph, current=torch.zeros(1, 3, dtype=D64), min_gain=0.25, **kw)
+    assert kept(cmd) is cmd and kept.filtered == 0
+    # a body point the tcp moves one-to-one is still protected with the same min_gain
+    kw["bodies"] = (_weak_arm(1.0),)
+    strong = SafetyFilter(sph, current=torch.zeros(1, 3, dtype=D64), min_gain=0.25, **kw)
+    assert float((strong(cmd) - cmd).norm()) > 5e-3
+    with pytest.raises(ValueError, match="min_gain"):
+        SafetyFilter(sph, min_gain=1.0)
+
+
+def test_the_scene_guide_passes_min_gain_fitted_spheres_and_sight_beyond_goal_on():
+    from radp_bench.evaluate import build_guide
+    from radp_bench.guides import GuideSpec
+    from radp_bench.task import get_task
+    from radp_guide import RepelSwept
+
+    class _Policy:  # build_guide reads only the policy's signal rate
+        class noise:
+            signal_rate = staticmethod(lambda levels: torch.ones_like(levels, dtype=torch.float32))
+
+    task = get_task("reach-v3")
+    envs = [task.make_env("scene") for _ in range(2)]
+    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, [0, 1], strict=True)])
+    spec = GuideSpec(arm=True, shield=True, arm_min_gain=0.4, arm_spheres="fitted", sight_beyond_goal=True)
+    guide = build_guide(task, spec, envs, _Policy())
+    guide.update([e.scene() for e in envs], obs)
+    arm = next(t for t in guide.term.leaves() if t.name == "arm")
+    assert arm.min_gain == 0.4 and guide.shield.min_gain == 0.4
+    assert arm.arm.base.shape[1] == len(envs[0].arm_linearization(spheres="fitted").radii) > 48
+    assert next(t for t in guide.term.leaves() if isinstance(t, RepelSwept)).beyond_anchor
+    for bad in (dict(arm_min_gain=1.0), dict(arm_min_gain=-0.1), dict(arm_spheres="boxes")):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            GuideSpec(**bad)

@@ -29,6 +29,8 @@ def _terms():
         "repel_sight": RepelSwept(sph, margin=0.2, anchor=torch.tensor([0.3, 0.02, 0.01], dtype=D64)),
         "repel_sight_moving": RepelSwept(sph, margin=0.2, anchor=torch.tensor([0.3, 0.02, 0.01], dtype=D64),
                                          anchor_speed=0.8),
+        "repel_sight_beyond": RepelSwept(sph, margin=0.2, anchor=torch.tensor([0.12, 0.02, 0.01], dtype=D64),
+                                         anchor_speed=0.8, beyond_anchor=True),
         "repel_path": RepelPath(sph, margin=0.2, current=torch.tensor([-0.1, 0.0, 0.0], dtype=D64)),
         "waypoint_any": Waypoint(torch.tensor([[0.05, 0.0, 0.02]], dtype=D64), tol=0.01),
         "waypoint_steps": Waypoint(torch.tensor([[0.05, 0.0, 0.02], [0.0, 0.1, 0.0]], dtype=D64), steps=[1, 3]),
@@ -349,6 +351,26 @@ def test_line_of_sight_sees_through_a_sphere_that_will_have_moved_on():
         RepelSwept(Spheres(c, r), anchor=goal, anchor_speed=0.0)
     with pytest.raises(ValueError, match=r"anchor must have shape \(3,\) or \(B, 3\)"):
         frozen.update(anchor=torch.zeros(2, 2))
+
+
+def test_line_of_sight_beyond_the_anchor_charges_only_what_the_anchor_does_not():
+    """A goal 3 cm from a sphere's surface, inside the 5 cm margin: every segment to it costs at least the goal's own
+    cost, which no plan can remove; beyond_anchor charges the segments only for coming closer than the goal."""
+    c, r = torch.tensor([[0.0, 0.0, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64)
+    goal = torch.tensor([0.08, 0.0, 0.0], dtype=D64)
+    sph = Spheres(c, r)
+    plain = RepelSwept(sph, margin=0.05, anchor=goal)
+    beyond = RepelSwept(sph, margin=0.05, anchor=goal, beyond_anchor=True)
+    floor = float(Repel(sph, margin=0.05)(goal.view(1, 1, 3)))
+    behind = torch.tensor([[[0.2, 0.0, 0.0], [0.15, 0.05, 0.0]]], dtype=D64)  # the goal: between them and the sphere
+    across = torch.tensor([[[-0.1, 0.0, 0.0]]], dtype=D64)  # the segment passes through the sphere
+    assert floor > 0.1
+    assert float(plain(behind)) == pytest.approx(2 * floor)  # the floor, at both steps
+    assert float(beyond(behind)) == 0.0
+    assert float(beyond(across)) == pytest.approx(float(plain(across)) - floor)  # the rest is still charged
+    assert float(beyond(across)) > 1.0
+    with pytest.raises(ValueError, match="beyond_anchor"):
+        RepelSwept(sph, beyond_anchor=True)
 
 
 def test_line_of_sight_gradient_steers_sideways_from_head_on():

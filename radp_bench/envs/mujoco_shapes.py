@@ -108,10 +108,18 @@ def fitted_spheres(shape: Shape, n: int = 10) -> tuple[np.ndarray, np.ndarray]:
     shape's volume (k-means of uniform points inside it, seeded); each surface point (:func:`surface_points`) is
     assigned to its nearest centre, and each sphere reaches its farthest assigned point. Every surface point, hence
     (the shape being convex and the spheres covering its boundary) essentially all of it, lies inside some sphere.
-    Other shapes fall back to :func:`enclosing_spheres`.
+    A cylinder (radius r, half-length h) is cut into slabs along its axis, each enclosed by a sphere of radius
+    ``hypot(r, slab half-length)`` (its bounding box's slabs would need ``hypot(sqrt(2) r, ...)``). Other shapes
+    fall back to :func:`enclosing_spheres`.
     """
     from scipy.cluster.vq import kmeans2
 
+    if shape.kind == "cylinder":
+        r, h = (float(x) for x in shape.params)
+        k = int(np.clip(np.ceil(h / r), 1, n))
+        centres = np.zeros((k, 3))
+        centres[:, 2] = -h + (h / k) * (2 * np.arange(k) + 1)
+        return centres, np.full(k, float(np.hypot(r, h / k)))
     if shape.kind not in ("convex", "mesh"):
         return enclosing_spheres(shape, n)
     pts = surface_points(shape)

@@ -39,7 +39,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from radp_bench.envs.mujoco_shapes import BodyShapes, enclosing_spheres
+from radp_bench.envs.mujoco_shapes import BodyShapes, enclosing_spheres, fitted_spheres
 from radp_bench.envs.scenes import SceneConfig, SceneDraw, sample_scene
 from radp_bench.envs.sphere_env import SphereEnv, draw_sphere
 from radp_bench.task import ArmGeometry, ArmLinearization, SphereScene, Task, register_task
@@ -163,7 +163,7 @@ class ReachObstacleEnv(SphereEnv):
         self.scene_config = scene or SCENE_KINDS.get(obstacle, SCENE_KINDS["scene"])
         self._shadow: ReachObstacleEnv | None = None
         self._arm_shapes: BodyShapes | None = None
-        self._arm_spheres = None  # the expert's obstacle-free rollout, for scene placement
+        self._arm_spheres: dict = {}  # per kind of arm_linearization's spheres: local centres, radii, geoms, dofs
         self._init_spheres()
         self.scene_draw: SceneDraw | None = None
         self.episode_seed: int | None = None
@@ -216,26 +216,35 @@ class ReachObstacleEnv(SphereEnv):
             self._arm_shapes = BodyShapes(self._mw.model, ARM_ROOT)
         return self._arm_shapes.clearance(self._mw.data, self._centers, self._radii, cutoff)
 
-    def arm_linearization(self, damping: float = 0.01) -> ArmLinearization:
+    def arm_linearization(self, damping: float = 0.01, spheres: str = "enclosing") -> ArmLinearization:
         """The arm as spheres, linearised about the current joint configuration (for :class:`~radp_guide.arm.
-        LinearizedArm`): sphere centres now (K, 3) m enclosing every arm geom (:func:`enclosing_spheres`), their
-        radii (K,) m, the tcp now (3,) m, and gains (K, 3, 3) = the spheres' Jacobians times a damped
-        least-squares inverse of the tcp's Jacobian with the hand's orientation held (MuJoCo ``mj_jac``)."""
+        LinearizedArm`): sphere centres now (K, 3) m covering every arm geom, their radii (K,) m, the tcp now (3,)
+        m, and gains (K, 3, 3) = the spheres' Jacobians times a damped least-squares inverse of the tcp's Jacobian
+        with the hand's orientation held (MuJoCo ``mj_jac``).
+
+        ``spheres``: ``"enclosing"`` (default; 48 spheres through the corners of slabs of each geom's bounding box,
+        :func:`enclosing_spheres`) or ``"fitted"`` (84 spheres fitted to each mesh's convex hull and each
+        cylinder's slabs, :func:`fitted_spheres`, up to 6 per geom: the links' radii shrink by 20-50 %, e.g. the
+        forearm's from 12 to 7 cm, so the guide and the safety filter see far fewer contacts that are not there).
+        """
         import mujoco
 
+        if spheres not in ("enclosing", "fitted"):
+            raise ValueError(f"spheres must be 'enclosing' or 'fitted', got {spheres!r}")
         m, d = self._mw.model, self._mw.data
-        if self._arm_spheres is None:
+        if spheres not in self._arm_spheres:
             if self._arm_shapes is None:
                 self._arm_shapes = BodyShapes(m, ARM_ROOT)
             local, radii, geoms = [], [], []
+            fit = enclosing_spheres if spheres == "enclosing" else (lambda shape: fitted_spheres(shape, 6))
             for g, shape in zip(self._arm_shapes.geom_ids, self._arm_shapes.shapes.shapes, strict=True):
-                c, r = enclosing_spheres(shape)
+                c, r = fit(shape)
                 local.append(c)
                 radii.append(r)
                 geoms += [int(g)] * len(r)
             dofs = np.array([m.jnt_dofadr[m.joint(f"right_j{i}").id] for i in range(7)])
-            self._arm_spheres = (np.concatenate(local), np.concatenate(radii), np.array(geoms), dofs)
-        local, radii, geoms, dofs = self._arm_spheres
+            self._arm_spheres[spheres] = (np.concatenate(local), np.concatenate(radii), np.array(geoms), dofs)
+        local, radii, geoms, dofs = self._arm_spheres[spheres]
         centres = np.einsum("kij,kj->ki", d.geom_xmat[geoms].reshape(-1, 3, 3), local) + d.geom_xpos[geoms]
         jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         point_jac = np.empty((len(radii), 3, 7))
