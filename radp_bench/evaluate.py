@@ -384,6 +384,9 @@ class EvalConfig:
     arm_spheres: Literal["enclosing", "fitted"] = "enclosing"
     """the spheres that stand for the arm in the arm term and the safety filter: bounding-box slabs (enclosing) or
     spheres fitted to the meshes (fitted: tighter; GuideSpec.arm_spheres)"""
+    sight_reach: float = 0.0
+    """metres: point+sight keeps only the first this many metres of each line to the goal clear (GuideSpec.sight_reach;
+    0: the whole line)"""
     sight_beyond_goal: bool = False
     """point+sight: each sphere charges the line of sight to the goal only beyond what the goal itself costs (a
     sphere next to the goal is then not a cost no plan can remove; GuideSpec.sight_beyond_goal)"""
@@ -513,7 +516,7 @@ class EvalConfig:
         """The GuideSpec fields set by these options, except the guide's kind, form, margin and level weight."""
         return dict(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight,
                     arm_min_gain=self.arm_min_gain, sight_beyond_goal=self.sight_beyond_goal,
-                    arm_spheres=self.arm_spheres,
+                    arm_spheres=self.arm_spheres, sight_reach=self.sight_reach,
                     joint_swept=self.joint_swept, joint_lead=self.joint_lead,
                     smooth_weight=self.smooth_weight, smooth_accel=self.smooth_accel,
                     smooth_anchor=self.smooth_anchor, joint_servo=self.joint_servo, shield=self.shield,
@@ -625,6 +628,8 @@ def _setting_json(spec: GuideSpec, eta: float) -> dict:
         out.update(arm_min_gain=spec.arm_min_gain)
     if spec.sight_beyond_goal:
         out.update(sight_beyond_goal=True)
+    if spec.sight_reach > 0:
+        out.update(sight_reach=spec.sight_reach)
     if spec.arm_spheres != "enclosing":
         out.update(arm_spheres=spec.arm_spheres)
     out.update(arm_margin=spec.arm_margin, arm_weight=spec.arm_weight, level_weight=spec.level_weight.value,

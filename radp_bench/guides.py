@@ -56,9 +56,10 @@ class GuideSpec:
             planned target to the goal must clear the spheres too, moving along with them at the end-effector's
             maximum speed (``sight_beyond_goal``: each sphere charges only what a segment costs beyond the goal's own
             cost, ``RepelSwept(beyond_anchor=True)``, so a sphere next to the goal is not a cost no plan can
-            remove); ``PATH`` = :class:`~radp_guide.obstacles.RepelPath` on the polyline from the current
-            end-effector through the targets; ``POINT_SWEPT`` adds the fan of ``RepelSwept`` segments from the
-            next target.
+            remove; ``sight_reach`` > 0: only the first ``sight_reach`` metres of each line are kept clear,
+            ``RepelSwept(reach=)``; 0: the whole line); ``PATH`` = :class:`~radp_guide.obstacles.RepelPath` on the
+            polyline from the current end-effector through the targets; ``POINT_SWEPT`` adds the fan of
+            ``RepelSwept`` segments from the next target.
         form: the repulsion's form; margin: metres.
         level_weight: see :class:`LevelWeight`.
         arm: also keep the whole arm clear (:class:`~radp_guide.arm.ArmRepel` through
@@ -102,6 +103,7 @@ class GuideSpec:
     arm_weight: float = 1.0
     arm_min_gain: float = 0.0
     sight_beyond_goal: bool = False
+    sight_reach: float = 0.0
     arm_spheres: str = "enclosing"
     joint_swept: int = 6
     joint_lead: int = 0
@@ -121,6 +123,12 @@ class GuideSpec:
             except ValueError:
                 raise ValueError(f"GuideSpec.{name} must be one of {[e.value for e in enum]}, "
                                  f"got {getattr(self, name)!r}") from None
+        if not (np.isfinite(self.sight_reach) and self.sight_reach >= 0):
+            raise ValueError(f"GuideSpec.sight_reach must be a finite length >= 0 metres (0: the whole line), "
+                             f"got {self.sight_reach}")
+        if self.sight_reach > 0 and self.sight_beyond_goal:
+            raise ValueError("GuideSpec.sight_reach and sight_beyond_goal cannot be combined (a cut line does not end "
+                             "at the goal)")
         if self.arm_spheres not in ("enclosing", "fitted"):
             raise ValueError(f"GuideSpec.arm_spheres must be one of ['enclosing', 'fitted'], got {self.arm_spheres!r}")
         if self.joint_servo not in ("off", "replace", "add"):
@@ -201,7 +209,7 @@ class SceneGuide:
             term = term + RepelSwept(sph, **kw)
         elif spec.kind is K.POINT_SIGHT:
             term = term + RepelSwept(sph, anchor=torch.zeros(self.B, 3), anchor_speed=max_speed,
-                                     beyond_anchor=spec.sight_beyond_goal, **kw)
+                                     beyond_anchor=spec.sight_beyond_goal, reach=spec.sight_reach or None, **kw)
         arm_map = None
         if self.arms is not None:
             arm_map = LinearizedArm(**self._arm_data())

@@ -155,6 +155,12 @@ class RepelSwept(_SphereTerm):
       goal) otherwise gives every segment a cost that no plan can remove, and the Polyak step, which sizes the
       step as if the cost could reach zero (``eta * f / ||g||``), then pushes the plan away on every tick.
 
+      With ``reach`` (metres) the segment stops ``reach`` metres from x_h towards the anchor (where the anchor is
+      nearer, at the anchor): "keep the next ``reach`` metres of the way to the goal clear". The whole line
+      charges a sphere next to a distant goal from anywhere on the approach side, and with ``anchor_speed`` a
+      longer way means a later arrival, so moving back from the goal lowers the cost of a sphere that is about
+      to cross; a bounded segment has neither pull.
+
     A point-wise repulsion pushes each action radially away from the sphere, which for a path heading straight
     at an obstacle is straight back: the classic potential-field deadlock. The gradient of a segment's clearance
     is perpendicular to the segment wherever its closest point is interior, so it steers sideways, around the
@@ -167,7 +173,7 @@ class RepelSwept(_SphereTerm):
 
     def __init__(self, spheres: Spheres, form: str = "metric", margin: float = 0.05, omega: float | None = None,
                  lam: float = 50.0, anchor=None, anchor_speed: float | None = None, name: str | None = None,
-                 beyond_anchor: bool = False):
+                 beyond_anchor: bool = False, reach: float | None = None):
         super().__init__(spheres, form, margin, omega, lam, name)
         self.anchor_speed = None if anchor_speed is None else positive(anchor_speed, "anchor_speed", "m/s")
         if not isinstance(beyond_anchor, bool):
@@ -175,6 +181,10 @@ class RepelSwept(_SphereTerm):
         if beyond_anchor and anchor is None:
             raise ValueError("beyond_anchor=True needs an anchor ((3,) or (B, 3) metres)")
         self.beyond_anchor = beyond_anchor
+        self.reach = None if reach is None else positive(reach, "reach", "metres")
+        if self.reach is not None and (anchor is None or beyond_anchor):
+            raise ValueError("reach needs an anchor and cannot be combined with beyond_anchor (the cut segment does "
+                             "not end at the anchor)")
         if anchor is not None:
             self._set("anchor", anchor)
 
@@ -186,6 +196,9 @@ class RepelSwept(_SphereTerm):
             return self._segment_cost(a.expand(B, H, 1, 3), traj.unsqueeze(2), centers, radii)
         x = traj.unsqueeze(2)  # (B, H, 1, 3)
         end = self.anchor.to(traj).expand(B, 3).view(B, 1, 1, 3)
+        if self.reach is not None:  # the first `reach` metres of the way from x_h to the anchor
+            way = end - x
+            end = x + way * (self.reach / dist(end, x).clamp_min(self.reach)).unsqueeze(-1)  # (B, H, 1, 3)
         if self.anchor_speed is not None:
             # in the frame of each sphere: the sphere has moved by v * (travel time) when the anchor is reached
             v = self.spheres.velocities.to(traj)

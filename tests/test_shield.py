@@ -302,6 +302,9 @@ def test_the_scene_guide_passes_min_gain_fitted_spheres_and_sight_beyond_goal_on
     assert arm.min_gain == 0.4 and guide.shield.min_gain == 0.4
     assert arm.arm.base.shape[1] == len(envs[0].arm_linearization(spheres="fitted").radii) > 48
     assert next(t for t in guide.term.leaves() if isinstance(t, RepelSwept)).beyond_anchor
-    for bad in (dict(arm_min_gain=1.0), dict(arm_min_gain=-0.1), dict(arm_spheres="boxes")):
+    cut = build_guide(task, GuideSpec(sight_reach=0.1), envs, _Policy())
+    assert next(t for t in cut.term.leaves() if isinstance(t, RepelSwept)).reach == 0.1
+    for bad in (dict(arm_min_gain=1.0), dict(arm_min_gain=-0.1), dict(arm_spheres="boxes"), dict(sight_reach=-0.1),
+                dict(sight_reach=0.1, sight_beyond_goal=True)):
         with pytest.raises(ValueError, match=next(iter(bad))):
             GuideSpec(**bad)

@@ -31,6 +31,8 @@ def _terms():
                                          anchor_speed=0.8),
         "repel_sight_beyond": RepelSwept(sph, margin=0.2, anchor=torch.tensor([0.12, 0.02, 0.01], dtype=D64),
                                          anchor_speed=0.8, beyond_anchor=True),
+        "repel_sight_reach": RepelSwept(sph, margin=0.2, anchor=torch.tensor([0.3, 0.02, 0.01], dtype=D64),
+                                        anchor_speed=0.8, reach=0.1),
         "repel_path": RepelPath(sph, margin=0.2, current=torch.tensor([-0.1, 0.0, 0.0], dtype=D64)),
         "waypoint_any": Waypoint(torch.tensor([[0.05, 0.0, 0.02]], dtype=D64), tol=0.01),
         "waypoint_steps": Waypoint(torch.tensor([[0.05, 0.0, 0.02], [0.0, 0.1, 0.0]], dtype=D64), steps=[1, 3]),
@@ -371,6 +373,27 @@ def test_line_of_sight_beyond_the_anchor_charges_only_what_the_anchor_does_not()
     assert float(beyond(across)) > 1.0
     with pytest.raises(ValueError, match="beyond_anchor"):
         RepelSwept(sph, beyond_anchor=True)
+
+
+def test_line_of_sight_with_a_reach_keeps_only_the_next_metres_clear():
+    sph = Spheres(torch.tensor([[0.2, 0.0, 0.0]], dtype=D64), torch.tensor([0.03], dtype=D64))
+    goal = torch.tensor([0.4, 0.0, 0.0], dtype=D64)
+    x = torch.tensor([[[0.0, 0.0, 0.0], [0.05, 0.01, 0.0]]], dtype=D64)
+    full = RepelSwept(sph, margin=0.05, anchor=goal)
+    cut = RepelSwept(sph, margin=0.05, anchor=goal, reach=0.06)
+    assert float(full(x)) > 1.0 and float(cut(x)) == 0.0  # its margin starts beyond the first 6 cm
+    # the cut line is the segment to the point `reach` metres along the way: the same cost as anchoring there
+    x1 = x[:, 1:]
+    stop = x1[0, 0] + 0.18 * (goal - x1[0, 0]) / (goal - x1[0, 0]).norm()
+    near = RepelSwept(sph, margin=0.05, anchor=goal, reach=0.18)
+    assert float(near(x1)) > 0.1
+    assert float(near(x1)) == pytest.approx(float(RepelSwept(sph, margin=0.05, anchor=stop)(x1)), rel=1e-9)
+    # nearer to the goal than the reach: the whole remaining line
+    close = torch.tensor([[[0.35, 0.0, 0.0]]], dtype=D64)
+    assert float(RepelSwept(sph, anchor=goal, reach=0.1)(close)) == float(RepelSwept(sph, anchor=goal)(close))
+    for bad in (dict(reach=0.1), dict(reach=0.1, anchor=goal, beyond_anchor=True), dict(reach=-1.0, anchor=goal)):
+        with pytest.raises(ValueError, match="reach"):
+            RepelSwept(sph, **bad)
 
 
 def test_line_of_sight_gradient_steers_sideways_from_head_on():

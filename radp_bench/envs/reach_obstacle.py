@@ -223,9 +223,10 @@ class ReachObstacleEnv(SphereEnv):
         with the hand's orientation held (MuJoCo ``mj_jac``).
 
         ``spheres``: ``"enclosing"`` (default; 48 spheres through the corners of slabs of each geom's bounding box,
-        :func:`enclosing_spheres`) or ``"fitted"`` (84 spheres fitted to each mesh's convex hull and each
-        cylinder's slabs, :func:`fitted_spheres`, up to 6 per geom: the links' radii shrink by 20-50 %, e.g. the
-        forearm's from 12 to 7 cm, so the guide and the safety filter see far fewer contacts that are not there).
+        :func:`enclosing_spheres`) or ``"fitted"`` (84 spheres fitted to each mesh's convex hull and to each
+        cylinder slab by slab, :func:`fitted_spheres`, up to 6 per geom). Fitted, each link's largest sphere is up
+        to half as large (the head 18.3 -> 8.9 cm, ``right_l3`` 12.0 -> 7.2 cm; boxes unchanged), so the guide and
+        the safety filter see fewer contacts that are not there.
         """
         import mujoco
 
