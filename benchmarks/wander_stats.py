@@ -8,7 +8,8 @@ slew limit, safety filter gamma 0.15 smoothing 0.92), one batch of all seeds, on
 
 - ``far_from_goal``: episodes whose tcp was more than ``--far`` metres from the goal at some step;
 - ``at_box_edge``: episodes whose tcp came within 1 cm of the policy's action box (its training range);
-- ``guided_step_share``: steps on which the guide's cost was positive;
+- ``guided_step_share``: steps on which the guide's cost was positive; ``term_step_share``: the same per term;
+  ``first_tick_share``: per term, the share of episodes in which it had a cost at the first tick;
 - ``off_goal_motion_m``: summed over episodes and steps, a step's length plus the change of the goal distance
   (0 for a step straight at the goal, twice its length straight away), in total and split by the guide term that
   made up at least half of the cost on that step (``none``: no term did, or no cost).
@@ -106,6 +107,9 @@ def main() -> None:
            "strict_success": float(np.mean([r.strict_success for r in rs])),
            "far_from_goal": far, "far_m": args.far, "at_box_edge": edge,
            "guided_step_share": guided / max(steps, 1),
+           "term_step_share": {k: float(np.mean([(cost[k][:r.steps, i] > 0).mean() for i, r in enumerate(rs)]))
+                               for k in keys},
+           "first_tick_share": {k: float((cost[k][0] > 0).mean()) for k in keys},
            "off_goal_motion_m": {"total": sum(off.values()), **{k: round(v, 2) for k, v in off.items()}}}
     print(json.dumps(out, indent=1))
 
