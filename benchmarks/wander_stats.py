@@ -2,6 +2,7 @@
 dominated the cost on the steps that did not move it towards the goal.
 
     python benchmarks/wander_stats.py --seeds 0 49 [--obstacle scene] [--arm-spheres fitted] [--arm-min-gain 0.5]
+        [--max-norm 0.3]
 
 RA-DP with the third and fourth test runs' settings otherwise (eta 0.25, arm term weight 3 margin 1.5 cm, 2 cm
 slew limit, safety filter gamma 0.15 smoothing 0.92), one batch of all seeds, one thread. Prints JSON:
@@ -55,6 +56,7 @@ def main() -> None:
     ap.add_argument("--obstacle", default="scene")
     ap.add_argument("--arm-spheres", choices=["enclosing", "fitted"], default="enclosing")
     ap.add_argument("--arm-min-gain", type=float, default=0.0)
+    ap.add_argument("--max-norm", type=float, default=1.0, help="the guidance step's cap (GuidanceStepConfig)")
     ap.add_argument("--far", type=float, default=0.45, help="metres from the goal counted as far")
     ap.add_argument("--checkpoint", default="checkpoints/reach-v3-radp")
     args = ap.parse_args()
@@ -63,7 +65,7 @@ def main() -> None:
     seeds = list(range(args.seeds[0], args.seeds[1] + 1))
     cfg = EvalConfig(methods=(Method.RADP,), eta_radp=0.25, arm_guide=True, arm_weight=3, arm_margin=0.015,
                      arm_spheres=args.arm_spheres, arm_min_gain=args.arm_min_gain, max_action_change=0.02,
-                     shield=True, shield_gamma=0.15, shield_smoothing=0.92, batch=len(seeds))
+                     shield=True, shield_gamma=0.15, shield_smoothing=0.92, max_norm=args.max_norm, batch=len(seeds))
     spec = GuideSpec(**cfg.guide_options())
     log: list[dict] = []
     build = evaluate.build_guide
@@ -103,7 +105,7 @@ def main() -> None:
         for k in off:
             off[k] += float(wasted[dominant == k].sum())
     out = {"seeds": args.seeds, "obstacle": args.obstacle, "arm_spheres": args.arm_spheres,
-           "arm_min_gain": args.arm_min_gain, "episodes": len(rs),
+           "arm_min_gain": args.arm_min_gain, "max_norm": args.max_norm, "episodes": len(rs),
            "strict_success": float(np.mean([r.strict_success for r in rs])),
            "far_from_goal": far, "far_m": args.far, "at_box_edge": edge,
            "guided_step_share": guided / max(steps, 1),
