@@ -131,3 +131,59 @@ def test_goal_pose_clearance_is_the_arm_at_the_goal_against_the_spheres():
     assert env.goal_pose_clearance() == -1.0
     env._set_spheres(env.goal[None] + [0.0, 0.0, 1.5], [0.03], np.zeros((1, 3)))  # far above the whole arm
     assert env.goal_pose_clearance() > 0.3
+
+
+def _shoulder_gap(e: ReachObstacleEnv) -> float:
+    """Metres between the shoulder column's spheres (at the reset) and the scene's spheres over 500 steps."""
+    sc, sr = e.shoulder_spheres()
+    p = e.scene_draw.positions(np.arange(501), e.dt)  # (S, M, 3)
+    return float((np.linalg.norm(p[:, :, None] - sc[None, None], axis=-1) - sr - e.scene_draw.radii[None, :, None])
+                 .min())
+
+
+def test_v2_scenes_keep_spheres_off_the_shoulder_column():
+    from radp_bench.envs.reach_obstacle import SHOULDER_BODIES, SHOULDER_CLEARANCE
+
+    v1, v2 = ReachObstacleEnv("scene"), ReachObstacleEnv("scene-v2")
+    v1_gaps = []
+    for s in range(6):
+        v1.reset(seed=s)
+        v2.reset(seed=s)
+        v1_gaps.append(_shoulder_gap(v1))
+        assert _shoulder_gap(v2) >= SHOULDER_CLEARANCE
+        assert not v2.arm_clearance().collision
+    assert min(v1_gaps) < 0.0  # the first version lets a sphere run through the shoulder (seed 0: -7.7 cm)
+    # the column is the fitted arm spheres (tested to cover every geom's surface) of exactly those bodies
+    m = v2._mw.model
+    sc, sr = v2.shoulder_spheres()
+    lin = v2.arm_linearization(spheres="fitted")
+    geoms = v2._arm_spheres["fitted"][2]
+    names = np.array([m.body(int(m.geom_bodyid[g])).name for g in geoms])
+    keep = np.isin(names, SHOULDER_BODIES)
+    np.testing.assert_allclose(sc, lin.centers[keep])
+    np.testing.assert_allclose(sr, lin.radii[keep])
+    assert set(names[keep]) == set(SHOULDER_BODIES) and {"right_l2", "right_hand"} <= set(names[~keep])
+
+
+def test_v2_presets_redraw_a_sphere_touching_the_arm_and_keep_clear_draws():
+    from radp_bench.envs.reach_obstacle import PRESET_START_CLEARANCE, expert_path
+
+    for kind in ("static", "dynamic"):
+        v1, v2 = ReachObstacleEnv(kind), ReachObstacleEnv(kind + "-v2")
+        touched = 0
+        for s in (1, 11, 12, 21):  # 11, 12, 21: the static preset's sphere touches the arm at the reset
+            v1.reset(seed=s)
+            v2.reset(seed=s)
+            c = v2.arm_clearance(cutoff=1.0)
+            assert not c.collision and c.distance >= PRESET_START_CLEARANCE - 1e-9
+            a, b = v1.scene(), v2.scene()
+            if v1.arm_clearance(cutoff=1.0).distance >= PRESET_START_CLEARANCE and not v1.arm_clearance().collision:
+                np.testing.assert_array_equal(a.centers, b.centers)  # a clear first draw is kept
+            else:
+                touched += 1
+                assert not np.array_equal(a.centers, b.centers)
+            assert b.radii[0] == 0.05 and np.allclose(np.linalg.norm(b.velocities[0]), np.linalg.norm(a.velocities[0]))
+            if kind == "static":  # still on the expert's path (2 cm lateral jitter at most)
+                path = expert_path(v2.tcp, v2.goal)
+                assert np.linalg.norm(path - b.centers[0], axis=1).min() <= 0.02 + 1e-9
+        assert touched >= (3 if kind == "static" else 0)

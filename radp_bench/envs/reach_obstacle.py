@@ -18,6 +18,13 @@
   physically; it is drawn in renders. These three are the single-sphere presets the first results were measured
   on. ``"scene"`` draws 1-4 spheres per episode from the scene distribution of :mod:`radp_bench.envs.scenes`
   (on the path, near the goal, across the arm's links; static, crossing, oncoming or intruding).
+- **Second versions** (``"static-v2"``, ``"dynamic-v2"``, ``"oncoming-v2"``, ``"scene-v2"``, ``"moving-v2"``):
+  the same draws without those that no motion of the tcp can make strictly successful (zero collision steps of
+  the whole arm). A preset's sphere is redrawn from the same stream until it is :data:`PRESET_START_CLEARANCE`
+  clear of the arm and the tcp at the reset (a clear first draw is kept, so most seeds are unchanged); a scene's
+  sphere is redrawn when it comes within :data:`SHOULDER_CLEARANCE` of the shoulder column
+  (:data:`SHOULDER_BODIES`, as it stands at the reset) at any step of the episode, as the Franka's scenes keep
+  clear of its fixed base. The first versions stay, so every earlier table can be rerun.
 - **Episode**: terminated on success (tcp within 0.05 m of the goal, MetaWorld's criterion; reward 1.0 on that
   step, 0.0 before), truncated at ``max_episode_steps`` (:data:`MAX_EPISODE_STEPS` = 500, MetaWorld's
   ``max_path_length``). ``step()`` before the first ``reset()`` or after the episode ended raises gymnasium's
@@ -50,10 +57,29 @@ from radp_guide.kinematics import SAWYER_FRAMES, SAWYER_SEGMENTS
 __all__ = ["ReachObstacleEnv", "ReachTask", "ObstacleState", "OBSTACLE_KINDS", "MAX_EPISODE_STEPS", "expert_path",
            "expert_target"]
 
-OBSTACLE_KINDS = ("none", "static", "dynamic", "oncoming", "scene", "moving")
+#: the single-sphere presets (as first measured: their sphere may touch the arm at the reset)
+PRESET_KINDS = ("static", "dynamic", "oncoming")
+#: the suffix of the second version of a preset or scene kind: the same draw, with the draws no motion of the tcp
+#: can make strictly successful removed (see the module docstring)
+V2 = "-v2"
+OBSTACLE_KINDS = ("none", *PRESET_KINDS, "scene", "moving", *(k + V2 for k in (*PRESET_KINDS, "scene", "moving")))
+_MOVING = SceneConfig(motions=("crossing", "oncoming", "intruding"))
 #: the scene kinds and their distributions: ``"moving"`` is ``"scene"`` with moving spheres only (the real-time
-#: experiments: crossing, oncoming and intruding spheres)
-SCENE_KINDS = {"scene": SceneConfig(), "moving": SceneConfig(motions=("crossing", "oncoming", "intruding"))}
+#: experiments: crossing, oncoming and intruding spheres); the ``-v2`` kinds draw the same and also keep every
+#: sphere :data:`SHOULDER_CLEARANCE` from the shoulder column at every step
+SCENE_KINDS = {"scene": SceneConfig(), "moving": _MOVING, "scene" + V2: SceneConfig(), "moving" + V2: _MOVING}
+#: the shoulder column: the Sawyer's bodies above the upper arm, which the tcp moves at most ~0.5x its own motion
+#: (the largest singular value of d point / d tcp over the starts: right_l0 0.18, head 0.14, screen 0.13,
+#: right_l1_2 0.23, right_l1 0.54; the upper arm right_l2 and below 0.9-1.1)
+SHOULDER_BODIES = ("right_l0", "head", "screen", "right_l1", "right_l1_2")
+#: m: a ``-v2`` scene's spheres keep this far from the shoulder column (its fitted spheres at the start pose) at
+#: every step of the episode (the Franka's scenes keep 5 cm from its fixed base the same way)
+SHOULDER_CLEARANCE = 0.05
+#: m: a ``-v2`` preset's sphere is redrawn until it is this far from the whole arm and the tcp at the reset: one
+#: step of the tcp's top speed (0.01 m per step along an axis), so the first command alone cannot close the gap
+PRESET_START_CLEARANCE = 0.01
+#: redraws of a ``-v2`` preset's sphere before giving up (``RuntimeError``)
+_PRESET_TRIES = 200
 #: MetaWorld's ``max_path_length``: the longest episode (control steps)
 MAX_EPISODE_STEPS = 500
 #: the scripted expert's proportional gain (metaworld.policies.SawyerReachV3Policy)
@@ -104,7 +130,9 @@ class ReachObstacleEnv(SphereEnv):
     Args:
         obstacle: ``"none"``, the single-sphere presets ``"static"``, ``"dynamic"`` (crossing) and ``"oncoming"``
             (head-on), or ``"scene"``: 1-4 spheres drawn from ``scene`` (:mod:`radp_bench.envs.scenes`), or
-            ``"moving"``: the same with crossing, oncoming and intruding spheres only (:data:`SCENE_KINDS`).
+            ``"moving"``: the same with crossing, oncoming and intruding spheres only (:data:`SCENE_KINDS`); each
+            of these with the suffix ``"-v2"`` (e.g. ``"scene-v2"``): the same draw without the infeasible draws
+            (a preset's sphere touching the arm at the reset; a scene's sphere reaching the shoulder column).
         obstacle_speed: m/s of a dynamic obstacle (>= 0); also see :attr:`normalized_speed`.
         obstacle_radius: sphere radius in metres (0 < r <= 0.2).
         seed: seed of the first ``reset`` when it is called without one.
@@ -141,6 +169,7 @@ class ReachObstacleEnv(SphereEnv):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.kind = obstacle
+        self._base_kind, self._v2 = obstacle.removesuffix(V2), obstacle.endswith(V2)
         self.terminate_on_success = bool(terminate_on_success)
         self.obstacle_speed = float(obstacle_speed)
         self.obstacle_radius = float(obstacle_radius)
@@ -163,7 +192,7 @@ class ReachObstacleEnv(SphereEnv):
         self.scene_config = scene or SCENE_KINDS.get(obstacle, SCENE_KINDS["scene"])
         self._shadow: ReachObstacleEnv | None = None
         self._arm_shapes: BodyShapes | None = None
-        self._arm_spheres: dict = {}  # per kind of arm_linearization's spheres: local centres, radii, geoms, dofs
+        self._arm_spheres: dict = {}  # per kind of arm spheres: local centres, radii, geom ids
         self._init_spheres()
         self.scene_draw: SceneDraw | None = None
         self.episode_seed: int | None = None
@@ -233,20 +262,8 @@ class ReachObstacleEnv(SphereEnv):
         if spheres not in ("enclosing", "fitted"):
             raise ValueError(f"spheres must be 'enclosing' or 'fitted', got {spheres!r}")
         m, d = self._mw.model, self._mw.data
-        if spheres not in self._arm_spheres:
-            if self._arm_shapes is None:
-                self._arm_shapes = BodyShapes(m, ARM_ROOT)
-            local, radii, geoms = [], [], []
-            fit = enclosing_spheres if spheres == "enclosing" else (lambda shape: fitted_spheres(shape, 6))
-            for g, shape in zip(self._arm_shapes.geom_ids, self._arm_shapes.shapes.shapes, strict=True):
-                c, r = fit(shape)
-                local.append(c)
-                radii.append(r)
-                geoms += [int(g)] * len(r)
-            dofs = np.array([m.jnt_dofadr[m.joint(f"right_j{i}").id] for i in range(7)])
-            self._arm_spheres[spheres] = (np.concatenate(local), np.concatenate(radii), np.array(geoms), dofs)
-        local, radii, geoms, dofs = self._arm_spheres[spheres]
-        centres = np.einsum("kij,kj->ki", d.geom_xmat[geoms].reshape(-1, 3, 3), local) + d.geom_xpos[geoms]
+        centres, radii, geoms = self._arm_sphere_model(spheres)
+        dofs = np.array([m.jnt_dofadr[m.joint(f"right_j{i}").id] for i in range(7)])
         jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         point_jac = np.empty((len(radii), 3, 7))
         for k, (c, g) in enumerate(zip(centres, geoms, strict=True)):
@@ -257,6 +274,33 @@ class ReachObstacleEnv(SphereEnv):
         tcp_jac = np.concatenate([jp[:, dofs], jr[:, dofs]])
         gains = dls_gains(torch.from_numpy(point_jac)[None], torch.from_numpy(tcp_jac)[None], damping)[0].numpy()
         return ArmLinearization(centres, radii.copy(), gains, tcp)
+
+    def _arm_sphere_model(self, spheres: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The arm's spheres of kind ``spheres`` now: centres (K, 3) m, radii (K,) m and MuJoCo geom ids (K,)
+        (the local fit is computed once per kind)."""
+        m, d = self._mw.model, self._mw.data
+        if spheres not in self._arm_spheres:
+            if self._arm_shapes is None:
+                self._arm_shapes = BodyShapes(m, ARM_ROOT)
+            local, radii, geoms = [], [], []
+            fit = enclosing_spheres if spheres == "enclosing" else (lambda shape: fitted_spheres(shape, 6))
+            for g, shape in zip(self._arm_shapes.geom_ids, self._arm_shapes.shapes.shapes, strict=True):
+                c, r = fit(shape)
+                local.append(c)
+                radii.append(r)
+                geoms += [int(g)] * len(r)
+            self._arm_spheres[spheres] = (np.concatenate(local), np.concatenate(radii), np.array(geoms))
+        local, radii, geoms = self._arm_spheres[spheres]
+        centres = np.einsum("kij,kj->ki", d.geom_xmat[geoms].reshape(-1, 3, 3), local) + d.geom_xpos[geoms]
+        return centres, radii, geoms
+
+    def shoulder_spheres(self) -> tuple[np.ndarray, np.ndarray]:
+        """The shoulder column now (:data:`SHOULDER_BODIES`) as the fitted spheres of its geoms: centres (K, 3) m
+        and radii (K,) m (they cover each geom's surface; see :func:`fitted_spheres`)."""
+        centres, radii, geoms = self._arm_sphere_model("fitted")
+        m = self._mw.model
+        keep = np.array([m.body(int(m.geom_bodyid[g])).name in SHOULDER_BODIES for g in geoms])
+        return centres[keep], radii[keep]
 
     # ------------------------------------------------------------------ gym API
     def _obs(self) -> np.ndarray:
@@ -285,7 +329,7 @@ class ReachObstacleEnv(SphereEnv):
         if self.kind in SCENE_KINDS:
             self._place_scene(s)
         else:
-            self._place_obstacle(np.random.default_rng([s, _OBSTACLE_SALT]))
+            self._place_preset(np.random.default_rng([s, _OBSTACLE_SALT]))
         return self._obs(), self._info()
 
     def expert_rollout(self, seed: int, steps: int = _SHADOW_STEPS) -> tuple[np.ndarray, np.ndarray]:
@@ -329,17 +373,40 @@ class ReachObstacleEnv(SphereEnv):
             c = shadow.arm_clearance(cutoff=1.0)
             return -1.0 if c.collision or c.error else c.distance
 
+        keep_out = None
+        if self._v2:  # no sphere may reach the shoulder column, which moving the tcp cannot take out of its way
+            sc, sr = self.shoulder_spheres()
+
+            def keep_out(positions, radius):
+                gap = np.linalg.norm(positions[:, None] - sc[None], axis=-1) - sr[None] - radius  # (S, K)
+                return bool((gap < SHOULDER_CLEARANCE).any())
+
         draw = sample_scene(np.random.default_rng([seed, _SCENE_SALT]), tcp, frames, _ARM_RADII, self.goal, self.dt,
-                            self.scene_config, start_gap, goal_gap)
+                            self.scene_config, start_gap, goal_gap, keep_out=keep_out)
         self.scene_draw = draw
         self._set_spheres(draw.centers, draw.radii, draw.velocities, draw.stop_steps)
 
-    def _place_obstacle(self, rng: np.random.Generator) -> None:
-        """The single-sphere presets (``static``, ``dynamic``, ``oncoming``; none for ``"none"``)."""
+    def _place_preset(self, rng: np.random.Generator) -> None:
+        """The single-sphere presets (``static``, ``dynamic``, ``oncoming``; none for ``"none"``). A ``-v2``
+        preset redraws (from the same stream) until its sphere is :data:`PRESET_START_CLEARANCE` clear of the
+        whole arm and the tcp at the reset; its first draw is the preset's."""
         self.scene_draw = None
-        if self.kind == "none":
+        if self._base_kind == "none":
             self._set_spheres(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
             return
+        for _ in range(_PRESET_TRIES if self._v2 else 1):
+            center, vel = self._draw_preset(rng)
+            self._set_spheres(center, [self.obstacle_radius], vel)
+            if not self._v2:
+                return
+            c = self.arm_clearance(cutoff=1.0)
+            tcp_gap = float(np.linalg.norm(center - self.tcp)) - self.obstacle_radius
+            if not (c.collision or c.error) and min(c.distance, tcp_gap) >= PRESET_START_CLEARANCE:
+                return
+        raise RuntimeError(f"no {self.kind!r} sphere clear of the arm at the reset in {_PRESET_TRIES} draws")
+
+    def _draw_preset(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """One draw of a preset's sphere: centre (3,) m at the reset and velocity (3,) m/s."""
         vel = np.zeros(3)
         start, goal = self.tcp, self.goal
         path = expert_path(start, goal)
@@ -353,12 +420,12 @@ class ReachObstacleEnv(SphereEnv):
         tangent /= max(np.linalg.norm(tangent), 1e-9)
         perp = _random_perpendicular(tangent, rng)
         center = point + perp * rng.uniform(0.0, 0.02)
-        if self.kind in ("dynamic", "oncoming") and self.obstacle_speed > 0:
-            direction = _random_perpendicular(tangent, rng) if self.kind == "dynamic" else -tangent
+        if self._base_kind in ("dynamic", "oncoming") and self.obstacle_speed > 0:
+            direction = _random_perpendicular(tangent, rng) if self._base_kind == "dynamic" else -tangent
             t_cross = i * self.dt  # the expert reaches the crossing point after i steps
             vel = direction * self.obstacle_speed
             center = center - vel * t_cross
-        self._set_spheres(center, [self.obstacle_radius], vel)
+        return center, vel
 
     def step(self, action):
         self._check_step()
