@@ -387,6 +387,9 @@ class EvalConfig:
     sight_reach: float = 0.0
     """metres: point+sight keeps only the first this many metres of each line to the goal clear (GuideSpec.sight_reach;
     0: the whole line)"""
+    sight_margin: float = 0.0
+    """metres: point+sight's hinge margin of the line of sight to the goal (GuideSpec.sight_margin; 0: the guide's
+    margin)"""
     sight_beyond_goal: bool = False
     """point+sight: each sphere charges the line of sight to the goal only beyond what the goal itself costs (a
     sphere next to the goal is then not a cost no plan can remove; GuideSpec.sight_beyond_goal)"""
@@ -516,7 +519,7 @@ class EvalConfig:
         """The GuideSpec fields set by these options, except the guide's kind, form, margin and level weight."""
         return dict(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight,
                     arm_min_gain=self.arm_min_gain, sight_beyond_goal=self.sight_beyond_goal,
-                    arm_spheres=self.arm_spheres, sight_reach=self.sight_reach,
+                    arm_spheres=self.arm_spheres, sight_reach=self.sight_reach, sight_margin=self.sight_margin,
                     joint_swept=self.joint_swept, joint_lead=self.joint_lead,
                     smooth_weight=self.smooth_weight, smooth_accel=self.smooth_accel,
                     smooth_anchor=self.smooth_anchor, joint_servo=self.joint_servo, shield=self.shield,
@@ -630,6 +633,8 @@ def _setting_json(spec: GuideSpec, eta: float) -> dict:
         out.update(sight_beyond_goal=True)
     if spec.sight_reach > 0:
         out.update(sight_reach=spec.sight_reach)
+    if spec.sight_margin > 0:
+        out.update(sight_margin=spec.sight_margin)
     if spec.arm_spheres != "enclosing":
         out.update(arm_spheres=spec.arm_spheres)
     out.update(arm_margin=spec.arm_margin, arm_weight=spec.arm_weight, level_weight=spec.level_weight.value,

@@ -57,7 +57,8 @@ class GuideSpec:
             maximum speed (``sight_beyond_goal``: each sphere charges only what a segment costs beyond the goal's own
             cost, ``RepelSwept(beyond_anchor=True)``, so a sphere next to the goal is not a cost no plan can
             remove; ``sight_reach`` > 0: only the first ``sight_reach`` metres of each line are kept clear,
-            ``RepelSwept(reach=)``; 0: the whole line); ``PATH`` = :class:`~radp_guide.obstacles.RepelPath` on the
+            ``RepelSwept(reach=)``; 0: the whole line; ``sight_margin``: that term's hinge margin in metres, 0: the
+            guide's ``margin``); ``PATH`` = :class:`~radp_guide.obstacles.RepelPath` on the
             polyline from the current end-effector through the targets; ``POINT_SWEPT`` adds the fan of
             ``RepelSwept`` segments from the next target.
         form: the repulsion's form; margin: metres.
@@ -104,6 +105,7 @@ class GuideSpec:
     arm_min_gain: float = 0.0
     sight_beyond_goal: bool = False
     sight_reach: float = 0.0
+    sight_margin: float = 0.0
     arm_spheres: str = "enclosing"
     joint_swept: int = 6
     joint_lead: int = 0
@@ -126,6 +128,9 @@ class GuideSpec:
         if not (np.isfinite(self.sight_reach) and self.sight_reach >= 0):
             raise ValueError(f"GuideSpec.sight_reach must be a finite length >= 0 metres (0: the whole line), "
                              f"got {self.sight_reach}")
+        if not (np.isfinite(self.sight_margin) and self.sight_margin >= 0):
+            raise ValueError(f"GuideSpec.sight_margin must be a finite length >= 0 metres (0: the guide's margin), "
+                             f"got {self.sight_margin}")
         if self.sight_reach > 0 and self.sight_beyond_goal:
             raise ValueError("GuideSpec.sight_reach and sight_beyond_goal cannot be combined (a cut line does not end "
                              "at the goal)")
@@ -209,7 +214,8 @@ class SceneGuide:
             term = term + RepelSwept(sph, **kw)
         elif spec.kind is K.POINT_SIGHT:
             term = term + RepelSwept(sph, anchor=torch.zeros(self.B, 3), anchor_speed=max_speed,
-                                     beyond_anchor=spec.sight_beyond_goal, reach=spec.sight_reach or None, **kw)
+                                     beyond_anchor=spec.sight_beyond_goal, reach=spec.sight_reach or None,
+                                     **{**kw, "margin": spec.sight_margin or spec.margin})
         arm_map = None
         if self.arms is not None:
             arm_map = LinearizedArm(**self._arm_data())

@@ -286,7 +286,7 @@ def test_the_scene_guide_passes_min_gain_fitted_spheres_and_sight_beyond_goal_on
     from radp_bench.evaluate import build_guide
     from radp_bench.guides import GuideSpec
     from radp_bench.task import get_task
-    from radp_guide import RepelSwept
+    from radp_guide import Repel, RepelSwept
 
     class _Policy:  # build_guide reads only the policy's signal rate
         class noise:
@@ -304,7 +304,12 @@ def test_the_scene_guide_passes_min_gain_fitted_spheres_and_sight_beyond_goal_on
     assert next(t for t in guide.term.leaves() if isinstance(t, RepelSwept)).beyond_anchor
     cut = build_guide(task, GuideSpec(sight_reach=0.1), envs, _Policy())
     assert next(t for t in cut.term.leaves() if isinstance(t, RepelSwept)).reach == 0.1
+    near = build_guide(task, GuideSpec(sight_margin=0.01), envs, _Policy())
+    margins = {type(t).__name__: t.margin for t in near.term.leaves() if isinstance(t, (Repel, RepelSwept))}
+    assert margins == {"Repel": 0.05, "RepelSwept": 0.01}
+    assert next(t for t in cut.term.leaves() if isinstance(t, RepelSwept)).margin == 0.05  # 0: the guide's margin
     for bad in (dict(arm_min_gain=1.0), dict(arm_min_gain=-0.1), dict(arm_spheres="boxes"), dict(sight_reach=-0.1),
-                dict(sight_reach=0.1, sight_beyond_goal=True)):
+                dict(sight_reach=0.1, sight_beyond_goal=True), dict(sight_margin=-0.01),
+                dict(sight_margin=float("nan"))):
         with pytest.raises(ValueError, match=next(iter(bad))):
             GuideSpec(**bad)
