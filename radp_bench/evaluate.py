@@ -387,6 +387,9 @@ class EvalConfig:
     sight_reach: float = 0.0
     """metres: point+sight keeps only the first this many metres of each line to the goal clear (GuideSpec.sight_reach;
     0: the whole line)"""
+    lane: float = 0.0
+    """seconds: the point repulsion and the arm term charge each moving sphere's lane over this long ahead instead of
+    the sphere (GuideSpec.lane; 0: off)"""
     sight_margin: float = 0.0
     """metres: point+sight's hinge margin of the line of sight to the goal (GuideSpec.sight_margin; 0: the guide's
     margin)"""
@@ -520,6 +523,7 @@ class EvalConfig:
         return dict(arm=self.arm_guide, arm_margin=self.arm_margin, arm_weight=self.arm_weight,
                     arm_min_gain=self.arm_min_gain, sight_beyond_goal=self.sight_beyond_goal,
                     arm_spheres=self.arm_spheres, sight_reach=self.sight_reach, sight_margin=self.sight_margin,
+                    lane=self.lane,
                     joint_swept=self.joint_swept, joint_lead=self.joint_lead,
                     smooth_weight=self.smooth_weight, smooth_accel=self.smooth_accel,
                     smooth_anchor=self.smooth_anchor, joint_servo=self.joint_servo, shield=self.shield,
@@ -635,6 +639,8 @@ def _setting_json(spec: GuideSpec, eta: float) -> dict:
         out.update(sight_reach=spec.sight_reach)
     if spec.sight_margin > 0:
         out.update(sight_margin=spec.sight_margin)
+    if spec.lane > 0:
+        out.update(lane=spec.lane)
     if spec.arm_spheres != "enclosing":
         out.update(arm_spheres=spec.arm_spheres)
     out.update(arm_margin=spec.arm_margin, arm_weight=spec.arm_weight, level_weight=spec.level_weight.value,

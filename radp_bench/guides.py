@@ -61,7 +61,10 @@ class GuideSpec:
             guide's ``margin``); ``PATH`` = :class:`~radp_guide.obstacles.RepelPath` on the
             polyline from the current end-effector through the targets; ``POINT_SWEPT`` adds the fan of
             ``RepelSwept`` segments from the next target.
-        form: the repulsion's form; margin: metres.
+        form: the repulsion's form; margin: metres. lane: seconds, 0 (default): off; above 0 the point repulsion
+            and the arm term charge each moving sphere's lane over the next ``lane`` seconds instead of the sphere
+            (``Repel(lane=)``, ``ArmRepel(lane=)``): the plan steps out of a sphere's way instead of fleeing ahead
+            of it.
         level_weight: see :class:`LevelWeight`.
         arm: also keep the whole arm clear (:class:`~radp_guide.arm.ArmRepel` through
             :class:`~radp_guide.arm.LinearizedArm`: spheres enclosing every arm geom, moved with the planned
@@ -106,6 +109,7 @@ class GuideSpec:
     sight_beyond_goal: bool = False
     sight_reach: float = 0.0
     sight_margin: float = 0.0
+    lane: float = 0.0
     arm_spheres: str = "enclosing"
     joint_swept: int = 6
     joint_lead: int = 0
@@ -131,6 +135,8 @@ class GuideSpec:
         if not (np.isfinite(self.sight_margin) and self.sight_margin >= 0):
             raise ValueError(f"GuideSpec.sight_margin must be a finite length >= 0 metres (0: the guide's margin), "
                              f"got {self.sight_margin}")
+        if not (np.isfinite(self.lane) and self.lane >= 0):
+            raise ValueError(f"GuideSpec.lane must be a finite time >= 0 seconds (0: off), got {self.lane}")
         if self.sight_reach > 0 and self.sight_beyond_goal:
             raise ValueError("GuideSpec.sight_reach and sight_beyond_goal cannot be combined (a cut line does not end "
                              "at the goal)")
@@ -209,7 +215,8 @@ class SceneGuide:
         sph = Spheres(*_sphere_slots(scenes, self.M).values(), dt=dt)
         kw = dict(form=spec.form.value, margin=spec.margin)
         K = ObstacleGuide
-        term: Term = RepelPath(sph, current=torch.zeros(self.B, 3), **kw) if spec.kind is K.PATH else Repel(sph, **kw)
+        term: Term = (RepelPath(sph, current=torch.zeros(self.B, 3), **kw) if spec.kind is K.PATH
+                      else Repel(sph, lane=spec.lane, **kw))
         if spec.kind is K.POINT_SWEPT:
             term = term + RepelSwept(sph, **kw)
         elif spec.kind is K.POINT_SIGHT:
@@ -220,7 +227,7 @@ class SceneGuide:
         if self.arms is not None:
             arm_map = LinearizedArm(**self._arm_data())
             term = term + ArmRepel(sph, arm_map, margin=spec.arm_margin, omega=spec.arm_weight, name="arm",
-                                      min_gain=spec.arm_min_gain)
+                                      min_gain=spec.arm_min_gain, lane=spec.lane)
         self.shield = None
         if spec.shield:
             self.shield = SafetyFilter(sph, bodies=() if arm_map is None else (arm_map,), margin=spec.shield_margin,
@@ -302,6 +309,9 @@ class JointSceneGuide:
         if spec.arm_min_gain > 0:
             raise ValueError("GuideSpec.arm_min_gain applies to the linearised arm of a Cartesian task; a joint-space "
                              "task's forward kinematics moves every link exactly (use 0)")
+        if spec.lane > 0:
+            raise ValueError("GuideSpec.lane applies to a Cartesian task's point repulsion and linearised arm; a "
+                             "joint-space task's guide sees moving spheres through joint_lead (use 0)")
         if spec.joint_servo != "off" and servo is None:
             raise ValueError("GuideSpec.joint_servo needs the task's servo coefficients (servo=(a, b))")
         self.spec, self.task, self.swept, self.lead = spec, task, swept, lead_steps * dt

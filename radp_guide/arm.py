@@ -23,7 +23,7 @@ import torch
 
 from radp_guide._checks import as_data, nonnegative, positive
 from radp_guide.algebra import Term
-from radp_guide.geometry import Spheres, dist, squared_hinge
+from radp_guide.geometry import Spheres, dist, on_lane, squared_hinge
 
 __all__ = ["ArmRepel", "LinearizedArm", "dls_gains", "controllable"]
 
@@ -48,7 +48,8 @@ def controllable(points: torch.Tensor, centers: torch.Tensor, gains: torch.Tenso
     """Which (arm point, obstacle) pairs the end-effector can separate: ``||n_kj^T G_k|| >= min_gain``.
 
     Args:
-        points: (B, H, K, 3) arm points (m); centers: (b, H, M, 3) obstacle centres (m); gains: (K, 3, 3) or
+        points: (B, H, K, 3) arm points (m); centers: (b, H, M, 3) obstacle centres (m), or per pair
+        (b or B, H, 1 or K, M, 3) (e.g. the nearest points of the obstacles' lanes); gains: (K, 3, 3) or
         (b, K, 3, 3), d point / d end-effector (dimensionless); min_gain: dimensionless.
 
     Returns: (B, H, K, M) float mask (1: charged), computed without gradient.
@@ -56,7 +57,7 @@ def controllable(points: torch.Tensor, centers: torch.Tensor, gains: torch.Tenso
     with torch.no_grad():
         g = gains.to(points)
         g = (g.unsqueeze(0) if g.ndim == 3 else g).expand(points.shape[0], -1, -1, -1)  # (B, K, 3, 3)
-        rel = points.unsqueeze(3) - centers.unsqueeze(2)  # (B, H, K, M, 3)
+        rel = points.unsqueeze(3) - (centers if centers.ndim == 5 else centers.unsqueeze(2))  # (B, H, K, M, 3)
         n = rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
         return (torch.einsum("bhkmi,bkij->bhkmj", n, g).norm(dim=-1) >= min_gain).to(points.dtype)
 
@@ -125,10 +126,13 @@ class ArmRepel(Term):
             move (the shoulder, the head: gains near 0) asks for a huge end-effector displacement on every tick and
             sends the hand far away without clearing that pair; such pairs are better left to the task. The mask
             is piecewise constant (no gradient flows through it).
+        lane: seconds, 0 (default): off. Above 0, each moving obstacle stands for its lane, the segment to where it
+            will be ``lane`` seconds later (:class:`~radp_guide.obstacles.Repel`'s ``lane``): the arm steps out of
+            its way instead of running ahead of it.
     """
 
     def __init__(self, spheres: Spheres, arm: Callable, margin: float = 0.05, omega: float = 1.0,
-                 name: str | None = None, min_gain: float = 0.0):
+                 name: str | None = None, min_gain: float = 0.0, lane: float = 0.0):
         super().__init__(name)
         if not isinstance(spheres, Spheres):
             raise ValueError(f"{type(self).__name__} needs a Spheres obstacle set, got {type(spheres).__name__}")
@@ -138,6 +142,7 @@ class ArmRepel(Term):
         self.margin = positive(margin, "margin", "metres")
         self.omega = positive(omega, "omega", "dimensionless")
         self.min_gain = nonnegative(min_gain, "min_gain", "dimensionless gain, 0: off")
+        self.lane = nonnegative(lane, "lane", "seconds, 0: off")
         if self.min_gain > 0 and not hasattr(arm, "gains"):
             raise ValueError("ArmRepel(min_gain > 0) needs an arm map with gains (B, K, 3, 3), e.g. LinearizedArm")
         self.dim = getattr(arm, "in_dim", None)
@@ -168,7 +173,10 @@ class ArmRepel(Term):
         H = traj.shape[1]
         p, r = self.arm(traj)  # (B, H, K, 3), (b, 1, K)
         c, R = self.obstacles.predicted(H, traj)  # (b, H, M, 3), (b, 1, M)
-        s = dist(p.unsqueeze(3), c.unsqueeze(2)) - r.unsqueeze(-1) - R.unsqueeze(2)  # (B, H, K, M)
+        c = c.unsqueeze(2)  # (b, H, 1, M, 3)
+        if self.lane > 0:  # the point of each obstacle's lane nearest each arm sphere: (B, H, K, M, 3)
+            c = on_lane(c, self.obstacles.lane_offset(self.lane, traj).unsqueeze(2), p.unsqueeze(3))
+        s = dist(p.unsqueeze(3), c) - r.unsqueeze(-1) - R.unsqueeze(2)  # (B, H, K, M)
         cost = squared_hinge(self.margin - s, self.margin)
         if self.min_gain > 0:
             cost = cost * controllable(p, c, self.arm.gains, self.min_gain)

@@ -10,7 +10,7 @@ import torch
 
 from radp_guide._checks import as_data, positive
 
-__all__ = ["EPS", "MAX_RADIUS", "dist", "closest_on_segment", "squared_hinge", "Spheres"]
+__all__ = ["EPS", "MAX_RADIUS", "dist", "closest_on_segment", "on_lane", "squared_hinge", "Spheres"]
 
 EPS = 1e-6  #: metres: distances are sqrt(d^2 + EPS^2), smooth at coincidence
 MAX_RADIUS = 2.0  #: metres: larger than any arm workspace; bigger radii are almost surely millimetres
@@ -29,6 +29,14 @@ def closest_on_segment(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor) -> tor
     seg = b - a
     t = ((c - a) * seg).sum(-1, keepdim=True) / (seg.pow(2).sum(-1, keepdim=True) + EPS**2)
     return a + t.clamp(0.0, 1.0) * seg
+
+
+def on_lane(centers: torch.Tensor, offset: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """The point of each sphere's lane closest to ``x``: the lane is the segment from the centre to the centre plus
+    ``offset`` (where a moving sphere will be a while later); all broadcast, (..., 3) metres -> (..., 3). A
+    sphere's distance to that point is its lane's: a cost on it pushes ``x`` out of the lane (sideways to the
+    motion) rather than ahead of the sphere."""
+    return closest_on_segment(centers, centers + offset, x)
 
 
 def squared_hinge(excess: torch.Tensor, scale) -> torch.Tensor:
@@ -91,6 +99,11 @@ class Spheres:
 
     def fields(self) -> dict[str, torch.Tensor]:
         return {k: getattr(self, k) for k in self.SLOTS}
+
+    def lane_offset(self, lane: float, like: torch.Tensor) -> torch.Tensor:
+        """(b, 1, M, 3) metres: how far each sphere moves in the next ``lane`` seconds (its velocity times lane)."""
+        v = self.velocities.to(like)
+        return (v.unsqueeze(0) if v.ndim == 2 else v).unsqueeze(1) * lane
 
     def predicted(self, H: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Centres (b, H, M, 3) at horizon steps 0..H-1 and radii (b, 1, M); b is 1 or B."""

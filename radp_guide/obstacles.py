@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import torch
 
-from radp_guide._checks import as_data, positive
+from radp_guide._checks import as_data, nonnegative, positive
 from radp_guide.algebra import Term
-from radp_guide.geometry import Spheres, closest_on_segment, dist, squared_hinge
+from radp_guide.geometry import Spheres, closest_on_segment, dist, on_lane, squared_hinge
 
 __all__ = ["SphereCost", "Repel", "RepelSwept", "RepelPath"]
 
@@ -121,18 +121,28 @@ class Repel(_SphereTerm):
       the transition sits at the sphere surface whatever the units. Its tail never reaches zero, see
       :mod:`radp_guide.step` for what that does to the Polyak step.
 
+    With ``lane`` (seconds, > 0) a moving sphere stands for its lane: the segment from where it is at step h to
+    where it will be ``lane`` seconds later, and step h is charged by its distance to that segment. A point
+    repulsion from a sphere heading at the trajectory pushes it straight ahead of the sphere, so a plan keeps
+    fleeing along the sphere's motion; the lane's gradient is perpendicular to the motion and steps out of the
+    way. A still sphere's lane is the sphere itself.
+
     Args:
         spheres: :class:`Spheres`; slots ``centers``, ``radii``, ``velocities`` update it.
-        form, margin (metres), omega, lam (1/m^2).
+        form, margin (metres), omega, lam (1/m^2); lane: seconds, 0 (default): the spheres themselves.
     """
 
     def __init__(self, spheres: Spheres, form: str = "metric", margin: float = 0.05, omega: float | None = None,
-                 lam: float = 50.0, name: str | None = None):
+                 lam: float = 50.0, name: str | None = None, lane: float = 0.0):
         super().__init__(spheres, form, margin, omega, lam, name)
+        self.lane = nonnegative(lane, "lane", "seconds, 0: off")
 
     def _cost(self, traj):
         centers, radii = self._spheres(traj)
-        return self.sphere_cost(traj.unsqueeze(2), centers, radii)
+        x = traj.unsqueeze(2)
+        if self.lane > 0:
+            centers = on_lane(centers, self.spheres.lane_offset(self.lane, traj), x)
+        return self.sphere_cost(x, centers, radii)
 
 
 class RepelSwept(_SphereTerm):

@@ -40,6 +40,26 @@ def test_arm_repel_equals_repel_of_each_arm_sphere():
     torch.testing.assert_close(ArmRepel(sph, arm, margin=0.05)(traj), ref)
 
 
+def test_arm_repel_lane_passes_gradcheck_and_equals_repel_lane_of_each_arm_sphere():
+    sph = Spheres(torch.tensor([[0.1, 0.1, 0.1], [0.05, 0.15, 0.0]], dtype=D64), torch.tensor([0.04, 0.05], dtype=D64),
+                  velocities=torch.tensor([[-0.4, 0.0, 0.1], [0.0, 0.0, 0.0]], dtype=D64))
+    term = ArmRepel(sph, _arm(), margin=0.1, lane=0.3, min_gain=0.2)
+    traj = (torch.rand(2, 4, 3, dtype=D64) * 0.2).requires_grad_(True)
+    assert term(traj).gt(0).all()
+    assert torch.autograd.gradcheck(lambda x: term(x), (traj,))
+    B, K = 1, 2  # unit gains, zero tcp: ArmRepel(lane) = sum_k Repel(lane)(traj + base_k), as without a lane
+    base = torch.tensor([[[0.0, 0.0, 0.0], [0.02, 0.0, 0.0]]], dtype=D64)
+    arm = LinearizedArm(base, torch.eye(3, dtype=D64).expand(B, K, 3, 3), torch.zeros(B, 3, dtype=D64),
+                        torch.full((K,), 0.01, dtype=D64))
+    one = Spheres(torch.tensor([[0.12, 0.0, 0.0]], dtype=D64), torch.tensor([0.02], dtype=D64),
+                  velocities=torch.tensor([[-0.3, 0.01, 0.0]], dtype=D64))
+    x = torch.rand(B, 3, 3, dtype=D64) * 0.05
+    grown = Spheres(one.centers, one.radii + 0.01, velocities=one.velocities)
+    ref = sum(Repel(grown, margin=0.05, lane=0.2)(x + base[0, k]) for k in range(K))
+    torch.testing.assert_close(ArmRepel(one, arm, margin=0.05, lane=0.2)(x), ref)
+    assert ref.item() > ArmRepel(one, arm, margin=0.05)(x).item()  # the lane reaches further than the sphere
+
+
 def test_dls_gains_are_the_identity_for_the_tcp_itself():
     J = torch.randn(1, 6, 7, dtype=D64)
     G = dls_gains(J[:, None, :3], J, damping=1e-6)

@@ -308,8 +308,10 @@ def test_the_scene_guide_passes_min_gain_fitted_spheres_and_sight_beyond_goal_on
     margins = {type(t).__name__: t.margin for t in near.term.leaves() if isinstance(t, (Repel, RepelSwept))}
     assert margins == {"Repel": 0.05, "RepelSwept": 0.01}
     assert next(t for t in cut.term.leaves() if isinstance(t, RepelSwept)).margin == 0.05  # 0: the guide's margin
+    laned = build_guide(task, GuideSpec(arm=True, lane=0.4), envs, _Policy())
+    assert {t.name: t.lane for t in laned.term.leaves() if hasattr(t, "lane")} == {"repel": 0.4, "arm": 0.4}
     for bad in (dict(arm_min_gain=1.0), dict(arm_min_gain=-0.1), dict(arm_spheres="boxes"), dict(sight_reach=-0.1),
                 dict(sight_reach=0.1, sight_beyond_goal=True), dict(sight_margin=-0.01),
-                dict(sight_margin=float("nan"))):
+                dict(sight_margin=float("nan")), dict(lane=-0.1), dict(lane=float("inf"))):
         with pytest.raises(ValueError, match=next(iter(bad))):
             GuideSpec(**bad)

@@ -33,6 +33,7 @@ def _terms():
                                          anchor_speed=0.8, beyond_anchor=True),
         "repel_sight_reach": RepelSwept(sph, margin=0.2, anchor=torch.tensor([0.3, 0.02, 0.01], dtype=D64),
                                         anchor_speed=0.8, reach=0.1),
+        "repel_lane": Repel(sph, form="metric", margin=0.2, lane=0.5),
         "repel_path": RepelPath(sph, margin=0.2, current=torch.tensor([-0.1, 0.0, 0.0], dtype=D64)),
         "waypoint_any": Waypoint(torch.tensor([[0.05, 0.0, 0.02]], dtype=D64), tol=0.01),
         "waypoint_steps": Waypoint(torch.tensor([[0.05, 0.0, 0.02], [0.0, 0.1, 0.0]], dtype=D64), steps=[1, 3]),
@@ -507,3 +508,24 @@ def test_accel_limit_free_start_charges_only_the_plans_own_second_differences():
     torch.autograd.gradcheck(lambda t: term(t), (x,))
     with pytest.raises(ValueError, match="free_start"):
         AccelLimit(0.5, 0.1, current=torch.zeros(3), free_start=True)
+
+
+def test_lane_repulsion_steps_out_of_the_way_and_leaves_still_spheres_alone():
+    """A sphere heading straight at a point: the point repulsion pushes the point ahead of the sphere (along its
+    motion); the lane's gradient is perpendicular to the motion. A still sphere's lane is the sphere."""
+    v = torch.tensor([[-0.5, 0.0, 0.0]], dtype=D64)
+    moving = Spheres(torch.tensor([[0.2, 0.0, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64), velocities=v,
+                     dt=0.0125)
+    x = torch.tensor([[[0.0, 0.01, 0.0]]], dtype=D64, requires_grad=True)  # 1 cm off the sphere's line
+    point, lane = Repel(moving, margin=0.1), Repel(moving, margin=0.1, lane=0.5)
+    assert point(x).item() == 0.0 < lane(x).item()  # 15 cm away now, inside the lane the sphere sweeps
+    (g,) = torch.autograd.grad(lane(x).sum(), x)
+    assert abs(g[0, 0, 0].item()) < 1e-9 * g.norm().item() and g[0, 0, 1].item() < 0  # sideways, away from the line
+    near = torch.tensor([[[0.1, 0.01, 0.0]]], dtype=D64, requires_grad=True)
+    (gp,) = torch.autograd.grad(point(near).sum(), near)
+    assert abs(gp[0, 0, 0].item()) > 3 * abs(gp[0, 0, 1].item())  # the point repulsion: mostly along the motion
+    still = Spheres(torch.tensor([[0.05, 0.02, 0.0]], dtype=D64), torch.tensor([0.03], dtype=D64), dt=0.0125)
+    y = torch.randn(3, 4, 3, dtype=D64) * 0.05
+    torch.testing.assert_close(Repel(still, margin=0.1, lane=2.0)(y), Repel(still, margin=0.1)(y))
+    with pytest.raises(ValueError, match="lane"):
+        Repel(still, lane=-1.0)
