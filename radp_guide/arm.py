@@ -48,8 +48,8 @@ def controllable(points: torch.Tensor, centers: torch.Tensor, gains: torch.Tenso
     """Which (arm point, obstacle) pairs the end-effector can separate: ``||n_kj^T G_k|| >= min_gain``.
 
     Args:
-        points: (B, H, K, 3) arm points (m); centers: (b, H, M, 3) obstacle centres (m), or per pair
-        (b or B, H, 1 or K, M, 3) (e.g. the nearest points of the obstacles' lanes); gains: (K, 3, 3) or
+        points: (B, H, K, 3) arm points (m); centers: obstacle centres (m) per pair, (b or B, H, 1 or K, M, 3)
+        (the same for every arm point, or e.g. the nearest points of the obstacles' lanes); gains: (K, 3, 3) or
         (b, K, 3, 3), d point / d end-effector (dimensionless); min_gain: dimensionless.
 
     Returns: (B, H, K, M) float mask (1: charged), computed without gradient.
@@ -57,7 +57,7 @@ def controllable(points: torch.Tensor, centers: torch.Tensor, gains: torch.Tenso
     with torch.no_grad():
         g = gains.to(points)
         g = (g.unsqueeze(0) if g.ndim == 3 else g).expand(points.shape[0], -1, -1, -1)  # (B, K, 3, 3)
-        rel = points.unsqueeze(3) - (centers if centers.ndim == 5 else centers.unsqueeze(2))  # (B, H, K, M, 3)
+        rel = points.unsqueeze(3) - centers  # (B, H, K, M, 3)
         n = rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
         return (torch.einsum("bhkmi,bkij->bhkmj", n, g).norm(dim=-1) >= min_gain).to(points.dtype)
 

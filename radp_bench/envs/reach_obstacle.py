@@ -394,16 +394,19 @@ class ReachObstacleEnv(SphereEnv):
         if self._base_kind == "none":
             self._set_spheres(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
             return
-        for _ in range(_PRESET_TRIES if self._v2 else 1):
+        for _ in range(_PRESET_TRIES):
             center, vel = self._draw_preset(rng)
             self._set_spheres(center, [self.obstacle_radius], vel)
-            if not self._v2:
-                return
-            c = self.arm_clearance(cutoff=1.0)
-            tcp_gap = float(np.linalg.norm(center - self.tcp)) - self.obstacle_radius
-            if not (c.collision or c.error) and min(c.distance, tcp_gap) >= PRESET_START_CLEARANCE:
+            if not self._v2 or self._clear_at_reset(center):
                 return
         raise RuntimeError(f"no {self.kind!r} sphere clear of the arm at the reset in {_PRESET_TRIES} draws")
+
+    def _clear_at_reset(self, center: np.ndarray) -> bool:
+        """Whether the preset's sphere, just placed at ``center`` (3,) m, is :data:`PRESET_START_CLEARANCE` clear of
+        the whole arm and of the tcp."""
+        c = self.arm_clearance(cutoff=1.0)
+        tcp_gap = float(np.linalg.norm(center - self.tcp)) - self.obstacle_radius
+        return not (c.collision or c.error) and min(c.distance, tcp_gap) >= PRESET_START_CLEARANCE
 
     def _draw_preset(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """One draw of a preset's sphere: centre (3,) m at the reset and velocity (3,) m/s."""
