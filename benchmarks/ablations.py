@@ -1,4 +1,4 @@
-"""Ablations for docs/results.md: guidance step size (paper Fig. 5), obstacle speed (Fig. 6), one rendered rollout.
+"""Ablations for docs/notebook.md: guidance step size (paper Fig. 5), obstacle speed (Fig. 6), one rendered rollout.
 
     python benchmarks/ablations.py --what eta   --out docs/img     # trajectories for several eta, one moving obstacle
     python benchmarks/ablations.py --what speed --out docs/img     # success / collision steps vs obstacle speed
@@ -17,9 +17,22 @@ import numpy as np
 import torch
 
 from radp_bench.envs import ReachObstacleEnv
-from radp_bench.evaluate import Method, RunConfig, run_episodes, run_method, summarize
-from radp_bench.guides import GuideSpec, ObstacleGuide
-from radp_core import Policy
+from radp_bench.evaluate import Method, MethodConfig, RunConfig, run_episodes, run_method, summarize
+from radp_bench.guides import GuideSpec
+from radp_core import Policy, SamplerConfig
+from radp_guide import AvoidConfig, GuidanceStepConfig, RepelConfig
+
+#: the obstacle expressions compared here (--guide)
+GUIDE_KINDS = ("point", "point+sight", "path", "point+swept")
+
+
+def setting(kind: str, form: str, eta: float, cap: float = 1.0) -> MethodConfig:
+    """The guide of ``kind`` with the repulsion ``form``, a Polyak step ``eta`` capped at ``cap``."""
+    repel = RepelConfig(form=form, along="path" if kind == "path" else "points")
+    avoid = AvoidConfig(repel=repel, sight=AvoidConfig().sight if kind == "point+sight" else None,
+                        fan=kind == "point+swept")
+    return MethodConfig(guide=GuideSpec(avoid=avoid),
+                        sampler=SamplerConfig(step=GuidanceStepConfig(eta=eta, max_norm=cap)))
 
 
 def _plt():
@@ -32,7 +45,7 @@ def _plt():
 
 
 def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str, caps=(1.0,),
-                 guide_kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT) -> dict:
+                 guide_kind: str = "point+sight") -> dict:
     """One RA-DP rollout per (eta, step cap) against the same moving obstacle."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 5))
@@ -41,9 +54,8 @@ def eta_ablation(policy, out: Path, seed: int, speed: float, etas, form: str, ca
     settings += [(eta, cap) for cap in caps for eta in etas if eta > 0]
     for i, (eta, cap) in enumerate(settings):
         method = "radp" if eta > 0 else "radp-unguided"
-        r = run_episodes(method, policy, [seed], RunConfig(
-            obstacle="dynamic", obstacle_speed=speed, guide=GuideSpec(kind=guide_kind, form=form), eta=eta,
-            max_norm=cap, batch=1, record=True))[0]
+        r = run_episodes(method, policy, [seed], "dynamic", setting(guide_kind, form, eta, cap),
+                         RunConfig(obstacle_speed=speed, batch=1, record=True))[0]
         tr = np.array(r.trajectory)
         label = "unguided" if eta == 0 else f"eta={eta}" + (f", cap={cap}" if len(caps) > 1 else "")
         ax.plot(tr[:, 0], tr[:, 1], color=f"C{i}", label=f"{label}: {'success' if r.success else r.failure}")
@@ -75,9 +87,9 @@ def speed_ablation(policies, out: Path, speeds, episodes: int, seed: int, settin
     for m, pol in policies.items():
         numbers[m] = []
         for v in speeds:
-            s = summarize(run_episodes(m, pol, seeds, RunConfig(
-                obstacle=kind, obstacle_speed=v, guide=GuideSpec(kind=settings[m]["guide"], form=settings[m]["form"]),
-                eta=settings[m]["eta"], batch=episodes, arm_check=False)))
+            s = summarize(run_episodes(m, pol, seeds, kind, setting(settings[m]["guide"], settings[m]["form"],
+                                                                    settings[m]["eta"]),
+                                       RunConfig(obstacle_speed=v, batch=episodes, arm_check=False)))
             s["speed"], s["normalized_speed"] = v, v / max_speed
             numbers[m].append(s)
             print(f"[speed] {kind} {m} {v} m/s: success {s['success']:.2f} "
@@ -103,7 +115,7 @@ def speed_ablation(policies, out: Path, speeds, episodes: int, seed: int, settin
 
 
 def gif(policy, out: Path, seed: int, speed: float, eta: float, form: str,
-        guide_kind: ObstacleGuide = ObstacleGuide.POINT_SIGHT) -> dict:
+        guide_kind: str = "point+sight") -> dict:
     """One guided RA-DP episode through the shared rollout loop, rendered every other step."""
     import imageio.v2 as imageio
 
@@ -117,11 +129,11 @@ def gif(policy, out: Path, seed: int, speed: float, eta: float, form: str,
         if info["steps"] % 2 == 1:  # steps 1, 3, ...: every other frame after the first
             frames.append(env.render())
 
-    run = RunConfig(obstacle="dynamic", obstacle_speed=speed, guide=GuideSpec(kind=guide_kind, form=form), eta=eta,
-                    batch=1)
+    run = RunConfig(obstacle_speed=speed, batch=1)
     env.reset(seed=seed)
     frames.append(env.render())  # the start (rollout resets to the same seed again)
-    (r,) = run_method(task, Method.RADP, policy, [env], [seed], run, on_step=render)
+    (r,) = run_method(task, Method.RADP, policy, [env], [seed], "dynamic", setting(guide_kind, form, eta), run,
+                      on_step=render)
     frames.append(env.render())
     env.close()
     imageio.mimsave(out / "rollout.gif", frames, duration=0.05, loop=0)
@@ -146,7 +158,7 @@ def main() -> None:
     ap.add_argument("--form", default="metric")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (the docs' figures used 1)")
     ap.add_argument("--kind", default="dynamic", choices=["dynamic", "oncoming"], help="moving obstacle (speed)")
-    ap.add_argument("--guide", default="point+sight", type=ObstacleGuide, choices=list(ObstacleGuide),
+    ap.add_argument("--guide", default="point+sight", choices=GUIDE_KINDS,
                     help="obstacle guide (see radp_bench.evaluate.make_obstacle_guide)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

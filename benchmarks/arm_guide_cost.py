@@ -6,8 +6,8 @@ the arm (MuJoCo Jacobians of K arm spheres) and the ArmRepel cost + gradient thr
 
 Prints JSON: per batch size, milliseconds per tick (median and p95) of ``arm_linearization`` for the whole batch,
 of ``SceneGuide.update`` with the arm term, of the guide's cost and its gradient w.r.t. a (B, 16, 3) plan, and
-of the safety filter (``GuideSpec(shield=True)``, tcp + arm spheres) on a (B, 3) command, both for a command that
-passes (the common case) and for one it has to project (aimed at the nearest sphere's centre).
+of the safety filter (``AvoidConfig(shield=ShieldConfig())``, tcp + arm spheres) on a (B, 3) command, both for a
+command that passes (the common case) and for one it has to project (aimed at the nearest sphere's centre).
 Run it alone (no other job on the machine).
 """
 
@@ -23,6 +23,7 @@ import torch
 
 from radp_bench.guides import GuideSpec, SceneGuide
 from radp_bench.task import get_task
+from radp_guide import ArmConfig, AvoidConfig, ShieldConfig
 
 
 def _stats(xs):
@@ -35,8 +36,9 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--arm-spheres", choices=["enclosing", "fitted"], default="enclosing",
-                    help="the arm's spheres (GuideSpec.arm_spheres)")
-    ap.add_argument("--arm-min-gain", type=float, default=0.0, help="GuideSpec.arm_min_gain (0: off)")
+                    help="the arm's spheres (ArmConfig.spheres)")
+    ap.add_argument("--arm-min-gain", type=float, default=0.0,
+                    help="ArmConfig.min_gain and ShieldConfig.min_gain (0: off)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
@@ -45,7 +47,8 @@ def main() -> None:
     for B in args.batch:
         envs = [task.make_env("scene") for _ in range(B)]
         obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
-        spec = GuideSpec(arm=True, shield=True, arm_spheres=args.arm_spheres, arm_min_gain=args.arm_min_gain)
+        spec = GuideSpec(avoid=AvoidConfig(arm=ArmConfig(spheres=args.arm_spheres, min_gain=args.arm_min_gain),
+                                           shield=ShieldConfig(min_gain=args.arm_min_gain)))
 
         def arms(envs=envs):
             return [e.arm_linearization(spheres=args.arm_spheres) for e in envs]

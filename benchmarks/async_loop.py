@@ -2,7 +2,7 @@
 
 :class:`radp_core.realtime.AsyncControlLoop` ticks at ``--hz`` on its control thread, sending each command to the
 reach environment (``radp/ReachObstacle-v0``, ``moving`` scenes: crossing, oncoming and intruding spheres) and
-reading its observation; the guided RA-DP policy (the shipped checkpoint, the whole-arm guide of docs/results.md,
+reading its observation; the guided RA-DP policy (the shipped checkpoint, the whole-arm guide of docs/notebook.md,
 eta 0.5) is computed on the main thread, its guide refreshed from the scene and arm snapshots taken after each
 step. Episodes run back to back (a new one when the env terminates or after 500 ticks) until ``--ticks`` ticks in
 all. Printed and written (``--json``): ticks, p50/p99/max tick jitter (actual minus scheduled start), overruns
@@ -32,7 +32,7 @@ from radp_bench.guides import GuideSpec, SceneGuide
 from radp_bench.task import get_task
 from radp_core import Policy, QueueSampler
 from radp_core.realtime import AsyncControlLoop, Chunker, LoopStats
-from radp_guide import GuidanceStepConfig
+from radp_guide import ArmConfig, AvoidConfig, GuidanceStepConfig
 
 
 def main() -> None:
@@ -57,8 +57,9 @@ def main() -> None:
         state = {"obs": obs, "scene": env.scene(), "arm": env.arm_linearization(), "done": False, "success": False,
                  "collision_steps": 0}
         # the guide reads snapshots the loop's thread takes after each step (never the env the loop is stepping)
-        guide = SceneGuide(GuideSpec(arm=True, arm_weight=3.0), task, [state["scene"]], env.dt, env.max_speed,
-                           level_weight=policy.noise.signal_rate, arms=lambda state=state: [state["arm"]])
+        spec = GuideSpec(avoid=AvoidConfig(arm=ArmConfig(weight=3.0)))
+        guide = SceneGuide(spec, task, [state["scene"]], env.dt, env.max_speed, level_weight=policy.noise.signal_rate,
+                           arms=lambda state=state: [state["arm"]])
         sampler = QueueSampler(policy, guide=guide.term, step=GuidanceStepConfig(eta=0.5), seed=0,
                                max_action_change=0.02)
 

@@ -2,8 +2,8 @@
 quotes side by side).
 
 For each task: its shipped RA-DP and DP checkpoints, one environment of an obstacle kind reset with a seed, and
-the guide ``radp eval`` builds for it (:func:`radp_bench.evaluate.build_guide`) with the settings of its
-docs/results.md runs: the Cartesian scene guide with the whole-arm term for ``reach-v3`` (gradient through the
+the guide ``radp eval`` builds for it (:meth:`radp_bench.task.Task.guide`) with the settings of its
+docs/notebook.md runs: the Cartesian scene guide with the whole-arm term for ``reach-v3`` (gradient through the
 network); ``JointCollision`` through forward kinematics + per-joint speed limits + joint limits for
 ``franka-reach`` (gradient w.r.t. the predicted clean actions, ``x0``). Timed, interleaved in rounds after
 warm-up: the guide's slot update from the scene, the unguided and the guided RA-DP tick (``QueueSampler.step``),
@@ -24,23 +24,22 @@ import numpy as np
 import torch
 from _timing import median_p95, timer
 
-from radp_bench.evaluate import build_guide
 from radp_bench.guides import GuideSpec
 from radp_bench.task import get_task
 from radp_core import DiffusionPolicySampler, Policy, QueueSampler
-from radp_guide import GuidanceStepConfig
+from radp_guide import ArmConfig, AvoidConfig, GuidanceStepConfig, JointConfig
 
 #: task (``+variant``: another guide for it) -> (RA-DP checkpoint, DP checkpoint, obstacle kind, guide spec and
-#: gradient mode of its docs/results.md runs)
+#: gradient mode of its docs/notebook.md runs)
 SETUPS = {
     "reach-v3": ("checkpoints/reach-v3-radp", "checkpoints/reach-v3-dp", "scene",
-                 GuideSpec(arm=True, arm_weight=3.0), "network"),
+                 GuideSpec(avoid=AvoidConfig(arm=ArmConfig(weight=3.0))), "network"),
     "franka-reach": ("checkpoints/franka-reach-radp", "checkpoints/franka-reach-dp", "moving",
-                     GuideSpec(arm_margin=0.03, level_weight="none", joint_swept=6, joint_lead=8), "x0"),
+                     GuideSpec(avoid=None, joint=JointConfig(margin=0.03, swept=6, lead=8), level_weight="none"), "x0"),
     # the same guide with the servo-predicted configurations charged as well (--joint-servo add)
     "franka-reach+servo": ("checkpoints/franka-reach-radp", "checkpoints/franka-reach-dp", "moving",
-                           GuideSpec(arm_margin=0.03, level_weight="none", joint_swept=6, joint_lead=8,
-                                     joint_servo="add"), "x0"),
+                           GuideSpec(avoid=None, joint=JointConfig(margin=0.03, swept=6, lead=8, servo="add"),
+                                     level_weight="none"), "x0"),
 }
 
 
@@ -54,8 +53,8 @@ def _measures(task_name: str, seed: int) -> dict:
     env = task.make_env(kind)
     obs_np, _ = env.reset(seed=seed)
     obs = torch.tensor(obs_np, dtype=torch.float32).unsqueeze(0)
-    guide = build_guide(task, spec, [env], radp)
-    guide_dp = build_guide(task, spec, [env], dp)
+    guide = task.guide(spec, [env], radp.noise.signal_rate)
+    guide_dp = task.guide(spec, [env], dp.noise.signal_rate)
     step = GuidanceStepConfig(eta=1.0)
     q = QueueSampler(radp, seed=0)
     qg = QueueSampler(radp, guide=guide.term, step=step, seed=0, gradient=gradient)

@@ -1,4 +1,4 @@
-"""Rerun a subset of the delay sweep with the ``evade_steps`` metric (docs/results.md, issue #12).
+"""Rerun a subset of the delay sweep with the ``evade_steps`` metric (docs/notebook.md, issue #12).
 
 The same points as ``latency_sweep.py --parts delay`` (moving scenes, test seeds 10000-10099, each method's
 documented settings), for d in {0, 2, 8}; JSONs in ``docs/data/realtime/evade`` (skipped when present). ``--half``

@@ -21,40 +21,59 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
-from radp_bench.evaluate import EvalConfig, Method, run_eval
+from radp_bench.evaluate import EvalConfig, Method, MethodConfig, RunConfig, run_eval
+from radp_bench.guides import GuideSpec
+from radp_bench.tuning import TuneConfig
+from radp_core import SamplerConfig
+from radp_guide import ArmConfig, AvoidConfig, GuidanceStepConfig
 
 DELAYS = (0, 1, 2, 4, 8, 16)
 SPEEDS = (0.1, 0.3, 0.5)
-#: each method's documented settings (docs/results.md, issue #10 test protocol); eta_dp also for RTC unless tuned
-COMMON = dict(arm_guide=True, arm_weight=3.0, batch=50)
-SETTINGS = {
-    Method.RADP: dict(eta_radp=0.5, max_action_change=0.02),
-    Method.GUIDED_DP: dict(eta_dp=1.0),
-    Method.GUIDED_DP_RTC: dict(eta_dp=1.0),
-    Method.RADP_UNGUIDED: dict(),
-}
+#: the guide of these runs (docs/results.md "Real time": the older guide, point + sight + arm, no filter or lanes)
+GUIDE = GuideSpec(avoid=AvoidConfig(arm=ArmConfig(weight=3.0)))
 
 
-def _run(out: Path, name: str, **kw) -> dict:
+def _setting(eta: float, max_action_change: float | None = None) -> MethodConfig:
+    return MethodConfig(guide=GUIDE, sampler=SamplerConfig(step=GuidanceStepConfig(eta=eta),
+                                                           max_action_change=max_action_change))
+
+
+#: each method's documented settings (issue #10 test protocol); the DP setting also for RTC unless tuned
+SETTINGS = {Method.RADP: dict(radp=_setting(0.5, 0.02)), Method.GUIDED_DP: dict(dp=_setting(1.0)),
+            Method.GUIDED_DP_RTC: dict(dp=_setting(1.0)), Method.RADP_UNGUIDED: dict()}
+
+
+def _meta(d: dict) -> tuple[str, float]:
+    """(latency, obstacle speed) of a result JSON (the nested config, or the flat keys of older files)."""
+    run = d.get("config", {}).get("run", {})
+    return str(run.get("latency", d.get("latency"))), float(run.get("obstacle_speed", d.get("obstacle_speed", 0.3)))
+
+
+def _run(out: Path, name: str, latency: int, obstacle_speed: float = 0.3, **kw) -> dict:
     path = out / f"{name}.json"
     if path.exists():
         print(f"[skip] {path} exists", flush=True)
         return json.loads(path.read_text())
     print(f"[run] {name}", flush=True)
-    run_eval(EvalConfig(out=path, **kw))
+    run_eval(EvalConfig(out=path, run=RunConfig(latency=latency, obstacle_speed=obstacle_speed), **kw),
+             progress=False)
     return json.loads(path.read_text())
 
 
 def schedule(out: Path, measured: dict[Method, int], parts: tuple[str, ...] = ("tune", "delay", "speed")) -> None:
-    tuned = _run(out, "tune_rtc_d8", methods=(Method.GUIDED_DP_RTC,), obstacles=("moving",), episodes=1, seed=10000,
-                 latency="8", tune_etas=(0.5, 1.0, 2.0), tune_obstacles=("moving",), tune_metric="strict_success",
-                 val_episodes=50, **COMMON)
-    rtc_eta = tuned["settings"]["guided-dp-rtc"]["eta"]
-    SETTINGS[Method.GUIDED_DP_RTC] = dict(eta_dp=rtc_eta)
+    tuned = _run(out, "tune_rtc_d8", 8, methods=(Method.GUIDED_DP_RTC,), obstacles=("moving",), episodes=1,
+                 seed=10000, tune=TuneConfig(etas=(0.5, 1.0, 2.0), obstacles=("moving",), val_episodes=50),
+                 **SETTINGS[Method.GUIDED_DP_RTC])
+    chosen = tuned["settings"]["guided-dp-rtc"]
+    rtc_eta = chosen["eta"] if "eta" in chosen else chosen["sampler"]["step"]["eta"]
+    rtc = SETTINGS[Method.GUIDED_DP_RTC]["dp"]
+    SETTINGS[Method.GUIDED_DP_RTC] = dict(dp=replace(rtc, sampler=replace(rtc.sampler, step=GuidanceStepConfig(
+        eta=rtc_eta))))
     if "delay" in parts:
         _delays(out)
     if "speed" in parts:
@@ -62,19 +81,18 @@ def schedule(out: Path, measured: dict[Method, int], parts: tuple[str, ...] = ("
 
 
 def _delays(out: Path) -> None:
-    _run(out, "unguided_d0", methods=(Method.RADP_UNGUIDED,), obstacles=("moving",), episodes=100, seed=10000,
-         latency="0", **COMMON)
+    _run(out, "unguided_d0", 0, methods=(Method.RADP_UNGUIDED,), obstacles=("moving",), episodes=100, seed=10000)
     for d in DELAYS:
         for m in (Method.RADP, Method.GUIDED_DP, Method.GUIDED_DP_RTC):
-            _run(out, f"delay_{m.value}_d{d}", methods=(m,), obstacles=("moving",), episodes=100, seed=10000,
-                 latency=str(d), **COMMON, **SETTINGS[m])
+            _run(out, f"delay_{m.value}_d{d}", d, methods=(m,), obstacles=("moving",), episodes=100, seed=10000,
+                 **SETTINGS[m])
 
 
 def _speeds(out: Path, measured: dict[Method, int]) -> None:
     for v in SPEEDS:
         for m in (Method.RADP, Method.GUIDED_DP, Method.GUIDED_DP_RTC):
-            _run(out, f"speed_{m.value}_v{v}", methods=(m,), obstacles=("oncoming",), obstacle_speed=v, episodes=100,
-                 seed=10000, latency=str(measured[m]), **COMMON, **SETTINGS[m])
+            _run(out, f"speed_{m.value}_v{v}", measured[m], v, methods=(m,), obstacles=("oncoming",), episodes=100,
+                 seed=10000, **SETTINGS[m])
 
 
 def _points(out: Path, prefix: str, kind: str) -> dict[tuple[str, str], list[tuple[float, ...]]]:
@@ -86,8 +104,9 @@ def _points(out: Path, prefix: str, kind: str) -> dict[tuple[str, str], list[tup
             m, k = key.split("/")
             if k != kind:
                 continue
-            x = float(d["latency"]) if prefix == "delay" else float(d["obstacle_speed"])
-            lat = "" if prefix == "delay" else str(d["latency"])
+            latency, speed = _meta(d)
+            x = float(latency) if prefix == "delay" else speed
+            lat = "" if prefix == "delay" else latency
             series.setdefault((m, lat), []).append((x, r["strict_success"], *r["strict_success_ci95"]))
     return {k: sorted(v) for k, v in series.items()}
 
@@ -137,15 +156,16 @@ def table(out: Path) -> None:
             continue
         d = json.loads(p.read_text())
         for key, r in d["results"].items():
-            rows.append((p.stem.split("_")[0], key, float(d["latency"]), d["obstacle_speed"], d, r))
+            latency, speed = _meta(d)
+            rows.append((p.stem.split("_")[0], key, float(latency), speed, latency, r))
     order = ["radp", "guided-dp", "guided-dp-rtc", "radp-unguided"]
     rows.sort(key=lambda x: (x[0] != "unguided", x[0], order.index(x[1].split("/")[0]), x[2], x[3]))
-    for _, key, _, _, d, r in rows:
+    for _, key, _, speed, latency, r in rows:
         m, kind = key.split("/")
         lo, hi = r["strict_success_ci95"]
         jump, react = r.get("max_boundary_jump_m", float("nan")), r.get("reaction_steps_mean", float("nan"))
-        speed = d["obstacle_speed"] if kind != "moving" else "0.2-0.6"
-        print(f"| {labels.get(m, m)} | {kind} | {d.get('latency')} | {speed} "
+        speed = speed if kind != "moving" else "0.2-0.6"
+        print(f"| {labels.get(m, m)} | {kind} | {latency} | {speed} "
               f"| {100 * r['strict_success']:.0f} % | {100 * lo:.0f}-{100 * hi:.0f} | "
               f"{100 * r['strict_tcp_collision']:.0f} % | {100 * r['strict_arm_collision']:.0f} % | "
               f"{100 * r['strict_goal_missed']:.0f} % | {100 * r['success']:.0f} % | {jump:.3f} | {react:.1f} | "

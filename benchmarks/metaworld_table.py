@@ -120,8 +120,8 @@ def run_one(name: str, method: str, a: argparse.Namespace, mix: float = DEFAULT_
     snaps = sorted((run / "snapshots").iterdir())
     for snap in snaps[-a.eval_last:] if a.eval_last else snaps:
         policy = Policy.from_pretrained(snap)
-        s = summarize(run_episodes("radp-unguided" if method == "radp" else "dp", policy, seeds,
-                                   RunConfig(batch=min(a.episodes, 50), reference=False, arm_check=False),
+        s = summarize(run_episodes("radp-unguided" if method == "radp" else "dp", policy, seeds, "none",
+                                   run=RunConfig(batch=min(a.episodes, 50), reference=False, arm_check=False),
                                    task=f"mw-{name}"))
         evals.append({"step": int(snap.name.split("_")[1]), "success": s["success"], "ci95": s["success_ci95"]})
         print(f"[eval] {name} {method} {snap.name}: {s['success']:.2f}", flush=True)
@@ -189,7 +189,7 @@ def plot_table1(runs: dict, path: Path) -> None:
 
 
 def report(data: Path, plot: Path | None, plot1: Path | None = None) -> None:
-    """Print the markdown tables of docs/results.md from the JSON files in ``data`` (plot Table I to ``plot1``,
+    """Print the markdown tables of docs/notebook.md from the JSON files in ``data`` (plot Table I to ``plot1``,
     Table III to ``plot``)."""
     runs = _load(data)
     if plot1 is not None:
@@ -287,7 +287,7 @@ def main() -> None:
     ap.add_argument("--mix-ratios", nargs="+", type=float, default=None,
                     help="Table III: train RA-DP at each ratio (and each --train-seeds) instead of --methods")
     ap.add_argument("--train-seeds", nargs="+", type=int, default=[DEFAULT_SEED])
-    ap.add_argument("--report", action="store_true", help="print the tables of docs/results.md from --data-out")
+    ap.add_argument("--report", action="store_true", help="print the tables of docs/notebook.md from --data-out")
     ap.add_argument("--plot", type=Path, default=None, help="with --report: the Table III plot")
     ap.add_argument("--plot-table1", type=Path, default=None, help="with --report: the per-task Table I plot")
     a = ap.parse_args()

@@ -1,4 +1,4 @@
-"""Print the markdown tables of docs/results.md.
+"""Print the markdown tables of docs/notebook.md.
 
     python benchmarks/results_table.py runs/eval.json               # a `radp eval` JSON
     python benchmarks/results_table.py docs/img/speed_ablation.json  # a `benchmarks/ablations.py --what speed` JSON

@@ -24,13 +24,13 @@ from __future__ import annotations
 import argparse
 import json
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import torch
 
-from radp_bench import evaluate
-from radp_bench.evaluate import EvalConfig, Method, run_episodes
-from radp_bench.guides import GuideSpec
+from radp_bench.evaluate import Method, RunConfig, run_episodes
+from radp_bench.presets import radp_scene
 from radp_bench.task import get_task
 from radp_core import Policy
 
@@ -63,23 +63,25 @@ def main() -> None:
     torch.set_num_threads(1)
     warnings.simplefilter("ignore")
     seeds = list(range(args.seeds[0], args.seeds[1] + 1))
-    cfg = EvalConfig(methods=(Method.RADP,), eta_radp=0.25, arm_guide=True, arm_weight=3, arm_margin=0.015,
-                     arm_spheres=args.arm_spheres, arm_min_gain=args.arm_min_gain, max_action_change=0.02,
-                     shield=True, shield_gamma=0.15, shield_smoothing=0.92, max_norm=args.max_norm, batch=len(seeds))
-    spec = GuideSpec(**cfg.guide_options())
+    base = radp_scene()  # the headline setting, with this script's arm spheres, min gain and cap
+    avoid = base.guide.avoid
+    avoid = replace(avoid, arm=replace(avoid.arm, spheres=args.arm_spheres, min_gain=args.arm_min_gain),
+                    shield=replace(avoid.shield, min_gain=args.arm_min_gain))
+    setting = replace(base, guide=replace(base.guide, avoid=avoid),
+                      sampler=replace(base.sampler, step=replace(base.sampler.step, max_norm=args.max_norm)))
     log: list[dict] = []
-    build = evaluate.build_guide
+    task = get_task("reach-v3")
+    build = task.guide
 
     def logged_build(*a, **k):
         guide = build(*a, **k)
         guide.term = _Logged(guide.term, log)
         return guide
 
-    evaluate.build_guide = logged_build
+    task.guide = logged_build  # this instance only
     policy = Policy.from_pretrained(args.checkpoint)
-    rs = run_episodes(Method.RADP, policy, seeds, cfg.run_config(obstacle=args.obstacle, guide=spec, eta=0.25,
-                                                                 record=True, reference=False))
-    evaluate.build_guide = build
+    rs = run_episodes(Method.RADP, policy, seeds, args.obstacle, setting,
+                      RunConfig(batch=len(seeds), record=True, reference=False), task)
     lo, hi = (b.numpy() for b in policy.action_bounds())
     env = get_task("reach-v3").make_env(args.obstacle)
     keys = list(log[0]) if log else []

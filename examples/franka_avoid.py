@@ -12,7 +12,7 @@ of the DSL, forward kinematics of every planned configuration included::
 to the first 6 of them; the second charges the configurations the arm will pass on its way, predicted by a model
 of its position servo from the measured positions now and one step ago; moving spheres are handed to the guide
 ``--lead`` steps ahead, the arm's lag behind its command; the settings of ``radp eval --joint-servo add`` in
-docs/results.md).
+docs/notebook.md).
 
 Run: ``python examples/franka_avoid.py [--seed 20007] [--obstacle static] [--out-dir runs/franka_avoid]``.
 Runs the same episode unguided and guided, prints both outcomes, and writes ``franka_avoid.gif`` (the guided

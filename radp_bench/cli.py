@@ -1,13 +1,16 @@
 """The ``radp`` command line: ``radp collect``, ``radp train``, ``radp eval`` (``radp CMD --help`` for options).
 
 Each subcommand's flags are the fields of one dataclass (tyro): ``radp eval`` is
-:class:`radp_bench.evaluate.EvalConfig` itself, so flags and config cannot drift apart; enum options take their
-values (``--guide point+sight``).
+:class:`radp_bench.evaluate.EvalConfig` itself, nested configs as dotted flags (``--radp.guide.avoid.arm.weight 3``;
+an optional component is switched with its subcommand, ``radp.guide.avoid.smooth:smooth-config`` on,
+``...:none`` off), so flags and config cannot drift apart. ``radp eval --preset NAME`` and ``--config FILE``
+(TOML or JSON, the schema of the saved ``"config"``) set the defaults that the other flags then override.
 """
 
 from __future__ import annotations
 
-import json
+import argparse
+import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Literal
@@ -165,25 +168,66 @@ def train_cmd(args: TrainArgs) -> None:
 
 
 def eval_cmd(args: EvalConfig) -> None:
-    from radp_bench.evaluate import run_eval
+    from radp_bench.evaluate import print_summary, run_eval
 
-    summary = run_eval(args)
-    print(json.dumps(summary, indent=2))
+    try:
+        summary = run_eval(args, progress=sys.stderr.isatty() or bool(__import__("os").environ.get("RADP_PROGRESS")))
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+    print_summary(summary, args.out)
+
+
+_EVAL_HELP = """Evaluate methods on a task: strict success, failure splits, smoothness; one JSON with every episode.
+
+Without flags it runs the best tested setting (presets scene-v2: RA-DP and Guided-DP, each with its own guide and
+sampler). --preset NAME (scene-v2, presets-v2, franka) or --config FILE (TOML or JSON: the "config" object of an
+output JSON, or a part of it) set the defaults; every other flag overrides them. --task T alone takes T's preset.
+Ctrl-C writes the finished batches to --out; rerun with --resume to continue."""
+
+
+def _eval_defaults(argv: list[str]) -> tuple[EvalConfig, list[str]]:
+    """``--preset``, ``--config`` and ``--task`` read first: the EvalConfig the other flags override."""
+    from radp_bench.evaluate import load_config, preset, task_default
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset")
+    pre.add_argument("--config")
+    pre.add_argument("--task")
+    known, rest = pre.parse_known_args(argv)
+    if known.preset is not None and known.config is not None:
+        raise ValueError("--preset and --config: give one (a config file may start from a preset's saved config)")
+    if known.preset is not None:
+        base = preset(known.preset)
+    elif known.config is not None:
+        base = load_config(known.config, None if known.task is None else task_default(known.task))
+    else:
+        base = task_default(known.task or "reach-v3")
+    if known.task is not None:
+        rest = ["--task", known.task, *rest]
+    return base, rest
 
 
 def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        args = tyro.extras.subcommand_cli_from_dict(
-            {"collect": CollectArgs, "train": TrainArgs, "eval": EvalConfig}, args=argv,
-            description="radp: RA-DP on MetaWorld tasks with unseen obstacles",
-            config=(tyro.conf.EnumChoicesFromValues,),
-        )
+        if argv[:1] == ["eval"]:
+            base, rest = _eval_defaults(argv[1:])
+            args = tyro.cli(EvalConfig, args=rest, default=base, prog="radp eval", description=_EVAL_HELP,
+                            config=(tyro.conf.EnumChoicesFromValues, tyro.conf.CascadeSubcommandArgs))
+        else:
+            args = tyro.extras.subcommand_cli_from_dict(
+                {"collect": CollectArgs, "train": TrainArgs, "eval": EvalConfig}, args=argv,
+                description="radp: RA-DP on MetaWorld tasks with unseen obstacles (radp eval --help: its own options)",
+                config=(tyro.conf.EnumChoicesFromValues,),
+            )
     except ValueError as e:  # a config's validation (__post_init__): say which option, exit 2 like argparse
-        raise SystemExit(f"radp: error: {e}") from None
+        print(f"radp: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     try:
         {CollectArgs: collect_cmd, TrainArgs: train_cmd, EvalConfig: eval_cmd}[type(args)](args)
     except ValueError as e:  # bad input found while working (a corrupt dataset or checkpoint): a message, no trace
-        raise SystemExit(f"radp: error: {e}") from None
+        print(f"radp: error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":

@@ -200,6 +200,69 @@ def _error(e: Exception) -> str:
     return f"error: {type(e).__name__}: {e}"
 
 
+class _Meter:
+    """One episode's running measurements: the result it fills and what the end-of-episode metrics need."""
+
+    def __init__(self, result: EpisodeResult, ee: np.ndarray):
+        self.r = result
+        self.path = [ee.copy()]  # executed tcp positions
+        self.last: np.ndarray | None = None  # the previous command
+        self.commands: list[np.ndarray] = []
+        self.clearances: list[float] = []
+        self.away: list[tuple[float, float]] = []  # (tcp, command) surface distance per step
+
+    def step(self, ee: np.ndarray, a: np.ndarray, info: dict, scene: SphereScene, new_plan: bool) -> None:
+        """Count one executed step: tcp ``ee`` (3,) m after it, command ``a`` (D,), the env's ``info``."""
+        r = self.r
+        r.path_length += float(np.linalg.norm(ee - self.path[-1]))
+        self.path.append(ee.copy())
+        if self.last is not None:
+            change = float(np.linalg.norm(a - self.last))
+            r.max_target_change = change if math.isnan(r.max_target_change) else max(r.max_target_change, change)
+            if new_plan:
+                r.max_boundary_jump = change if math.isnan(r.max_boundary_jump) else max(r.max_boundary_jump, change)
+        self.last = a
+        self.commands.append(a)
+        self.clearances.append(float(info["clearance"]))
+        r.collision_steps += int(info["collision"])
+        r.limit_violation_steps += int(info.get("limit_violation", False))
+        r.min_clearance = min(r.min_clearance, info["clearance"])
+        if len(scene) and a.shape == (3,):
+            self.away.append((float((np.linalg.norm(scene.centers - ee, axis=1) - scene.radii).min()),
+                              float((np.linalg.norm(scene.centers - a, axis=1) - scene.radii).min())))
+
+    def arm(self, c) -> None:
+        """Count the whole-arm check of this step (a :class:`~radp_guide.collision.Clearance`)."""
+        r = self.r
+        if c is not None and not c.error:
+            if c.collision and not r.arm_collision_steps:
+                r.arm_collision_part = c.part or str(c.pair[0])
+            r.arm_collision_steps += int(c.collision)
+            r.min_arm_clearance = min(r.min_arm_clearance, c.distance)
+
+    def finish(self, dt: float, reaction_margin: float, reaction_tolerance: float, delays, ticks) -> EpisodeResult:
+        """The end-of-episode metrics and the success verdicts."""
+        r = self.r
+        r.jerk_mean, r.jerk_p95 = jerk_stats(np.asarray(self.path), dt)
+        r.reaction_steps = reaction_steps(self.commands, self.clearances, reaction_margin, reaction_tolerance)
+        r.evade_steps = evade_steps(self.away, reaction_margin)
+        if delays:
+            r.delay_steps_mean = float(np.mean(delays))
+        if r.failure:
+            r.strict_failure = r.failure
+            return r
+        r.success = r.goal_reached and r.collision_steps == 0
+        r.failure = "" if r.success else ("collision" if r.collision_steps else "goal missed")
+        r.strict_success = r.success and r.arm_collision_steps == 0 and r.limit_violation_steps == 0
+        r.strict_failure = ("" if r.strict_success else "tcp collision" if r.collision_steps else
+                            "arm collision" if r.arm_collision_steps else
+                            "joint limit" if r.limit_violation_steps else "goal missed")
+        r.tick_ms = float(np.median(ticks)) if ticks else 0.0
+        r.tick_ms_mean = float(np.mean(ticks)) if ticks else 0.0  # includes DP's replans
+        r.tick_ms_p95 = float(np.percentile(ticks, 95)) if ticks else 0.0
+        return r
+
+
 def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controller: Controller, *,
             guide: SceneBinding | Callable[[Sequence[TaskEnv], np.ndarray], SceneBinding] | None = None,
             method: str = "", obstacle: str = "", arm_check: bool = True, record: bool = False,
@@ -225,11 +288,7 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
     res = [EpisodeResult(method, obstacle, int(s)) for s in seeds]
     obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds, strict=True)])
     active = np.ones(B, dtype=bool)
-    ee_path = [[p.copy()] for p in task.part(obs, "ee")]  # executed tcp positions per environment
-    last_action: list[np.ndarray | None] = [None] * B
-    commands: list[list[np.ndarray]] = [[] for _ in range(B)]
-    clearances: list[list[float]] = [[] for _ in range(B)]
-    away: list[list[tuple[float, float]]] = [[] for _ in range(B)]  # (tcp, command) surface distance per step
+    meters = [_Meter(r, p) for r, p in zip(res, task.part(obs, "ee"), strict=True)]
     ticks: list[float] = []
     try:
         if guide is not None and not hasattr(guide, "update"):
@@ -275,37 +334,17 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
                     active[i] = False
                     del stepped[i]  # obs[i] keeps its last accepted row
         for i, (o, _, term, trunc, info) in stepped.items():
-            r, env = res[i], envs[i]
+            r, env, meter = res[i], envs[i], meters[i]
             obs[i] = o
             ee = task.part(o, "ee")
-            r.path_length += float(np.linalg.norm(ee - ee_path[i][-1]))
-            ee_path[i].append(ee.copy())
             a = np.asarray(actions[i], dtype=np.float64)
-            if last_action[i] is not None:
-                change = float(np.linalg.norm(a - last_action[i]))
-                r.max_target_change = change if math.isnan(r.max_target_change) else max(r.max_target_change, change)
-                if new_plan is not None and len(new_plan) == B and new_plan[i]:
-                    r.max_boundary_jump = change if math.isnan(r.max_boundary_jump) else max(r.max_boundary_jump,
-                                                                                             change)
-            last_action[i] = a
-            commands[i].append(a)
-            clearances[i].append(float(info["clearance"]))
-            r.collision_steps += int(info["collision"])
-            r.limit_violation_steps += int(info.get("limit_violation", False))
-            r.min_clearance = min(r.min_clearance, info["clearance"])
             scene = env.scene()
-            if len(scene) and a.shape == (3,):
-                away[i].append((float((np.linalg.norm(scene.centers - ee, axis=1) - scene.radii).min()),
-                                float((np.linalg.norm(scene.centers - a, axis=1) - scene.radii).min())))
+            meter.step(ee, a, info, scene, new_plan is not None and len(new_plan) == B and bool(new_plan[i]))
             if record:
                 r.trajectory.append([*ee.tolist(), *scene.centers.reshape(-1).tolist()])
-            if arm_check and len(scene):
-                c = _arm_clearance(env, scene)
-                if c is not None and not c.error:
-                    if c.collision and not r.arm_collision_steps:
-                        r.arm_collision_part = c.part or str(c.pair[0])
-                    r.arm_collision_steps += int(c.collision)
-                    r.min_arm_clearance = min(r.min_arm_clearance, c.distance)
+            if arm_check and len(scene):  # the env's own check of this step (info), else one now
+                c = getattr(env, "last_arm_clearance", None) if "arm_collision" in info else None
+                meter.arm(_arm_clearance(env, scene) if c is None else c)
             if on_step is not None:
                 on_step(i, env, o, info)
             if term or trunc:
@@ -314,22 +353,5 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
         if not active.any():
             break
     delays = getattr(controller, "delays", None)
-    for i, (r, path, env) in enumerate(zip(res, ee_path, envs, strict=True)):
-        r.jerk_mean, r.jerk_p95 = jerk_stats(np.asarray(path), env.dt)
-        r.reaction_steps = reaction_steps(commands[i], clearances[i], reaction_margin, reaction_tolerance)
-        r.evade_steps = evade_steps(away[i], reaction_margin)
-        if delays:
-            r.delay_steps_mean = float(np.mean(delays))
-        if r.failure:
-            r.strict_failure = r.failure
-            continue
-        r.success = r.goal_reached and r.collision_steps == 0
-        r.failure = "" if r.success else ("collision" if r.collision_steps else "goal missed")
-        r.strict_success = r.success and r.arm_collision_steps == 0 and r.limit_violation_steps == 0
-        r.strict_failure = ("" if r.strict_success else "tcp collision" if r.collision_steps else
-                            "arm collision" if r.arm_collision_steps else
-                            "joint limit" if r.limit_violation_steps else "goal missed")
-        r.tick_ms = float(np.median(ticks)) if ticks else 0.0
-        r.tick_ms_mean = float(np.mean(ticks)) if ticks else 0.0  # includes DP's replans
-        r.tick_ms_p95 = float(np.percentile(ticks, 95)) if ticks else 0.0
-    return res
+    return [m.finish(env.dt, reaction_margin, reaction_tolerance, delays, ticks)
+            for m, env in zip(meters, envs, strict=True)]

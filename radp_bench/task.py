@@ -16,52 +16,10 @@ from typing import ClassVar, Protocol
 import gymnasium as gym
 import numpy as np
 
+from radp_guide.scene import ArmLinearization, SphereScene  # the plain-array scene types, re-exported here
+
 __all__ = ["SphereScene", "ArmGeometry", "ArmLinearization", "TaskEnv", "Task", "register_task", "get_task",
            "task_names", "TASKS"]
-
-
-@dataclass(frozen=True)
-class SphereScene:
-    """The obstacles of one environment now: M spheres (M may be 0).
-
-    Attributes:
-        centers: (M, 3) metres; radii: (M,) metres; velocities: (M, 3) m/s.
-    """
-
-    centers: np.ndarray
-    radii: np.ndarray
-    velocities: np.ndarray
-
-    def __post_init__(self) -> None:
-        c, r, v = (np.asarray(a, dtype=np.float64) for a in (self.centers, self.radii, self.velocities))
-        if c.ndim != 2 or c.shape[1] != 3 or r.shape != (c.shape[0],) or v.shape != c.shape:
-            raise ValueError(f"a scene needs centers (M, 3) m, radii (M,) m, velocities (M, 3) m/s; got "
-                             f"{c.shape}, {r.shape}, {v.shape}")
-        object.__setattr__(self, "centers", c)
-        object.__setattr__(self, "radii", r)
-        object.__setattr__(self, "velocities", v)
-
-    @classmethod
-    def empty(cls) -> SphereScene:
-        return cls(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
-
-    def __len__(self) -> int:
-        return self.radii.shape[0]
-
-
-@dataclass(frozen=True)
-class ArmLinearization:
-    """The arm as K spheres, linearised about its configuration now (what ``LinearizedArm`` needs).
-
-    Attributes:
-        centers: (K, 3) m now; radii: (K,) m; gains: (K, 3, 3), sphere displacement per tcp displacement;
-        tcp: (3,) m now.
-    """
-
-    centers: np.ndarray
-    radii: np.ndarray
-    gains: np.ndarray
-    tcp: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -125,11 +83,21 @@ class Task(ABC):
         """obs (B, Do) -> expert actions (B, D), environment units."""
 
     def guide(self, spec, envs, level_weight):
-        """The guide a guided method uses on ``envs`` (built after their reset): an object with ``term`` (the DSL
-        expression) and ``update(scenes, obs)``. ``None`` (the default): the Cartesian
-        :class:`~radp_bench.guides.SceneGuide` of ``spec`` on the end-effector targets. Joint-space tasks return
-        their own (e.g. :class:`~radp_bench.guides.JointSceneGuide`)."""
-        return None
+        """The guide a guided method uses on ``envs`` (just reset): an object with ``term`` (the DSL expression),
+        ``shield`` (a safety filter of the executed command, or None) and ``update(scenes, obs)``, called before
+        every tick. ``spec``: a :class:`~radp_bench.guides.GuideSpec`; ``level_weight``: the policy's
+        ``levels (B, H) -> (B, H)`` signal rate.
+
+        The default is the Cartesian :class:`~radp_bench.guides.SceneGuide` of ``spec.avoid`` on end-effector
+        targets (observation parts ``"ee"``, ``"goal"``; the envs' ``arm_linearization(spheres=)`` for the arm
+        term). Joint-space tasks override it (e.g. :class:`~radp_bench.guides.JointSceneGuide`)."""
+        from radp_bench.guides import SceneGuide
+
+        arm = None if spec.avoid is None else spec.avoid.arm
+        kw = {} if arm is None or arm.spheres == "enclosing" else {"spheres": arm.spheres}
+        arms = None if arm is None else (lambda: [env.arm_linearization(**kw) for env in envs])
+        return SceneGuide(spec, self, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
+                          level_weight=level_weight, arms=arms)
 
     def part(self, obs: np.ndarray, name: str) -> np.ndarray:
         """The named part of observations (..., Do) -> (..., k)."""

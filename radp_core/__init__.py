@@ -5,7 +5,13 @@ from radp_core.network import ConditionalUnet1D, UNetConfig
 from radp_core.normalizer import MinMaxNormalizer
 from radp_core.policy import Policy, PolicyConfig
 from radp_core.queue import QueueSampler
-from radp_core.samplers import SAMPLERS, SamplerName, make_sampler
+from radp_core.samplers import (
+    SAMPLERS,
+    CandidatesConfig,
+    SamplerConfig,
+    SamplerName,
+    make_sampler,
+)
 from radp_core.sampling import Sampler, SamplerBase, SamplerStats
 from radp_core.schedule import NoiseSchedule, ScheduleConfig
 from radp_core.training import SequenceDataset, TrainConfig, train
@@ -13,5 +19,6 @@ from radp_core.training import SequenceDataset, TrainConfig, train
 __all__ = [
     "ConditionalUnet1D", "DiffusionPolicySampler", "MinMaxNormalizer", "NoiseSchedule", "Policy",
     "PolicyConfig", "QueueSampler", "SAMPLERS", "ScheduleConfig", "SequenceDataset", "TrainConfig",
-    "UNetConfig", "make_sampler", "train", "Sampler", "SamplerBase", "SamplerName", "SamplerStats",
+    "UNetConfig", "make_sampler", "SamplerConfig", "CandidatesConfig", "train", "Sampler", "SamplerBase",
+    "SamplerName", "SamplerStats",
 ]

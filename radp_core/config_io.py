@@ -1,4 +1,4 @@
-"""One strict schema for every config file radp reads: a flat config dataclass <-> a JSON object.
+"""One strict schema for every config file radp reads: a config dataclass <-> a JSON object.
 
 :func:`from_json_object` builds a config dataclass from a parsed JSON object and accepts only an exact match:
 
@@ -8,7 +8,13 @@
 - each value of the field's annotated type, with JSON's types taken literally: ``bool`` only from ``true`` /
   ``false`` (the string ``"false"`` is an error, not truthy), ``int`` only from integers (not ``true``, not
   ``3.0``), ``float`` from finite integers or floats, ``str`` from strings, ``tuple[T, ...]`` from arrays of ``T``;
+- nested config dataclasses from objects (``null`` for an optional one: that component is off), enums and
+  ``Literal`` fields from their values, paths from strings;
 - then the dataclass's own ``__post_init__`` validation.
+
+With ``base`` (an instance of the config), a missing key keeps ``base``'s value instead (a partial config file
+over a preset); nested objects merge the same way, over ``base``'s nested config or, where that is None, over the
+nested class's defaults.
 
 Every failure is a ``ValueError`` that names the file, the section and the key. :func:`to_json_object` is the
 inverse (tuples become arrays).
@@ -17,6 +23,7 @@ inverse (tuples become arrays).
 from __future__ import annotations
 
 import dataclasses
+import enum
 import json
 import math
 import types
@@ -33,8 +40,24 @@ def _type_name(tp) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
 
-def _check_value(value: Any, tp, where: str) -> Any:
+def _check_value(value: Any, tp, where: str, base: Any = None) -> Any:
     origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return from_json_object(tp, value, where, base=base if isinstance(base, tp) else None, _nested=True)
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        try:
+            return tp(value)
+        except ValueError:
+            raise ValueError(f"{where} must be one of {[e.value for e in tp]}, got {value!r}") from None
+    if origin is typing.Literal:
+        if value not in typing.get_args(tp) or isinstance(value, bool) != any(isinstance(a, bool)
+                                                                            for a in typing.get_args(tp)):
+            raise ValueError(f"{where} must be one of {list(typing.get_args(tp))}, got {value!r}")
+        return value
+    if tp is Path:
+        if not isinstance(value, str):
+            raise ValueError(f"{where} must be a path string, got {value!r} ({type(value).__name__})")
+        return Path(value)
     if tp is bool:
         if not isinstance(value, bool):
             raise ValueError(f"{where} must be true or false, got {value!r} ({type(value).__name__})")
@@ -70,22 +93,27 @@ def _check_value(value: Any, tp, where: str) -> Any:
                     return None
                 continue
             try:
-                return _check_value(value, a, where)
+                return _check_value(value, a, where, base)
             except ValueError as e:
                 errors.append(str(e))
+        if len(errors) == 1:
+            raise ValueError(errors[0])
         raise ValueError(f"{where} must be of type {_type_name(tp)}, got {value!r}")
     raise TypeError(f"config_io cannot read fields of type {_type_name(tp)} ({where})")  # a radp bug, not input
 
 
-def from_json_object(cls: type[C], data: Any, source: str, section: str | None = None) -> C:
+def from_json_object(cls: type[C], data: Any, source: str, section: str | None = None, base: C | None = None,
+                     _nested: bool = False) -> C:
     """Build the config dataclass ``cls`` from the JSON value ``data`` (see the module docstring).
 
     Args:
-        cls: a flat dataclass whose fields are bool, int, float, str, tuples of those, or optional ones.
+        cls: a dataclass whose fields are bool, int, float, str, paths, enums, literals, tuples of those, nested
+            config dataclasses, or optional ones.
         data: the parsed JSON value (must be an object).
         source: the file it came from (for the messages); section: its key in that file, if nested.
+        base: None (every key required) or an instance whose values the missing keys keep.
     """
-    where = f"{source}: {section!r}" if section else source
+    where = source if _nested else (f"{source}: {section!r}" if section else source)
     if not isinstance(data, dict):
         raise ValueError(f"{where} must be a JSON object, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
@@ -93,10 +121,16 @@ def from_json_object(cls: type[C], data: Any, source: str, section: str | None =
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ValueError(f"{where} has unknown key(s) {unknown}; {cls.__name__} has {fields}")
+    if base is None and _nested:
+        try:  # a nested config switched on by the file: its missing keys take the class defaults
+            base = cls()
+        except TypeError:
+            base = None
     missing = [k for k in fields if k not in data]
-    if missing:
+    if missing and base is None:
         raise ValueError(f"{where} is missing key(s) {missing} (no default is assumed for a saved config)")
-    kwargs = {k: _check_value(data[k], hints[k], f"{where} key {k!r}") for k in fields}
+    kwargs = {k: (_check_value(data[k], hints[k], f"{where}.{k}" if _nested else f"{where} key {k!r}",
+                               getattr(base, k, None)) if k in data else getattr(base, k)) for k in fields}
     try:
         return cls(**kwargs)
     except (ValueError, TypeError) as e:
@@ -104,8 +138,17 @@ def from_json_object(cls: type[C], data: Any, source: str, section: str | None =
 
 
 def to_json_object(config) -> dict:
-    """A config dataclass as a JSON-ready dict (tuples as lists)."""
-    return json.loads(json.dumps(dataclasses.asdict(config)))
+    """A config dataclass as a JSON-ready dict (tuples as lists, enums as their values, paths as strings; nested
+    configs as objects, None as null)."""
+
+    def plain(v):
+        if isinstance(v, enum.Enum):
+            return v.value
+        if isinstance(v, Path):
+            return str(v)
+        raise TypeError(f"cannot write {type(v).__name__} to a config")
+
+    return json.loads(json.dumps(dataclasses.asdict(config), default=plain))
 
 
 def read_json_object(path: str | Path) -> dict:

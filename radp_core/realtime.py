@@ -24,6 +24,12 @@ The methods (:class:`Chunker` ``mode``):
 When no committed action exists for a tick (a call overran, or d >= H for a chunked method) the schedule holds
 the last executed action (for position targets: stand still). Every executed action is finite and inside the
 action bounds: a plan with a non-finite entry is rejected for that environment (counted) and the old plan kept.
+
+A **guard** (e.g. a safety filter) belongs in the control loop, not in the policy call: both controllers take
+``guard(action (B, D), obs (B, Do)) -> action (B, D)`` and apply it at every control tick to the action about to
+execute, with that tick's measurement, whatever the policy's latency (:func:`guarded`: a guard that raises or
+returns a non-finite or out-of-bounds action is bypassed for that tick and counted). A guard with a ``reset()``
+is reset with each episode.
 """
 
 from __future__ import annotations
@@ -44,7 +50,32 @@ import torch
 from radp_guide.targets import MatchPrefix, prefix_weights
 
 __all__ = ["Plan", "ActionSchedule", "Chunker", "ChunkMode", "CHUNK_MODES", "LatencyController", "delay_steps",
-           "AsyncControlLoop", "LoopStats", "OverrunPolicy"]
+           "AsyncControlLoop", "LoopStats", "OverrunPolicy", "Guard", "guarded"]
+
+#: a per-tick guard of the executed action: ``guard(action (B, D), obs (B, Do)) -> (B, D)``, environment units
+Guard = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def guarded(guard: Guard | None, action: np.ndarray, obs: np.ndarray, low: np.ndarray,
+            high: np.ndarray) -> tuple[np.ndarray, bool]:
+    """``(guard(action, obs), True)``, or ``(action, False)`` when there is no guard or it raised or returned
+    anything but a finite (B, D) action inside ``[low, high]`` (the unguarded action is then executed: it is
+    itself finite and inside the bounds)."""
+    if guard is None:
+        return action, True
+    try:
+        out = np.asarray(guard(action, obs), dtype=np.float64)
+    except Exception:  # noqa: BLE001 - a failing guard must not stop the robot mid-episode; counted by the caller
+        return action, False
+    if out.shape != action.shape or not (np.isfinite(out).all() and (out >= low).all() and (out <= high).all()):
+        return action, False
+    return out, True
+
+
+def _reset_guard(guard) -> None:
+    reset = getattr(guard, "reset", None)
+    if callable(reset):
+        reset()
 
 ChunkMode = Literal["queue", "chunk", "rtc"]
 CHUNK_MODES = ("queue", "chunk", "rtc")
@@ -270,19 +301,26 @@ class LatencyController:
         latency: ``int`` d >= 0 (fixed) or ``"measured"`` (each call's own d; the queue's stride, the queue's
             offset and the chunk interval use the delay of one timed call made at ``reset``, before the episode).
         clock: seconds, monotonic (default ``time.perf_counter``; a fake one in tests).
+        guard: a :data:`Guard` applied at every tick to the action about to execute, with the tick's observation
+            (e.g. the safety filter; module docstring).
 
     Attributes:
         delays: d of every call (the first plan's excluded); new_plan: (B,) bool, whether the action returned by
             the latest ``step`` is the first one executed from a newly committed plan; schedule: the
-            :class:`ActionSchedule`.
+            :class:`ActionSchedule`; guard_failures: ticks whose guard was bypassed (it raised or returned a bad
+            action).
     """
 
     def __init__(self, chunker: Chunker, low, high, period: float, latency: int | str = 0,
-                 clock: Callable[[], float] = time.perf_counter):
+                 clock: Callable[[], float] = time.perf_counter, guard: Guard | None = None):
         if latency != "measured" and (isinstance(latency, bool) or not isinstance(latency, int) or latency < 0):
             raise ValueError(f"latency must be an int >= 0 (control steps) or 'measured', got {latency!r}")
         delay_steps(0.0, period)  # validates the period
+        if guard is not None and not callable(guard):
+            raise ValueError(f"guard must be None or a callable (action (B, D), obs (B, Do)) -> (B, D), got {guard!r}")
         self.chunker, self.period, self.latency, self.clock = chunker, float(period), latency, clock
+        self.guard = guard
+        self.guard_failures = 0
         self.schedule = ActionSchedule(low, high)
         self.delays: list[int] = []
         self.new_plan = np.zeros(0, dtype=bool)
@@ -299,6 +337,7 @@ class LatencyController:
             d0 = delay_steps(max(self.clock() - t0, 0.0), self.period)
             first = self.chunker.reset(obs, d0)
         self.schedule.reset(first, first.actions[:, 0])
+        _reset_guard(self.guard)
         self.tick = 0
         self.next_call = self.chunker.first_call()
         self.pending: tuple[int, Plan] | None = None
@@ -330,7 +369,10 @@ class LatencyController:
                 fresh = True
             else:
                 self.pending = (t + d, plan)
-        a = self.schedule.action(t)
+        a, ok = guarded(self.guard, self.schedule.action(t), np.asarray(obs, dtype=np.float64), self.schedule.low,
+                        self.schedule.high)
+        self.guard_failures += int(not ok)
+        self.schedule.last = a.copy()  # a hold repeats what was executed
         self.new_plan = np.full(len(a), fresh)
         self._fresh = False
         self.tick += 1
@@ -345,7 +387,8 @@ class LoopStats:
         ticks: control ticks run; overruns: ticks whose work (read, command, send) ended after the tick's deadline;
         late_plans: calls that returned after the tick their plan was due; holds: ticks with no committed action
         (the last action held); invalid: commands that were not finite or outside the bounds (always 0: checked
-        before sending); calls: policy calls; jitter_s: per tick, actual start minus scheduled start (s).
+        before sending); calls: policy calls; jitter_s: per tick, actual start minus scheduled start (s);
+        guard_failures: ticks whose guard was bypassed; guard_s: per tick, seconds the guard took.
     """
 
     ticks: int = 0
@@ -356,6 +399,8 @@ class LoopStats:
     calls: int = 0
     jitter_s: list[float] = field(default_factory=list)
     call_s: list[float] = field(default_factory=list)
+    guard_failures: int = 0
+    guard_s: list[float] = field(default_factory=list)
 
     def summary(self) -> dict:
         j = np.abs(np.asarray(self.jitter_s)) * 1e3 if self.jitter_s else np.zeros(1)
@@ -364,7 +409,9 @@ class LoopStats:
                 "invalid_commands": self.invalid, "calls": self.calls,
                 "jitter_ms_p50": float(np.percentile(j, 50)), "jitter_ms_p99": float(np.percentile(j, 99)),
                 "jitter_ms_max": float(j.max()), "call_ms_p50": float(np.percentile(c, 50)),
-                "call_ms_p99": float(np.percentile(c, 99))}
+                "call_ms_p99": float(np.percentile(c, 99)), "guard_failures": self.guard_failures,
+                **({"guard_ms_p50": float(np.percentile(g, 50)), "guard_ms_p99": float(np.percentile(g, 99))}
+                   if len(g := np.asarray(self.guard_s) * 1e3) else {})}
 
 
 class AsyncControlLoop:
@@ -390,18 +437,23 @@ class AsyncControlLoop:
         chunker: the method (:class:`Chunker`); get_obs: ``() -> obs`` (Do,) or (B, Do), environment units;
         send: ``(action (D,) or (B, D)) -> None`` (called on the control thread); low, high: (D,) action bounds;
         period: s; delay: int >= 0, expected periods per call; overrun: ``"continue"`` or ``"hold"``; clock,
-        sleep: ``time.perf_counter`` / ``time.sleep`` unless given.
+        sleep: ``time.perf_counter`` / ``time.sleep`` unless given; guard: a :data:`Guard` run on the control
+        thread at every tick, on that tick's measurement, before the action is checked and sent (its own state:
+        never one the policy thread writes).
     """
 
     def __init__(self, chunker: Chunker, get_obs: Callable[[], np.ndarray], send: Callable[[np.ndarray], None],
                  low, high, period: float, delay: int = 1, overrun: OverrunPolicy = "continue",
-                 clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep):
+                 clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep,
+                 guard: Guard | None = None):
         delay_steps(0.0, period)
         if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
             raise ValueError(f"delay must be an int >= 0 (control periods per call), got {delay!r}")
         if overrun not in ("continue", "hold"):
             raise ValueError(f"overrun must be 'continue' or 'hold', got {overrun!r}")
-        self.chunker, self.get_obs, self.send = chunker, get_obs, send
+        if guard is not None and not callable(guard):
+            raise ValueError(f"guard must be None or a callable (action (B, D), obs (B, Do)) -> (B, D), got {guard!r}")
+        self.chunker, self.get_obs, self.send, self.guard = chunker, get_obs, send, guard
         self.schedule = ActionSchedule(low, high)
         self.period, self.delay, self.overrun, self.clock, self.sleep = float(period), delay, overrun, clock, sleep
         self.stats = LoopStats()
@@ -424,6 +476,7 @@ class AsyncControlLoop:
         obs, single = self._read()
         first = self.chunker.reset(obs, self.delay)
         self.schedule.reset(first, first.actions[:, 0])
+        _reset_guard(self.guard)
         requests: queue.Queue = queue.Queue()
         errors: list[BaseException] = []
         control = threading.Thread(target=self._control, args=(ticks, single, requests, errors), daemon=True,
@@ -504,6 +557,12 @@ class AsyncControlLoop:
                 else:
                     a = self.schedule.action(t)
                 st.holds += int(self.schedule.holds.sum()) - before
+                if self.guard is not None:
+                    g0 = self.clock()
+                    a, ok = guarded(self.guard, a, obs, self.schedule.low, self.schedule.high)
+                    st.guard_s.append(self.clock() - g0)
+                    st.guard_failures += int(not ok)
+                    self.schedule.last = a.copy()
                 if not (np.isfinite(a).all() and (a >= self.schedule.low).all() and (a <= self.schedule.high).all()):
                     st.invalid += 1  # never expected (the schedule clamps and rejects): send the last safe action
                     a = self.schedule.last.copy()

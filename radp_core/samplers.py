@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass, field
 from enum import StrEnum
 
 from radp_core.baselines import DiffusionPolicySampler
-from radp_core.guidance import GradientMode, Guide
+from radp_core.guidance import GradientMode, Guide, check_gradient_mode
 from radp_core.history import ObservationLimits
 from radp_core.policy import Policy
-from radp_core.queue import QueueSampler
+from radp_core.queue import QueueSampler, check_candidates
 from radp_core.sampling import SamplerBase
 from radp_guide.step import GuidanceStepConfig
 
-__all__ = ["SamplerName", "SAMPLERS", "make_sampler"]
+__all__ = ["SamplerName", "SAMPLERS", "SamplerConfig", "CandidatesConfig", "make_sampler"]
 
 
 class SamplerName(StrEnum):
@@ -26,33 +28,102 @@ class SamplerName(StrEnum):
 SAMPLERS = tuple(s.value for s in SamplerName)
 
 
+@dataclass(frozen=True)
+class CandidatesConfig:
+    """Several RA-DP queues per environment, executing the one the guide charges least (:class:`QueueSampler`).
+
+    Attributes:
+        n: queues per environment (>= 2).
+        switch_margin: in [0, 1): keep executing a queue until another's cost is below ``(1 - m)`` times its own.
+        resample: None, or a cost ratio >= 1: a queue charged this many times the executed one's cost is replaced by
+            a renoised copy of the executed plan.
+    """
+
+    n: int = 4
+    switch_margin: float = 0.0
+    resample: float | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 2:
+            raise ValueError(f"CandidatesConfig.n must be an int >= 2 (queues per environment; None: one), "
+                             f"got {self.n!r}")
+        try:
+            check_candidates(self.n, self.switch_margin, self.resample)
+        except ValueError as e:
+            raise ValueError(f"CandidatesConfig: {e}") from None
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """How a sampler acts, whichever sampler it is: :func:`make_sampler` takes it whole.
+
+    Attributes:
+        step: the guidance step (:class:`~radp_guide.step.GuidanceStepConfig`: ``eta``, ``max_norm``, ``iters``).
+        gradient: the guidance gradient through the network (``"network"``, the paper) or w.r.t. the predicted
+            clean actions (``"x0"``).
+        max_action_change: slew-rate limit of the executed action, action units (m for tcp targets) per tick
+            (None: off).
+        max_action_accel: its second-order limit, action units per tick^2 (None: off).
+        candidates: several RA-DP queues per environment (None: one, the paper's sampler; RA-DP only).
+        compile: run the RA-DP tick through compiled graphs (:class:`QueueSampler`'s ``compile``; RA-DP only).
+        seed: the noise generator's seed.
+    """
+
+    step: GuidanceStepConfig = field(default_factory=GuidanceStepConfig)
+    gradient: GradientMode = "network"
+    max_action_change: float | None = None
+    max_action_accel: float | None = None
+    candidates: CandidatesConfig | None = None
+    compile: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.step, GuidanceStepConfig):
+            raise ValueError(f"SamplerConfig.step must be a GuidanceStepConfig, got {self.step!r}")
+        check_gradient_mode(self.gradient)
+        for name, units in (("max_action_change", "action units per tick"),
+                            ("max_action_accel", "action units per tick^2")):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
+                                  or v <= 0):
+                raise ValueError(f"SamplerConfig.{name} must be None (off) or a finite number > 0 ({units}), "
+                                 f"got {v!r}")
+        if self.candidates is not None and not isinstance(self.candidates, CandidatesConfig):
+            raise ValueError(f"SamplerConfig.candidates must be a CandidatesConfig or None, got {self.candidates!r}")
+        if not isinstance(self.compile, bool):
+            raise ValueError(f"SamplerConfig.compile must be True or False, got {self.compile!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"SamplerConfig.seed must be an int, got {self.seed!r}")
+
+
 def make_sampler(name: SamplerName | str, policy: Policy, guide: Guide | None = None,
-                 step: GuidanceStepConfig | None = None, action_horizon: int = 8, seed: int = 0,
-                 gradient: GradientMode = "network", obs_limits: ObservationLimits | None = None,
-                 max_action_change: float | None = None, candidates: int = 1, switch_margin: float = 0.0,
-                 resample: float | None = None, max_action_accel: float | None = None,
-                 action_filter=None) -> SamplerBase:
+                 config: SamplerConfig | None = None, *, action_filter=None,
+                 obs_limits: ObservationLimits | None = None, action_horizon: int = 8) -> SamplerBase:
     """Build a sampler by name: ``"radp"`` (queue, guided when ``guide`` is given), ``"dp"`` (unguided
-    baseline, ``guide`` ignored) or ``"guided-dp"`` (DP with guidance at every DDIM step). ``candidates``: queues
-    per environment of the RA-DP sampler (:class:`QueueSampler`, with its ``switch_margin`` and ``resample``); the
-    DP samplers take 1 only. ``action_filter``: applied to every executed action (all three samplers)."""
+    baseline, ``guide`` ignored) or ``"guided-dp"`` (DP with guidance at every DDIM step), acting as ``config``
+    says (a :class:`SamplerConfig`; None: the defaults). ``config.candidates`` and ``config.compile`` are options of
+    the RA-DP sampler only. ``action_filter``: applied to every executed action (all three samplers);
+    ``action_horizon``: actions per DP plan."""
     try:
         name = SamplerName(name)
     except ValueError:
         raise ValueError(f"unknown sampler {name!r}; choose one of {SAMPLERS}") from None
-    if (candidates != 1 or switch_margin or resample is not None) and name is not SamplerName.RADP:
-        raise ValueError(f"candidates > 1 is an option of the RA-DP queue sampler, not of {name.value!r}")
+    c = SamplerConfig() if config is None else config
+    if not isinstance(c, SamplerConfig):
+        raise ValueError(f"config must be a SamplerConfig, got {type(c).__name__}")
+    if name is not SamplerName.RADP and (c.candidates is not None or c.compile):
+        raise ValueError(f"SamplerConfig.candidates and compile are options of the RA-DP queue sampler, not of "
+                         f"{name.value!r}")
+    common = dict(seed=c.seed, obs_limits=obs_limits, max_action_change=c.max_action_change,
+                  max_action_accel=c.max_action_accel, action_filter=action_filter)
     if name is SamplerName.RADP:
-        return QueueSampler(policy, guide=guide, step=step, seed=seed, gradient=gradient, obs_limits=obs_limits,
-                            max_action_change=max_action_change, max_action_accel=max_action_accel,
-                            action_filter=action_filter, candidates=candidates,
-                            switch_margin=switch_margin, resample=resample)
+        k = c.candidates
+        n, margin, resample = (1, 0.0, None) if k is None else (k.n, k.switch_margin, k.resample)
+        return QueueSampler(policy, guide=guide, step=c.step, gradient=c.gradient, candidates=n, switch_margin=margin,
+                            resample=resample, compile=c.compile, **common)
     if name is SamplerName.DP:
-        return DiffusionPolicySampler(policy, guide=None, action_horizon=action_horizon, seed=seed,
-                                      obs_limits=obs_limits, max_action_change=max_action_change,
-                                      max_action_accel=max_action_accel, action_filter=action_filter)
+        return DiffusionPolicySampler(policy, guide=None, action_horizon=action_horizon, **common)
     if guide is None:
         raise ValueError("sampler 'guided-dp' needs a guide")
-    return DiffusionPolicySampler(policy, guide=guide, step=step, action_horizon=action_horizon, seed=seed,
-                                  gradient=gradient, obs_limits=obs_limits, max_action_change=max_action_change,
-                                  max_action_accel=max_action_accel, action_filter=action_filter)
+    return DiffusionPolicySampler(policy, guide=guide, step=c.step, action_horizon=action_horizon,
+                                  gradient=c.gradient, **common)

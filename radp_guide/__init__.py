@@ -3,6 +3,18 @@
 Depends on torch (and pytorch-kinematics / python-fcl for the arm); never imports radp_core or radp_bench.
 """
 
+from radp_guide.recipe import (
+    ArmConfig,
+    AvoidConfig,
+    JointConfig,
+    RepelConfig,
+    SceneAvoidance,
+    ShieldConfig,
+    SightConfig,
+    SmoothConfig,
+    headline_avoidance,
+)
+from radp_guide.scene import ArmLinearization, SphereScene
 from radp_guide.shield import SafetyFilter
 from radp_guide.step import GuidanceStepConfig, StepResult, guidance_step
 from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obstacles, motion, targets
@@ -38,6 +50,8 @@ def __getattr__(name):  # FK pulls in pytorch-kinematics and MetaWorld's assets:
 
 
 __all__ = [
+    "ArmConfig", "ArmLinearization", "AvoidConfig", "JointConfig", "RepelConfig", "SceneAvoidance", "ShieldConfig",
+    "SightConfig", "SmoothConfig", "SphereScene", "headline_avoidance",
     "AccelLimit", "ArmRepel", "LinearizedArm", "dls_gains",
     "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "JointLimits", "LinkSpheres", "MatchPrefix", "Repel",
     "RepelPath",

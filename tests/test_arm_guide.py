@@ -126,7 +126,7 @@ def test_max_action_change_limits_the_command_slew_rate():
 def test_max_action_accel_limits_the_change_of_the_commands_change():
     from conftest import tiny_policy
 
-    from radp_core import QueueSampler, make_sampler
+    from radp_core import QueueSampler, SamplerConfig, make_sampler
 
     p = tiny_policy(action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
     p.obs_normalizer.fit(torch.rand(50, 4))
@@ -150,7 +150,7 @@ def test_max_action_accel_limits_the_change_of_the_commands_change():
     assert bool((acc.abs() <= 1.0).all()) and bool(torch.isfinite(acc).all())
     s.reset(obs)
     assert s.output.last is None and s.output.before_last is None  # a new episode starts unconstrained
-    g = make_sampler("dp", p, max_action_accel=0.01)
+    g = make_sampler("dp", p, config=SamplerConfig(max_action_accel=0.01))
     assert g.output.max_accel == 0.01
     for bad in (0.0, -1.0, float("inf")):
         with pytest.raises(ValueError, match="max_action_accel"):
@@ -174,7 +174,7 @@ def test_tiled_charges_each_candidate_with_its_environments_data():
 def test_candidate_queues_execute_the_cheapest_plan():
     from conftest import tiny_policy
 
-    from radp_core import QueueSampler, make_sampler
+    from radp_core import CandidatesConfig, QueueSampler, SamplerConfig, make_sampler
 
     p = tiny_policy(action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
     p.obs_normalizer.fit(torch.rand(50, 4))
@@ -197,7 +197,7 @@ def test_candidate_queues_execute_the_cheapest_plan():
     with pytest.raises(ValueError, match="candidates"):
         QueueSampler(p, candidates=0)
     with pytest.raises(ValueError, match="RA-DP queue sampler"):
-        make_sampler("guided-dp", p, guide=guide, candidates=2)
+        make_sampler("guided-dp", p, guide=guide, config=SamplerConfig(candidates=CandidatesConfig(n=2)))
 
 
 def _candidate_setup():
@@ -241,7 +241,7 @@ def test_switch_margin_keeps_the_executed_candidate_until_another_is_clearly_che
 
 
 def test_resample_replaces_expensive_candidates_with_a_renoised_copy_of_the_executed_plan():
-    from radp_core import QueueSampler, make_sampler
+    from radp_core import CandidatesConfig, QueueSampler, SamplerConfig, make_sampler
 
     p, obs = _candidate_setup()
     n, H = 4, p.config.horizon
@@ -286,7 +286,7 @@ def test_resample_replaces_expensive_candidates_with_a_renoised_copy_of_the_exec
     with pytest.raises(ValueError, match="need candidates > 1"):
         QueueSampler(p, switch_margin=0.2)
     with pytest.raises(ValueError, match="RA-DP queue sampler"):
-        make_sampler("guided-dp", p, guide=guide, resample=2.0)
+        make_sampler("guided-dp", p, guide=guide, config=SamplerConfig(candidates=CandidatesConfig(n=2, resample=2.0)))
 
 
 def test_min_gain_leaves_out_the_pairs_the_tcp_cannot_separate():

@@ -12,9 +12,22 @@ from radp_bench.data import collect_demos, load_demos
 from radp_bench.envs import ReachObstacleEnv
 from radp_bench.envs.reach_obstacle import expert_path
 from radp_bench.evaluate import EvalConfig, RunConfig, check_policy_for_env, run_episodes, summarize, wilson
-from radp_bench.guides import GuideSpec, ObstacleGuide, SceneGuide
+from radp_bench.guides import GuideSpec, SceneGuide
+from radp_bench.methods import MethodConfig
 from radp_bench.task import get_task
-from radp_core import Policy
+from radp_core import CandidatesConfig, Policy, SamplerConfig
+from radp_guide import AvoidConfig, GuidanceStepConfig, RepelConfig, SmoothConfig
+
+#: the four obstacle expressions: point repulsion alone, with the line of sight to the goal, along the path, with
+#: the fan of swept segments
+KINDS = {"point": AvoidConfig(sight=None), "point+sight": AvoidConfig(),
+         "path": AvoidConfig(repel=RepelConfig(along="path"), sight=None),
+         "point+swept": AvoidConfig(sight=None, fan=True)}
+
+
+def spec(avoid: AvoidConfig | None = None, **kw) -> GuideSpec:
+    """An unweighted Cartesian guide (``avoid``: default point+sight)."""
+    return GuideSpec(avoid=avoid or AvoidConfig(), level_weight="none", **kw)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,14 +75,13 @@ class _Broken(torch.nn.Module):
 def test_evaluation_records_errors_and_continues():
     policy = tiny_policy(obs_dim=6, action_dim=3)
     policy.model = _Broken()
-    rs = run_episodes("radp", policy, [0, 1], RunConfig(obstacle="static", guide=GuideSpec(level_weight="none"),
-                                                        batch=2))
+    rs = run_episodes("radp", policy, [0, 1], "static", MethodConfig(guide=spec()), RunConfig(batch=2))
     assert [r.failure for r in rs] == ["error: RuntimeError: network exploded"] * 2
     assert summarize(rs)["error_failures"] == 1.0
 
 
 def test_expert_collides_in_static_episodes_and_metrics_are_consistent():
-    rs = run_episodes("expert", None, [0, 1, 2], RunConfig(obstacle="static", batch=3))
+    rs = run_episodes("expert", None, [0, 1, 2], "static", run=RunConfig(batch=3))
     s = summarize(rs)
     assert s["collided_episodes"] == 1.0 and s["success"] == 0.0
     assert all(r.collision_steps > 0 and r.min_clearance < 0 and r.path_length > 0.1 for r in rs)
@@ -77,7 +89,7 @@ def test_expert_collides_in_static_episodes_and_metrics_are_consistent():
     # tcp pass through the sphere too; arm collision steps and a zero clearance go together
     assert all(r.arm_collision_steps > 0 and r.min_arm_clearance == 0.0 for r in rs)
     assert all(r.strict_failure == "tcp collision" for r in rs)
-    free = summarize(run_episodes("expert", None, [0, 1], RunConfig(obstacle="none", batch=2)))
+    free = summarize(run_episodes("expert", None, [0, 1], "none", run=RunConfig(batch=2)))
     assert free["success"] == 1.0
 
 
@@ -87,13 +99,12 @@ def test_wilson_interval():
     assert wilson(0, 10)[0] == 0.0 and wilson(10, 10)[1] == 1.0
 
 
-@pytest.mark.parametrize("kind", list(ObstacleGuide))
+@pytest.mark.parametrize("kind", list(KINDS))
 def test_obstacle_guides_charge_the_expert_path_and_not_a_free_one(kind):
     task = get_task("reach-v3")
     envs = [task.make_env("static") for _ in range(2)]
     obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, [0, 1], strict=True)])
-    guide = SceneGuide(GuideSpec(kind=kind, level_weight="none"), task, [e.scene() for e in envs], envs[0].dt,
-                       envs[0].max_speed)
+    guide = SceneGuide(spec(KINDS[kind]), task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed)
     guide.update([e.scene() for e in envs], obs)
     # the expert's next 16 targets run into the sphere once they are within its margin
     paths = [expert_path(env.tcp, env.goal) for env in envs]
@@ -103,19 +114,20 @@ def test_obstacle_guides_charge_the_expert_path_and_not_a_free_one(kind):
     cost = guide.term(into)
     assert cost.shape == (2,) and bool((cost > 0).all()) and bool(torch.isfinite(cost).all())
     far = into + torch.tensor([0.0, 0.0, 0.3])  # 30 cm above, and above the goal: nothing to avoid
-    shift = {ObstacleGuide.POINT_SIGHT: [0, 0, 0, 0, 0, 0.3], ObstacleGuide.PATH: [0, 0, 0.3, 0, 0, 0]}
+    shift = {"point+sight": [0, 0, 0, 0, 0, 0.3], "path": [0, 0, 0.3, 0, 0, 0]}
     guide.update([e.scene() for e in envs], obs + np.array(shift.get(kind, [0.0] * 6)))
     assert float(guide.term(far).abs().max()) == 0.0
-    with pytest.raises(ValueError, match="GuideSpec.kind"):
-        GuideSpec(kind="magnet")
+    with pytest.raises(ValueError, match="RepelConfig.along"):
+        RepelConfig(along="magnet")
+    with pytest.raises(ValueError, match="exactly one of avoid"):
+        GuideSpec(avoid=None)
 
 
 def test_guide_reads_radii_from_the_scene():
     task = get_task("reach-v3")
     envs = [task.make_env("static", obstacle_radius=r) for r in (0.03, 0.09)]
     obs = np.stack([env.reset(seed=0)[0] for env in envs])
-    guide = SceneGuide(GuideSpec(kind="point", level_weight="none"), task, [e.scene() for e in envs], envs[0].dt,
-                       envs[0].max_speed)
+    guide = SceneGuide(spec(KINDS["point"]), task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed)
     guide.update([e.scene() for e in envs], obs)
     (repel,) = guide.term.leaves()
     assert repel.spheres.radii[:, 0].tolist() == pytest.approx([0.03, 0.09])
@@ -130,8 +142,8 @@ def test_smoothness_term_continues_the_measured_tcp_motion():
     task = get_task("reach-v3")
     envs = [task.make_env("none") for _ in range(2)]
     obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, [0, 1], strict=True)])
-    spec = GuideSpec(kind="point", level_weight="none", smooth_weight=2.0, smooth_accel=5.0, smooth_anchor=True)
-    guide = SceneGuide(spec, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed)
+    anchored = spec(AvoidConfig(sight=None, smooth=SmoothConfig(weight=2.0, accel=5.0, anchor=True)))
+    guide = SceneGuide(anchored, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed)
     smooth = next(t for t in guide.term.leaves() if t.name == "smooth")
     ee = torch.tensor(task.part(obs, "ee"), dtype=torch.float32)
     guide.update([e.scene() for e in envs], obs)  # first tick: at rest (previous = current)
@@ -148,19 +160,19 @@ def test_smoothness_term_continues_the_measured_tcp_motion():
     stop = ee2[:, None].expand(-1, 16, -1)  # stopping dead: 0.2 m/s in one step is 16 m/s^2 > 5
     zig = steady + torch.tensor([0.01, 0.0, 0.0]) * (-1) ** steps  # a 1 cm zig-zag
     assert float(guide.term(stop).min()) > 0 and float(guide.term(zig).min()) > float(guide.term(stop).max())
-    free = SceneGuide(GuideSpec(kind="point", level_weight="none", smooth_weight=2.0, smooth_accel=5.0), task,
+    free = SceneGuide(spec(AvoidConfig(sight=None, smooth=SmoothConfig(weight=2.0, accel=5.0))), task,
                       [e.scene() for e in envs], dt, 0.8)
     free.update([e.scene() for e in envs], obs2)  # nothing to anchor: stopping dead costs nothing, zig-zags do
     assert float(free.term(stop).abs().max()) == 0.0 and float(free.term(zig).min()) > 0
-    off = SceneGuide(GuideSpec(kind="point", level_weight="none"), task, [e.scene() for e in envs], dt, 0.8)
-    assert [t.name for t in off.term.leaves() if t.name == "smooth"] == []  # weight 0: no term at all
-    with pytest.raises(ValueError, match="smooth_weight"):
-        GuideSpec(smooth_weight=-1.0)
-    with pytest.raises(ValueError, match="smooth_accel"):
-        GuideSpec(smooth_accel=0.0)
-    with pytest.raises(ValueError, match="--smooth-weight"):
-        EvalConfig(smooth_weight=float("nan"))
-    rs = run_episodes("radp", tiny_policy(obs_dim=6, action_dim=3), [0], RunConfig(obstacle="static", guide=spec))
+    off = SceneGuide(spec(KINDS["point"]), task, [e.scene() for e in envs], dt, 0.8)
+    assert [t.name for t in off.term.leaves() if t.name == "smooth"] == []  # smooth=None: no term at all
+    with pytest.raises(ValueError, match="SmoothConfig.weight"):
+        SmoothConfig(weight=-1.0)
+    with pytest.raises(ValueError, match="SmoothConfig.accel"):
+        SmoothConfig(accel=0.0)
+    with pytest.raises(ValueError, match="SmoothConfig.weight"):
+        SmoothConfig(weight=float("nan"))
+    rs = run_episodes("radp", tiny_policy(obs_dim=6, action_dim=3), [0], "static", MethodConfig(guide=anchored))
     assert not rs[0].failure.startswith("error") and rs[0].steps > 0  # through the sampler, every tick
 
 
@@ -170,33 +182,42 @@ def test_eval_config_validates_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="--episodes"):
         EvalConfig(episodes=0)
     for batch in (-1, 0):
-        with pytest.raises(ValueError, match="--batch"):
-            EvalConfig(batch=batch)
+        with pytest.raises(ValueError, match="RunConfig.batch"):
+            RunConfig(batch=batch)
     with pytest.raises(ValueError, match="--out"):
         EvalConfig(out=tmp_path)
-    with pytest.raises(ValueError, match="--arm-margin"):
-        EvalConfig(arm_guide=True, arm_margin=-0.01)
-    with pytest.raises(ValueError, match="--repel-margin.*GuideSpec.margin"):
-        EvalConfig(repel_margin=0.0)
-    with pytest.raises(ValueError, match="--tune-obstacles"):
-        EvalConfig(tune_etas=(0.5,), val_episodes=10, tune_obstacles=("scene", "wall"))
+    with pytest.raises(ValueError, match="ArmConfig.margin"):
+        AvoidConfig(arm=__import__("radp_guide").ArmConfig(margin=-0.01))
+    with pytest.raises(ValueError, match="RepelConfig.margin"):
+        RepelConfig(margin=0.0)
+    with pytest.raises(ValueError, match="RepelConfig.margin must be a number"):
+        RepelConfig(margin=True)
+    with pytest.raises(ValueError, match="RepelConfig.margin must be a number"):
+        RepelConfig(margin="0.05")
+    from radp_bench.tuning import TuneConfig
+
+    with pytest.raises(ValueError, match="--tune.obstacles"):
+        EvalConfig(tune=TuneConfig(etas=(0.5,), val_episodes=10, obstacles=("scene", "wall")))
     with pytest.raises(ValueError, match="unknown task"):
         EvalConfig(task="no-such-task")
     with pytest.raises(ValueError, match="overlap the validation seeds"):
-        EvalConfig(tune_etas=(1.0,), val_episodes=100, seed=50)
+        EvalConfig(tune=TuneConfig(etas=(1.0,), val_episodes=100), seed=50)
     with pytest.raises(ValueError, match="does not exist"):
-        EvalConfig(radp_checkpoint=tmp_path / "nothing")
-    with pytest.raises(ValueError, match="--switch-margin.*need candidates > 1"):
-        EvalConfig(switch_margin=0.3)
-    with pytest.raises(ValueError, match="--resample"):
-        EvalConfig(candidates=4, resample=0.5)
-    assert EvalConfig(candidates=4, switch_margin=0.3, resample=2.0).run_config().resample == 2.0
-    with pytest.raises(ValueError, match="--guide-iters.*iters must be an int >= 1"):
-        EvalConfig(guide_iters=0)
-    assert EvalConfig(guide_iters=3).run_config().step_config.iters == 3
+        EvalConfig(radp=MethodConfig(checkpoint=tmp_path / "nothing"))
+    with pytest.raises(ValueError, match="need candidates > 1|CandidatesConfig.n"):
+        CandidatesConfig(n=1, switch_margin=0.3)
+    with pytest.raises(ValueError, match="resample"):
+        CandidatesConfig(n=4, resample=0.5)
+    assert CandidatesConfig(n=4, switch_margin=0.3, resample=2.0).resample == 2.0
+    with pytest.raises(ValueError, match="iters must be an int >= 1"):
+        SamplerConfig(step=GuidanceStepConfig(iters=0))
+    with pytest.raises(ValueError, match="candidates and compile are options of the RA-DP"):
+        from radp_core import make_sampler
+
+        make_sampler("dp", tiny_policy(), config=SamplerConfig(candidates=CandidatesConfig(n=3)))
     out = subprocess.run([sys.executable, "-m", "radp_bench.cli", "eval", "--obstacles", "static", "dynamc"],
                          capture_output=True, text=True)
-    assert out.returncode != 0 and "--obstacles" in out.stderr
+    assert out.returncode == 2 and "--obstacles" in out.stderr
 
 
 @pytest.mark.parametrize("argv,flag", [
@@ -232,17 +253,17 @@ def test_cli_turns_a_bad_dataset_into_an_error_message(tmp_path, capsys):
     (bad / "zarr.json").write_text("{}")
     with pytest.raises(SystemExit) as e:
         main(["train", "--data", str(bad), "--out", str(tmp_path / "run")])
-    assert "not a radp demonstration dataset" in str(e.value.code)
+    assert e.value.code == 1 and "not a radp demonstration dataset" in capsys.readouterr().err
 
 
 def test_shipped_radp_avoids_a_static_obstacle_it_never_saw():
     """The shipped RA-DP checkpoint with the default guide: unguided it collides, guided it gets around."""
     policy = Policy.from_pretrained(ROOT / "checkpoints" / "reach-v3-radp")
     seeds = [30_000, 30_001, 30_002, 30_003]  # outside the tuning (0-99) and test (10000-10099) seeds
-    unguided = summarize(run_episodes("radp-unguided", policy, seeds, RunConfig(obstacle="static", batch=4,
-                                                                                arm_check=False)))
-    guided = summarize(run_episodes("radp", policy, seeds, RunConfig(obstacle="static", eta=0.5, batch=4,
-                                                                     arm_check=False)))
+    run = RunConfig(batch=4, arm_check=False)
+    unguided = summarize(run_episodes("radp-unguided", policy, seeds, "static", run=run))
+    plain = MethodConfig(sampler=SamplerConfig(step=GuidanceStepConfig(eta=0.5)))  # point+sight, nothing else
+    guided = summarize(run_episodes("radp", policy, seeds, "static", plain, run))
     assert unguided["collided_episodes"] == 1.0
     assert guided["success"] >= 0.75 and guided["mean_min_clearance_m"] > 0
 
@@ -308,7 +329,7 @@ def test_a_bad_observation_ends_only_its_episode_through_run_episodes_guided_and
     monkeypatch.setattr(cls, "make_env", corrupt_second)
     for latency in (None, 1):
         made.clear()
-        cfg = RunConfig(obstacle="static", guide=GuideSpec(level_weight="none"), batch=3, latency=latency)
-        rs = run_episodes("radp", policy, [0, 1, 2], cfg)
+        rs = run_episodes("radp", policy, [0, 1, 2], "static", MethodConfig(guide=spec()),
+                          RunConfig(batch=3, latency=latency))
         assert rs[1].failure.startswith("error: ValueError: obs[1] rejected"), (latency, rs[1].failure)
         assert [r.steps for r in rs] == [20, 4, 20] and not any(r.failure.startswith("error") for r in rs[::2])

@@ -36,13 +36,13 @@ class StayBelow(Term):
 
 def test_a_new_task_registers_and_runs_through_evaluation():
     assert "point-reach" in task_names() and isinstance(get_task("point-reach"), PointTask)
-    s = summarize(run_episodes("expert", None, [0, 1, 2], RunConfig(batch=3), task="point-reach"))
+    s = summarize(run_episodes("expert", None, [0, 1, 2], run=RunConfig(batch=3), task="point-reach"))
     assert s["success"] == 1.0 and s["mean_steps"] == 40
     policy = tiny_policy(obs_dim=4, action_dim=2, action_low=(-1.5, -1.5), action_high=(1.5, 1.5))
-    s = summarize(run_episodes("radp-unguided", policy, [0, 1], RunConfig(batch=2), task="point-reach"))
+    s = summarize(run_episodes("radp-unguided", policy, [0, 1], run=RunConfig(batch=2), task="point-reach"))
     assert s["episodes"] == 2 and s["error_failures"] == 0.0
     with pytest.raises(ValueError, match="obstacle kinds"):
-        run_episodes("expert", None, [0], RunConfig(obstacle="static"), task="point-reach")
+        run_episodes("expert", None, [0], "static", task="point-reach")
 
 
 def test_a_new_term_composes_updates_and_guides_a_sampler():

@@ -199,6 +199,9 @@ def test_compiled_ticks_of_two_networks_keep_their_own_graphs():
             s.reset(obs)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        for _ in range(3):
+        for t in range(3):
             for fast, ref in pairs:
-                torch.testing.assert_close(fast.step(obs), ref.step(obs), rtol=0, atol=1e-5)
+                # the first tick to 1e-5 (here ~5e-7); the queues then carry those differences on, and through the
+                # normalised guidance step they grow to ~1.5e-5 by the third tick on an AVX2 CPU. A graph of another
+                # network would be off by ~1e-1.
+                torch.testing.assert_close(fast.step(obs), ref.step(obs), rtol=0, atol=1e-5 if t == 0 else 1e-4)

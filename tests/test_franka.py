@@ -24,10 +24,25 @@ from radp_bench.envs.franka_reach import (
     servo_data,
 )
 from radp_bench.envs.mujoco_shapes import BodyShapes, fitted_spheres, surface_points
-from radp_bench.guides import GuideSpec, JointSceneGuide
+from radp_bench.guides import GuideSpec
 from radp_bench.rollout import ExpertController, rollout
 from radp_bench.task import get_task
-from radp_guide import ForwardKinematics, JointCollision, JointLimits, LinkSpheres, ServoModel, Spheres
+from radp_guide import (
+    AvoidConfig,
+    ForwardKinematics,
+    JointCollision,
+    JointConfig,
+    JointLimits,
+    LinkSpheres,
+    ServoModel,
+    SmoothConfig,
+    Spheres,
+)
+
+
+def _joint(**kw) -> GuideSpec:
+    """An unweighted joint-space guide."""
+    return GuideSpec(avoid=None, joint=JointConfig(**kw), level_weight="none")
 
 
 @pytest.fixture(scope="module")
@@ -195,7 +210,7 @@ def test_joint_scene_guide_repels_and_updates(env):
     from radp_bench.task import SphereScene
 
     scene = SphereScene(hand[None] + [[0.0, 0.0, 0.06]], np.array([0.05]), np.zeros((1, 3)))
-    g = JointSceneGuide.for_franka(GuideSpec(level_weight="none"), task, [scene])
+    g = task.joint_guide(_joint(), [scene])
     g.update([scene], obs[None])
     q = torch.tensor(np.tile(obs[:7], (1, 16, 1)), dtype=torch.float32, requires_grad=True)
     cost = g.term(q)
@@ -249,8 +264,14 @@ def test_strict_success_fails_on_a_joint_limit_violation(monkeypatch):
     (r,) = rollout(task, [env], [4], ExpertController(task), method="expert")
     assert r.goal_reached and r.success and r.limit_violation_steps == 1
     assert not r.strict_success and r.strict_failure == "joint limit"
-    assert task.guide(GuideSpec(level_weight="none"), [env], None) is not None
-    assert get_task("reach-v3").guide(GuideSpec(), [], None) is None  # the Cartesian SceneGuide
+    assert task.guide(_joint(), [env], None).term is not None
+    with pytest.raises(ValueError, match="is joint space"):  # a Cartesian avoidance is refused, not ignored
+        task.guide(GuideSpec(), [env], None)
+    reach = get_task("reach-v3")
+    r_env = reach.make_env("static")
+    r_env.reset(seed=0)
+    with pytest.raises(ValueError, match="is Cartesian"):
+        reach.guide(_joint(), [r_env], None)
 
 
 def test_env_rejects_bad_options_and_arguments(env):
@@ -293,12 +314,11 @@ def test_joint_scene_guide_with_the_servo_charges_the_predicted_configurations(e
     from radp_bench.task import SphereScene
 
     scene = SphereScene(env.hand[None] + [[0.0, 0.0, 0.06]], np.array([0.05]), np.zeros((1, 3)))
-    spec = GuideSpec(level_weight="none", joint_servo="replace", joint_swept=0)
-    g = JointSceneGuide.for_franka(spec, task, [scene])
+    g = task.joint_guide(_joint(servo="replace", swept=0), [scene])
     g.update([scene], obs[None])
     q_now = torch.tensor(obs[:7], dtype=torch.float32)
     assert torch.equal(g.servo.measured[0], q_now) and torch.equal(g.servo.previous[0], q_now)  # at rest
-    plain = JointSceneGuide.for_franka(GuideSpec(level_weight="none", joint_swept=0), task, [scene])
+    plain = task.joint_guide(_joint(swept=0), [scene])
     plain.update([scene], obs[None])
     away = q_now.clone()
     away[0] += 0.6  # a plan that jumps the base 0.6 rad away: the commands clear the sphere, the lagging arm not
@@ -313,10 +333,10 @@ def test_joint_scene_guide_with_the_servo_charges_the_predicted_configurations(e
     obs2[:7] += 0.01
     g.update([scene], obs2[None])  # the last step's position becomes previous
     assert torch.equal(g.servo.previous[0], q_now)
-    both = JointSceneGuide.for_franka(GuideSpec(level_weight="none", joint_servo="add", joint_swept=0), task, [scene])
+    both = task.joint_guide(_joint(servo="add", swept=0), [scene])
     both.update([scene], obs[None])
     assert float(both.term(plan).sum()) == pytest.approx(float(plain.term(plan).sum()) + mapped, rel=1e-5)
-    with pytest.raises(ValueError, match="smooth_weight"):
-        JointSceneGuide.for_franka(GuideSpec(level_weight="none", smooth_weight=1.0), task, [scene])
-    with pytest.raises(ValueError, match="joint_servo"):
-        GuideSpec(joint_servo="yes")
+    with pytest.raises(ValueError, match="is joint space"):
+        task.joint_guide(GuideSpec(avoid=AvoidConfig(smooth=SmoothConfig()), level_weight="none"), [scene])
+    with pytest.raises(ValueError, match="JointConfig.servo"):
+        JointConfig(servo="yes")

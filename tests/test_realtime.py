@@ -294,17 +294,18 @@ def test_evaluation_runs_every_method_under_a_latency():
 
     policy = tiny_policy(obs_dim=4, action_dim=2, action_low=(-1.5, -1.5), action_high=(1.5, 1.5))
     for method in ("radp-unguided", "dp", "guided-dp-rtc"):
-        rs = run_episodes(method, policy, [0, 1], RunConfig(batch=2, latency=2, reference=False), task="point-reach")
+        rs = run_episodes(method, policy, [0, 1], run=RunConfig(batch=2, latency=2, reference=False),
+                          task="point-reach")
         s = summarize(rs)
         assert s["error_failures"] == 0.0 and s["delay_steps_mean"] == 2.0, (method, [r.failure for r in rs])
     with pytest.raises(ValueError, match="latency"):
         RunConfig(latency=-1)
     with pytest.raises(ValueError, match="guided-dp-rtc needs a latency"):
-        run_episodes("guided-dp-rtc", policy, [0], RunConfig(batch=1), task="point-reach")
-    with pytest.raises(ValueError, match="--latency"):
-        EvalConfig(latency="fast", methods=("expert",))
-    assert EvalConfig(latency="measured", methods=("expert",)).run_latency == "measured"
-    with pytest.raises(ValueError, match="guided-dp-rtc needs --latency"):
+        run_episodes("guided-dp-rtc", policy, [0], run=RunConfig(batch=1), task="point-reach")
+    with pytest.raises(ValueError, match="latency"):
+        RunConfig(latency="fast")
+    assert EvalConfig(run=RunConfig(latency="measured"), methods=("expert",)).run.latency == "measured"
+    with pytest.raises(ValueError, match="guided-dp-rtc needs --run.latency"):
         EvalConfig(methods=("guided-dp-rtc",))
 
 
@@ -344,3 +345,78 @@ def test_async_loop_on_a_fake_clock_ticks_exactly_on_its_grid():
     assert st.ticks == 25 and st.calls == 24 and st.late_plans == 0 and st.holds == 0  # tick 0 is reset's plan
     assert max(abs(j) for j in st.jitter_s) < 1e-12 and st.overruns == 0
     assert abs(clock.t - 0.24) < 1e-9  # the last tick starts at 24 periods, nothing slept beyond the grid
+
+
+class _Guard:
+    """Records (tick obs, action) and pulls every action halfway to 0; optionally misbehaves at given calls."""
+
+    def __init__(self, bad_at=(), bad=None):
+        self.seen, self.resets, self.bad_at, self.bad = [], 0, set(bad_at), bad
+
+    def reset(self):
+        self.resets += 1
+
+    def __call__(self, action, obs):
+        self.seen.append((obs.copy(), action.copy()))
+        if len(self.seen) - 1 in self.bad_at:
+            if self.bad == "raise":
+                raise RuntimeError("guard down")
+            return np.full_like(action, self.bad)
+        return 0.5 * action
+
+
+@pytest.mark.parametrize("mode,k", [("queue", 2), ("chunk", 3)])
+def test_the_guard_filters_every_tick_with_that_ticks_observation(mode, k):
+    """The guard sits in the control loop: every executed action, with the observation of its own tick, whatever
+    the delay (a chunk computed k ticks ago is filtered with today's state); a guard that raises, or returns NaN or
+    an action outside the bounds, is bypassed for that tick and counted."""
+    p = _policy()
+    seq = _obs_seq(12)
+    for bad in ("raise", np.nan, 7.0):
+        sampler = QueueSampler(p, seed=0) if mode == "queue" else DiffusionPolicySampler(p, seed=0)
+        plain = LatencyController(Chunker(sampler, mode), LO, HI, 0.0125, latency=k)
+        sampler2 = QueueSampler(p, seed=0) if mode == "queue" else DiffusionPolicySampler(p, seed=0)
+        guard = _Guard(bad_at=(4,), bad=bad)
+        ctl = LatencyController(Chunker(sampler2, mode), LO, HI, 0.0125, latency=k, guard=guard)
+        plain.reset(seq[0])
+        ctl.reset(seq[0])
+        assert guard.resets == 1
+        for t in range(12):
+            a0, a = plain.step(seq[t]), ctl.step(seq[t])
+            obs_t, asked = guard.seen[t]
+            assert np.array_equal(obs_t, seq[t])  # this tick's observation
+            assert np.allclose(a, asked if t == 4 else 0.5 * asked)
+            if t < 8:  # the committed actions are the unguarded controller's (later, holds repeat what executed)
+                assert np.allclose(asked, a0)
+        assert ctl.guard_failures == 1
+    with pytest.raises(ValueError, match="guard must be"):
+        LatencyController(Chunker(QueueSampler(p), "queue"), LO, HI, 0.0125, guard=3)
+
+
+def test_async_loop_guards_every_sent_command_on_the_control_thread():
+    p = _policy()
+    robot, guard = _Robot(), _Guard(bad_at=(3,), bad="raise")
+    loop = AsyncControlLoop(Chunker(QueueSampler(p, seed=0), "queue"), robot.obs, robot.send, LO, HI, period=0.01,
+                            delay=1, guard=guard)
+    st = loop.run(30)
+    sent = np.stack(robot.sent)
+    assert st.ticks == 30 == len(guard.seen) and st.guard_failures == 1 and st.invalid == 0
+    assert np.allclose(sent[[t for t in range(30) if t != 3]], 0.5 * np.stack([a for _, a in guard.seen])[
+        [t for t in range(30) if t != 3], 0])
+    assert np.allclose(sent[3], guard.seen[3][1][0])  # the bypassed tick: the unguarded command
+    assert all(o[0, 0] == pytest.approx(0.01 * (t + 2)) for t, (o, _) in enumerate(guard.seen))  # its own tick
+    assert len(st.guard_s) == 30 and "guard_ms_p99" in st.summary()
+
+
+def test_the_safety_filter_runs_in_the_loop_under_latency_and_in_the_sampler_without():
+    from radp_bench.guides import GuideSpec
+    from radp_bench.methods import MethodConfig, RunConfig, run_episodes
+    from radp_guide import AvoidConfig, ShieldConfig
+
+    spec = GuideSpec(avoid=AvoidConfig(sight=None, shield=ShieldConfig(margin=0.3, gamma=0.05)), level_weight="none")
+    policy = tiny_policy(obs_dim=6, action_dim=3)
+    for latency in (None, 2):
+        rs = run_episodes("radp", policy, [0, 1], "static", MethodConfig(guide=spec),
+                          RunConfig(batch=2, latency=latency, reference=False))
+        assert all(not r.failure.startswith("error") for r in rs), [r.failure for r in rs]
+        assert sum(r.shield_steps for r in rs) > 0  # counted where it acts, at the ticks it changed

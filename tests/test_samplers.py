@@ -2,7 +2,7 @@ import pytest
 import torch
 from conftest import IdentityDenoiser, tiny_policy
 
-from radp_core import DiffusionPolicySampler, QueueSampler, make_sampler
+from radp_core import DiffusionPolicySampler, QueueSampler, SamplerConfig, make_sampler
 from radp_guide.step import GuidanceStepConfig
 
 
@@ -35,7 +35,7 @@ def test_actions_are_finite_inside_bounds_and_seeded(name):
     p = _policy()
     outs = []
     for _ in range(2):
-        s = make_sampler(name, p, seed=7)
+        s = make_sampler(name, p, config=SamplerConfig(seed=7))
         obs = _obs()
         s.reset(obs)
         outs.append(torch.stack([s.step(obs) for _ in range(20)]))
@@ -126,9 +126,9 @@ def test_guidance_moves_actions_towards_lower_cost(name, gradient):
     def guide(traj):  # pull every action towards target
         return (traj - target).pow(2).sum((-1, -2))
 
-    free = _run(make_sampler("radp" if name == "radp" else "dp", p, seed=1))
-    guided_s = make_sampler(name, p, guide=guide, step=GuidanceStepConfig(eta=1.0, max_norm=10.0), seed=1,
-                            gradient=gradient)
+    free = _run(make_sampler("radp" if name == "radp" else "dp", p, config=SamplerConfig(seed=1)))
+    guided_s = make_sampler(name, p, guide=guide, config=SamplerConfig(
+        step=GuidanceStepConfig(eta=1.0, max_norm=10.0), seed=1, gradient=gradient))
     guided = _run(guided_s)
     d_free = (free - target).norm(dim=-1).mean()
     d_guided = (guided - target).norm(dim=-1).mean()
@@ -152,8 +152,8 @@ def test_bad_guides_fall_back_to_unguided_update(name, bad):
             raise RuntimeError("guide bug")
         return traj.sum()
 
-    base = _run(make_sampler("radp" if name == "radp" else "dp", p, seed=2))
-    s = make_sampler(name, p, guide=guide, seed=2)
+    base = _run(make_sampler("radp" if name == "radp" else "dp", p, config=SamplerConfig(seed=2)))
+    s = make_sampler(name, p, guide=guide, config=SamplerConfig(seed=2))
     with pytest.warns(RuntimeWarning) if bad in ("raises", "wrong_shape") else _nullcontext():
         out = _run(s)
     assert torch.isfinite(out).all() and out.abs().max() <= 0.5
@@ -197,8 +197,8 @@ def test_signal_rate_weight_is_inert_for_guided_dp_but_reweights_the_queue():
 
     step = GuidanceStepConfig(eta=0.5, max_norm=10.0)
     for name, same in (("guided-dp", True), ("radp", False)):
-        a = _run(make_sampler(name, p, guide=wp, step=step, seed=2), n=6)
-        b = _run(make_sampler(name, p, guide=weighted, step=step, seed=2), n=6)
+        a = _run(make_sampler(name, p, guide=wp, config=SamplerConfig(step=step, seed=2)), n=6)
+        b = _run(make_sampler(name, p, guide=weighted, config=SamplerConfig(step=step, seed=2)), n=6)
         assert torch.allclose(a, b, atol=1e-5) == same, name
 
 
@@ -304,7 +304,7 @@ def test_guide_iters_through_the_network_cost_one_pass_each_and_validate():
 
     _, _, d, _, _ = _correction(p, guide, GuidanceStepConfig(eta=0.5, iters=4), "network")
     assert p.model.calls == 4 and all(p.model.grad_modes) and torch.isfinite(d).all()
-    s = make_sampler("radp", p, guide=guide, step=GuidanceStepConfig(eta=0.5, iters=2), seed=0)
+    s = make_sampler("radp", p, guide=guide, config=SamplerConfig(step=GuidanceStepConfig(eta=0.5, iters=2)))
     out = _run(s, n=3)
     assert torch.isfinite(out).all() and out.abs().max() <= 0.5
     for bad in (0, -1, 1.5, True, "2"):

@@ -203,15 +203,24 @@ def test_the_sampler_applies_the_filter_after_the_slew_limit_and_rejects_a_broke
         QueueSampler(p, action_filter=3)
 
 
+def _point(**kw):
+    """An unweighted point-repulsion guide with the given AvoidConfig parts."""
+    from radp_bench.guides import GuideSpec
+    from radp_guide import AvoidConfig
+
+    return GuideSpec(avoid=AvoidConfig(sight=None, **kw), level_weight="none")
+
+
 def test_the_scene_guide_builds_the_shield_on_its_own_spheres_and_arm():
-    from radp_bench.guides import GuideSpec, SceneGuide
+    from radp_bench.guides import SceneGuide
     from radp_bench.task import get_task
+    from radp_guide import ArmConfig, ShieldConfig
 
     task = get_task("reach-v3")
     envs = [task.make_env("static") for _ in range(2)]
     obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, [0, 1], strict=True)])
     arms = lambda: [env.arm_linearization() for env in envs]  # noqa: E731
-    spec = GuideSpec(kind="point", level_weight="none", arm=True, shield=True, shield_margin=0.01, shield_gamma=0.5)
+    spec = _point(arm=ArmConfig(), shield=ShieldConfig(margin=0.01, gamma=0.5))
     guide = SceneGuide(spec, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed, arms=arms)
     guide.update([e.scene() for e in envs], obs)
     sh = guide.shield
@@ -220,12 +229,12 @@ def test_the_scene_guide_builds_the_shield_on_its_own_spheres_and_arm():
     assert sh.max_step == pytest.approx(envs[0].max_speed * envs[0].dt)
     assert len(sh.bodies) == 1 and sh.bodies[0] is next(t for t in guide.term.leaves() if t.name == "arm").arm
     assert sh.smoothing == 0.0
-    smooth = GuideSpec(kind="point", level_weight="none", shield=True, shield_smoothing=0.9)
+    smooth = _point(shield=ShieldConfig(smoothing=0.9))
     assert SceneGuide(smooth, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed).shield.smoothing == 0.9
-    with pytest.raises(ValueError, match="shield_smoothing"):
-        GuideSpec(shield=True, shield_smoothing=1.0)
+    with pytest.raises(ValueError, match="ShieldConfig.smoothing"):
+        ShieldConfig(smoothing=1.0)
     # the tcp alone (no arm term): a command at the sphere's centre from right in front of it is cut; away passes
-    spec = GuideSpec(kind="point", level_weight="none", shield=True, shield_margin=0.01, shield_gamma=0.5)
+    spec = _point(shield=ShieldConfig(margin=0.01, gamma=0.5))
     sh = SceneGuide(spec, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed).shield
     c = torch.tensor(np.stack([e.scene().centers[0] for e in envs]), dtype=torch.float32)
     r = float(envs[0].scene().radii[0])
@@ -235,22 +244,22 @@ def test_the_scene_guide_builds_the_shield_on_its_own_spheres_and_arm():
     assert bool(((cut - ee)[:, 1] < 0.006).all()) and sh.filtered == 2
     away = ee - torch.tensor([0.0, 0.01, 0.0])
     assert sh(away) is away or torch.equal(sh(away), away)
-    assert SceneGuide(GuideSpec(kind="point", level_weight="none"), task, [e.scene() for e in envs], envs[0].dt,
-                      envs[0].max_speed).shield is None
-    with pytest.raises(ValueError, match="shield_gamma"):
-        GuideSpec(shield=True, shield_gamma=0.0)
-    with pytest.raises(ValueError, match="shield_margin"):
-        GuideSpec(shield=True, shield_margin=-1.0)
+    assert SceneGuide(_point(), task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed).shield is None
+    with pytest.raises(ValueError, match="ShieldConfig.gamma"):
+        ShieldConfig(gamma=0.0)
+    with pytest.raises(ValueError, match="ShieldConfig.margin"):
+        ShieldConfig(margin=-1.0)
 
 
 def test_an_evaluation_with_the_shield_counts_the_steps_it_changed():
     from conftest import tiny_policy
 
-    from radp_bench.evaluate import RunConfig, run_episodes, summarize
-    from radp_bench.guides import GuideSpec
+    from radp_bench.evaluate import run_episodes, summarize
+    from radp_bench.methods import MethodConfig
+    from radp_guide import ShieldConfig
 
-    spec = GuideSpec(kind="point", level_weight="none", shield=True, shield_margin=0.3, shield_gamma=0.05)
-    rs = run_episodes("radp", tiny_policy(obs_dim=6, action_dim=3), [0, 1], RunConfig(obstacle="static", guide=spec))
+    spec = _point(shield=ShieldConfig(margin=0.3, gamma=0.05))
+    rs = run_episodes("radp", tiny_policy(obs_dim=6, action_dim=3), [0, 1], "static", MethodConfig(guide=spec))
     assert all(not r.failure.startswith("error") and r.steps > 0 for r in rs)
     # a 30 cm margin around a sphere on the path: the untrained policy's commands are changed on some steps
     assert sum(r.shield_steps for r in rs) > 0 and 0 < summarize(rs)["shield_step_fraction"] <= 1
@@ -283,35 +292,40 @@ def test_min_gain_drops_a_barrier_the_end_effector_cannot_meet():
 
 
 def test_the_scene_guide_passes_min_gain_fitted_spheres_and_sight_beyond_goal_on():
-    from radp_bench.evaluate import build_guide
     from radp_bench.guides import GuideSpec
     from radp_bench.task import get_task
-    from radp_guide import Repel, RepelSwept
+    from radp_guide import ArmConfig, AvoidConfig, Repel, RepelConfig, RepelSwept, ShieldConfig, SightConfig
 
-    class _Policy:  # build_guide reads only the policy's signal rate
-        class noise:
-            signal_rate = staticmethod(lambda levels: torch.ones_like(levels, dtype=torch.float32))
-
+    ones = staticmethod(lambda levels: torch.ones_like(levels, dtype=torch.float32))
     task = get_task("reach-v3")
     envs = [task.make_env("scene") for _ in range(2)]
     obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, [0, 1], strict=True)])
-    spec = GuideSpec(arm=True, shield=True, arm_min_gain=0.4, arm_spheres="fitted", sight_beyond_goal=True)
-    guide = build_guide(task, spec, envs, _Policy())
+
+    def build(avoid):
+        return task.guide(GuideSpec(avoid=avoid), envs, ones)
+
+    guide = build(AvoidConfig(sight=SightConfig(beyond_goal=True), arm=ArmConfig(min_gain=0.4, spheres="fitted"),
+                              shield=ShieldConfig(min_gain=0.4)))
     guide.update([e.scene() for e in envs], obs)
     arm = next(t for t in guide.term.leaves() if t.name == "arm")
     assert arm.min_gain == 0.4 and guide.shield.min_gain == 0.4
     assert arm.arm.base.shape[1] == len(envs[0].arm_linearization(spheres="fitted").radii) > 48
     assert next(t for t in guide.term.leaves() if isinstance(t, RepelSwept)).beyond_anchor
-    cut = build_guide(task, GuideSpec(sight_reach=0.1), envs, _Policy())
+    cut = build(AvoidConfig(sight=SightConfig(reach=0.1)))
     assert next(t for t in cut.term.leaves() if isinstance(t, RepelSwept)).reach == 0.1
-    near = build_guide(task, GuideSpec(sight_margin=0.01), envs, _Policy())
+    near = build(AvoidConfig(sight=SightConfig(margin=0.01)))
     margins = {type(t).__name__: t.margin for t in near.term.leaves() if isinstance(t, (Repel, RepelSwept))}
     assert margins == {"Repel": 0.05, "RepelSwept": 0.01}
-    assert next(t for t in cut.term.leaves() if isinstance(t, RepelSwept)).margin == 0.05  # 0: the guide's margin
-    laned = build_guide(task, GuideSpec(arm=True, lane=0.4), envs, _Policy())
+    assert next(t for t in cut.term.leaves() if isinstance(t, RepelSwept)).margin == 0.05  # None: the repulsion's
+    laned = build(AvoidConfig(repel=RepelConfig(lane=0.4), arm=ArmConfig(lane=0.4)))
     assert {t.name: t.lane for t in laned.term.leaves() if hasattr(t, "lane")} == {"repel": 0.4, "arm": 0.4}
-    for bad in (dict(arm_min_gain=1.0), dict(arm_min_gain=-0.1), dict(arm_spheres="boxes"), dict(sight_reach=-0.1),
-                dict(sight_reach=0.1, sight_beyond_goal=True), dict(sight_margin=-0.01),
-                dict(sight_margin=float("nan")), dict(lane=-0.1), dict(lane=float("inf"))):
-        with pytest.raises(ValueError, match=next(iter(bad))):
-            GuideSpec(**bad)
+    for cls, bad, match in ((ArmConfig, dict(min_gain=1.0), "min_gain"), (ArmConfig, dict(min_gain=-0.1), "min_gain"),
+                            (ArmConfig, dict(spheres="boxes"), "spheres"), (SightConfig, dict(reach=-0.1), "reach"),
+                            (SightConfig, dict(reach=0.1, beyond_goal=True), "reach"),
+                            (SightConfig, dict(margin=-0.01), "margin"),
+                            (SightConfig, dict(margin=float("nan")), "margin"), (RepelConfig, dict(lane=-0.1), "lane"),
+                            (RepelConfig, dict(lane=float("inf")), "lane")):
+        with pytest.raises(ValueError, match=f"{cls.__name__}.{match}"):
+            cls(**bad)
+
+

@@ -49,6 +49,7 @@ import numpy as np
 from radp_bench.envs.mujoco_shapes import BodyShapes, fitted_spheres
 from radp_bench.envs.scenes import SceneConfig, SceneDraw, _capsule_distance, sample_scene
 from radp_bench.envs.sphere_env import SphereEnv, draw_sphere
+from radp_bench.guides import JointSceneGuide
 from radp_bench.task import ArmGeometry, Task, register_task
 from radp_guide.collision import Clearance
 
@@ -351,6 +352,7 @@ class FrankaReachEnv(SphereEnv):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+    _OPTIONS = ("goal", "scene")
 
     def __init__(self, obstacle: str = "none", obstacle_speed: float = 0.3, seed: int | None = None,
                  max_episode_steps: int = MAX_EPISODE_STEPS, render_mode: str | None = None,
@@ -458,6 +460,7 @@ class FrankaReachEnv(SphereEnv):
                 "episode_seed": self.episode_seed,
                 "limit_violation": bool(((q < self.low - 1e-3) | (q > self.high + 1e-3)).any())}
         info.update(self._sphere_info(hand))
+        info.update(self._arm_info())
         return info
 
     def _draw_goal(self, seed: int, start: np.ndarray, attempt: int = 0) -> np.ndarray:
@@ -476,6 +479,9 @@ class FrankaReachEnv(SphereEnv):
         raise RuntimeError(f"no reachable goal for seed {seed} in 1000 draws")  # pragma: no cover
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode; ``options``: ``{"goal": (3,) m}`` puts the goal there, ``{"scene": SphereScene(...)}``
+        replaces the obstacles by your own."""
+        options = self._check_options(options)
         super().reset(seed=seed)
         s = self._next_seed if seed is None else int(seed)
         self._next_seed = s + 1
@@ -507,6 +513,8 @@ class FrankaReachEnv(SphereEnv):
                 continue
         else:  # pragma: no cover - not reached for seeds 0 .. 20,000
             raise RuntimeError(f"seed {s}: no goal with a valid scene in {_GOAL_ATTEMPTS} draws")
+        if "scene" in options:
+            self.set_scene(options["scene"])
         return self._obs(), self._info()
 
     def expert_rollout(self, seed: int, steps: int = _SHADOW_STEPS) -> tuple[np.ndarray, np.ndarray]:
@@ -595,7 +603,16 @@ class FrankaReachTask(Task):
         return np.stack([franka_expert(o) for o in np.asarray(obs)])
 
     def guide(self, spec, envs, level_weight):
-        """The joint-space guide (:class:`radp_bench.guides.JointSceneGuide`)."""
-        from radp_bench.guides import JointSceneGuide
+        """The joint-space guide of ``spec.joint`` on ``envs`` (:meth:`joint_guide` of their scenes)."""
+        return self.joint_guide(spec, [env.scene() for env in envs], level_weight)
 
-        return JointSceneGuide.for_franka(spec, self, [env.scene() for env in envs], level_weight)
+    def joint_guide(self, spec, scenes, level_weight=None) -> JointSceneGuide:
+        """The :class:`~radp_bench.guides.JointSceneGuide` of ``spec.joint`` for B scenes: the Panda's
+        pytorch-kinematics chain, the spheres fitted to its collision meshes, its speed limits, joint ranges and
+        servo model."""
+        from radp_guide import ForwardKinematics
+
+        low, high = joint_ranges()
+        return JointSceneGuide(spec, self, scenes, ForwardKinematics(franka_chain(), link="panda0_link7"),
+                               franka_link_spheres(), FRANKA_VMAX, CONTROL_DT, low, high, level_weight,
+                               servo=(FRANKA_SERVO_A, FRANKA_SERVO_B))

@@ -314,9 +314,13 @@ class ReachObstacleEnv(SphereEnv):
         ob = self.obstacle_state()
         info["obstacle"] = None if ob is None else {"center": ob.center, "radius": ob.radius, "velocity": ob.velocity}
         info.update(self._sphere_info(tcp))
+        info.update(self._arm_info())
         return info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode: the seed's start, goal and obstacles (``obstacle`` kind); ``options={"scene":
+        SphereScene(...)}`` replaces the obstacles by your own (the seed still sets start and goal)."""
+        options = self._check_options(options)
         super().reset(seed=seed)
         s = self._next_seed if seed is None else int(seed)
         self._next_seed = s + 1
@@ -330,6 +334,8 @@ class ReachObstacleEnv(SphereEnv):
             self._place_scene(s)
         else:
             self._place_preset(np.random.default_rng([s, _OBSTACLE_SALT]))
+        if "scene" in options:
+            self.set_scene(options["scene"])
         return self._obs(), self._info()
 
     def expert_rollout(self, seed: int, steps: int = _SHADOW_STEPS) -> tuple[np.ndarray, np.ndarray]:

@@ -31,12 +31,20 @@ def draw_sphere(scene, center, radius: float, rgba) -> None:
 class SphereEnv(gym.Env):
     """Spheres and episode bookkeeping (see the module docstring). ``step()`` before ``reset()`` or after the
     episode ended raises gymnasium's ``ResetNeeded``; with ``terminate_on_success=False`` success does not end
-    the episode."""
+    the episode.
+
+    Your own obstacles: ``reset(options={"scene": SphereScene(...)})`` or :meth:`set_scene` at any time.
+    ``info`` has ``"arm_clearance"`` (metres from the whole arm to the nearest sphere surface; inf without spheres)
+    and ``"arm_collision"`` where the env has an exact arm check and :attr:`arm_info` is on (the default);
+    :attr:`last_arm_clearance` keeps that check's full result (which part, which pair)."""
 
     dt: float
     max_episode_steps: int
     terminate_on_success: bool = True
+    arm_info: bool = True  #: compute the whole-arm clearance for every ``info`` (off: one fcl query less per step)
+    last_arm_clearance = None  #: the :class:`~radp_guide.collision.Clearance` behind the latest ``info``
     _renderer = None
+    _OPTIONS: tuple[str, ...] = ("scene",)  #: the ``reset(options=)`` keys this env takes
 
     def close(self):
         if self._renderer is not None:
@@ -55,6 +63,33 @@ class SphereEnv(gym.Env):
     def _velocities(self) -> np.ndarray:
         """(M, 3) m/s now (a stopped intruding sphere has velocity 0)."""
         return np.where((self._steps < self._stops)[:, None], self._vels, 0.0)
+
+    def set_scene(self, scene: SphereScene) -> None:
+        """Replace the spheres by ``scene`` (a :class:`~radp_guide.scene.SphereScene`: centres (M, 3) m, radii (M,)
+        m, velocities (M, 3) m/s; M may be 0), from now on; they move at their velocities and never stop."""
+        if not isinstance(scene, SphereScene):
+            raise ValueError(f"scene must be a SphereScene (centers (M, 3) m, radii (M,) m, velocities (M, 3) m/s), "
+                             f"got {type(scene).__name__}")
+        self._set_spheres(scene.centers.copy(), scene.radii.copy(), scene.velocities.copy())
+
+    def _check_options(self, options: dict | None) -> dict:
+        """``options`` as a dict, ``ValueError`` naming any key this env does not take."""
+        options = {} if options is None else options
+        if not isinstance(options, dict):
+            raise ValueError(f"options must be a dict (keys {list(self._OPTIONS)}), got {type(options).__name__}")
+        unknown = sorted(set(options) - set(self._OPTIONS))
+        if unknown:
+            raise ValueError(f"reset(options=) takes the keys {list(self._OPTIONS)}, got {unknown}")
+        return options
+
+    def _arm_info(self) -> dict:
+        """``arm_clearance`` (m) and ``arm_collision`` of the whole arm now (the env's ``arm_clearance()``)."""
+        self.last_arm_clearance = None
+        check = getattr(self, "arm_clearance", None)
+        if not (self.arm_info and check is not None and len(self._radii)):
+            return {"arm_clearance": float("inf"), "arm_collision": False}
+        c = self.last_arm_clearance = check()
+        return {"arm_clearance": float("nan") if c.error else float(c.distance), "arm_collision": bool(c.collision)}
 
     def _set_spheres(self, centers, radii, velocities, stops=None) -> None:
         self._centers = np.asarray(centers, np.float64).reshape(-1, 3)

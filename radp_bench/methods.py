@@ -1,0 +1,286 @@
+"""What acts in an episode, with which setting: the methods, their configs and the batched episode runner.
+
+A method (:class:`Method`: RA-DP, Guided-DP, RTC-Guided-DP, DP, the expert) runs with a :class:`MethodConfig`
+(its checkpoint, its :class:`~radp_bench.guides.GuideSpec` and its :class:`~radp_core.SamplerConfig`) under a
+:class:`RunConfig` shared by every method (obstacle speed, batch, latency). :func:`run_episodes` runs it on a list
+of seeds through :func:`radp_bench.rollout.rollout` (see there for the per-episode metrics).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
+from pathlib import Path
+
+import torch
+
+from radp_bench.guides import GuideSpec, ShieldGuard
+from radp_bench.rollout import EpisodeResult, ExpertController, SamplerController, rollout
+from radp_bench.task import Task, TaskEnv, get_task
+from radp_core import Policy, SamplerConfig, SamplerName, make_sampler
+from radp_core.realtime import Chunker, LatencyController
+from radp_guide import MatchPrefix
+
+__all__ = ["Method", "MethodConfig", "RunConfig", "run_episodes", "run_method", "reference_motion",
+           "check_policy_for_env", "check_latency", "shipped_checkpoint", "CHECKPOINTS"]
+
+#: where the shipped checkpoints live (``<task>-radp``, ``<task>-dp``), found from any working directory
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+
+
+class Method(StrEnum):
+    """What acts in an episode."""
+
+    RADP = "radp"  #: the RA-DP queue, guided where there are obstacles
+    RADP_UNGUIDED = "radp-unguided"  #: the RA-DP queue, never guided
+    GUIDED_DP = "guided-dp"  #: DP with guidance at every DDIM step where there are obstacles
+    GUIDED_DP_RTC = "guided-dp-rtc"  #: Guided-DP with real-time chunking (the plan inpaints the committed prefix)
+    DP = "dp"  #: DP, never guided
+    EXPERT = "expert"  #: the task's expert (sees no obstacle)
+
+    @property
+    def guided(self) -> bool:
+        return self in (Method.RADP, Method.GUIDED_DP, Method.GUIDED_DP_RTC)
+
+    @property
+    def checkpoint(self) -> str | None:
+        """Which checkpoint (and :class:`MethodConfig` of ``radp eval``) the method runs: ``"radp"``, ``"dp"`` or
+        None (the expert)."""
+        return {Method.RADP: "radp", Method.RADP_UNGUIDED: "radp", Method.GUIDED_DP: "dp", Method.GUIDED_DP_RTC: "dp",
+                Method.DP: "dp"}.get(self)
+
+    @property
+    def chunk_mode(self) -> str:
+        """How it runs under latency (:class:`radp_core.realtime.Chunker`): ``queue``, ``chunk`` or ``rtc``."""
+        return ("queue" if self.checkpoint == "radp" else "rtc" if self is Method.GUIDED_DP_RTC else "chunk")
+
+    def sampler(self, guided: bool) -> SamplerName:
+        if self in (Method.RADP, Method.RADP_UNGUIDED):
+            return SamplerName.RADP
+        if self is Method.GUIDED_DP_RTC:
+            return SamplerName.GUIDED_DP  # guided by the prefix match even without obstacles
+        return SamplerName.GUIDED_DP if (self is Method.GUIDED_DP and guided) else SamplerName.DP
+
+
+def shipped_checkpoint(task: str, kind: str) -> Path:
+    """The shipped checkpoint of ``task`` for ``kind`` (``"radp"`` or ``"dp"``): ``checkpoints/<task>-<kind>``
+    next to the installed packages, whatever the working directory."""
+    return CHECKPOINTS / f"{task}-{kind}"
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """One method's setting: what it loads, how it is guided and how its sampler acts.
+
+    Attributes:
+        checkpoint: the policy folder (``config.json`` + ``model.safetensors``); None: the task's shipped one
+            (:func:`shipped_checkpoint`).
+        guide: the guide used where there are obstacles (:class:`~radp_bench.guides.GuideSpec`).
+        sampler: the sampler's options (:class:`~radp_core.SamplerConfig`: guidance step, slew limits,
+            candidates, compile).
+    """
+
+    checkpoint: Path | None = None
+    guide: GuideSpec = field(default_factory=GuideSpec)
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+
+    def __post_init__(self) -> None:
+        if self.checkpoint is not None:
+            object.__setattr__(self, "checkpoint", Path(self.checkpoint))
+        if not isinstance(self.guide, GuideSpec):
+            raise ValueError(f"MethodConfig.guide must be a GuideSpec, got {self.guide!r}")
+        if not isinstance(self.sampler, SamplerConfig):
+            raise ValueError(f"MethodConfig.sampler must be a SamplerConfig, got {self.sampler!r}")
+
+    def checkpoint_path(self, task: str, kind: str) -> Path:
+        return shipped_checkpoint(task, kind) if self.checkpoint is None else self.checkpoint
+
+
+def check_latency(latency):
+    """``latency`` if it is None, an int >= 0 (control steps) or ``"measured"``; else ``ValueError``."""
+    if latency is None or latency == "measured":
+        return latency
+    if isinstance(latency, bool) or not isinstance(latency, int) or latency < 0:
+        raise ValueError(f"latency must be None, an int >= 0 (control steps per policy call) or 'measured', "
+                         f"got {latency!r}")
+    return latency
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """How episodes are run, the same for every method.
+
+    Attributes:
+        obstacle_speed: m/s of the single-sphere presets' moving spheres.
+        batch: environments simulated in lock-step (the samplers are batched).
+        arm_check: count whole-arm collisions (python-fcl), what strict success needs.
+        record: keep each episode's trajectory (tcp and sphere centres per step).
+        reference: also run the expert obstacle-free on the same seeds, for path-length and jerk ratios.
+        latency: None (the simulator waits for the policy), an int d >= 0 (every policy call takes d control
+            periods while the world runs on; radp_core.realtime) or "measured" (d from each call's wall time).
+        rtc_weight: weight of the prefix-matching term of guided-dp-rtc.
+    """
+
+    obstacle_speed: float = 0.3
+    batch: int = 50
+    arm_check: bool = True
+    record: bool = False
+    reference: bool = True
+    latency: int | str | None = None
+    rtc_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_latency(self.latency)
+        if not (math.isfinite(self.rtc_weight) and self.rtc_weight > 0):
+            raise ValueError(f"RunConfig.rtc_weight must be a finite weight > 0, got {self.rtc_weight}")
+        if not (math.isfinite(self.obstacle_speed) and self.obstacle_speed >= 0):
+            raise ValueError(f"RunConfig.obstacle_speed must be a finite speed >= 0 m/s, got {self.obstacle_speed}")
+        if isinstance(self.batch, bool) or not isinstance(self.batch, int) or self.batch < 1:
+            raise ValueError(f"RunConfig.batch must be an int >= 1 (environments in lock-step), got {self.batch!r}")
+
+
+def check_policy_for_env(policy: Policy, env: TaskEnv) -> None:
+    """Raise ValueError when a checkpoint's observation/action dims do not fit the environment."""
+    o, a = env.observation_space.shape[0], env.action_space.shape[0]
+    if policy.config.obs_dim != o or policy.config.action_dim != a:
+        raise ValueError(
+            f"checkpoint (task {policy.config.task!r}) has obs_dim={policy.config.obs_dim}, "
+            f"action_dim={policy.config.action_dim}; the environment {type(env).__name__} needs obs_dim={o}, "
+            f"action_dim={a}"
+        )
+
+
+def run_episodes(method: Method | str, policy: Policy | None, seeds: list[int], obstacle: str = "none",
+                 setting: MethodConfig | None = None, run: RunConfig | None = None,
+                 task: Task | str = "reach-v3", on_batch=None, render: int = 0,
+                 frames: dict[int, list] | None = None) -> list[EpisodeResult]:
+    """Run ``len(seeds)`` episodes of ``method`` on obstacle kind ``obstacle``, in batches of ``run.batch``.
+
+    The guide is ``setting.guide`` bound to the task's scenes (:meth:`Task.guide`), the sampler acts as
+    ``setting.sampler``; ``on_batch(results)`` is called after each batch (progress). ``render``: the first this
+    many environments of the first batch render every step (``render_mode="rgb_array"``, the same episodes: rendering
+    changes no state) into ``frames[seed]``, a list of (H, W, 3) uint8 images."""
+    try:
+        method = Method(method)
+    except ValueError:
+        raise ValueError(f"method must be one of {[m.value for m in Method]}, got {method!r}") from None
+    setting, run = setting or MethodConfig(), run or RunConfig()
+    task = get_task(task) if isinstance(task, str) else task
+    task.check_obstacle(obstacle)
+    if method is not Method.EXPERT and policy is None:
+        raise ValueError(f"method {method.value!r} needs a policy checkpoint")
+    if method is Method.GUIDED_DP_RTC and run.latency is None:
+        raise ValueError("guided-dp-rtc needs a latency (RunConfig.latency, --run.latency N or measured): without "
+                         "one it is guided-dp")
+    out: list[EpisodeResult] = []
+    for i in range(0, len(seeds), run.batch):
+        chunk = seeds[i : i + run.batch]
+        render_kw = {"render_mode": "rgb_array", "render_size": (320, 320)}  # GIF frames: the first batch
+        envs = [task.make_env(obstacle, obstacle_speed=run.obstacle_speed,
+                              **(render_kw if i == 0 and j < render else {})) for j in range(len(chunk))]
+        for env in envs:  # the whole-arm check in info only where it is counted
+            env.arm_info = run.arm_check
+        on_step = None
+        if i == 0 and render and frames is not None:
+            shown = {id(envs[j]): int(chunk[j]) for j in range(min(render, len(chunk)))}
+            for s in shown.values():
+                frames[s] = []
+
+            def on_step(_i, env, _obs, _info, shown=shown):
+                if id(env) in shown:
+                    frames[shown[id(env)]].append(env.render())
+
+        rs = run_method(task, method, policy, envs, chunk, obstacle, setting, run, on_step=on_step)
+        if run.reference:
+            ref = reference_motion(task, chunk, obstacle)
+            for r in rs:
+                r.reference_path_length, r.reference_jerk_mean = ref[r.seed]
+        out += rs
+        if on_batch is not None:
+            on_batch(rs)
+    return out
+
+
+def reference_motion(task: Task, seeds: list[int], obstacle: str = "none") -> dict[int, tuple[float, float]]:
+    """The expert's path length (m) and mean jerk (m/s^3) per seed, ignoring the obstacles: what smoothness is
+    measured against (one environment of kind ``obstacle``, so that the episode's start and goal are the evaluated
+    one's even where a task redraws goals for a scene; the expert does not see the spheres, so its motion is the
+    obstacle-free one; no network)."""
+    env = task.make_env(obstacle)
+    env.arm_info = False  # the expert's motion, not its contacts
+    out = {}
+    for s in seeds:
+        (r,) = rollout(task, [env], [int(s)], ExpertController(task), arm_check=False)
+        out[int(s)] = (r.path_length, r.jerk_mean)
+    return out
+
+
+def run_method(task: Task, method: Method, policy: Policy | None, envs: list[TaskEnv], seeds: list[int],
+               obstacle: str, setting: MethodConfig, run: RunConfig, on_step=None) -> list[EpisodeResult]:
+    """One episode of ``method`` in each of ``envs`` (made by the caller, e.g. rendering), via :func:`rollout`."""
+    if policy is not None:
+        check_policy_for_env(policy, envs[0])
+    guided = method.guided and obstacle != "none"
+    opts = dict(method=method.value, obstacle=obstacle, arm_check=run.arm_check, record=run.record,
+                reaction_margin=setting.guide.margin, on_step=on_step)
+    if method is Method.EXPERT:
+        return rollout(task, envs, seeds, ExpertController(task), **opts)
+    rtc = method is Method.GUIDED_DP_RTC
+    sampler_cfg = setting.sampler
+    if method.checkpoint != "radp" and sampler_cfg.candidates is not None:
+        raise ValueError(f"SamplerConfig.candidates is an option of RA-DP, not of {method.value!r}")
+    if not guided and not rtc:
+        sampler = make_sampler(method.sampler(False), policy, config=replace(sampler_cfg, candidates=None))
+        return rollout(task, envs, seeds, _controller(method, sampler, policy, envs, run), **opts)
+    controller = _Deferred()
+
+    def bind(envs, obs):  # after the reset: the scenes set the number of spheres and their radii
+        guide = task.guide(setting.guide, envs, policy.noise.signal_rate) if guided else None
+        term = None if guide is None else guide.term
+        prefix = None
+        if rtc:
+            H, D = policy.config.horizon, policy.config.action_dim
+            prefix = MatchPrefix(torch.zeros(len(envs), H, D), torch.zeros(H))
+            term = run.rtc_weight * prefix if term is None else term + run.rtc_weight * prefix
+        shield = getattr(guide, "shield", None)
+        # the safety filter acts on the executed command with the latest state: inside the sampler when it is
+        # called every tick (no latency), else in the control loop at every tick (the policy's chunk is stale)
+        in_loop = shield is not None and run.latency is not None
+        sampler = make_sampler(method.sampler(True), policy, guide=term, config=sampler_cfg,
+                               action_filter=None if in_loop else shield)
+        guard = ShieldGuard(shield, task) if in_loop else None
+        controller.inner = _controller(method, sampler, policy, envs, run, prefix, guard)
+        return guide
+
+    return rollout(task, envs, seeds, controller, guide=bind, **opts)
+
+
+class _Deferred:
+    """A controller built by the guide factory after the reset (the scenes size the guide), then delegated to."""
+
+    inner = None
+
+    def reset(self, obs):
+        self.inner.reset(obs)
+
+    def step(self, obs):
+        return self.inner.step(obs)
+
+    def __getattr__(self, name):  # new_plan, delays, schedule of a LatencyController
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+
+def _controller(method: Method, sampler, policy: Policy, envs: list[TaskEnv], run: RunConfig, prefix=None,
+                guard=None):
+    """The sampler as the rollout's controller: synchronous, or under ``run.latency``."""
+    if run.latency is None:
+        if method is Method.GUIDED_DP_RTC:
+            raise ValueError("guided-dp-rtc needs a latency (--run.latency N or measured): without one it is "
+                             "guided-dp")
+        return SamplerController(sampler)
+    lo, hi = policy.action_bounds()
+    chunker = Chunker(sampler, method.chunk_mode, prefix)
+    return LatencyController(chunker, lo.numpy(), hi.numpy(), envs[0].dt, run.latency, guard=guard)

@@ -1,0 +1,55 @@
+"""The published settings as library functions of public parts (as optax's ``adamw`` chains public transforms).
+
+Each returns the :class:`~radp_bench.methods.MethodConfig` of one method on one headline; ``radp eval --preset
+NAME`` (:data:`PRESETS`, :func:`radp_bench.evaluate.preset`) runs both methods with their own. The numbers behind
+each are in docs/results.md, with the commands that measured them.
+"""
+
+from __future__ import annotations
+
+from radp_bench.guides import GuideSpec
+from radp_bench.methods import MethodConfig
+from radp_core import SamplerConfig
+from radp_guide import GuidanceStepConfig, JointConfig, headline_avoidance
+
+__all__ = ["radp_scene", "guided_dp_scene", "radp_franka", "guided_dp_franka", "PRESETS"]
+
+
+def radp_scene() -> MethodConfig:
+    """RA-DP on the Sawyer's scenes (``reach-v3``; the seventh test run, scene-v2 94.5 % strict): the headline
+    avoidance with lanes of 0.3 s, a Polyak step of eta 0.25 capped at 0.3, and a slew limit of 2 cm per tick."""
+    return MethodConfig(guide=GuideSpec(avoid=headline_avoidance(lane=0.3)),
+                        sampler=SamplerConfig(step=GuidanceStepConfig(eta=0.25, max_norm=0.3), max_action_change=0.02))
+
+
+def guided_dp_scene() -> MethodConfig:
+    """Guided-DP on the Sawyer's scenes (the seventh test run, scene-v2 98.0 % strict): the same avoidance with
+    lanes of 0.6 s and a Polyak step of eta 0.5 (chosen on validation for Guided-DP)."""
+    return MethodConfig(guide=GuideSpec(avoid=headline_avoidance(lane=0.6)),
+                        sampler=SamplerConfig(step=GuidanceStepConfig(eta=0.5)))
+
+
+def _franka() -> MethodConfig:
+    return MethodConfig(guide=GuideSpec(avoid=None, joint=JointConfig(margin=0.03, swept=6, lead=8, servo="add"),
+                                        level_weight="none"),
+                        sampler=SamplerConfig(step=GuidanceStepConfig(eta=5.0), gradient="x0"))
+
+
+def radp_franka() -> MethodConfig:
+    """RA-DP on the Panda in joint space (``franka-reach``, the third run: static 93 %, moving 90 % strict): the
+    joint-space guide with swept segments, a lead of 8 steps and the servo model added, x0 gradients, eta 5."""
+    return _franka()
+
+
+def guided_dp_franka() -> MethodConfig:
+    """Guided-DP on the Panda: the same setting (static 98 %, moving 92 % strict in the third run)."""
+    return _franka()
+
+
+#: name -> (task, obstacle kinds, {checkpoint kind: the method setting}) of each published headline
+PRESETS = {
+    "scene-v2": ("reach-v3", ("scene-v2",), {"radp": radp_scene, "dp": guided_dp_scene}),
+    "presets-v2": ("reach-v3", ("none", "static-v2", "dynamic-v2", "oncoming-v2"),
+                   {"radp": radp_scene, "dp": guided_dp_scene}),
+    "franka": ("franka-reach", ("static", "moving"), {"radp": radp_franka, "dp": guided_dp_franka}),
+}

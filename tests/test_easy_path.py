@@ -1,0 +1,221 @@
+"""The easy path: nested configs that round-trip, presets, the library recipe, a public scene, an eval that can be
+interrupted and resumed."""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import fields, replace
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from radp_bench.evaluate import EvalConfig, config_json, load_config, preset
+from radp_bench.methods import RunConfig, run_episodes, shipped_checkpoint
+from radp_bench.presets import PRESETS, guided_dp_scene, radp_scene
+from radp_bench.tuning import TuneConfig, tuning_grid
+from radp_core import CandidatesConfig, Policy
+from radp_guide import ArmConfig, AvoidConfig, RepelConfig, SceneAvoidance, ShieldConfig, SphereScene
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _roundtrip(cfg: EvalConfig, tmp_path: Path) -> EvalConfig:
+    p = tmp_path / "cfg.json"
+    p.write_text(json.dumps(config_json(cfg)))
+    return load_config(p)
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_round_trips_through_its_json(name, tmp_path):
+    cfg = preset(name)
+    assert _roundtrip(cfg, tmp_path) == cfg
+    tuned = replace(cfg, tune=TuneConfig(etas=(0.5, 1.0), obstacles=cfg.obstacles[:1]),
+                    run=RunConfig(latency="measured"),
+                    radp=replace(cfg.radp, sampler=replace(cfg.radp.sampler, candidates=CandidatesConfig(n=3))))
+    assert _roundtrip(tuned, tmp_path) == tuned
+
+
+def test_a_partial_toml_overrides_only_what_it_names(tmp_path):
+    p = tmp_path / "mine.toml"
+    p.write_text('episodes = 3\n[radp.guide.avoid.repel]\nmargin = 0.07\n[dp.guide.avoid]\narm = false\n')
+    with pytest.raises(ValueError, match="arm"):  # a component is an object or null, not a bool
+        load_config(p)
+    p.write_text('episodes = 3\n[radp.guide.avoid.repel]\nmargin = 0.07\n[radp.guide.avoid.smooth]\nweight = 2.0\n')
+    cfg = load_config(p)
+    assert cfg.episodes == 3 and cfg.radp.guide.avoid.repel == RepelConfig(margin=0.07, lane=0.3)
+    assert cfg.radp.guide.avoid.smooth.weight == 2.0 and cfg.radp.guide.avoid.smooth.accel == 5.0  # class defaults
+    assert cfg.radp.guide.avoid.arm == radp_scene().guide.avoid.arm and cfg.dp == guided_dp_scene()
+    p.write_text("[radp.guide.avoid.repel]\nmargine = 0.07\n")
+    with pytest.raises(ValueError, match="unknown key.*margine"):
+        load_config(p)
+    p.write_text("[radp.guide.avoid.repel]\nmargin = -0.07\n")
+    with pytest.raises(ValueError, match="RepelConfig.margin"):
+        load_config(p)
+
+
+def test_the_defaults_are_the_published_setting_of_each_method():
+    cfg = EvalConfig()
+    assert cfg.radp == radp_scene() and cfg.dp == guided_dp_scene() and cfg.obstacles == ("scene-v2",)
+    r, g = cfg.radp, cfg.dp
+    assert (r.guide.avoid.repel.lane, g.guide.avoid.repel.lane) == (0.3, 0.6)  # each method's own lane and step
+    assert (r.sampler.step.eta, r.sampler.step.max_norm, r.sampler.max_action_change) == (0.25, 0.3, 0.02)
+    assert (g.sampler.step.eta, g.sampler.step.max_norm, g.sampler.max_action_change) == (0.5, 1.0, None)
+    assert len(fields(EvalConfig)) <= 15
+    franka = preset("franka")
+    assert franka.task == "franka-reach" and franka.radp.guide.avoid is None and franka.radp.guide.joint.lead == 8
+
+
+def test_tuning_varies_only_the_step_and_form_and_keeps_every_other_option():
+    """The old grid rebuilt its guide field by field and dropped --repel-margin; this one replaces fields."""
+    base = radp_scene()
+    avoid = replace(base.guide.avoid, repel=replace(base.guide.avoid.repel, margin=0.07))
+    setting = replace(base, guide=replace(base.guide, avoid=avoid))
+    grid = tuning_grid(setting, TuneConfig(etas=(0.1, 0.5), forms=("metric", "sigmoid")))
+    assert [lbl for lbl, _ in grid] == [{"form": f, "eta": e} for f in ("metric", "sigmoid") for e in (0.1, 0.5)]
+    for label, s in grid:
+        assert s.guide.avoid.repel.margin == 0.07 and s.guide.avoid.repel.form == label["form"]
+        assert s.sampler.step.eta == label["eta"] and s.sampler.step.max_norm == 0.3
+        assert s.guide.avoid.arm == setting.guide.avoid.arm and s.guide.avoid.shield == setting.guide.avoid.shield
+        assert replace(s, guide=setting.guide, sampler=setting.sampler) == setting
+
+
+def test_cli_preset_flags_override_and_bad_values_exit_2_before_any_episode(tmp_path):
+    import tyro
+
+    from radp_bench import cli
+
+    base, rest = cli._eval_defaults(["--preset", "scene-v2", "--radp.guide.avoid.repel.lane", "0.4"])
+    cfg = tyro.cli(EvalConfig, args=rest, default=base, config=(tyro.conf.CascadeSubcommandArgs,))
+    assert cfg.radp.guide.avoid.repel.lane == 0.4 and cfg.radp.guide.avoid.arm.lane == 0.3
+    base, rest = cli._eval_defaults(["--task", "franka-reach"])
+    assert tyro.cli(EvalConfig, args=rest, default=base).radp == preset("franka").radp
+    for argv in (["--preset", "nope"], ["--radp.guide.avoid.repel.margin", "0"], ["--run.batch", "0"],
+                 ["--task", "franka-reach", "--preset", "scene-v2"], ["--out", str(tmp_path)]):
+        out = subprocess.run([sys.executable, "-m", "radp_bench.cli", "eval", *argv], capture_output=True, text=True,
+                             timeout=120)
+        assert out.returncode == 2 and "error" in out.stderr, (argv, out.stderr[-500:])
+
+
+def test_gymnasium_make_works_after_importing_the_package_and_takes_a_public_scene():
+    out = subprocess.run([sys.executable, "-c", "import radp_bench, gymnasium as g; "
+                          "print(type(g.make('radp/ReachObstacle-v0').unwrapped).__name__)"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ReachObstacleEnv", out.stderr[-500:]
+    env = gym.make("radp/ReachObstacle-v0", obstacle="static").unwrapped
+    obs, info = env.reset(seed=3)
+    mine = SphereScene(obs[None, :3] + [[0.15, 0.0, 0.0]], [0.04], [[-0.1, 0.0, 0.0]])  # 15 cm to the side
+    obs2, info = env.reset(seed=3, options={"scene": mine})
+    assert np.array_equal(obs, obs2) and np.allclose(env.scene().centers, mine.centers)  # same start, my sphere
+    assert info["arm_clearance"] > 0 and not info["arm_collision"]
+    env.set_scene(SphereScene(obs[None, :3], [0.05]))  # on the tcp: the arm's fingers and pads are inside
+    _, _, _, _, info = env.step(obs[:3])
+    assert info["arm_collision"] and info["arm_clearance"] == 0.0 and info["collision"]
+    for bad, match in (({"scene": [1, 2]}, "SphereScene"), ({"goal": [0, 0, 0]}, "keys")):
+        with pytest.raises(ValueError, match=match):
+            env.reset(seed=0, options=bad)
+    with pytest.raises(ValueError, match="radii must be in"):
+        SphereScene([[0.0, 0.0, 0.0]], [50.0])  # millimetres
+    with pytest.raises(ValueError, match=r"centers \(M, 3\)"):
+        SphereScene([0.0, 0.0, 0.0], [0.05])
+    franka = gym.make("radp/FrankaReach-v0", obstacle="static").unwrapped
+    _, info = franka.reset(seed=1, options={"scene": SphereScene.empty()})
+    assert len(franka.scene()) == 0 and info["arm_clearance"] == float("inf")
+
+
+def test_the_recipe_pads_scenes_and_refreshes_every_slot():
+    ee, goal = torch.tensor([[0.0, 0.6, 0.2], [0.1, 0.6, 0.2]]), torch.tensor([[0.0, 0.8, 0.2], [0.1, 0.8, 0.2]])
+    scenes = [SphereScene([[0.0, 0.7, 0.2]], [0.03]), SphereScene([[0.1, 0.7, 0.2], [0.3, 0.7, 0.2]], [0.03, 0.02])]
+    avoid = SceneAvoidance(AvoidConfig(shield=ShieldConfig()), scenes, dt=0.0125, max_speed=0.8)
+    assert (avoid.B, avoid.M) == (2, 2) and avoid.term.leaves()[0].spheres.centers[0, 1, 0] == 1e3  # padded far
+    avoid.update(scenes, ee, goal)
+    assert torch.equal(avoid.shield.current, ee)
+    through = torch.stack([ee + (goal - ee) * k / 15 for k in range(16)], 1)  # straight through the spheres
+    assert bool((avoid.term(through) > 0).all())
+    with pytest.raises(ValueError, match="ee must have shape"):
+        avoid.update(scenes, ee[:1], goal)
+    with pytest.raises(ValueError, match="arm linearisations"):
+        SceneAvoidance(AvoidConfig(arm=ArmConfig()), scenes, dt=0.0125, max_speed=0.8)
+
+
+def test_the_example_reproduces_radp_eval_episode_for_episode(monkeypatch):
+    """examples/scene_avoid.py (public names only) with its own term switched off takes the actions radp eval's
+    RA-DP takes on the same seed, batch 1; with the term on it still acts."""
+    sys.path.insert(0, str(ROOT / "examples"))
+    import scene_avoid
+
+    seed = 70000
+    ok, actions = scene_avoid.main(seed, speed_weight=0.0)
+    from radp_bench import rollout
+
+    taken = []
+    step = rollout.SamplerController.step
+    monkeypatch.setattr(rollout.SamplerController, "step", lambda self, obs: taken.append(step(self, obs)) or taken[-1])
+    policy = Policy.from_pretrained(shipped_checkpoint("reach-v3", "radp"))
+    (r,) = run_episodes("radp", policy, [seed], "scene-v2", radp_scene(), RunConfig(batch=1, reference=False))
+    assert len(actions) == len(taken) == r.steps and r.strict_success == ok
+    assert np.abs(np.stack(actions) - np.concatenate(taken)).max() <= 1e-6
+
+
+def _eval_cmd(out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "radp_bench.cli", "eval", "--methods", "radp-unguided", "--obstacles", "none",
+            "--episodes", "8", "--seed", "20000", "--run.batch", "2", "--run.no-reference", "--threads", "1",
+            "--out", str(out), *extra]
+
+
+def test_ctrl_c_writes_the_finished_batches_and_resume_finishes_the_same_run(tmp_path):
+    env = {**os.environ, "RADP_PROGRESS": "1"}
+    full = tmp_path / "full.json"
+    assert subprocess.run(_eval_cmd(full), capture_output=True, timeout=600, env=env).returncode == 0
+    part = tmp_path / "part.json"
+    proc = subprocess.Popen(_eval_cmd(part), stderr=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+    seen = []
+
+    def watch():  # the progress bar on stderr: interrupt once two batches are done
+        buf = b""
+        while (c := proc.stderr.read(1)):
+            buf += c
+            if re.search(rb"\b([4-7])/8\b", buf) and not seen:
+                seen.append(time.monotonic())
+                proc.send_signal(signal.SIGINT)
+
+    t = threading.Thread(target=watch)
+    t.start()
+    proc.wait(timeout=600)
+    t.join(timeout=10)
+    assert seen and proc.returncode == 130
+    saved = json.loads(part.read_text(), parse_constant=lambda c: pytest.fail(f"bare {c} in the JSON"))
+    assert saved["complete"] is False and 4 <= len(saved["episodes"]) < 8 and len(saved["episodes"]) % 2 == 0
+    assert subprocess.run(_eval_cmd(part, "--resume"), capture_output=True, timeout=600, env=env).returncode == 0
+    done = json.loads(part.read_text())
+    assert done["complete"] is True and [e["seed"] for e in done["episodes"]] == list(range(20000, 20008))
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from compare_episodes import main as compare
+
+    assert compare(str(full), str(part)) == 0  # resumed = uninterrupted, episode for episode
+    out = subprocess.run(_eval_cmd(part, "--resume", "--episodes", "9"), capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "another config" in out.stderr
+
+
+def test_a_new_option_reaches_the_term_from_the_command_line_and_the_json(tmp_path):
+    """SightConfig.speed, added in radp_guide/recipe.py alone: flag, config file and term see it."""
+    import tyro
+
+    from radp_bench import cli
+    from radp_guide import RepelSwept
+
+    base, rest = cli._eval_defaults(["--radp.guide.avoid.sight.speed", "0.4"])
+    cfg = tyro.cli(EvalConfig, args=rest, default=base, config=(tyro.conf.CascadeSubcommandArgs,))
+    assert cfg.radp.guide.avoid.sight.speed == 0.4 and _roundtrip(cfg, tmp_path) == cfg
+    scenes = [SphereScene([[0.0, 0.7, 0.2]], [0.03])]
+    avoid = SceneAvoidance(cfg.radp.guide.avoid.__class__(sight=cfg.radp.guide.avoid.sight), scenes, 0.0125, 0.8)
+    assert next(t for t in avoid.term.leaves() if isinstance(t, RepelSwept)).anchor_speed == 0.4
+    default = SceneAvoidance(AvoidConfig(), scenes, 0.0125, 0.8)
+    assert next(t for t in default.term.leaves() if isinstance(t, RepelSwept)).anchor_speed == 0.8
