@@ -13,7 +13,7 @@ import sys
 
 KEYS = ("method", "obstacle", "seed", "success", "failure", "collision_steps", "arm_collision_steps",
         "min_clearance", "min_arm_clearance", "path_length", "goal_reached", "steps", "strict_success",
-        "jerk_mean", "shield_steps")
+        "jerk_mean", "shield_steps", "reference_path_length", "reference_jerk_mean")
 
 
 def _episodes(path: str) -> dict:

@@ -12,6 +12,7 @@ the Guided-DP replan (H guided DDIM steps), and one environment step. Median and
 Usage::
 
     python benchmarks/guided_tick.py --threads 2 --json runs/guided_tick.json
+    python benchmarks/guided_tick.py --tasks reach-v3+headline --compile --threads 2   # + the compiled tick
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import torch
 from _timing import median_p95, timer
 
 from radp_bench.guides import GuideSpec
+from radp_bench.presets import radp_scene
 from radp_bench.task import get_task
 from radp_core import DiffusionPolicySampler, Policy, QueueSampler
 from radp_guide import ArmConfig, AvoidConfig, GuidanceStepConfig, JointConfig
@@ -40,11 +42,14 @@ SETUPS = {
     "franka-reach+servo": ("checkpoints/franka-reach-radp", "checkpoints/franka-reach-dp", "moving",
                            GuideSpec(avoid=None, joint=JointConfig(margin=0.03, swept=6, lead=8, servo="add"),
                                      level_weight="none"), "x0"),
+    # the headline scene guide (radp_bench.presets.radp_scene: lanes, line of sight, fitted arm, filter)
+    "reach-v3+headline": ("checkpoints/reach-v3-radp", "checkpoints/reach-v3-dp", "scene-v2",
+                          radp_scene().guide, "network"),
 }
 
 
 
-def _measures(task_name: str, seed: int) -> dict:
+def _measures(task_name: str, seed: int, compiled: bool = False) -> dict:
     radp_ckpt, dp_ckpt, kind, spec, gradient = SETUPS[task_name]
     task = get_task(task_name.split("+")[0])
     radp, dp = Policy.from_pretrained(radp_ckpt), Policy.from_pretrained(dp_ckpt)
@@ -59,7 +64,11 @@ def _measures(task_name: str, seed: int) -> dict:
     q = QueueSampler(radp, seed=0)
     qg = QueueSampler(radp, guide=guide.term, step=step, seed=0, gradient=gradient)
     dpg = DiffusionPolicySampler(dp, guide=guide_dp.term, step=step, seed=0, gradient=gradient)
-    for s in (q, qg, dpg):
+    samplers = [q, qg, dpg]
+    if compiled:  # the guided tick as compiled graphs (QueueSampler(compile=True): network, guide, gradient, step)
+        qc = QueueSampler(radp, guide=guide.term, step=step, seed=0, gradient=gradient, compile=True)
+        samplers.append(qc)
+    for s in samplers:
         s.reset(obs)
     hold = np.asarray(q.step(obs)[0].numpy(), dtype=np.float64)  # a real command of the policy, held
 
@@ -68,13 +77,22 @@ def _measures(task_name: str, seed: int) -> dict:
         obs_np, _, term, trunc, _ = env.step(hold)
         if term or trunc:
             obs_np, _ = env.reset(seed=seed)
-    return {
+    def update_and_tick(sampler):
+        guide.update([env.scene()], obs_np[None])
+        return sampler.step(obs)
+
+    out = {
         "guide_update_ms": lambda: guide.update([env.scene()], obs_np[None]),
         "radp_tick_ms": lambda: q.step(obs),
         "radp_guided_tick_ms": lambda: qg.step(obs),
+        "update_and_guided_tick_ms": lambda: update_and_tick(qg),
         "guided_dp_replan_ms": dpg.plan,
         "env_step_ms": env_step,
     }
+    if compiled:
+        out["radp_guided_compiled_tick_ms"] = lambda: qc.step(obs)
+        out["update_and_compiled_tick_ms"] = lambda: update_and_tick(qc)
+    return out
 
 
 def main() -> None:
@@ -86,10 +104,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=10000)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--compile", action="store_true", help="also time QueueSampler(compile=True) (network gradient)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    measures = {t: _measures(t, args.seed) for t in args.tasks}
+    measures = {t: _measures(t, args.seed, args.compile and SETUPS[t][4] == "network") for t in args.tasks}
     samples = {t: {k: [] for k in m} for t, m in measures.items()}
     for m in measures.values():
         for fn in m.values():

@@ -107,11 +107,12 @@ class SceneGuide:
                                         level_weight=spec.level_weights(level_weight))
         self.term, self.shield, self.B, self.M = (self.avoidance.term, self.avoidance.shield, self.avoidance.B,
                                                   self.avoidance.M)
+        self.lead = 0.0  # seconds the term sees the spheres ahead (a delayed plan's first action executes then)
 
     def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
         """The scenes of the B environments, and the ee and the goal of obs (B, Do), into the slots."""
         self.avoidance.update(scenes, self.task.part(obs, "ee"), self.task.part(obs, "goal"),
-                              arms=None if self.arms is None else self.arms())
+                              arms=None if self.arms is None else self.arms(), lead=self.lead)
 
 
 class ShieldGuard:

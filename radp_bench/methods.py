@@ -9,20 +9,22 @@ of seeds through :func:`radp_bench.rollout.rollout` (see there for the per-episo
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from radp_bench.guides import GuideSpec, ShieldGuard
 from radp_bench.rollout import EpisodeResult, ExpertController, SamplerController, rollout
 from radp_bench.task import Task, TaskEnv, get_task
 from radp_core import Policy, SamplerConfig, SamplerName, make_sampler
-from radp_core.realtime import Chunker, LatencyController
+from radp_core.realtime import Chunker, LatencyController, delay_steps
 from radp_guide import MatchPrefix
 
-__all__ = ["Method", "MethodConfig", "RunConfig", "run_episodes", "run_method", "reference_motion",
+__all__ = ["Method", "MethodConfig", "RealtimeConfig", "RunConfig", "run_episodes", "run_method", "reference_motion",
            "check_policy_for_env", "check_latency", "shipped_checkpoint", "CHECKPOINTS"]
 
 #: where the shipped checkpoints live (``<task>-radp``, ``<task>-dp``), found from any working directory
@@ -70,6 +72,28 @@ def shipped_checkpoint(task: str, kind: str) -> Path:
 
 
 @dataclass(frozen=True)
+class RealtimeConfig:
+    """How a method meets a delay (used only under a latency, :class:`RunConfig`'s ``latency``).
+
+    Attributes:
+        predict_state: RA-DP: condition each call on the state predicted for the tick its first action executes
+            (the task's ``predict_obs`` rolled through the actions committed meanwhile) and execute the queue's clean
+            slots from then on, instead of conditioning on the call's own tick and executing its still noisy later
+            slots (:class:`radp_core.realtime.Chunker`'s ``predict_obs``).
+        scene_lead: the guide sees the spheres where they will be when the plan's first action executes (moved
+            ahead by the delay along their velocities); the safety filter still sees them now.
+    """
+
+    predict_state: bool = False
+    scene_lead: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("predict_state", "scene_lead"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"RealtimeConfig.{name} must be True or False, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
 class MethodConfig:
     """One method's setting: what it loads, how it is guided and how its sampler acts.
 
@@ -79,11 +103,13 @@ class MethodConfig:
         guide: the guide used where there are obstacles (:class:`~radp_bench.guides.GuideSpec`).
         sampler: the sampler's options (:class:`~radp_core.SamplerConfig`: guidance step, slew limits,
             candidates, compile).
+        realtime: how it meets a delay (:class:`RealtimeConfig`; used only under a latency).
     """
 
     checkpoint: Path | None = None
     guide: GuideSpec = field(default_factory=GuideSpec)
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
     def __post_init__(self) -> None:
         if self.checkpoint is not None:
@@ -92,6 +118,8 @@ class MethodConfig:
             raise ValueError(f"MethodConfig.guide must be a GuideSpec, got {self.guide!r}")
         if not isinstance(self.sampler, SamplerConfig):
             raise ValueError(f"MethodConfig.sampler must be a SamplerConfig, got {self.sampler!r}")
+        if not isinstance(self.realtime, RealtimeConfig):
+            raise ValueError(f"MethodConfig.realtime must be a RealtimeConfig, got {self.realtime!r}")
 
     def checkpoint_path(self, task: str, kind: str) -> Path:
         return shipped_checkpoint(task, kind) if self.checkpoint is None else self.checkpoint
@@ -173,12 +201,19 @@ def run_episodes(method: Method | str, policy: Policy | None, seeds: list[int], 
     if method is Method.GUIDED_DP_RTC and run.latency is None:
         raise ValueError("guided-dp-rtc needs a latency (RunConfig.latency, --run.latency N or measured): without "
                          "one it is guided-dp")
+    call_ms = math.nan
+    if run.latency == "measured" and method is not Method.EXPERT:  # a robot's latency: one environment's call
+        call_ms, d = measure_latency(task, method, policy, seeds[0], obstacle, setting, run)
+        run = replace(run, latency=d)
     out: list[EpisodeResult] = []
+    pool: list = []  # the environments, made once and reset with each batch's seeds (making one takes ~0.2 s)
+    reference_env = None
     for i in range(0, len(seeds), run.batch):
         chunk = seeds[i : i + run.batch]
         render_kw = {"render_mode": "rgb_array", "render_size": (320, 320)}  # GIF frames: the first batch
-        envs = [task.make_env(obstacle, obstacle_speed=run.obstacle_speed,
-                              **(render_kw if i == 0 and j < render else {})) for j in range(len(chunk))]
+        pool += [task.make_env(obstacle, obstacle_speed=run.obstacle_speed,
+                               **(render_kw if i == 0 and j < render else {})) for j in range(len(pool), len(chunk))]
+        envs = pool[: len(chunk)]
         for env in envs:  # the whole-arm check in info only where it is counted
             env.arm_info = run.arm_check
         on_step = None
@@ -193,26 +228,89 @@ def run_episodes(method: Method | str, policy: Policy | None, seeds: list[int], 
 
         rs = run_method(task, method, policy, envs, chunk, obstacle, setting, run, on_step=on_step)
         if run.reference:
-            ref = reference_motion(task, chunk, obstacle)
+            kind = task.reference_kind(obstacle)
+            if reference_env is None:
+                reference_env = pool[0] if kind == obstacle else task.make_env(kind)
+            ref = reference_motion(task, chunk, kind, env=reference_env)
             for r in rs:
                 r.reference_path_length, r.reference_jerk_mean = ref[r.seed]
+        for r in rs:
+            r.call_ms = call_ms
         out += rs
         if on_batch is not None:
             on_batch(rs)
     return out
 
 
-def reference_motion(task: Task, seeds: list[int], obstacle: str = "none") -> dict[int, tuple[float, float]]:
+def measure_latency(task: Task, method: Method, policy: Policy, seed: int, obstacle: str, setting: MethodConfig,
+                    run: RunConfig, warmup: int = 5, calls: int = 20) -> tuple[float, int]:
+    """What one policy call costs a robot: ``(ms, d)``, the median wall time of ``calls`` calls at batch 1 (one
+    environment of ``obstacle``, episode ``seed``; the guide's slot update and the policy call, after ``warmup``
+    calls) and the control periods it occupies, ``d = ceil(ms / period)``. ``radp eval --run.latency measured``
+    runs each batch with this d: a batched call's wall time is not any one robot's latency."""
+    times: list[float] = []
+    update = [0.0]  # seconds of this tick's guide update
+    env = task.make_env(obstacle, obstacle_speed=run.obstacle_speed, **task.demo_env_kwargs)  # no early end
+    env.arm_info = False
+
+    class Timed(_Deferred):  # the ticks at which a call is made: its wall time plus the tick's guide update
+        def step(self, obs):
+            calls = len(self.inner.delays)
+            t0 = time.perf_counter()
+            a = self.inner.step(obs)
+            if len(self.inner.delays) > calls:
+                times.append(time.perf_counter() - t0 + update[0])
+            return a
+
+    sync = replace(run, latency=0, batch=1, arm_check=False, record=False)
+    guided = method.guided and obstacle != "none"
+    timed = Timed()
+
+    def bind(envs, obs):
+        guide = task.guide(setting.guide, envs, policy.noise.signal_rate) if guided else None
+        term = None if guide is None else guide.term
+        prefix = None
+        if method is Method.GUIDED_DP_RTC:
+            H, D = policy.config.horizon, policy.config.action_dim
+            prefix = MatchPrefix(torch.zeros(1, H, D), torch.zeros(H))
+            term = sync.rtc_weight * prefix if term is None else term + sync.rtc_weight * prefix
+        sampler = make_sampler(method.sampler(guided or prefix is not None), policy, guide=term,
+                               config=replace(setting.sampler, candidates=setting.sampler.candidates if guided
+                                              else None))
+        timed.inner = _controller(method, sampler, policy, envs, sync, prefix)
+        if guide is None:
+            return None
+
+        class _TimedGuide:  # the slot update is part of a call's cost
+            term, shield = guide.term, getattr(guide, "shield", None)
+
+            def update(self, scenes, obs):
+                t0 = time.perf_counter()
+                guide.update(scenes, obs)
+                update[0] = time.perf_counter() - t0
+
+        return _TimedGuide()
+
+    env.max_episode_steps = min(env.max_episode_steps, 10 * (warmup + calls))
+    rollout(task, [env], [int(seed)], timed, guide=bind, arm_check=False)
+    ms = 1e3 * float(np.median(times[warmup:] if len(times) > warmup else times))
+    return ms, delay_steps(ms / 1e3, env.dt)
+
+
+def reference_motion(task: Task, seeds: list[int], obstacle: str = "none",
+                     env: TaskEnv | None = None) -> dict[int, tuple[float, float]]:
     """The expert's path length (m) and mean jerk (m/s^3) per seed, ignoring the obstacles: what smoothness is
     measured against (one environment of kind ``obstacle``, so that the episode's start and goal are the evaluated
     one's even where a task redraws goals for a scene; the expert does not see the spheres, so its motion is the
-    obstacle-free one; no network)."""
-    env = task.make_env(obstacle)
+    obstacle-free one; no network). ``env``: an environment of that kind to reuse (its own ``arm_info`` is kept)."""
+    env = task.make_env(obstacle) if env is None else env
+    arm_info = getattr(env, "arm_info", False)
     env.arm_info = False  # the expert's motion, not its contacts
     out = {}
     for s in seeds:
         (r,) = rollout(task, [env], [int(s)], ExpertController(task), arm_check=False)
         out[int(s)] = (r.path_length, r.jerk_mean)
+    env.arm_info = arm_info
     return out
 
 
@@ -232,7 +330,9 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
         raise ValueError(f"SamplerConfig.candidates is an option of RA-DP, not of {method.value!r}")
     if not guided and not rtc:
         sampler = make_sampler(method.sampler(False), policy, config=replace(sampler_cfg, candidates=None))
-        return rollout(task, envs, seeds, _controller(method, sampler, policy, envs, run), **opts)
+        predict = task.predict_obs if setting.realtime.predict_state and run.latency is not None and \
+            method.checkpoint == "radp" else None
+        return rollout(task, envs, seeds, _controller(method, sampler, policy, envs, run, predict_obs=predict), **opts)
     controller = _Deferred()
 
     def bind(envs, obs):  # after the reset: the scenes set the number of spheres and their radii
@@ -250,7 +350,12 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
         sampler = make_sampler(method.sampler(True), policy, guide=term, config=sampler_cfg,
                                action_filter=None if in_loop else shield)
         guard = ShieldGuard(shield, task) if in_loop else None
-        controller.inner = _controller(method, sampler, policy, envs, run, prefix, guard)
+        rt = setting.realtime
+        if guide is not None and rt.scene_lead and isinstance(run.latency, int) and hasattr(guide, "lead"):
+            guide.lead = run.latency * envs[0].dt
+        predict = task.predict_obs if rt.predict_state and run.latency is not None and method.checkpoint == "radp" \
+            else None
+        controller.inner = _controller(method, sampler, policy, envs, run, prefix, guard, predict)
         return guide
 
     return rollout(task, envs, seeds, controller, guide=bind, **opts)
@@ -274,7 +379,7 @@ class _Deferred:
 
 
 def _controller(method: Method, sampler, policy: Policy, envs: list[TaskEnv], run: RunConfig, prefix=None,
-                guard=None):
+                guard=None, predict_obs=None):
     """The sampler as the rollout's controller: synchronous, or under ``run.latency``."""
     if run.latency is None:
         if method is Method.GUIDED_DP_RTC:
@@ -282,5 +387,5 @@ def _controller(method: Method, sampler, policy: Policy, envs: list[TaskEnv], ru
                              "guided-dp")
         return SamplerController(sampler)
     lo, hi = policy.action_bounds()
-    chunker = Chunker(sampler, method.chunk_mode, prefix)
+    chunker = Chunker(sampler, method.chunk_mode, prefix, predict_obs=predict_obs)
     return LatencyController(chunker, lo.numpy(), hi.numpy(), envs[0].dt, run.latency, guard=guard)

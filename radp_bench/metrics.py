@@ -75,6 +75,7 @@ def summarize(results: list[EpisodeResult]) -> dict:
         "evade_steps_mean": mean([r.evade_steps for r in results]),
         "evade_episodes": sum(math.isfinite(r.evade_steps) for r in results),
         "delay_steps_mean": mean([r.delay_steps_mean for r in results]),
+        "call_ms": mean([r.call_ms for r in results]),
         "shield_step_fraction": sum(r.shield_steps for r in results) / max(1, sum(r.steps for r in results)),
     }
 

@@ -71,6 +71,7 @@ class EpisodeResult:
     reaction_steps: float = math.nan  # steps from a sphere entering the margin to the command's first deviation
     evade_steps: float = math.nan  # steps from a sphere entering the margin to the first command pointing away
     delay_steps_mean: float = math.nan  # mean control steps per policy call (latency runs)
+    call_ms: float = math.nan  # latency "measured": the batch-1 call (guide update + policy call) d was set from
     limit_violation_steps: int = 0  # steps with a joint outside its range (envs reporting info["limit_violation"])
     arm_collision_part: str = ""  # the arm shape of the first arm collision (e.g. a finger pad's geom)
     reference_path_length: float = math.nan  # the expert's, obstacle-free, same seed (evaluate.run_episodes)

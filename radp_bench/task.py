@@ -99,6 +99,19 @@ class Task(ABC):
         return SceneGuide(spec, self, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
                           level_weight=level_weight, arms=arms)
 
+    def predict_obs(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The observation (B, Do) one control tick after executing ``action`` (B, D) from ``obs`` (B, Do), for a
+        delayed policy that plans for the state its first action will act in
+        (:class:`radp_core.realtime.Chunker`'s ``predict_obs``). The base task has no model:
+        ``NotImplementedError``."""
+        raise NotImplementedError(f"task {self.name!r} has no model of its next observation (Task.predict_obs)")
+
+    def reference_kind(self, obstacle: str) -> str:
+        """The obstacle kind of the environment the expert's obstacle-free reference runs in for episodes of
+        ``obstacle``: the same kind (default: a task may redraw goals for a scene), or ``"none"`` where start and goal
+        do not depend on the obstacles and the spheres are not simulated (no scene to place per reference)."""
+        return obstacle
+
     def part(self, obs: np.ndarray, name: str) -> np.ndarray:
         """The named part of observations (..., Do) -> (..., k)."""
         if name not in self.obs_parts:

@@ -196,10 +196,17 @@ class Chunker:
             (its slots are set before every call).
         prepare: optional ``prepare(window, tick)`` run at the start of every call, on the thread that makes it
             (e.g. refresh the guide's obstacle slots from the latest scene snapshot in :class:`AsyncControlLoop`).
+        predict_obs: mode ``"queue"`` only, optional ``predict_obs(obs (B, Do), action (B, D)) -> (B, Do)``: the
+            observation one tick after executing ``action`` from ``obs`` (e.g. a position-target robot: the tcp
+            reaches its target). With it, a call at tick t conditions on the history predicted for tick t + d from
+            the d actions committed for ticks t .. t + d - 1, and its clean slots execute from tick t + d on (the
+            plan is made for the state it will act in), instead of conditioning on tick t and executing the
+            queue's still noisy slots d .. d + s - 1.
     """
 
     def __init__(self, sampler, mode: ChunkMode, prefix_term: MatchPrefix | None = None,
-                 prepare: Callable[[np.ndarray, int], None] | None = None):
+                 prepare: Callable[[np.ndarray, int], None] | None = None,
+                 predict_obs: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None):
         if mode not in CHUNK_MODES:
             raise ValueError(f"mode must be one of {CHUNK_MODES}, got {mode!r}")
         if mode == "rtc" and not isinstance(prefix_term, MatchPrefix):
@@ -207,7 +214,10 @@ class Chunker:
         is_queue = hasattr(sampler, "step_chunk")
         if (mode == "queue") != is_queue:
             raise ValueError(f"mode {mode!r} does not fit a {type(sampler).__name__}")
+        if predict_obs is not None and (mode != "queue" or not callable(predict_obs)):
+            raise ValueError("predict_obs is a callable (obs (B, Do), action (B, D)) -> (B, Do) for mode 'queue'")
         self.sampler, self.mode, self.prefix_term, self.prepare = sampler, mode, prefix_term, prepare
+        self.predict_obs = predict_obs
         self.H = sampler.H
         self.delay = 0
         self._base_step = None  # the sampler's own guidance step, scaled by the stride at each reset
@@ -249,7 +259,9 @@ class Chunker:
         obs_t = torch.as_tensor(obs, dtype=torch.float32)
         self.window = np.repeat(obs[:, None], self.sampler.history.N, axis=1)
         if self.mode == "queue":
-            self._stride, self._offset = self.stride(self.delay), min(self.delay, self.H - 1)
+            self._stride = self.stride(self.delay)
+            # the plan's first executed slot: d (conditioned on tick t), or 0 (conditioned on the predicted t + d)
+            self._offset = 0 if self.predict_obs is not None else min(self.delay, self.H - 1)
             self.sampler.reset(obs_t, stride=self._stride)
             g = self.sampler.guidance
             if g is not None:  # the same guidance per executed action: s times the step for 1/s of the calls
@@ -265,8 +277,28 @@ class Chunker:
         """One policy call on the history ``window`` (B, N, Do) of ``tick`` (from :meth:`observe`): its plan."""
         if self.prepare is not None:
             self.prepare(window, tick)
+        if self.mode == "queue" and self.predict_obs is not None:
+            return Plan(tick + self.delay, self._run(self.predicted(window, tick, schedule), tick, schedule))
         start = tick + self._offset if self.mode == "queue" else tick
         return Plan(start, self._run(window, tick, schedule))
+
+    def predicted(self, window: np.ndarray, tick: int, schedule: ActionSchedule) -> np.ndarray:
+        """The history window (B, N, Do) predicted for tick ``tick + d``: the frames after ``tick`` rolled forward
+        through the actions committed for ticks ``tick .. tick + d - 1`` (the held action where none is)."""
+        d = self.delay
+        if d == 0:
+            return window
+        committed = schedule.window(tick, d)  # (B, d, D), NaN where nothing is committed
+        hold = schedule.last
+        frames = [window[:, i] for i in range(window.shape[1])]
+        obs = window[:, -1]
+        for i in range(d):
+            a = committed[:, i]
+            a = np.where(np.isnan(a).any(axis=1, keepdims=True), hold, a)
+            hold = a
+            obs = np.asarray(self.predict_obs(obs, a), dtype=np.float64)
+            frames = [*frames[1:], obs]
+        return np.stack(frames, axis=1)
 
     def _run(self, window: np.ndarray, tick: int, schedule: ActionSchedule | None) -> np.ndarray:
         n = getattr(self.sampler, "candidates", 1)

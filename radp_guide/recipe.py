@@ -312,9 +312,10 @@ class SceneAvoidance:
             term = term + ArmRepel(sph, arm_map, margin=a.margin, omega=a.weight, name="arm", min_gain=a.min_gain,
                                    lane=a.lane)
         self.shield = None
-        if config.shield is not None:
+        if config.shield is not None:  # on spheres of its own: the term's may be moved ahead (update's lead)
             f = config.shield
-            self.shield = SafetyFilter(sph, bodies=() if arm_map is None else (arm_map,), margin=f.margin,
+            own = Spheres(*sphere_slots(scenes, self.M).values(), dt=dt)
+            self.shield = SafetyFilter(own, bodies=() if arm_map is None else (arm_map,), margin=f.margin,
                                        gamma=f.gamma, max_step=max_speed * dt, smoothing=f.smoothing,
                                        min_gain=f.min_gain, current=torch.zeros(self.B, 3))
         self._last_ee: torch.Tensor | None = None
@@ -334,15 +335,21 @@ class SceneAvoidance:
             raise ValueError(f"arms must be {self.B} ArmLinearization (one per environment), got {len(arms)} items")
         return arms
 
-    def update(self, scenes: Sequence[SphereScene], ee, goal, arms: Sequence[ArmLinearization] | None = None) -> None:
+    def update(self, scenes: Sequence[SphereScene], ee, goal, arms: Sequence[ArmLinearization] | None = None,
+               lead: float = 0.0) -> None:
         """Refresh every slot: scenes (B of them, padded to M), ``ee`` (B, 3) m the end-effector now, ``goal``
-        (B, 3) m, and with ``config.arm`` the B arm linearisations now."""
+        (B, 3) m, and with ``config.arm`` the B arm linearisations now. ``lead`` (s, >= 0): the term sees the
+        spheres moved this far ahead along their velocities (a plan whose first action executes ``lead`` seconds
+        from now); the safety filter always sees them now."""
         c = self.config
         if len(scenes) != self.B:
             raise ValueError(f"scenes must hold {self.B} SphereScene (one per environment), got {len(scenes)}")
-        self.term.update(**sphere_slots(scenes, self.M))
+        lead = nonnegative(lead, "lead", "seconds")
+        now = sphere_slots(scenes, self.M)
+        self.term.update(**(sphere_slots(scenes, self.M, lead) if lead else now))
         ee = self._point(ee, "ee")
         if self.shield is not None:
+            self.shield.spheres.set(**now)
             self.shield.set(current=ee)
         if c.repel.along == "path":
             self.term.update(current=ee)

@@ -219,3 +219,17 @@ def test_a_new_option_reaches_the_term_from_the_command_line_and_the_json(tmp_pa
     assert next(t for t in avoid.term.leaves() if isinstance(t, RepelSwept)).anchor_speed == 0.4
     default = SceneAvoidance(AvoidConfig(), scenes, 0.0125, 0.8)
     assert next(t for t in default.term.leaves() if isinstance(t, RepelSwept)).anchor_speed == 0.8
+
+
+def test_gif_renders_the_first_episodes_of_each_cell(tmp_path):
+    from radp_bench.evaluate import run_eval
+
+    out = tmp_path / "run.json"
+    run_eval(EvalConfig(methods=("expert",), obstacles=("static",), episodes=2, seed=5, gif=1, out=out,
+                        run=RunConfig(batch=2, reference=False)), progress=False)
+    gifs = sorted(tmp_path.glob("run_expert_static_*.gif"))
+    assert [g.name for g in gifs] == ["run_expert_static_5.gif"] and gifs[0].stat().st_size > 10_000
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(gifs[0])
+    assert len(frames) > 5 and frames[0].shape[:2] == (320, 320)

@@ -420,3 +420,83 @@ def test_the_safety_filter_runs_in_the_loop_under_latency_and_in_the_sampler_wit
                           RunConfig(batch=2, latency=latency, reference=False))
         assert all(not r.failure.startswith("error") for r in rs), [r.failure for r in rs]
         assert sum(r.shield_steps for r in rs) > 0  # counted where it acts, at the ticks it changed
+
+
+def test_measured_latency_is_a_batch_1_call_and_sets_every_batch_delay():
+    """radp eval's "measured" latency times one environment's calls (guide update included), not the batch's."""
+    from toy_point import PointTask  # noqa: F401 - registers point-reach
+
+    from radp_bench.methods import Method, MethodConfig, RunConfig, measure_latency, run_episodes
+    from radp_bench.task import get_task
+
+    policy = tiny_policy(obs_dim=4, action_dim=2, action_low=(-1.5, -1.5), action_high=(1.5, 1.5))
+    task = get_task("point-reach")
+    ms, d = measure_latency(task, Method.RADP_UNGUIDED, policy, 0, "none", MethodConfig(), RunConfig())
+    dt = task.make_env().dt
+    assert 0 < ms < 1e3 and d == math.ceil(ms / (1e3 * dt) - 1e-9)
+    rs = run_episodes("radp-unguided", policy, [0, 1, 2], run=RunConfig(batch=3, latency="measured", reference=False),
+                      task="point-reach")
+    assert all(math.isfinite(r.call_ms) and r.call_ms > 0 for r in rs)
+    assert all(r.delay_steps_mean == math.ceil(r.call_ms / (1e3 * dt) - 1e-9) for r in rs)
+
+
+def test_a_predicting_queue_conditions_on_the_state_its_plan_will_act_in():
+    """predict_obs: a call at tick t rolls the history through the actions committed for t .. t + d - 1 and plans
+    for tick t + d: its plan starts there, with the queue's clean slots (offset 0), not its noisy slots d.."""
+    p = _policy()
+    seen = []
+
+    def predict(obs, action):  # a position-target robot: the first two entries reach the command
+        seen.append((obs.copy(), action.copy()))
+        out = obs.copy()
+        out[:, :2] = action
+        return out
+
+    k, seq = 2, _obs_seq(10)
+    ch = Chunker(QueueSampler(p, seed=0), "queue", predict_obs=predict)
+    ctl = LatencyController(ch, LO, HI, 0.0125, latency=k)
+    ctl.reset(seq[0])
+    assert ch._offset == 0 and ch.interval() == 2
+    plans = []
+    call = ch.call
+
+    def spy(window, tick, schedule):
+        committed = schedule.window(tick, k)
+        before = len(seen)
+        plan = call(window, tick, schedule)
+        plans.append((tick, plan.start))
+        assert len(seen) - before == k  # rolled through each committed action, in order
+        assert np.allclose(np.stack([a for _, a in seen[before:]], 1), committed)
+        return plan
+
+    ch.call = spy
+    for t in range(10):
+        a = ctl.step(seq[t])
+        assert np.isfinite(a).all()
+    assert plans and all(start == tick + k for tick, start in plans)
+    assert ctl.schedule.holds.sum() == 0  # the plans tile the ticks
+    with pytest.raises(ValueError, match="predict_obs"):
+        Chunker(DiffusionPolicySampler(p), "chunk", predict_obs=predict)
+    window = np.repeat(seq[0][:, None], 2, axis=1)
+    assert ch.predicted(window, 0, ctl.schedule).shape == window.shape
+
+
+def test_reach_predicts_the_tcp_at_its_target_and_the_guide_leads_the_spheres():
+    from radp_bench.guides import GuideSpec, SceneGuide
+    from radp_bench.task import get_task
+    from radp_guide import AvoidConfig, ShieldConfig
+
+    task = get_task("reach-v3")
+    obs = np.array([[0.0, 0.6, 0.2, 0.1, 0.8, 0.2]])
+    assert np.allclose(task.predict_obs(obs, np.array([[0.01, 0.61, 0.2]])), [[0.01, 0.61, 0.2, 0.1, 0.8, 0.2]])
+    env = task.make_env("dynamic")
+    o, _ = env.reset(seed=3)
+    spec = GuideSpec(avoid=AvoidConfig(sight=None, shield=ShieldConfig()), level_weight="none")
+    g = SceneGuide(spec, task, [env.scene()], env.dt, env.max_speed)
+    g.lead = 0.1
+    g.update([env.scene()], o[None])
+    sc = env.scene()
+    repel = g.term.leaves()[0]
+    assert torch.allclose(repel.spheres.centers[0, 0], torch.tensor(sc.centers[0] + 0.1 * sc.velocities[0],
+                                                                      dtype=torch.float32))
+    assert torch.allclose(g.shield.spheres.centers[0, 0], torch.tensor(sc.centers[0], dtype=torch.float32))

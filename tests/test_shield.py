@@ -224,7 +224,10 @@ def test_the_scene_guide_builds_the_shield_on_its_own_spheres_and_arm():
     guide = SceneGuide(spec, task, [e.scene() for e in envs], envs[0].dt, envs[0].max_speed, arms=arms)
     guide.update([e.scene() for e in envs], obs)
     sh = guide.shield
-    assert sh.spheres is next(t for t in guide.term.leaves() if t.name == "arm").obstacles  # shared slots
+    arm_term = next(t for t in guide.term.leaves() if t.name == "arm")
+    for k in ("centers", "radii", "velocities"):  # its own spheres, refreshed with the term's by the same update
+        assert sh.spheres is not arm_term.obstacles
+        assert torch.equal(getattr(sh.spheres, k), getattr(arm_term.obstacles, k))
     assert torch.equal(sh.current, torch.tensor(task.part(obs, "ee"), dtype=torch.float32))
     assert sh.max_step == pytest.approx(envs[0].max_speed * envs[0].dt)
     assert len(sh.bodies) == 1 and sh.bodies[0] is next(t for t in guide.term.leaves() if t.name == "arm").arm

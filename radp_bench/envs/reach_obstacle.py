@@ -93,6 +93,19 @@ _SHADOW_STEPS = 120
 _ARM_RADII = tuple(s[2] for s in SAWYER_SEGMENTS)
 #: the root body of the arm whose geoms the strict collision check covers (the whole subtree: links to fingers)
 ARM_ROOT = "right_l0"
+#: the arm's spheres in their geoms' frames, per kind and model (the fit is deterministic and the same for every
+#: instance: fitting them, ~1 s, once per process instead of once per environment)
+_LOCAL_ARM_SPHERES: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+_ARM_SHAPES: dict[tuple, BodyShapes] = {}  # the arm's fcl shapes per model (posed from each env's data per query)
+_SHADOW: list = []  # the process's shadow env for expert rollouts (reset to a seed at every use)
+
+
+def _arm_shapes(model) -> BodyShapes:
+    """The arm's :class:`BodyShapes` of a Sawyer model, built once per process (queries pass each env's data)."""
+    key = (model.ngeom, model.nmeshvert, model.nbody)
+    if key not in _ARM_SHAPES:
+        _ARM_SHAPES[key] = BodyShapes(model, ARM_ROOT)
+    return _ARM_SHAPES[key]
 
 
 @dataclass
@@ -193,6 +206,7 @@ class ReachObstacleEnv(SphereEnv):
         self._shadow: ReachObstacleEnv | None = None
         self._arm_shapes: BodyShapes | None = None
         self._arm_spheres: dict = {}  # per kind of arm spheres: local centres, radii, geom ids
+        self._arm_jacobians: dict = {}  # per kind: the arm dofs, each sphere's dof chain and root body
         self._init_spheres()
         self.scene_draw: SceneDraw | None = None
         self.episode_seed: int | None = None
@@ -242,7 +256,7 @@ class ReachObstacleEnv(SphereEnv):
         claws and pads, with MuJoCo's own meshes and primitives) and the spheres now (python-fcl; distance exact
         below ``cutoff`` metres, a lower bound above). The strict-success metric counts its collisions."""
         if self._arm_shapes is None:
-            self._arm_shapes = BodyShapes(self._mw.model, ARM_ROOT)
+            self._arm_shapes = _arm_shapes(self._mw.model)
         return self._arm_shapes.clearance(self._mw.data, self._centers, self._radii, cutoff)
 
     def arm_linearization(self, damping: float = 0.01, spheres: str = "enclosing") -> ArmLinearization:
@@ -263,17 +277,40 @@ class ReachObstacleEnv(SphereEnv):
             raise ValueError(f"spheres must be 'enclosing' or 'fitted', got {spheres!r}")
         m, d = self._mw.model, self._mw.data
         centres, radii, geoms = self._arm_sphere_model(spheres)
-        dofs = np.array([m.jnt_dofadr[m.joint(f"right_j{i}").id] for i in range(7)])
+        dofs, chain, roots = self._arm_jacobian_model(spheres, geoms)
+        # every sphere's point Jacobian at once, MuJoCo's mj_jac term by term (bit for bit): for each dof of the
+        # sphere's body chain, cdof_lin + cdof_ang x (point - subtree_com of the root body)
+        cdof = d.cdof[dofs]  # (7, 6): angular, linear
+        offset = centres - d.subtree_com[roots]  # (K, 3)
+        point_jac = np.where(chain[:, :, None], cdof[None, :, 3:6] + np.cross(cdof[None, :, 0:3], offset[:, None]),
+                             0.0).transpose(0, 2, 1).copy()  # (K, 3, 7), C order like mj_jac's rows
         jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        point_jac = np.empty((len(radii), 3, 7))
-        for k, (c, g) in enumerate(zip(centres, geoms, strict=True)):
-            mujoco.mj_jac(m, d, jp, None, c, int(m.geom_bodyid[g]))
-            point_jac[k] = jp[:, dofs]
         tcp = self.tcp
         mujoco.mj_jac(m, d, jp, jr, tcp, m.body("hand").id)
         tcp_jac = np.concatenate([jp[:, dofs], jr[:, dofs]])
         gains = dls_gains(torch.from_numpy(point_jac)[None], torch.from_numpy(tcp_jac)[None], damping)[0].numpy()
         return ArmLinearization(centres, radii.copy(), gains, tcp)
+
+    def _arm_jacobian_model(self, spheres: str, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The 7 arm dofs, which of them move each sphere (K, 7) bool (its body's dof chain, as ``mj_jac`` walks
+        it) and each sphere's root body (K,) (for ``subtree_com``); once per kind."""
+        if spheres not in self._arm_jacobians:
+            m = self._mw.model
+            dofs = np.array([m.jnt_dofadr[m.joint(f"right_j{i}").id] for i in range(7)])
+
+            def dof_chain(b: int) -> set[int]:
+                while b and not m.body_dofnum[b]:
+                    b = int(m.body_parentid[b])
+                out, i = set(), (int(m.body_dofadr[b] + m.body_dofnum[b]) - 1 if b else -1)
+                while i >= 0:
+                    out.add(i)
+                    i = int(m.dof_parentid[i])
+                return out
+
+            bodies = m.geom_bodyid[geoms]
+            chain = np.array([[j in dof_chain(int(b)) for j in dofs] for b in bodies])
+            self._arm_jacobians[spheres] = (dofs, chain, m.body_rootid[bodies])
+        return self._arm_jacobians[spheres]
 
     def _arm_sphere_model(self, spheres: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The arm's spheres of kind ``spheres`` now: centres (K, 3) m, radii (K,) m and MuJoCo geom ids (K,)
@@ -281,15 +318,18 @@ class ReachObstacleEnv(SphereEnv):
         m, d = self._mw.model, self._mw.data
         if spheres not in self._arm_spheres:
             if self._arm_shapes is None:
-                self._arm_shapes = BodyShapes(m, ARM_ROOT)
-            local, radii, geoms = [], [], []
-            fit = enclosing_spheres if spheres == "enclosing" else (lambda shape: fitted_spheres(shape, 6))
-            for g, shape in zip(self._arm_shapes.geom_ids, self._arm_shapes.shapes.shapes, strict=True):
-                c, r = fit(shape)
-                local.append(c)
-                radii.append(r)
-                geoms += [int(g)] * len(r)
-            self._arm_spheres[spheres] = (np.concatenate(local), np.concatenate(radii), np.array(geoms))
+                self._arm_shapes = _arm_shapes(m)
+            key = (spheres, m.ngeom, m.nmeshvert, tuple(self._arm_shapes.geom_ids.tolist()))
+            if key not in _LOCAL_ARM_SPHERES:
+                local, radii, geoms = [], [], []
+                fit = enclosing_spheres if spheres == "enclosing" else (lambda shape: fitted_spheres(shape, 6))
+                for g, shape in zip(self._arm_shapes.geom_ids, self._arm_shapes.shapes.shapes, strict=True):
+                    c, r = fit(shape)
+                    local.append(c)
+                    radii.append(r)
+                    geoms += [int(g)] * len(r)
+                _LOCAL_ARM_SPHERES[key] = (np.concatenate(local), np.concatenate(radii), np.array(geoms))
+            self._arm_spheres[spheres] = tuple(a.copy() for a in _LOCAL_ARM_SPHERES[key])
         local, radii, geoms = self._arm_spheres[spheres]
         centres = np.einsum("kij,kj->ki", d.geom_xmat[geoms].reshape(-1, 3, 3), local) + d.geom_xpos[geoms]
         return centres, radii, geoms
@@ -341,8 +381,10 @@ class ReachObstacleEnv(SphereEnv):
     def expert_rollout(self, seed: int, steps: int = _SHADOW_STEPS) -> tuple[np.ndarray, np.ndarray]:
         """The scripted expert's obstacle-free motion for ``seed`` in a shadow copy of this env: tcp positions
         (T, 3) m and arm frame origins (T, F, 3) m, step 0 first (this env's state is not touched)."""
-        if self._shadow is None:
-            self._shadow = ReachObstacleEnv("none", terminate_on_success=False)
+        if self._shadow is None:  # one per process: every use starts with a reset to the seed
+            if not _SHADOW:
+                _SHADOW.append(ReachObstacleEnv("none", terminate_on_success=False))
+            self._shadow = _SHADOW[0]
         sh = self._shadow
         o, _ = sh.reset(seed=seed)
         tcp, frames = [sh.tcp], [sh.arm().points]
@@ -365,7 +407,7 @@ class ReachObstacleEnv(SphereEnv):
     def _place_scene(self, seed: int) -> None:
         tcp, frames = self.expert_rollout(seed)
         if self._arm_shapes is None:
-            self._arm_shapes = BodyShapes(self._mw.model, ARM_ROOT)
+            self._arm_shapes = _arm_shapes(self._mw.model)
         data = self._mw.data
 
         def start_gap(center, radius):  # the real geometry at the start pose (this env was just reset)
@@ -499,6 +541,15 @@ class ReachTask(Task):
     obs_parts = {"ee": slice(0, 3), "goal": slice(3, 6)}
 
     demo_env_kwargs = {"terminate_on_success": False}  # the expert's demonstrations include holding at the goal
+
+    def predict_obs(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The tcp reaches its target within a tick (1.6 mm on average): ``[action, goal]``."""
+        obs = np.asarray(obs, dtype=np.float64)
+        return np.concatenate([np.asarray(action, dtype=np.float64), obs[..., 3:6]], axis=-1)
+
+    def reference_kind(self, obstacle: str) -> str:
+        """``"none"``: the start and goal of a seed do not depend on its obstacles, which MuJoCo never sees."""
+        return "none"
 
     def make_env(self, obstacle: str = "none", obstacle_speed: float = 0.3, **kwargs) -> ReachObstacleEnv:
         return ReachObstacleEnv(self.check_obstacle(obstacle), obstacle_speed=obstacle_speed, **kwargs)
