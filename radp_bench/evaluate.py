@@ -15,10 +15,9 @@ continues such a file with ``resume=True``.
 from __future__ import annotations
 
 import json
-import math
 import sys
 import tomllib
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -224,10 +223,9 @@ def _episode_json(r: EpisodeResult) -> dict:
 
 
 def _episode_from_json(d: dict) -> EpisodeResult:
-    nan = {k: math.nan for k in ("jerk_mean", "jerk_p95", "max_target_change", "max_boundary_jump", "reaction_steps",
-                                 "evade_steps", "delay_steps_mean", "reference_path_length", "reference_jerk_mean")}
-    inf = {"min_clearance": math.inf, "min_arm_clearance": math.inf}
-    return EpisodeResult(**{k: (nan.get(k, inf.get(k)) if v is None else v) for k, v in d.items()})
+    """An episode written by :func:`_episode_json` (``null`` back to the field's non-finite default: nan or inf)."""
+    defaults = {f.name: f.default for f in fields(EpisodeResult)}
+    return EpisodeResult(**{k: (defaults[k] if v is None else v) for k, v in d.items()})
 
 
 def _resumed(cfg: EvalConfig) -> list[dict]:

@@ -82,13 +82,18 @@ class RealtimeConfig:
             slots (:class:`radp_core.realtime.Chunker`'s ``predict_obs``).
         scene_lead: the guide sees the spheres where they will be when the plan's first action executes (moved
             ahead by the delay along their velocities); the safety filter still sees them now.
+        substeps: with predict_state and a stride s > 1, each call makes s guided one-level steps instead of one
+            s-level step (s network calls; QueueSampler's substeps): every action keeps its H guided refinements.
     """
 
     predict_state: bool = False
     scene_lead: bool = False
+    substeps: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("predict_state", "scene_lead"):
+        if self.substeps and not self.predict_state:
+            raise ValueError("RealtimeConfig.substeps needs predict_state (it executes the queue's clean slots)")
+        for name in ("predict_state", "scene_lead", "substeps"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"RealtimeConfig.{name} must be True or False, got {getattr(self, name)!r}")
 
@@ -332,7 +337,8 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
         sampler = make_sampler(method.sampler(False), policy, config=replace(sampler_cfg, candidates=None))
         predict = task.predict_obs if setting.realtime.predict_state and run.latency is not None and \
             method.checkpoint == "radp" else None
-        return rollout(task, envs, seeds, _controller(method, sampler, policy, envs, run, predict_obs=predict), **opts)
+        return rollout(task, envs, seeds, _controller(method, sampler, policy, envs, run, predict_obs=predict,
+                                                      substeps=setting.realtime.substeps), **opts)
     controller = _Deferred()
 
     def bind(envs, obs):  # after the reset: the scenes set the number of spheres and their radii
@@ -355,7 +361,7 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
             guide.lead = run.latency * envs[0].dt
         predict = task.predict_obs if rt.predict_state and run.latency is not None and method.checkpoint == "radp" \
             else None
-        controller.inner = _controller(method, sampler, policy, envs, run, prefix, guard, predict)
+        controller.inner = _controller(method, sampler, policy, envs, run, prefix, guard, predict, rt.substeps)
         return guide
 
     return rollout(task, envs, seeds, controller, guide=bind, **opts)
@@ -379,7 +385,7 @@ class _Deferred:
 
 
 def _controller(method: Method, sampler, policy: Policy, envs: list[TaskEnv], run: RunConfig, prefix=None,
-                guard=None, predict_obs=None):
+                guard=None, predict_obs=None, substeps: bool = False):
     """The sampler as the rollout's controller: synchronous, or under ``run.latency``."""
     if run.latency is None:
         if method is Method.GUIDED_DP_RTC:
@@ -387,5 +393,6 @@ def _controller(method: Method, sampler, policy: Policy, envs: list[TaskEnv], ru
                              "guided-dp")
         return SamplerController(sampler)
     lo, hi = policy.action_bounds()
-    chunker = Chunker(sampler, method.chunk_mode, prefix, predict_obs=predict_obs)
+    chunker = Chunker(sampler, method.chunk_mode, prefix, predict_obs=predict_obs,
+                      substeps=predict_obs is not None and substeps)
     return LatencyController(chunker, lo.numpy(), hi.numpy(), envs[0].dt, run.latency, guard=guard)

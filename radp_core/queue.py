@@ -70,6 +70,10 @@ class QueueSampler(SamplerBase):
             weights at the first ``reset``. The first ticks per batch size compile (tens of seconds); a guide
             the compiler cannot take falls back to the compiled network with eager autograd (one warning).
             Needs ``cache_levels``, a C++ compiler and torch's inductor.
+        substeps: with a stride s > 1, a call makes s guided DDIM steps of one level ``tau`` each (s network calls)
+            instead of one step of ``s tau``: the queue's levels and what a call returns are the same, and every
+            action is still refined by H guided steps, not H / s (for a fixed delay of s periods, where a call's
+            compute is not what sets the delay). Executes the clean slots only (``step_chunk(offset=0)``).
 
     Attributes:
         queue: (B, H, D) noisy normalised actions after the latest ``reset``/``step``.
@@ -81,7 +85,7 @@ class QueueSampler(SamplerBase):
                  max_action_change: float | None = None, max_action_accel: float | None = None,
                  candidates: int = 1, stride: int = 1,
                  cache_levels: bool = True, jit: bool = False, switch_margin: float = 0.0,
-                 resample: float | None = None, action_filter=None, compile: bool = False):
+                 resample: float | None = None, action_filter=None, compile: bool = False, substeps: bool = False):
         check_candidates(candidates, switch_margin, resample)
         _check_stride(stride, policy.config.horizon)
         if candidates > 1 and guide is not None:
@@ -101,6 +105,8 @@ class QueueSampler(SamplerBase):
         if compile and not cache_levels:
             raise ValueError("compile=True needs cache_levels=True (the compiled network takes the level features)")
         self.compile = bool(compile)
+        self.substeps = bool(substeps)
+        self._substeps: list = []
         self._features: tuple[torch.Tensor, ...] | None = None
         self.chosen: torch.Tensor | None = None  # (B,) the candidate executed at the latest tick
         self.queue: torch.Tensor | None = None
@@ -139,6 +145,12 @@ class QueueSampler(SamplerBase):
         # no_grad (not inference mode): the guided tick records autograd through the network on top of them
         level_features = getattr(self.policy.model, "level_features", None)  # None: a stand-in network (tests)
         self._features = level_features(self.levels) if self.cache_levels and level_features else None
+        self._substeps = []  # with substeps and a stride s > 1: (levels, c0, c1, features) of each of the s steps
+        if self.substeps and s > 1:
+            for i in range(s):
+                lv = (self.levels - i * self.tau).contiguous()
+                c0, c1 = noise.ddim_coefficients(lv, lv - self.tau, queue)
+                self._substeps.append((lv, c0, c1, level_features(lv) if self._features is not None else None))
         if self.jit and self.denoiser.frozen is None and self._features is not None:
             from radp_core.fast import frozen_network
 
@@ -178,9 +190,17 @@ class QueueSampler(SamplerBase):
             self.history.push(obs.repeat_interleave(n, dim=0) if n > 1 else obs)
         if n > 1:
             self.stats.last_cost = None  # so a guide that raised this tick cannot select by a stale cost
-        out = self.denoiser.step(self.queue, self.levels, self.history.value, self._c0, self._c1, self.guidance,
-                                 self._features)
-        new = out.x_prev
+        if self._substeps:  # s guided steps of one level each: every action keeps its H refinements
+            if offset or self.resample is not None:
+                raise ValueError("substeps execute the clean slots only: offset 0, no resampling")
+            new = self.queue
+            for lv, c0, c1, feats in self._substeps:
+                new = self.denoiser.step(new, lv, self.history.value, c0, c1, self.guidance, feats).x_prev
+            out = None
+        else:
+            out = self.denoiser.step(self.queue, self.levels, self.history.value, self._c0, self._c1, self.guidance,
+                                     self._features)
+            new = out.x_prev
         implied = None
         if offset or self.resample is not None:  # the clean estimate this step implies for every slot
             implied = self.policy.noise.implied_x0(self.queue, out.x0, new, self.levels,

@@ -202,11 +202,13 @@ class Chunker:
             the d actions committed for ticks t .. t + d - 1, and its clean slots execute from tick t + d on (the
             plan is made for the state it will act in), instead of conditioning on tick t and executing the
             queue's still noisy slots d .. d + s - 1.
+        substeps: mode ``"queue"`` with ``predict_obs``: every call refines by ``s`` one-level steps
+            (:class:`~radp_core.queue.QueueSampler`'s ``substeps``), so the guidance step is not scaled by the stride.
     """
 
     def __init__(self, sampler, mode: ChunkMode, prefix_term: MatchPrefix | None = None,
                  prepare: Callable[[np.ndarray, int], None] | None = None,
-                 predict_obs: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None):
+                 predict_obs: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None, substeps: bool = False):
         if mode not in CHUNK_MODES:
             raise ValueError(f"mode must be one of {CHUNK_MODES}, got {mode!r}")
         if mode == "rtc" and not isinstance(prefix_term, MatchPrefix):
@@ -216,8 +218,10 @@ class Chunker:
             raise ValueError(f"mode {mode!r} does not fit a {type(sampler).__name__}")
         if predict_obs is not None and (mode != "queue" or not callable(predict_obs)):
             raise ValueError("predict_obs is a callable (obs (B, Do), action (B, D)) -> (B, Do) for mode 'queue'")
+        if substeps and predict_obs is None:
+            raise ValueError("substeps execute the queue's clean slots: they need predict_obs (mode 'queue')")
         self.sampler, self.mode, self.prefix_term, self.prepare = sampler, mode, prefix_term, prepare
-        self.predict_obs = predict_obs
+        self.predict_obs, self.substeps = predict_obs, bool(substeps)
         self.H = sampler.H
         self.delay = 0
         self._base_step = None  # the sampler's own guidance step, scaled by the stride at each reset
@@ -262,9 +266,12 @@ class Chunker:
             self._stride = self.stride(self.delay)
             # the plan's first executed slot: d (conditioned on tick t), or 0 (conditioned on the predicted t + d)
             self._offset = 0 if self.predict_obs is not None else min(self.delay, self.H - 1)
+            self.sampler.substeps = self.substeps
             self.sampler.reset(obs_t, stride=self._stride)
             g = self.sampler.guidance
-            if g is not None:  # the same guidance per executed action: s times the step for 1/s of the calls
+            if g is not None and self.substeps:  # s steps per call: each action keeps H guided steps
+                g.step_config = self._base_step = self._base_step or g.step_config
+            elif g is not None:  # the same guidance per executed action: s times the step for 1/s of the calls
                 base = self._base_step = self._base_step or g.step_config
                 g.step_config = replace(base, eta=base.eta * self._stride, max_norm=base.max_norm * self._stride)
             # ticks 0 .. s - 1 (the world waits for them once, as for a chunked method's first plan); the first

@@ -500,3 +500,24 @@ def test_reach_predicts_the_tcp_at_its_target_and_the_guide_leads_the_spheres():
     assert torch.allclose(repel.spheres.centers[0, 0], torch.tensor(sc.centers[0] + 0.1 * sc.velocities[0],
                                                                       dtype=torch.float32))
     assert torch.allclose(g.shield.spheres.centers[0, 0], torch.tensor(sc.centers[0], dtype=torch.float32))
+
+
+def test_substeps_refine_every_slot_by_one_level_per_network_call():
+    p = _policy(horizon=8)
+    obs = torch.tensor(_obs_seq(1)[0], dtype=torch.float32)
+    plain, sub = QueueSampler(p, seed=3), QueueSampler(p, seed=3, substeps=True)
+    for s in (plain, sub):
+        s.reset(obs, stride=1)
+    assert torch.equal(plain.step(obs), sub.step(obs))  # stride 1: nothing to split
+    for s in (plain, sub):
+        s.reset(obs, stride=4)
+    calls = sub.denoiser.stats.network_calls
+    a = sub.step_chunk(obs)
+    assert sub.denoiser.stats.network_calls - calls == 4  # four one-level steps
+    assert a.shape == (2, 4, 2) and torch.isfinite(a).all()
+    assert [lv[0, 0].item() for lv, *_ in sub._substeps] == [4 * p.K // 8 - i * p.K // 8 for i in range(4)]
+    assert not torch.allclose(a, plain.step_chunk(obs))
+    with pytest.raises(ValueError, match="offset 0"):
+        sub.step_chunk(obs, offset=1)
+    with pytest.raises(ValueError, match="substeps"):
+        Chunker(QueueSampler(p), "queue", substeps=True)
