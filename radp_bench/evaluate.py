@@ -113,6 +113,10 @@ class EvalConfig:
         for m in self.methods:
             if m.checkpoint is not None:
                 Policy.read_config(self.checkpoint(m))  # a missing or broken checkpoint fails now, before any episode
+            sampler = self.setting(m).sampler
+            if m.checkpoint == "dp" and (sampler.candidates is not None or sampler.compile):
+                raise ValueError(f"--dp.sampler.candidates / --dp.sampler.compile: options of the RA-DP queue, not of "
+                                 f"{m.value!r}")
         if self.resume:
             _resumed(self)  # the file to continue exists and was written with this config
 

@@ -297,7 +297,10 @@ def measure_latency(task: Task, method: Method, policy: Policy, seed: int, obsta
         return _TimedGuide()
 
     env.max_episode_steps = min(env.max_episode_steps, 10 * (warmup + calls))
-    rollout(task, [env], [int(seed)], timed, guide=bind, arm_check=False)
+    (r,) = rollout(task, [env], [int(seed)], timed, guide=bind, arm_check=False)
+    if not times:
+        raise RuntimeError(f"measure_latency: no call of {method.value!r} could be timed (episode {seed}: "
+                           f"{r.failure or 'no call made'})")
     ms = 1e3 * float(np.median(times[warmup:] if len(times) > warmup else times))
     return ms, delay_steps(ms / 1e3, env.dt)
 
