@@ -128,19 +128,30 @@ class ShieldGuard:
             filter's own spheres and arm map from the latest measurement).
     """
 
-    def __init__(self, shield, task: Task, refresh: Callable[[np.ndarray], None] | None = None):
-        self.shield, self.task, self.refresh = shield, task, refresh
+    def __init__(self, shield, task: Task, refresh: Callable[[np.ndarray], None] | None = None,
+                 max_change: float | None = None):
+        self.shield, self.task, self.refresh, self.max_change = shield, task, refresh, max_change
+        self._last: np.ndarray | None = None
 
     def reset(self) -> None:
         self.shield.reset()
+        self._last = None
 
     def __call__(self, action: np.ndarray, obs: np.ndarray) -> np.ndarray:
-        """action (B, 3) m, obs (B, Do) of this tick -> the filtered action (B, 3) m."""
+        """action (B, 3) m, obs (B, Do) of this tick -> the filtered action (B, 3) m (with ``max_change``: first
+        moved to within that many metres of the last action this guard let through)."""
         if self.refresh is not None:
             self.refresh(obs)
+        a = np.asarray(action, dtype=np.float64)
+        if self.max_change is not None and self._last is not None and self._last.shape == a.shape:
+            step = a - self._last
+            norm = np.linalg.norm(step, axis=-1, keepdims=True)
+            a = np.where(norm > self.max_change, self._last + step * (self.max_change / np.maximum(norm, 1e-12)), a)
         f32 = torch.float32
         self.shield.set(current=torch.as_tensor(self.task.part(obs, "ee"), dtype=f32))
-        return self.shield(torch.as_tensor(action, dtype=f32)).to(torch.float64).numpy()
+        out = self.shield(torch.as_tensor(a, dtype=f32)).to(torch.float64).numpy()
+        self._last = out.copy()
+        return out
 
 
 class JointSceneGuide:

@@ -84,16 +84,20 @@ class RealtimeConfig:
             ahead by the delay along their velocities); the safety filter still sees them now.
         substeps: with predict_state and a stride s > 1, each call makes s guided one-level steps instead of one
             s-level step (s network calls; QueueSampler's substeps): every action keeps its H guided refinements.
+        loop_slew: the sampler's slew limit (SamplerConfig.max_action_change) also in the control loop, before the
+            safety filter, against the action executed at the last tick (a delayed chunk was limited against the
+            last planned one).
     """
 
     predict_state: bool = False
     scene_lead: bool = False
     substeps: bool = False
+    loop_slew: bool = False
 
     def __post_init__(self) -> None:
         if self.substeps and not self.predict_state:
             raise ValueError("RealtimeConfig.substeps needs predict_state (it executes the queue's clean slots)")
-        for name in ("predict_state", "scene_lead", "substeps"):
+        for name in ("predict_state", "scene_lead", "substeps", "loop_slew"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"RealtimeConfig.{name} must be True or False, got {getattr(self, name)!r}")
 
@@ -358,8 +362,9 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
         in_loop = shield is not None and run.latency is not None
         sampler = make_sampler(method.sampler(True), policy, guide=term, config=sampler_cfg,
                                action_filter=None if in_loop else shield)
-        guard = ShieldGuard(shield, task) if in_loop else None
         rt = setting.realtime
+        guard = ShieldGuard(shield, task, max_change=sampler_cfg.max_action_change if rt.loop_slew else None) \
+            if in_loop else None
         if guide is not None and rt.scene_lead and isinstance(run.latency, int) and hasattr(guide, "lead"):
             guide.lead = run.latency * envs[0].dt
         predict = task.predict_obs if rt.predict_state and run.latency is not None and method.checkpoint == "radp" \

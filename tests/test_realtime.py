@@ -521,3 +521,19 @@ def test_substeps_refine_every_slot_by_one_level_per_network_call():
         sub.step_chunk(obs, offset=1)
     with pytest.raises(ValueError, match="substeps"):
         Chunker(QueueSampler(p), "queue", substeps=True)
+
+
+def test_the_loop_slew_limit_acts_on_what_was_executed():
+    from radp_bench.guides import ShieldGuard
+    from radp_bench.task import get_task
+    from radp_guide import SafetyFilter, Spheres
+
+    task = get_task("reach-v3")
+    far = Spheres(torch.tensor([[[5.0, 5.0, 5.0]]]), torch.tensor([[0.05]]), dt=0.0125)  # nothing to filter
+    guard = ShieldGuard(SafetyFilter(far, current=torch.zeros(1, 3)), task, max_change=0.02)
+    obs = np.zeros((1, 6))
+    a0 = guard(np.array([[0.0, 0.6, 0.2]]), obs)
+    a1 = guard(np.array([[0.05, 0.6, 0.2]]), obs)  # 5 cm away from the executed one: cut to 2 cm
+    assert np.allclose(a0, [[0.0, 0.6, 0.2]]) and np.allclose(a1, [[0.02, 0.6, 0.2]], atol=1e-6)
+    guard.reset()
+    assert np.allclose(guard(np.array([[0.05, 0.6, 0.2]]), obs), [[0.05, 0.6, 0.2]], atol=1e-6)  # a new episode
