@@ -276,22 +276,12 @@ def measure_latency(task: Task, method: Method, policy: Policy, seed: int, obsta
     timed = Timed()
 
     def bind(envs, obs):
-        guide = task.guide(setting.guide, envs, policy.noise.signal_rate) if guided else None
-        term = None if guide is None else guide.term
-        prefix = None
-        if method is Method.GUIDED_DP_RTC:
-            H, D = policy.config.horizon, policy.config.action_dim
-            prefix = MatchPrefix(torch.zeros(1, H, D), torch.zeros(H))
-            term = sync.rtc_weight * prefix if term is None else term + sync.rtc_weight * prefix
-        sampler = make_sampler(method.sampler(guided or prefix is not None), policy, guide=term,
-                               config=replace(setting.sampler, candidates=setting.sampler.candidates if guided
-                                              else None))
-        timed.inner = _controller(method, sampler, policy, envs, sync, prefix)
+        guide, timed.inner = _build(task, method, policy, envs, setting, sync, guided, shield=False)
         if guide is None:
             return None
 
         class _TimedGuide:  # the slot update is part of a call's cost
-            term, shield = guide.term, getattr(guide, "shield", None)
+            term = guide.term
 
             def update(self, scenes, obs):
                 t0 = time.perf_counter()
@@ -336,43 +326,44 @@ def run_method(task: Task, method: Method, policy: Policy | None, envs: list[Tas
                 reaction_margin=setting.guide.margin, on_step=on_step)
     if method is Method.EXPERT:
         return rollout(task, envs, seeds, ExpertController(task), **opts)
-    rtc = method is Method.GUIDED_DP_RTC
-    sampler_cfg = setting.sampler
-    if method.checkpoint != "radp" and sampler_cfg.candidates is not None:
+    if method.checkpoint != "radp" and setting.sampler.candidates is not None:
         raise ValueError(f"SamplerConfig.candidates is an option of RA-DP, not of {method.value!r}")
-    if not guided and not rtc:
-        sampler = make_sampler(method.sampler(False), policy, config=replace(sampler_cfg, candidates=None))
-        predict = task.predict_obs if setting.realtime.predict_state and run.latency is not None and \
-            method.checkpoint == "radp" else None
-        return rollout(task, envs, seeds, _controller(method, sampler, policy, envs, run, predict_obs=predict,
-                                                      substeps=setting.realtime.substeps), **opts)
     controller = _Deferred()
 
     def bind(envs, obs):  # after the reset: the scenes set the number of spheres and their radii
-        guide = task.guide(setting.guide, envs, policy.noise.signal_rate) if guided else None
-        term = None if guide is None else guide.term
-        prefix = None
-        if rtc:
-            H, D = policy.config.horizon, policy.config.action_dim
-            prefix = MatchPrefix(torch.zeros(len(envs), H, D), torch.zeros(H))
-            term = run.rtc_weight * prefix if term is None else term + run.rtc_weight * prefix
-        shield = getattr(guide, "shield", None)
-        # the safety filter acts on the executed command with the latest state: inside the sampler when it is
-        # called every tick (no latency), else in the control loop at every tick (the policy's chunk is stale)
-        in_loop = shield is not None and run.latency is not None
-        sampler = make_sampler(method.sampler(True), policy, guide=term, config=sampler_cfg,
-                               action_filter=None if in_loop else shield)
-        rt = setting.realtime
-        guard = ShieldGuard(shield, task, max_change=sampler_cfg.max_action_change if rt.loop_slew else None) \
-            if in_loop else None
-        if guide is not None and rt.scene_lead and isinstance(run.latency, int) and hasattr(guide, "lead"):
-            guide.lead = run.latency * envs[0].dt
-        predict = task.predict_obs if rt.predict_state and run.latency is not None and method.checkpoint == "radp" \
-            else None
-        controller.inner = _controller(method, sampler, policy, envs, run, prefix, guard, predict, rt.substeps)
+        guide, controller.inner = _build(task, method, policy, envs, setting, run, guided)
         return guide
 
     return rollout(task, envs, seeds, controller, guide=bind, **opts)
+
+
+def _build(task: Task, method: Method, policy: Policy, envs: list[TaskEnv], setting: MethodConfig, run: RunConfig,
+           guided: bool, shield: bool = True):
+    """``(guide or None, controller)`` of one batch of ``envs``, just reset: the task's guide (where ``guided``;
+    RTC's prefix term added), the sampler of ``setting.sampler`` and the controller of ``run.latency``.
+    ``shield``: use the guide's safety filter (inside the sampler without a latency, else in the control loop at
+    every tick, where the policy's chunk is stale)."""
+    rtc = method is Method.GUIDED_DP_RTC
+    guide = task.guide(setting.guide, envs, policy.noise.signal_rate) if guided else None
+    term = None if guide is None else guide.term
+    prefix = None
+    if rtc:
+        H, D = policy.config.horizon, policy.config.action_dim
+        prefix = MatchPrefix(torch.zeros(len(envs), H, D), torch.zeros(H))
+        term = run.rtc_weight * prefix if term is None else term + run.rtc_weight * prefix
+    filt = getattr(guide, "shield", None) if shield else None
+    in_loop = filt is not None and run.latency is not None
+    config = setting.sampler if guided or rtc else replace(setting.sampler, candidates=None)
+    sampler = make_sampler(method.sampler(guided or rtc), policy, guide=term, config=config,
+                           action_filter=None if in_loop else filt)
+    rt = setting.realtime
+    guard = ShieldGuard(filt, task, max_change=config.max_action_change if rt.loop_slew else None) if in_loop \
+        else None
+    if guide is not None and rt.scene_lead and isinstance(run.latency, int) and hasattr(guide, "lead"):
+        guide.lead = run.latency * envs[0].dt
+    predict = task.predict_obs if rt.predict_state and run.latency is not None and method.checkpoint == "radp" \
+        else None
+    return guide, _controller(method, sampler, policy, envs, run, prefix, guard, predict, rt.substeps)
 
 
 class _Deferred:
