@@ -146,6 +146,29 @@ def _load(data: Path) -> dict[tuple[str, str], dict]:
             for r in (json.loads(f.read_text()) for f in sorted(data.glob("*.json")))}
 
 
+def group_of(task: str) -> str:
+    """The difficulty group of a v3 task (:data:`GROUPS`; every task not listed there is "easy")."""
+    base = task.removesuffix("-v3")
+    return next((g for g, ts in GROUPS.items() if base in ts), "easy")
+
+
+def all_tasks() -> list[str]:
+    """MetaWorld's 50 v3 tasks, the :data:`TABLE` subset first, then the rest with the groups in turn (so a run
+    stopped part-way covers every group)."""
+    from radp_bench.envs.metaworld_tasks import metaworld_task_names
+
+    names = metaworld_task_names()
+    subset = [t for ts in zip(*TABLE.values(), strict=True) for t in ts]
+    rest = {g: [t for t in names if group_of(t) == g and t not in subset] for g in ("very hard", "hard", "medium",
+                                                                                   "easy")}
+    order = []
+    while any(rest.values()):
+        for g in rest:
+            if rest[g]:
+                order.append(rest[g].pop(0))
+    return subset + order
+
+
 #: task -> its difficulty group in :data:`TABLE`
 GROUP_OF = {t: g for g, ts in TABLE.items() for t in ts}
 
@@ -271,6 +294,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", nargs="+", default=[t for ts in zip(*TABLE.values(), strict=True) for t in ts],
                     help="default: the 12 tasks of TABLE, one group after another in turn")
+    ap.add_argument("--all", action="store_true",
+                    help="all 50 v3 tasks (issue #31): the subset first, then the rest, groups in turn")
     ap.add_argument("--methods", nargs="+", default=["radp", "dp"], choices=["radp", "dp"])
     ap.add_argument("--demos", type=int, default=10)
     ap.add_argument("--episode-len", type=int, default=200)
@@ -292,6 +317,8 @@ def main() -> None:
     ap.add_argument("--plot-table1", type=Path, default=None, help="with --report: the per-task Table I plot")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    if a.all:
+        a.tasks = all_tasks()
     if a.report:
         report(a.data_out, a.plot, a.plot_table1)
         return
