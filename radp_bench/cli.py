@@ -18,7 +18,9 @@ from typing import Literal
 import tyro
 
 from radp_bench.evaluate import EvalConfig
+from radp_core.atomic import check_writable, recover
 from radp_core.training import TrainConfig
+from radp_guide._checks import check_fields
 
 __all__ = ["main", "CollectArgs", "TrainArgs", "EvalConfig"]
 
@@ -42,6 +44,7 @@ class CollectArgs:
     """replace --out if it holds a dataset (a folder of other files is never replaced)"""
 
     def __post_init__(self) -> None:  # every option checked before any episode is collected
+        check_fields(self)
         from radp_bench.data import check_output
         from radp_bench.task import get_task
 
@@ -51,6 +54,7 @@ class CollectArgs:
         if self.episode_len < 2:
             raise ValueError(f"--episode-len must be >= 2 steps, got {self.episode_len}")
         _option(check_output, "--out", self.out, self.overwrite)
+        check_writable(self.out, "--out")
 
 
 def _option(check, flag: str, *args):
@@ -96,10 +100,12 @@ class TrainArgs:
     """torch CPU threads (0 = torch's default)"""
 
     def __post_init__(self) -> None:  # every option checked before the dataset is read or a step is taken
+        check_fields(self)
         from radp_bench.task import get_task
         from radp_core import Policy, ScheduleConfig, UNetConfig
 
         _option(get_task, "--task", self.task)
+        recover(self.data)  # a collect killed between its two renames: the previous dataset back in place
         if not self.data.exists():
             raise ValueError(f"--data: dataset {str(self.data)!r} does not exist (run `radp collect --out "
                              f"{self.data}` first)")
@@ -117,8 +123,10 @@ class TrainArgs:
             raise ValueError("--mix-ratio applies to --method radp (DP trains with one shared level per sequence)")
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"--out: {str(self.out)!r} exists and is not a folder")
+        check_writable(self.out / "metrics.csv", "--out")
         if self.export is not None:
             _option(Policy.check_save_target, "--export", self.export)
+            check_writable(self.export, "--export")
         if self.resume and not (self.out / "train_state" / "state.safetensors").is_file():
             raise ValueError(f"--resume: {str(self.out)!r} has no train_state/state.safetensors to resume from")
 
@@ -171,7 +179,8 @@ def eval_cmd(args: EvalConfig) -> None:
     from radp_bench.evaluate import print_summary, run_eval
 
     try:
-        summary = run_eval(args, progress=sys.stderr.isatty() or bool(__import__("os").environ.get("RADP_PROGRESS")))
+        summary = run_eval(args, progress=sys.stderr.isatty() or bool(__import__("os").environ.get("RADP_PROGRESS")),
+                           check=False)  # main() ran args.check()
     except KeyboardInterrupt:
         raise SystemExit(130) from None
     print_summary(summary, args.out)
@@ -214,13 +223,16 @@ def main(argv: list[str] | None = None) -> None:
             base, rest = _eval_defaults(argv[1:])
             args = tyro.cli(EvalConfig, args=rest, default=base, prog="radp eval", description=_EVAL_HELP,
                             config=(tyro.conf.EnumChoicesFromValues, tyro.conf.CascadeSubcommandArgs))
+            args.check()  # checkpoints loaded, each method run two steps: every combination, before any episode
         else:
             args = tyro.extras.subcommand_cli_from_dict(
                 {"collect": CollectArgs, "train": TrainArgs, "eval": EvalConfig}, args=argv,
                 description="radp: RA-DP on MetaWorld tasks with unseen obstacles (radp eval --help: its own options)",
                 config=(tyro.conf.EnumChoicesFromValues,),
             )
-    except ValueError as e:  # a config's validation (__post_init__): say which option, exit 2 like argparse
+            if isinstance(args, EvalConfig):
+                args.check()
+    except ValueError as e:  # a config's validation (__post_init__, check()): say which option, exit 2 like argparse
         print(f"radp: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
     try:

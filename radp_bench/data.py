@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from radp_bench.envs.reach_obstacle import expert_target
 from radp_bench.task import get_task
-from radp_core.atomic import interrupted_replacement, replace_dir
+from radp_core.atomic import interrupted_replacement, locked, recover, replace_dir
 
 __all__ = ["expert_target", "collect_demos", "load_demos", "check_output"]
 
@@ -69,6 +69,13 @@ def collect_demos(path: str | Path, n_episodes: int = 4000, episode_len: int = 6
     """
     if n_episodes < 1 or episode_len < 2:
         raise ValueError(f"need n_episodes >= 1 and episode_len >= 2, got {n_episodes}, {episode_len}")
+    with locked(Path(path), "dataset"):  # one writer: a second collect into the same path is refused up front
+        return _collect(Path(path), n_episodes, episode_len, seed, progress, task, overwrite)
+
+
+def _collect(path: Path, n_episodes: int, episode_len: int, seed: int, progress: bool, task: str,
+             overwrite: bool) -> Path:
+    recover(path)  # an interrupted earlier collect: its previous dataset is what check_output judges
     p = check_output(path, overwrite)
     spec = get_task(task)
     env = spec.make_env("none", **spec.demo_env_kwargs)
@@ -102,6 +109,8 @@ def load_demos(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     zeros). Datasets written before checksums were recorded load with a warning.
     """
     p = Path(path)
+    if not p.exists():
+        recover(p)  # a collect killed between its two renames: the complete previous dataset back in place
     if not p.exists():
         old = interrupted_replacement(p)
         hint = f" (an interrupted collect left the previous dataset at {str(old)!r})" if old else ""

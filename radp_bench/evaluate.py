@@ -30,6 +30,7 @@ from radp_bench.methods import (
     RunConfig,
     check_latency,
     check_policy_for_env,
+    preflight,
     reference_motion,
     run_episodes,
     run_method,
@@ -40,8 +41,9 @@ from radp_bench.rollout import EpisodeResult
 from radp_bench.task import get_task
 from radp_bench.tuning import TuneConfig, best, tuning_grid
 from radp_core import Policy
-from radp_core.atomic import write_text
+from radp_core.atomic import check_writable, locked, write_text
 from radp_core.config_io import from_json_object, read_json_object, to_json_object
+from radp_guide._checks import check_fields
 
 __all__ = [
     "Method", "MethodConfig", "RunConfig", "EvalConfig", "TuneConfig", "EpisodeResult", "run_episodes", "run_method",
@@ -82,6 +84,7 @@ class EvalConfig:
     """tune eta (and the repulsion form) per guided method on validation seeds first (None: off)"""
 
     def __post_init__(self) -> None:
+        check_fields(self)
         task = get_task(self.task)
         try:
             self.methods = tuple(Method(m) for m in self.methods)
@@ -100,6 +103,7 @@ class EvalConfig:
                 raise ValueError(f"--{name} must be an int >= {low}, got {v!r}")
         if self.out.is_dir():
             raise ValueError(f"--out: {str(self.out)!r} is a folder; give the path of the JSON file to write")
+        check_writable(self.out, "--out")  # a read-only folder, or a file where a folder should be: now, not at the end
         if Method.GUIDED_DP_RTC in self.methods and self.run.latency is None:
             raise ValueError("--methods guided-dp-rtc needs --run.latency N or measured (without a delay it is "
                              "guided-dp)")
@@ -119,6 +123,41 @@ class EvalConfig:
                                  f"{m.value!r}")
         if self.resume:
             _resumed(self)  # the file to continue exists and was written with this config
+
+    def check(self) -> None:
+        """What only loading and running can check, before any episode: each checkpoint loaded in full and fitted to
+        the task's environment, and each method run for two steps on each obstacle kind with its whole setting
+        (:func:`~radp_bench.methods.preflight`: guide, sampler, real-time options, task and checkpoint together);
+        with ``gif``, one frame rendered. ``ValueError`` naming the options. ``radp eval`` and :func:`run_eval` call
+        it first."""
+        task = get_task(self.task)
+        loaded: dict[Path, Policy] = {}
+        for m in self.methods:
+            policy = None
+            if m.checkpoint is not None:
+                path = self.checkpoint(m)
+                if path not in loaded:
+                    try:
+                        loaded[path] = Policy.from_pretrained(path)
+                    except ValueError as e:
+                        raise ValueError(f"--{m.checkpoint}.checkpoint: {e}") from None
+                policy = loaded[path]
+            for kind in self.obstacles:
+                try:
+                    preflight(task, m, policy, kind, self.setting(m), self.run)
+                except ValueError as e:
+                    opts = f"--{m.checkpoint}.* settings" if m.checkpoint else "the run options"
+                    raise ValueError(f"--methods {m.value} with {opts}: {e}") from None
+        if self.gif:
+            try:
+                import imageio.v2  # noqa: F401
+
+                env = task.make_env(self.obstacles[0], render_mode="rgb_array", render_size=(32, 32))
+                env.reset(seed=0)
+                env.render()
+            except Exception as e:  # noqa: BLE001 - any failure to render is this option's
+                raise ValueError(f"--gif {self.gif}: cannot render ({type(e).__name__}: {e}); MuJoCo needs MUJOCO_GL="
+                                 "osmesa (or egl) on a machine without a screen") from None
 
     def setting(self, method: Method) -> MethodConfig:
         """The :class:`MethodConfig` ``method`` runs with: ``radp`` for the RA-DP checkpoint's methods, else ``dp``."""
@@ -246,18 +285,26 @@ def _resumed(cfg: EvalConfig) -> list[dict]:
     return list(old.get("episodes", []))
 
 
-def run_eval(cfg: EvalConfig, progress: bool = True) -> dict:
+def run_eval(cfg: EvalConfig, progress: bool = True, check: bool = True) -> dict:
     """``radp eval``: optional tuning on validation seeds, then the test seeds; writes ``cfg.out``.
 
     Returns the summary (``{"config", "tuning", "results": {"method/obstacle": summarize(...)}, ...}``). On
     ``KeyboardInterrupt`` the finished batches are written to ``cfg.out`` (``"complete": false``) and the interrupt
-    is raised again; ``cfg.resume`` continues such a file."""
+    is raised again; ``cfg.resume`` continues such a file. ``check``: run :meth:`EvalConfig.check` first (False:
+    the caller did). ``<out>.lock`` is held meanwhile: a second run writing
+    the same file gets :class:`~radp_core.atomic.OutputLocked` (exit 2) before any episode."""
+    with locked(cfg.out, "--out"):  # one writer per output file, refused before any work
+        if check:
+            cfg.check()
+        return _run_eval(cfg, progress)
+
+
+def _run_eval(cfg: EvalConfig, progress: bool) -> dict:
     from tqdm import tqdm
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     task = get_task(cfg.task)
-    cfg.out.parent.mkdir(parents=True, exist_ok=True)
     cfg_json = config_json(cfg)
     done = _resumed(cfg) if cfg.resume else []
     policies = _load_policies(cfg, task)

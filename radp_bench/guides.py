@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from radp_guide import AvoidConfig, JointConfig, SceneAvoidance, Spheres, SphereScene, Term
+from radp_guide._checks import check_fields
 from radp_guide.scene import sphere_slots
 
 if TYPE_CHECKING:
@@ -50,6 +51,7 @@ class GuideSpec:
     level_weight: LevelWeight = LevelWeight.SIGNAL
 
     def __post_init__(self) -> None:
+        check_fields(self)
         try:
             object.__setattr__(self, "level_weight", LevelWeight(self.level_weight))
         except ValueError:

@@ -23,6 +23,7 @@ from radp_bench.task import Task, TaskEnv, get_task
 from radp_core import Policy, SamplerConfig, SamplerName, make_sampler
 from radp_core.realtime import Chunker, LatencyController, delay_steps
 from radp_guide import MatchPrefix
+from radp_guide._checks import check_fields
 
 __all__ = ["Method", "MethodConfig", "RealtimeConfig", "RunConfig", "run_episodes", "run_method", "reference_motion",
            "check_policy_for_env", "check_latency", "shipped_checkpoint", "CHECKPOINTS"]
@@ -95,6 +96,7 @@ class RealtimeConfig:
     loop_slew: bool = False
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if self.substeps and not self.predict_state:
             raise ValueError("RealtimeConfig.substeps needs predict_state (it executes the queue's clean slots)")
         for name in ("predict_state", "scene_lead", "substeps", "loop_slew"):
@@ -121,6 +123,7 @@ class MethodConfig:
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if self.checkpoint is not None:
             object.__setattr__(self, "checkpoint", Path(self.checkpoint))
         if not isinstance(self.guide, GuideSpec):
@@ -168,6 +171,7 @@ class RunConfig:
     rtc_weight: float = 1.0
 
     def __post_init__(self) -> None:
+        check_fields(self)
         check_latency(self.latency)
         if not (math.isfinite(self.rtc_weight) and self.rtc_weight > 0):
             raise ValueError(f"RunConfig.rtc_weight must be a finite weight > 0, got {self.rtc_weight}")
@@ -316,14 +320,33 @@ def reference_motion(task: Task, seeds: list[int], obstacle: str = "none",
     return out
 
 
+def preflight(task: Task, method: Method, policy: Policy | None, obstacle: str, setting: MethodConfig,
+              run: RunConfig, steps: int = 2) -> None:
+    """Run ``method`` for ``steps`` steps of one episode (seed 0, obstacle kind ``obstacle``) through the very
+    code of an evaluation, and raise ``ValueError`` with the first error: every combination of checkpoint, task,
+    guide, sampler, real-time options and obstacle kind that cannot run fails here, before any episode is counted
+    (an evaluation would record each of its episodes as an error)."""
+    env = task.make_env(obstacle, obstacle_speed=run.obstacle_speed)
+    env.arm_info = run.arm_check
+    if policy is not None:
+        check_policy_for_env(policy, env)
+    if run.latency == "measured":
+        run = replace(run, latency=1)  # a fixed delay runs the same code path without the timed calls
+    (r,) = run_method(task, method, policy, [env], [0], obstacle, setting, run, max_steps=steps)
+    if r.failure.startswith("error: "):
+        raise ValueError(f"{method.value} on {task.name!r} / {obstacle!r} cannot run: {r.failure[7:]}")
+
+
 def run_method(task: Task, method: Method, policy: Policy | None, envs: list[TaskEnv], seeds: list[int],
-               obstacle: str, setting: MethodConfig, run: RunConfig, on_step=None) -> list[EpisodeResult]:
-    """One episode of ``method`` in each of ``envs`` (made by the caller, e.g. rendering), via :func:`rollout`."""
+               obstacle: str, setting: MethodConfig, run: RunConfig, on_step=None,
+               max_steps: int | None = None) -> list[EpisodeResult]:
+    """One episode of ``method`` in each of ``envs`` (made by the caller, e.g. rendering), via :func:`rollout`
+    (``max_steps``: stop earlier)."""
     if policy is not None:
         check_policy_for_env(policy, envs[0])
     guided = method.guided and obstacle != "none"
     opts = dict(method=method.value, obstacle=obstacle, arm_check=run.arm_check, record=run.record,
-                reaction_margin=setting.guide.margin, on_step=on_step)
+                reaction_margin=setting.guide.margin, on_step=on_step, max_steps=max_steps)
     if method is Method.EXPERT:
         return rollout(task, envs, seeds, ExpertController(task), **opts)
     if method.checkpoint != "radp" and setting.sampler.candidates is not None:

@@ -268,7 +268,8 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
             guide: SceneBinding | Callable[[Sequence[TaskEnv], np.ndarray], SceneBinding] | None = None,
             method: str = "", obstacle: str = "", arm_check: bool = True, record: bool = False,
             on_step: Callable[[int, TaskEnv, np.ndarray, dict], None] | None = None,
-            reaction_margin: float = 0.05, reaction_tolerance: float = 0.005) -> list[EpisodeResult]:
+            reaction_margin: float = 0.05, reaction_tolerance: float = 0.005,
+            max_steps: int | None = None) -> list[EpisodeResult]:
     """Run one episode in each of ``envs`` (reset with ``seeds``) until all end; returns their results.
 
     Args:
@@ -282,6 +283,7 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
         record: store ``[ee xyz, sphere centres...]`` per step in ``EpisodeResult.trajectory``.
         on_step: ``on_step(i, env, obs_i, info)`` after environment i stepped (examples, renders).
         reaction_margin: metres, the tcp clearance that starts the reaction clock; reaction_tolerance: action units.
+        max_steps: None, or stop after this many steps (a preflight run: :func:`radp_bench.methods.preflight`).
     """
     B = len(envs)
     if len(seeds) != B:
@@ -300,7 +302,7 @@ def rollout(task: Task, envs: Sequence[TaskEnv], seeds: Sequence[int], controlle
             r.failure = _error(e)
         return res
     screen = getattr(controller, "bad_observations", None)  # after the reset: a deferred controller exists now
-    for _t in range(max(env.max_episode_steps for env in envs)):
+    for _t in range(min(max(env.max_episode_steps for env in envs), max_steps or math.inf)):
         if guide is not None:
             guide.update([env.scene() for env in envs], obs)
         t0 = time.perf_counter()

@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 from radp_bench.methods import MethodConfig
+from radp_guide._checks import check_fields
 
 __all__ = ["TuneConfig", "tuning_grid", "best"]
 
@@ -35,6 +36,7 @@ class TuneConfig:
     val_episodes: int = 20
 
     def __post_init__(self) -> None:
+        check_fields(self)
         object.__setattr__(self, "etas", tuple(self.etas))
         object.__setattr__(self, "forms", tuple(self.forms))
         object.__setattr__(self, "obstacles", tuple(self.obstacles))

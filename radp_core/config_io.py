@@ -25,81 +25,25 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
-import math
-import types
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
+
+from radp_guide._checks import typed
 
 __all__ = ["from_json_object", "to_json_object", "read_json_object"]
 
 C = TypeVar("C")
 
 
-def _type_name(tp) -> str:
-    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
-
-
 def _check_value(value: Any, tp, where: str, base: Any = None) -> Any:
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        return from_json_object(tp, value, where, base=base if isinstance(base, tp) else None, _nested=True)
-    if isinstance(tp, type) and issubclass(tp, enum.Enum):
-        try:
-            return tp(value)
-        except ValueError:
-            raise ValueError(f"{where} must be one of {[e.value for e in tp]}, got {value!r}") from None
-    if origin is typing.Literal:
-        if value not in typing.get_args(tp) or isinstance(value, bool) != any(isinstance(a, bool)
-                                                                            for a in typing.get_args(tp)):
-            raise ValueError(f"{where} must be one of {list(typing.get_args(tp))}, got {value!r}")
-        return value
-    if tp is Path:
-        if not isinstance(value, str):
-            raise ValueError(f"{where} must be a path string, got {value!r} ({type(value).__name__})")
-        return Path(value)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{where} must be true or false, got {value!r} ({type(value).__name__})")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{where} must be an integer, got {value!r} ({type(value).__name__})")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{where} must be a number, got {value!r} ({type(value).__name__})")
-        if not math.isfinite(value):
-            raise ValueError(f"{where} must be finite, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ValueError(f"{where} must be a string, got {value!r} ({type(value).__name__})")
-        return value
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, list):
-            raise ValueError(f"{where} must be an array, got {value!r} ({type(value).__name__})")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_check_value(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ValueError(f"{where} must be an array of {len(args)} entries, got {len(value)}")
-        return tuple(_check_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
-    if origin in (typing.Union, types.UnionType):
-        errors = []
-        for a in typing.get_args(tp):
-            if a is type(None):
-                if value is None:
-                    return None
-                continue
-            try:
-                return _check_value(value, a, where, base)
-            except ValueError as e:
-                errors.append(str(e))
-        if len(errors) == 1:
-            raise ValueError(errors[0])
-        raise ValueError(f"{where} must be of type {_type_name(tp)}, got {value!r}")
-    raise TypeError(f"config_io cannot read fields of type {_type_name(tp)} ({where})")  # a radp bug, not input
+    """``value`` of a JSON file checked against the field type ``tp`` (:func:`radp_guide._checks.typed` with JSON's
+    types; a nested config is read from its object over ``base``)."""
+
+    def nested(v, t, w):
+        return from_json_object(t, v, w, base=base if isinstance(base, t) else None, _nested=True)
+
+    return typed(value, tp, where, json=True, nested=nested)
 
 
 def from_json_object(cls: type[C], data: Any, source: str, section: str | None = None, base: C | None = None,

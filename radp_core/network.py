@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from radp_guide._checks import check_fields
+
 __all__ = ["UNetConfig", "ConditionalUnet1D"]
 
 
@@ -42,6 +44,7 @@ class UNetConfig:
     cond_dim: int = 128
 
     def __post_init__(self) -> None:
+        check_fields(self)
         self.down_dims = tuple(int(d) for d in self.down_dims)
         if not self.down_dims or any(d <= 0 for d in self.down_dims):
             raise ValueError(f"down_dims must be a non-empty tuple of positive ints, got {self.down_dims}")

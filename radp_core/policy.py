@@ -7,7 +7,8 @@ A checkpoint is a folder with two files:
   from it; the classes are fixed here.
 - ``model.safetensors``: the network weights under ``model.*`` and the normaliser statistics under
   ``obs_normalizer.*`` / ``action_normalizer.*`` (float32); its metadata holds ``config_sha256``, the digest
-  of the config it was saved with (checked on load when present).
+  of the config it was saved with, checked on load; a file without it (an older radp) loads only with
+  ``allow_legacy=True``.
 
 Saving is atomic (the folder is written beside and renamed); the config schema is strict (every key present,
 no unknown key, JSON types exact; :mod:`radp_core.config_io`).
@@ -21,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,11 +31,12 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from radp_core.atomic import fault, interrupted_replacement, replace_dir
+from radp_core.atomic import fault, interrupted_replacement, recover, replace_dir
 from radp_core.config_io import from_json_object, read_json_object, to_json_object
 from radp_core.network import ConditionalUnet1D, UNetConfig
 from radp_core.normalizer import MinMaxNormalizer
 from radp_core.schedule import NoiseSchedule, ScheduleConfig
+from radp_guide._checks import check_fields
 
 __all__ = ["PolicyConfig", "Policy", "CONFIG_NAME", "WEIGHTS_NAME"]
 
@@ -80,6 +83,7 @@ class PolicyConfig:
     task: str = ""
 
     def __post_init__(self) -> None:
+        check_fields(self)
         for name in ("obs_dim", "action_dim", "horizon", "n_obs_steps"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -102,6 +106,24 @@ class PolicyConfig:
             raise ValueError("give both action_low and action_high, or neither")
         if self.action_low and any(lo > hi for lo, hi in zip(self.action_low, self.action_high, strict=True)):
             raise ValueError(f"action_low {self.action_low} must be <= action_high {self.action_high}")
+
+
+def _check_device(map_location) -> torch.device:
+    """``map_location`` as a device this machine has; ``ValueError`` naming it otherwise (before any file is read,
+    so a missing GPU is never reported as a corrupt checkpoint)."""
+    try:
+        device = torch.device(map_location)
+    except (RuntimeError, TypeError, ValueError) as e:
+        raise ValueError(f"map_location={map_location!r} is not a torch device ('cpu', 'cuda', 'cuda:0', ...): {e}") \
+            from None
+    try:
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError, ValueError) as e:
+        hint = " (torch.cuda.is_available() is False: use map_location='cpu')" if device.type == "cuda" and \
+            not torch.cuda.is_available() else ""
+        raise ValueError(f"map_location={map_location!r}: this machine has no such device{hint}: "
+                         f"{str(e).splitlines()[0]}") from None
+    return device
 
 
 def _check_dims(policy: PolicyConfig, unet: UNetConfig, schedule: ScheduleConfig) -> int:
@@ -240,6 +262,8 @@ class Policy(nn.Module):
 
     @classmethod
     def _read_config(cls, d: Path) -> tuple[tuple[PolicyConfig, UNetConfig, ScheduleConfig], dict]:
+        if not d.exists():
+            recover(d)  # a save killed between its two renames: the complete previous checkpoint back in place
         if not d.is_dir():
             old = interrupted_replacement(d)
             hint = f" (an interrupted save left the previous checkpoint at {str(old)!r})" if old else ""
@@ -267,8 +291,20 @@ class Policy(nn.Module):
         return configs, raw
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu") -> Policy:
-        """Load a checkpoint folder strictly; raises ``ValueError`` on any mismatch or corrupt file."""
+    def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu",
+                        allow_legacy: bool = False) -> Policy:
+        """Load a checkpoint folder strictly; raises ``ValueError`` on any mismatch or corrupt file.
+
+        Args:
+            directory: the folder (``config.json`` + ``model.safetensors``).
+            map_location: the device the policy is moved to (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...); one this
+                machine lacks is a ``ValueError`` naming it, checked before the files are read.
+            allow_legacy: load weights saved without the config digest (radp before it was recorded), with a
+                warning. Without the digest nothing ties ``config.json`` to the weights (a config copied from
+                another checkpoint loads silently), so by default such a folder is refused; re-save it with
+                ``Policy.from_pretrained(d, allow_legacy=True).save_pretrained(d)`` after checking its config.
+        """
+        device = _check_device(map_location)
         d = Path(directory)
         (pc, uc, sc), raw = cls._read_config(d)
         wpath = d / WEIGHTS_NAME
@@ -279,12 +315,22 @@ class Policy(nn.Module):
         try:
             with safe_open(str(wpath), framework="pt") as f:
                 meta = f.metadata() or {}
-            tensors = load_file(str(wpath), device=str(map_location))
+            tensors = load_file(str(wpath), device="cpu")
         except (SafetensorError, OSError, ValueError, RuntimeError) as e:
             raise ValueError(
                 f"{wpath} is not a readable safetensors file (truncated, pickled or corrupt): {e}"
             ) from None
-        if _DIGEST in meta and meta[_DIGEST] != _digest(raw):
+        if _DIGEST not in meta:
+            if not allow_legacy:
+                raise ValueError(
+                    f"{wpath} has no config digest (saved by an older radp): nothing ties {CONFIG_NAME} to these "
+                    "weights, "
+                    "so a config from another checkpoint would load silently. If its config is right, load it with "
+                    "allow_legacy=True and re-save it (Policy.from_pretrained(d, allow_legacy=True).save_pretrained(d))"
+                )
+            warnings.warn(f"{wpath} has no config digest (an older radp): {CONFIG_NAME} is not checked against the "
+                          "weights; re-save it with save_pretrained", UserWarning, stacklevel=2)
+        elif meta[_DIGEST] != _digest(raw):
             raise ValueError(
                 f"{wpath} was saved with another {CONFIG_NAME} than the one in {str(d)!r} (config digest mismatch: "
                 "the two files come from different saves, or config.json was edited); re-save with save_pretrained"
@@ -306,4 +352,4 @@ class Policy(nn.Module):
             if not torch.isfinite(tensors[k]).all():
                 raise ValueError(f"{wpath}: tensor {k!r} contains NaN or inf")
         policy.load_state_dict(tensors, strict=True)
-        return policy.to(map_location).eval()
+        return policy.to(device).eval()

@@ -427,7 +427,9 @@ class LoopStats:
         late_plans: calls that returned after the tick their plan was due; holds: ticks with no committed action
         (the last action held); invalid: commands that were not finite or outside the bounds (always 0: checked
         before sending); calls: policy calls; jitter_s: per tick, actual start minus scheduled start (s);
-        guard_failures: ticks whose guard was bypassed; guard_s: per tick, seconds the guard took.
+        guard_failures: ticks whose guard was bypassed; guard_s: per tick, seconds the guard took;
+        policy_errors: calls that raised; read_errors: ticks whose ``get_obs`` raised or returned a bad observation
+        (wrong shape, NaN, inf); rejected_plans: plans (per environment) with a non-finite action, never committed.
     """
 
     ticks: int = 0
@@ -440,6 +442,9 @@ class LoopStats:
     call_s: list[float] = field(default_factory=list)
     guard_failures: int = 0
     guard_s: list[float] = field(default_factory=list)
+    policy_errors: int = 0
+    read_errors: int = 0
+    rejected_plans: int = 0
 
     def summary(self) -> dict:
         j = np.abs(np.asarray(self.jitter_s)) * 1e3 if self.jitter_s else np.zeros(1)
@@ -449,6 +454,8 @@ class LoopStats:
                 "jitter_ms_p50": float(np.percentile(j, 50)), "jitter_ms_p99": float(np.percentile(j, 99)),
                 "jitter_ms_max": float(j.max()), "call_ms_p50": float(np.percentile(c, 50)),
                 "call_ms_p99": float(np.percentile(c, 99)), "guard_failures": self.guard_failures,
+                "policy_errors": self.policy_errors, "read_errors": self.read_errors,
+                "rejected_plans": self.rejected_plans,
                 **({"guard_ms_p50": float(np.percentile(g, 50)), "guard_ms_p99": float(np.percentile(g, 99))}
                    if len(g := np.asarray(self.guard_s) * 1e3) else {})}
 
@@ -468,9 +475,16 @@ class AsyncControlLoop:
     actions go on executing (then the last one is held) and the late plan is committed when it arrives (its
     actions for ticks already past are dropped); with ``overrun="hold"`` the loop holds the last action from the
     due tick on, discards the late plan and requests a new call. A tick whose own work ends after its deadline
-    (the next tick's start) is an **overrun**. An exception in the policy, ``get_obs`` or ``send`` stops the loop:
-    the last safe action is sent once more and :meth:`run` raises ``RuntimeError`` from it (as does a
-    ``KeyboardInterrupt`` while it runs, after the same hold).
+    (the next tick's start) is an **overrun**.
+
+    Faults: a policy call that raises, or a ``get_obs`` that raises or returns a bad observation (wrong shape, NaN,
+    inf), is counted (``policy_errors``, ``read_errors``). Up to ``max_faults`` consecutive faults are ridden out:
+    after a failed call the committed actions go on (then the last one is held) and the call is retried at the next
+    tick; a tick without a good measurement holds the last action (no guard runs on a stale state). A plan with a
+    non-finite action is never committed (``rejected_plans``). One fault more, an exception in ``send`` or in the
+    guard's bookkeeping, or a ``KeyboardInterrupt`` stops the loop: the last safe action is sent once more and
+    :meth:`run` raises ``RuntimeError`` from the cause. If the very first read or the episode's first plan fails,
+    nothing has been sent yet, so nothing is held: :meth:`run` raises ``RuntimeError`` before the first tick.
 
     Args:
         chunker: the method (:class:`Chunker`); get_obs: ``() -> obs`` (Do,) or (B, Do), environment units;
@@ -478,14 +492,18 @@ class AsyncControlLoop:
         period: s; delay: int >= 0, expected periods per call; overrun: ``"continue"`` or ``"hold"``; clock,
         sleep: ``time.perf_counter`` / ``time.sleep`` unless given; guard: a :data:`Guard` run on the control
         thread at every tick, on that tick's measurement, before the action is checked and sent (its own state:
-        never one the policy thread writes).
+        never one the policy thread writes); max_faults: int >= 0, consecutive faults ridden out (0: the first one
+        stops the loop).
     """
 
     def __init__(self, chunker: Chunker, get_obs: Callable[[], np.ndarray], send: Callable[[np.ndarray], None],
                  low, high, period: float, delay: int = 1, overrun: OverrunPolicy = "continue",
                  clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep,
-                 guard: Guard | None = None):
+                 guard: Guard | None = None, max_faults: int = 0):
         delay_steps(0.0, period)
+        if isinstance(max_faults, bool) or not isinstance(max_faults, int) or max_faults < 0:
+            raise ValueError(f"max_faults must be an int >= 0 (consecutive faults ridden out), got {max_faults!r}")
+        self.max_faults = max_faults
         if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
             raise ValueError(f"delay must be an int >= 0 (control periods per call), got {delay!r}")
         if overrun not in ("continue", "hold"):
@@ -503,7 +521,15 @@ class AsyncControlLoop:
         self._stop.set()
 
     def _read(self) -> tuple[np.ndarray, bool]:
-        o = np.asarray(self.get_obs(), dtype=np.float64)
+        """``get_obs()`` as (B, Do) and whether it was one (Do,) observation; ``ValueError`` if it is not finite
+        numeric data of the shape the episode started with."""
+        try:
+            o = np.asarray(self.get_obs(), dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"get_obs() must return numeric (Do,) or (B, Do) data in environment units: {e}") from None
+        if o.ndim not in (1, 2) or not np.isfinite(o).all():
+            raise ValueError(f"get_obs() returned {'NaN or inf' if o.ndim in (1, 2) else f'shape {o.shape}'}: "
+                             "observations are (Do,) or (B, Do) finite environment units")
         return (o[None], True) if o.ndim == 1 else (o, False)
 
     def run(self, ticks: int) -> LoopStats:
@@ -512,9 +538,13 @@ class AsyncControlLoop:
             raise ValueError(f"ticks must be an int >= 1, got {ticks!r}")
         self._stop.clear()
         self.stats = LoopStats()
-        obs, single = self._read()
-        first = self.chunker.reset(obs, self.delay)
-        self.schedule.reset(first, first.actions[:, 0])
+        try:
+            obs, single = self._read()
+            first = self.chunker.reset(obs, self.delay)
+            self.schedule.reset(first, first.actions[:, 0])
+        except BaseException as e:  # noqa: BLE001 - nothing was sent yet: nothing to hold
+            raise RuntimeError(f"control loop could not start (the first observation or plan): {type(e).__name__}: "
+                               f"{e}") from e
         _reset_guard(self.guard)
         requests: queue.Queue = queue.Queue()
         errors: list[BaseException] = []
@@ -555,15 +585,31 @@ class AsyncControlLoop:
         next_call = self.chunker.first_call()
         pending: Future | None = None
         due = 0
+        streak = {"policy_errors": 0, "read_errors": 0}  # consecutive faults of each kind
+
+        def fault(kind: str, e: BaseException) -> None:
+            streak[kind] += 1
+            setattr(st, kind, getattr(st, kind) + 1)
+            if streak[kind] > self.max_faults:
+                raise e
 
         def collect(fut: Future, t: int) -> None:
-            plan, seconds = fut.result()  # re-raises the policy's exception here
+            nonlocal next_call
             st.calls += 1
+            try:
+                plan, seconds = fut.result()  # re-raises the policy's exception here
+            except Exception as e:  # noqa: BLE001 - counted; ridden out up to max_faults
+                next_call = min(next_call, t + 1)  # retry at the next tick
+                fault("policy_errors", e)
+                return
+            streak["policy_errors"] = 0
             st.call_s.append(seconds)
             late = t > due
             st.late_plans += int(late)
             if not late or self.overrun == "continue":
+                rejected = int(self.schedule.rejected.sum())
                 self.schedule.commit(plan, t)
+                st.rejected_plans += int(self.schedule.rejected.sum()) - rejected
 
         origin = self.clock()
         try:
@@ -575,8 +621,17 @@ class AsyncControlLoop:
                 if wait > 0:
                     self.sleep(wait)
                 st.jitter_s.append(self.clock() - scheduled)
-                obs, _ = self._read()
-                window = self.chunker.observe(obs)
+                try:
+                    obs, _ = self._read()
+                    window = self.chunker.observe(obs)
+                except Exception as e:  # noqa: BLE001 - counted; ridden out up to max_faults, holding
+                    fault("read_errors", e)
+                    self.send(self.schedule.last[0] if single else self.schedule.last)
+                    self.schedule.holds += 1
+                    st.holds += len(self.schedule.last)
+                    st.ticks += 1
+                    continue
+                streak["read_errors"] = 0
                 if pending is not None and pending.done():
                     fut, pending = pending, None
                     collect(fut, t)

@@ -12,6 +12,7 @@ from radp_core.history import ObservationLimits
 from radp_core.policy import Policy
 from radp_core.queue import QueueSampler, check_candidates
 from radp_core.sampling import SamplerBase
+from radp_guide._checks import check_fields
 from radp_guide.step import GuidanceStepConfig
 
 __all__ = ["SamplerName", "SAMPLERS", "SamplerConfig", "CandidatesConfig", "make_sampler"]
@@ -44,6 +45,7 @@ class CandidatesConfig:
     resample: float | None = None
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 2:
             raise ValueError(f"CandidatesConfig.n must be an int >= 2 (queues per environment; None: one), "
                              f"got {self.n!r}")
@@ -78,6 +80,7 @@ class SamplerConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if not isinstance(self.step, GuidanceStepConfig):
             raise ValueError(f"SamplerConfig.step must be a GuidanceStepConfig, got {self.step!r}")
         check_gradient_mode(self.gradient)

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import torch
 
+from radp_guide._checks import check_fields
+
 __all__ = ["ScheduleConfig", "NoiseSchedule"]
 
 _BETA_SCHEDULES = ("squaredcos_cap_v2", "linear", "scaled_linear")
@@ -60,6 +62,7 @@ class ScheduleConfig:
     clip_range: float = 1.0
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if not isinstance(self.num_train_steps, int) or self.num_train_steps < 1:
             raise ValueError(f"num_train_steps must be an integer >= 1 (K), got {self.num_train_steps!r}")
         if self.beta_schedule not in _BETA_SCHEDULES:

@@ -24,6 +24,7 @@ training settings match, and trims ``metrics.csv`` back to the resumed step (doc
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -43,9 +44,10 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
-from radp_core.atomic import fault, write_bytes, write_text
+from radp_core.atomic import fault, locked, write_bytes, write_text
 from radp_core.config_io import to_json_object
 from radp_core.policy import Policy
+from radp_guide._checks import check_fields
 
 __all__ = ["TrainConfig", "SequenceDataset", "sample_levels", "train"]
 
@@ -91,6 +93,7 @@ class TrainConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        check_fields(self)
         for name in ("steps", "batch_size", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -222,11 +225,48 @@ def _save_state(path: Path, progress: dict, config: TrainConfig, policy: Policy,
     tensors.update(opt_t)
     tensors.update({f"rng.data.{r}": st for r, st in enumerate(states)})
     tensors["rng.torch"] = torch.get_rng_state()
+    tensors.update({f"data.{k}": v.contiguous() for k, v in _normalizers(policy).items()})
     meta = {**progress, "optimizer": opt_meta, "scheduler": sched.state_dict(), "ema_n_averaged": int(ema.n_averaged),
-            "train_config": to_json_object(config), "policy_config": to_json_object(policy.config)}
+            "train_config": to_json_object(config), "policy_config": to_json_object(policy.config),
+            "checkpoint_config": _math_config(policy)}
     blob = save_bytes({k: v.cpu() for k, v in tensors.items()},
                       metadata={"format": _STATE_FORMAT, "version": str(_STATE_VERSION), "state": json.dumps(meta)})
     write_bytes(path / STATE_NAME, blob)
+
+
+def _optimisation(model, config: TrainConfig, rank: int):
+    """The EMA copy, optimiser, learning-rate schedule and data generator of a run (rank ``rank``)."""
+    ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay), use_buffers=True)
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config.warmup_steps, config.steps))
+    gen = torch.Generator().manual_seed(config.seed * _RANK_SEED_STRIDE + rank)
+    return ema, opt, sched, gen
+
+
+def restore_state(state_dir: str | Path, config: TrainConfig, policy: Policy) -> dict[str, torch.Tensor]:
+    """What ``train(..., resume=True)`` restores from ``state_dir`` before its first step, for a policy whose
+    normalisers are fitted on the run's data: every check of a resume, then the model, EMA and optimiser tensors
+    it restored (``model.*``, ``ema.*``, ``opt.*``). ``ValueError`` naming the file for any state a resume
+    refuses (the fuzz benchmark's contract, benchmarks/fuzz_checkpoints.py)."""
+    model = policy.model
+    ema, opt, sched, gen = _optimisation(model, config, 0)
+    _load_state(Path(state_dir), config, policy, model, ema, opt, sched, gen, 0, 1)
+    out = {f"model.{k}": v for k, v in model.state_dict().items()}
+    out.update({f"ema.{k}": v for k, v in ema.module.state_dict().items()})
+    out.update({f"opt.{i}.{k}": v for i, st in opt.state_dict()["state"].items() for k, v in st.items()
+                if torch.is_tensor(v)})
+    return out
+
+
+def _math_config(policy: Policy) -> dict:
+    """Every setting of the policy that changes the math: its config, the network's and the noise schedule's."""
+    return {"policy": to_json_object(policy.config), "unet": to_json_object(policy.unet_config),
+            "schedule": to_json_object(policy.schedule_config)}
+
+
+def _normalizers(policy: Policy) -> dict[str, torch.Tensor]:
+    """The normaliser statistics fitted on the dataset (a resume on other data fits other ones)."""
+    return {k: v.detach().cpu() for k, v in policy.state_dict().items() if k.split(".")[0].endswith("_normalizer")}
 
 
 def _load_state(path: Path, config: TrainConfig, policy: Policy, model, ema, opt, sched,
@@ -244,15 +284,37 @@ def _load_state(path: Path, config: TrainConfig, policy: Policy, model, ema, opt
                          f"(format {header.get('format')!r}, version {header.get('version')!r})")
     try:
         meta = json.loads(header["state"])
-        saved_policy = meta["policy_config"]
-        saved_train = meta["train_config"]
-        step = meta["step"]
-    except (KeyError, TypeError, json.JSONDecodeError) as e:
+    except (KeyError, TypeError, json.JSONDecodeError, RecursionError) as e:
         raise ValueError(f"{f}: metadata is incomplete or not JSON ({e})") from None
-    if saved_policy != to_json_object(policy.config):
-        diff = sorted(k for k in saved_policy if saved_policy.get(k) != to_json_object(policy.config).get(k))
-        raise ValueError(f"{f} belongs to a policy with other settings (differs in {diff}); resume with the same "
-                         "policy, or start a fresh out_dir")
+    schema = {"step": int, "world": int, "ema_n_averaged": int, "running_loss": (int, float), "seconds": (int, float),
+              "optimizer": dict, "scheduler": dict, "train_config": dict, "policy_config": dict}
+    if not isinstance(meta, dict):
+        raise ValueError(f"{f}: metadata 'state' must be a JSON object, got {type(meta).__name__}")
+    wrong = sorted(k for k, t in schema.items() if not isinstance(meta.get(k), t) or isinstance(meta.get(k), bool))
+    if wrong:
+        raise ValueError(f"{f}: metadata is incomplete or of the wrong types ({wrong}); it cannot be resumed")
+    saved_policy, saved_train, step = meta["policy_config"], meta["train_config"], meta["step"]
+    saved_math, now_math = meta.get("checkpoint_config"), _math_config(policy)
+    if not isinstance(saved_math, dict):
+        raise ValueError(f"{f} was written by an older radp without its network and noise-schedule settings, so a "
+                         "resume cannot be checked against them; start a fresh out_dir")
+    if saved_policy != now_math["policy"] or saved_math != now_math:
+        def saved(sec: str) -> dict:
+            v = saved_math.get(sec)
+            return v if isinstance(v, dict) else {}
+
+        diff = sorted(f"{sec}.{k}" for sec in now_math for k in now_math[sec] if saved(sec).get(k) != now_math[sec][k])
+        diff = diff or ["policy_config"]
+        raise ValueError(f"{f} belongs to a policy with other settings (differs in {diff}: e.g. --num-train-steps "
+                         "changes the noise schedule); resume with the same settings, or start a fresh out_dir")
+    bad = [k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise ValueError(f"{f} holds NaN or inf in {len(bad)} tensor(s), e.g. {bad[:3]}: a diverged or corrupt run; "
+                         "resume from an earlier copy or start a fresh out_dir")
+    fitted = _normalizers(policy)
+    if any(f"data.{k}" not in tensors or not torch.equal(tensors[f"data.{k}"], v) for k, v in fitted.items()):
+        raise ValueError(f"{f} was trained on other data (the normaliser statistics of --data differ from the ones "
+                         "the run was fitted on); resume with the same dataset, or start a fresh out_dir")
     now = to_json_object(config)
     diff = sorted(k for k in now if k not in _RESUMABLE and saved_train.get(k) != now[k])
     if diff:
@@ -272,8 +334,8 @@ def _load_state(path: Path, config: TrainConfig, policy: Policy, model, ema, opt
         sched.load_state_dict(meta["scheduler"])
         gen.set_state(tensors[f"rng.data.{rank}"])
         torch.set_rng_state(tensors["rng.torch"])
-    except (KeyError, RuntimeError, ValueError, TypeError) as e:
-        raise ValueError(f"{f}: cannot restore the training state: {e}") from None
+    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError) as e:
+        raise ValueError(f"{f}: cannot restore the training state: {type(e).__name__}: {e}") from None
     return meta
 
 
@@ -302,8 +364,16 @@ def _open_metrics(path: Path, resumed_step: int):
 def train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Policy:
     """Fit ``policy`` (normalisers included) on ``dataset``; returns the policy holding the EMA weights.
 
-    Runs unchanged under ``torchrun`` (DistributedDataParallel). Every rank returns the same weights.
+    Runs unchanged under ``torchrun`` (DistributedDataParallel). Every rank returns the same weights. Rank 0 holds
+    ``<out_dir>.lock`` (:func:`radp_core.atomic.locked`) for the whole run: a second run into the same ``out_dir``
+    is refused before it reads or writes anything there.
     """
+    rank, _ = _dist_info()
+    with locked(Path(config.out_dir), "training output") if rank == 0 else contextlib.nullcontext():
+        return _train(policy, dataset, config)
+
+
+def _train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Policy:
     rank, world = _dist_info()
     device = torch.device("cuda" if config.device == "auto" and torch.cuda.is_available() else
                           ("cpu" if config.device == "auto" else config.device))
@@ -324,10 +394,7 @@ def train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Poli
     policy.model.requires_grad_(True)
     model = policy.model
     net = DistributedDataParallel(model) if world > 1 else model
-    ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay), use_buffers=True)
-    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config.warmup_steps, config.steps))
-    gen = torch.Generator().manual_seed(config.seed * _RANK_SEED_STRIDE + rank)
+    ema, opt, sched, gen = _optimisation(model, config, rank)
     out = Path(config.out_dir)
     start, resumed = 0, {}
     state_dir = out / "train_state"

@@ -23,7 +23,7 @@ import torch
 
 from radp_guide._checks import as_data, nonnegative, positive
 from radp_guide.algebra import Term
-from radp_guide.geometry import Spheres, dist, on_lane, squared_hinge
+from radp_guide.geometry import Spheres, check_radii, dist, on_lane, squared_hinge
 
 __all__ = ["ArmRepel", "LinearizedArm", "dls_gains", "controllable"]
 
@@ -91,8 +91,14 @@ class LinearizedArm:
             raise ValueError(f"gains must have shape {(*b.shape[:-1], 3, 3)} to match base, got {tuple(g.shape)}")
         if t.shape[-1] != 3 or t.ndim not in (1, 2):
             raise ValueError(f"tcp must have shape (3,) or (B, 3) in metres, got {tuple(t.shape)}")
-        if r.shape[-1] != b.shape[-2] or r.ndim not in (1, 2) or (r <= 0).any():
-            raise ValueError(f"arm_radii must be (K,) or (B, K) metres > 0 with K={b.shape[-2]}, got {tuple(r.shape)}")
+        if r.shape[-1] != b.shape[-2] or r.ndim not in (1, 2):
+            raise ValueError(f"arm_radii must be (K,) or (B, K) metres with K={b.shape[-2]}, got {tuple(r.shape)}")
+        check_radii(r, "arm_radii")
+        batch = {n: x.shape[0] for n, x, full in (("base", b, 3), ("gains", g, 4), ("tcp", t, 2), ("arm_radii", r, 2))
+                 if x.ndim == full}
+        if len(set(batch.values())) > 1:
+            raise ValueError(f"base, gains, tcp and arm_radii must cover the same batch B (or none: shared), got "
+                             f"{batch}")
         self.base, self.gains, self.tcp, self.arm_radii = b, g, t, r
 
     def fields(self) -> dict:
@@ -100,7 +106,13 @@ class LinearizedArm:
 
     def __call__(self, traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """traj (B, H, 3) m -> sphere centres (B, H, K, 3) m and radii (B or 1, 1, K) m."""
+        if traj.ndim != 3 or traj.shape[-1] != 3:
+            raise ValueError(f"LinearizedArm: traj must have shape (B, H, 3) in metres, got {tuple(traj.shape)}")
         B = traj.shape[0]
+        b = next((x.shape[0] for x, full in ((self.base, 3), (self.tcp, 2), (self.arm_radii, 2)) if x.ndim == full), B)
+        if b not in (1, B):
+            raise ValueError(f"LinearizedArm holds data of {b} environments, traj has B={B} "
+                             f"(shape {tuple(traj.shape)})")
         base, gains = self.base.to(traj), self.gains.to(traj)
         base = base.unsqueeze(0) if base.ndim == 2 else base  # (b, K, 3)
         gains = gains.unsqueeze(0) if gains.ndim == 3 else gains  # (b, K, 3, 3)

@@ -44,6 +44,17 @@ def squared_hinge(excess: torch.Tensor, scale) -> torch.Tensor:
     return (torch.relu(excess) / scale).pow(2)
 
 
+def check_radii(r: torch.Tensor, name: str) -> torch.Tensor:
+    """``r`` if every radius is in (0, :data:`MAX_RADIUS`] metres; else ``ValueError`` naming ``name`` (a radius
+    above 2 m is almost surely millimetres)."""
+    if (r <= 0).any():
+        raise ValueError(f"{name} must be > 0 metres, got {r.tolist()}")
+    if (r > MAX_RADIUS).any():
+        raise ValueError(f"{name} {r.tolist()} exceed {MAX_RADIUS} m, larger than any workspace: radii are in "
+                         "metres (were millimetres passed?)")
+    return r
+
+
 class Spheres:
     """A set of M spheres, optionally moving at constant velocity, optionally per environment.
 
@@ -73,11 +84,7 @@ class Spheres:
         if tuple(r.shape) != tuple(c.shape[:-1]) and tuple(r.shape) != (c.shape[-2],):
             raise ValueError(f"radii must have shape (M,) or (B, M) matching centers {tuple(c.shape)}, got "
                              f"{tuple(r.shape)}")
-        if (r <= 0).any():
-            raise ValueError(f"radii must be > 0 metres, got {r.tolist()}")
-        if (r > MAX_RADIUS).any():
-            raise ValueError(f"radii {r.tolist()} exceed {MAX_RADIUS} m, larger than any workspace: radii are in "
-                             "metres (were millimetres passed?)")
+        check_radii(r, "radii")
         if velocities is not None:
             v = as_data(velocities, "velocities")
         elif self.velocities is not None and self.velocities.shape == c.shape:

@@ -28,7 +28,7 @@ from typing import Literal
 
 import torch
 
-from radp_guide._checks import integer, nonnegative, positive
+from radp_guide._checks import check_fields, integer, nonnegative, positive
 from radp_guide.arm import ArmRepel, LinearizedArm
 from radp_guide.geometry import Spheres
 from radp_guide.motion import AccelLimit
@@ -66,6 +66,7 @@ class RepelConfig:
     along: Literal["points", "path"] = "points"
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if self.form not in ("metric", "sigmoid"):
             raise ValueError(f"RepelConfig.form must be 'metric' or 'sigmoid', got {self.form!r}")
         if self.along not in ("points", "path"):
@@ -98,6 +99,7 @@ class SightConfig:
     speed: float | None = None
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if self.margin is not None:
             positive(self.margin, "SightConfig.margin", "metres; None: the repulsion's margin")
         if self.reach is not None:
@@ -133,6 +135,7 @@ class ArmConfig:
     spheres: Literal["enclosing", "fitted"] = "enclosing"
 
     def __post_init__(self) -> None:
+        check_fields(self)
         positive(self.margin, "ArmConfig.margin", "metres")
         positive(self.weight, "ArmConfig.weight", "dimensionless weight")
         _unit_interval(self.min_gain, "ArmConfig.min_gain", "dimensionless gain; 0: off")
@@ -157,6 +160,7 @@ class SmoothConfig:
     anchor: bool = False
 
     def __post_init__(self) -> None:
+        check_fields(self)
         positive(self.weight, "SmoothConfig.weight", "dimensionless weight")
         positive(self.accel, "SmoothConfig.accel", "m/s^2")
         if not isinstance(self.anchor, bool):
@@ -181,6 +185,7 @@ class ShieldConfig:
     min_gain: float = 0.0
 
     def __post_init__(self) -> None:
+        check_fields(self)
         nonnegative(self.margin, "ShieldConfig.margin", "metres")
         g = positive(self.gamma, "ShieldConfig.gamma", "dimensionless CBF rate in (0, 1]")
         if g > 1:
@@ -211,6 +216,7 @@ class AvoidConfig:
     shield: ShieldConfig | None = None
 
     def __post_init__(self) -> None:
+        check_fields(self)
         for name, cls in (("repel", RepelConfig), ("sight", SightConfig), ("arm", ArmConfig),
                           ("smooth", SmoothConfig), ("shield", ShieldConfig)):
             v = getattr(self, name)
@@ -242,6 +248,7 @@ class JointConfig:
     servo: Literal["off", "replace", "add"] = "off"
 
     def __post_init__(self) -> None:
+        check_fields(self)
         positive(self.margin, "JointConfig.margin", "metres")
         positive(self.weight, "JointConfig.weight", "dimensionless weight")
         integer(self.swept, "JointConfig.swept (planned configurations)", low=0)

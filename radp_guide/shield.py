@@ -122,8 +122,18 @@ class SafetyFilter:
         if self.point_radius is not None:
             pts.append(x.unsqueeze(2))
             rad.append(torch.full((B, 1), self.point_radius, dtype=x.dtype))
-        for body in self.bodies:
+        for i, body in enumerate(self.bodies):
             p, r = body(x)
+            if p.ndim != 4 or tuple(p.shape[:2]) != (B, H) or p.shape[-1] != 3:
+                raise ValueError(f"SafetyFilter: bodies[{i}] must map (B={B}, H={H}, 3) to points (B, H, K, 3) m, got "
+                                 f"{tuple(p.shape)}")
+            r = torch.as_tensor(r)
+            if r.numel() not in (p.shape[2], B * p.shape[2]):
+                raise ValueError(f"SafetyFilter: bodies[{i}] radii must be broadcastable to (B={B}, 1, K={p.shape[2]}) "
+                                 f"m, got {tuple(r.shape)}")
+            if not (torch.isfinite(p).all() and torch.isfinite(r).all()):
+                raise ValueError(f"SafetyFilter: bodies[{i}] returned NaN or inf points or radii (m): its data (e.g. "
+                                 "an arm linearisation) is not finite")
             pts.append(p.to(x.dtype))
             rad.append(r.to(x.dtype).reshape(-1, p.shape[2]).expand(B, p.shape[2]))
         return torch.cat(pts, 2), torch.cat(rad, 1)
@@ -148,6 +158,9 @@ class SafetyFilter:
         R = self.spheres.radii.to(f64)
         if c.ndim == 2:
             c, v, R = c.unsqueeze(0), v.unsqueeze(0), R.unsqueeze(0)
+        if c.shape[0] not in (1, B):
+            raise ValueError(f"SafetyFilter: the spheres hold {c.shape[0]} environments' obstacles (centers "
+                             f"{tuple(self.spheres.centers.shape)}), the command has B={B}")
         c, v, R = c.expand(B, -1, -1), v.expand(B, -1, -1), R.expand(B, -1)
         c1 = c + v * self.spheres.dt  # (B, M, 3) one step later
         gap = r.unsqueeze(2) + R.unsqueeze(1) + self.margin  # (B, K, M)
@@ -166,6 +179,9 @@ class SafetyFilter:
         """The end-effector now as (B, 3) metres in ``dtype``; ``ValueError`` if it was never set."""
         if self.current is None:
             raise ValueError("SafetyFilter.current (the end-effector now, (B, 3) m) was never set")
+        if self.current.ndim == 2 and self.current.shape[0] not in (1, B):
+            raise ValueError(f"SafetyFilter.current holds {self.current.shape[0]} end-effectors ((B, 3) m), the "
+                             f"command has B={B}")
         return self.current.to(dtype).expand(B, 3)
 
     def reset(self) -> None:
@@ -175,8 +191,13 @@ class SafetyFilter:
     def __call__(self, command: torch.Tensor) -> torch.Tensor:
         """(B, 3) commanded end-effector targets (m) -> (B, 3) the nearest safe ones (unchanged where safe and
         ``smoothing`` is 0)."""
-        if command.ndim != 2 or command.shape[-1] != 3:
-            raise ValueError(f"command must have shape (B, 3) in metres, got {tuple(command.shape)}")
+        if not torch.is_tensor(command) or command.ndim != 2 or command.shape[-1] != 3:
+            raise ValueError(f"command must be a tensor of shape (B, 3) in metres, got "
+                             f"{tuple(getattr(command, 'shape', ())) or type(command).__name__}")
+        if not torch.isfinite(command).all():
+            bad = (~torch.isfinite(command)).any(-1).nonzero().flatten()[:4].tolist()
+            raise ValueError(f"command (B, 3) m contains NaN or inf in rows {bad}: a non-finite command is never "
+                             "passed through")
         if self.smoothing == 0:
             return self._filter(command)
         x0, prev = self._now(command.shape[0], command.dtype), self._prev_d

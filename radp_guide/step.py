@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import torch
 
-from radp_guide._checks import nonnegative, positive
+from radp_guide._checks import check_fields, nonnegative, positive
 
 __all__ = ["GuidanceStepConfig", "StepResult", "guidance_step", "SKIP_REASONS"]
 
@@ -61,6 +61,7 @@ class GuidanceStepConfig:
     iters: int = 1
 
     def __post_init__(self) -> None:
+        check_fields(self)
         self.eta = nonnegative(self.eta, "eta", "dimensionless (polyak) or squared queue units (literal)")
         if self.rule not in ("polyak", "literal"):
             raise ValueError(f"rule must be 'polyak' or 'literal', got {self.rule!r}")

@@ -63,9 +63,12 @@ def test_killed_training_resumes_with_nothing_lost(tmp_path, reference, fault):
     if (out / "policy").exists():
         Policy.from_pretrained(out / "policy")
     elif list(out.glob("policy.old-*")):
-        with pytest.raises(ValueError, match="interrupted save left the previous checkpoint"):
-            Policy.from_pretrained(out / "policy")
-        Policy.from_pretrained(next(out.glob("policy.old-*")))  # and that copy is complete
+        # killed between the two renames: loading renames the complete previous checkpoint back into place
+        old = next(out.glob("policy.old-*"))
+        step4 = Policy.from_pretrained(out / "policy")
+        assert not old.exists() and (out / "policy").is_dir()
+        assert all(torch.isfinite(v).all() for v in step4.state_dict().values())
+    assert list(tmp_path.glob("run.lock")), "the killed run's lock is left behind (stale: its pid is gone)"
     assert _run(out, resume=True) == 0
     ref = load_file(str(reference / "train_state/state.safetensors"))
     got = load_file(str(out / "train_state/state.safetensors"))

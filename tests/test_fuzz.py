@@ -17,3 +17,11 @@ def test_fuzzed_configs_and_weights_raise_only_value_error(tmp_path):
     fuzz_weights()
     assert outcomes["ValueError"] > 100  # the mutations really are rejected, and some inputs really load
     assert outcomes["loaded"] > 0
+
+
+def test_fuzzed_training_states_raise_only_value_error_before_the_first_step(tmp_path):
+    from fuzz_checkpoints import make_state_fuzzer
+
+    outcomes: Counter = Counter()
+    make_state_fuzzer(tmp_path, 60, outcomes)()
+    assert outcomes["state ValueError"] > 20 and sum(outcomes.values()) == 60

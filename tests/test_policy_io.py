@@ -4,6 +4,7 @@ import pickle
 import pytest
 import torch
 from conftest import tiny_policy
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from radp_core import Policy
@@ -46,7 +47,9 @@ def test_strict_loading(tmp_path, mutation, match):
         t[key] = torch.zeros(*t[key].shape, 2)
     else:
         t[key] = torch.full_like(t[key], float("nan"))
-    save_file(t, str(d / "model.safetensors"))
+    with safe_open(str(d / "model.safetensors"), "pt") as f:
+        meta = f.metadata()  # the config digest kept: the tensors are what is wrong
+    save_file(t, str(d / "model.safetensors"), metadata=meta)
     with pytest.raises(ValueError, match=match):
         Policy.from_pretrained(d)
 

@@ -138,7 +138,7 @@ def test_bad_arguments_are_value_errors_naming_them():
     with pytest.raises(ValueError, match="never set"):
         SafetyFilter(sph)(torch.zeros(1, 3))
     f = SafetyFilter(sph, current=torch.zeros(3))
-    with pytest.raises(ValueError, match=r"command must have shape \(B, 3\)"):
+    with pytest.raises(ValueError, match=r"command must be a tensor of shape \(B, 3\)"):
         f(torch.zeros(1, 2))
     with pytest.raises(ValueError, match="current"):
         f.set(current=torch.zeros(1, 4))

@@ -38,6 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from radp_guide._checks import check_fields
+
 __all__ = ["SceneConfig", "SceneDraw", "sample_scene", "PLACEMENTS", "MOTIONS"]
 
 PLACEMENTS = ("path", "goal", "sweep")
@@ -82,6 +84,7 @@ class SceneConfig:
     sweep_segments: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if not 1 <= self.n_min <= self.n_max:
             raise ValueError(f"need 1 <= n_min <= n_max spheres, got {self.n_min}, {self.n_max}")
         lo, hi = self.radius_range
