@@ -184,6 +184,11 @@ def eval_cmd(args: EvalConfig) -> None:
     except KeyboardInterrupt:
         raise SystemExit(130) from None
     print_summary(summary, args.out)
+    broken = [cell for cell, r in summary["results"].items() if r.get("error_failures", 0) == 1.0]
+    if broken:  # every episode of a cell raised: a result that would otherwise read as "success 0 %"
+        print(f"radp: error: every episode of {broken} ended in an error (see 'failure' in {args.out})",
+              file=sys.stderr)
+        raise SystemExit(1)
 
 
 _EVAL_HELP = """Evaluate methods on a task: strict success, failure splits, smoothness; one JSON with every episode.

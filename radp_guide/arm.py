@@ -104,6 +104,23 @@ class LinearizedArm:
     def fields(self) -> dict:
         return {"base": self.base, "gains": self.gains, "tcp": self.tcp, "arm_radii": self.arm_radii}
 
+    def linearize(self, x) -> tuple:
+        """The map at end-effector positions ``x`` (B, 3) m, in float64 NumPy: sphere centres (B, K, 3) m, their
+        Jacobians w.r.t. the end-effector (B, K, 3, 3) (the gains: the map is affine) and radii (B, K) m (what
+        :class:`~radp_guide.shield.SafetyFilter` needs each tick, without a torch call per term)."""
+        import numpy as np
+
+        x = np.asarray(x, dtype=np.float64)
+        B = x.shape[0]
+        base, gains = self.base.double().numpy(), self.gains.double().numpy()
+        tcp, r = self.tcp.double().numpy(), self.arm_radii.double().numpy()
+        if base.ndim == 3 and base.shape[0] not in (1, B):
+            raise ValueError(f"LinearizedArm holds data of {base.shape[0]} environments, x has B={B}")
+        K = base.shape[-2]
+        gains = np.broadcast_to(gains, (B, K, 3, 3))
+        p = base + (gains @ (x - np.broadcast_to(tcp, (B, 3)))[:, None, :, None])[..., 0]
+        return p, gains, np.broadcast_to(r, (B, K)).copy()
+
     def __call__(self, traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """traj (B, H, 3) m -> sphere centres (B, H, K, 3) m and radii (B or 1, 1, K) m."""
         if traj.ndim != 3 or traj.shape[-1] != 3:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
+import numpy as np
 import torch
 
 from radp_guide._checks import as_data, integer, nonnegative, positive
@@ -64,7 +65,8 @@ class SafetyFilter:
             met by the end-effector, and as a "least-violating compromise" it would drive the displacement to
             ``max_step`` along that row on every step without clearing the point. The end-effector point itself
             (``J = I``) is always kept.
-        iters: Newton iterations at most; rho: the penalty weight (dimensionless, > 0).
+        iters: damped Newton iterations at most (the recorded hard cases of the reach scenes need up to 40);
+            rho: the penalty weight (dimensionless, > 0).
 
     Attributes:
         filtered: commands changed since construction; infeasible: of those, ones left violating a barrier
@@ -75,7 +77,7 @@ class SafetyFilter:
 
     def __init__(self, spheres: Spheres, bodies: Sequence[Callable] = (), point_radius: float | None = 0.0,
                  margin: float = 0.01, gamma: float = 0.3, max_step: float | None = None, current=None,
-                 iters: int = 20, rho: float = 1e6, jac_step: float = 0.01, smoothing: float = 0.0,
+                 iters: int = 50, rho: float = 1e6, jac_step: float = 0.01, smoothing: float = 0.0,
                  min_gain: float = 0.0):
         if not isinstance(spheres, Spheres):
             raise ValueError(f"SafetyFilter needs a Spheres obstacle set, got {type(spheres).__name__}")
@@ -122,57 +124,91 @@ class SafetyFilter:
         if self.point_radius is not None:
             pts.append(x.unsqueeze(2))
             rad.append(torch.full((B, 1), self.point_radius, dtype=x.dtype))
+        for i in range(len(self.bodies)):
+            p, r = self._body_points(i, x)
+            pts.append(p)
+            rad.append(r)
+        return torch.cat(pts, 2), torch.cat(rad, 1)
+
+    def _body_points(self, i: int, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``bodies[i]`` at end-effector positions x (B, H, 3) m, checked: points (B, H, K, 3) m, radii (B, K) m."""
+        B, H = x.shape[:2]
+        p, r = self.bodies[i](x)
+        if p.ndim != 4 or tuple(p.shape[:2]) != (B, H) or p.shape[-1] != 3:
+            raise ValueError(f"SafetyFilter: bodies[{i}] must map (B={B}, H={H}, 3) to points (B, H, K, 3) m, got "
+                             f"{tuple(p.shape)}")
+        r = torch.as_tensor(r)
+        if r.numel() not in (p.shape[2], B * p.shape[2]):
+            raise ValueError(f"SafetyFilter: bodies[{i}] radii must be broadcastable to (B={B}, 1, K={p.shape[2]}) "
+                             f"m, got {tuple(r.shape)}")
+        return p.to(x.dtype), r.to(x.dtype).reshape(-1, p.shape[2]).expand(B, p.shape[2])
+
+    def _linearized(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The protected points at the end-effector now ``x0`` (B, 3) m, their Jacobians w.r.t. the end-effector
+        and their radii: (B, K, 3) m, (B, K, 3, 3), (B, K) m. A body map with a ``linearize(x0)`` method (an affine
+        map such as :class:`~radp_guide.arm.LinearizedArm`) gives them exactly; any other is differenced by
+        ``jac_step`` metres through :meth:`_points`."""
+        B = x0.shape[0]
+        pts, jacs, rads = [], [], []
+        if self.point_radius is not None:
+            pts.append(x0[:, None])
+            jacs.append(np.broadcast_to(np.eye(3), (B, 1, 3, 3)))
+            rads.append(np.full((B, 1), self.point_radius))
         for i, body in enumerate(self.bodies):
-            p, r = body(x)
-            if p.ndim != 4 or tuple(p.shape[:2]) != (B, H) or p.shape[-1] != 3:
-                raise ValueError(f"SafetyFilter: bodies[{i}] must map (B={B}, H={H}, 3) to points (B, H, K, 3) m, got "
-                                 f"{tuple(p.shape)}")
-            r = torch.as_tensor(r)
-            if r.numel() not in (p.shape[2], B * p.shape[2]):
-                raise ValueError(f"SafetyFilter: bodies[{i}] radii must be broadcastable to (B={B}, 1, K={p.shape[2]}) "
-                                 f"m, got {tuple(r.shape)}")
-            if not (torch.isfinite(p).all() and torch.isfinite(r).all()):
+            if hasattr(body, "linearize"):
+                p, jac, r = body.linearize(x0)
+                if p.shape[0] != B or p.ndim != 3 or jac.shape != (*p.shape, 3) or r.shape != p.shape[:2]:
+                    raise ValueError(f"SafetyFilter: bodies[{i}].linearize must give points (B={B}, K, 3) m, Jacobians "
+                                     f"(B, K, 3, 3) and radii (B, K) m, got {p.shape}, {jac.shape}, {r.shape}")
+            else:
+                probe = x0[:, None] + np.concatenate([np.zeros((1, 3)), self.jac_step * np.eye(3)])  # (B, 4, 3)
+                pt, r = (t.detach().numpy() for t in self._body_points(i, torch.from_numpy(probe)))
+                p = pt[:, 0]
+                jac = (pt[:, 1:] - p[:, None]).transpose(0, 2, 3, 1) / self.jac_step
+            if not (np.isfinite(p).all() and np.isfinite(jac).all() and np.isfinite(r).all()):
                 raise ValueError(f"SafetyFilter: bodies[{i}] returned NaN or inf points or radii (m): its data (e.g. "
                                  "an arm linearisation) is not finite")
-            pts.append(p.to(x.dtype))
-            rad.append(r.to(x.dtype).reshape(-1, p.shape[2]).expand(B, p.shape[2]))
-        return torch.cat(pts, 2), torch.cat(rad, 1)
+            pts.append(p)
+            jacs.append(jac)
+            rads.append(r)
+        return np.concatenate(pts, 1), np.concatenate(jacs, 1), np.concatenate(rads, 1)
 
     def barriers(self, command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The linear barrier constraints ``A d >= b`` on the displacement, and the displacement asked for.
 
-        Args: command (B, 3) m. Returns: A (B, C, 3), b (B, C) m, d_cmd (B, 3) m (clipped to ``max_step``).
+        Args: command (B, 3) m. Returns: A (B, C, 3), b (B, C) m, d_cmd (B, 3) m (clipped to ``max_step``), float64.
         """
+        return tuple(torch.from_numpy(t) for t in self._barriers(command))
+
+    def _barriers(self, command: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`barriers` as float64 NumPy arrays (the filter's own arithmetic: a few hundred constraints on three
+        variables, where each torch call's overhead would cost more than its work)."""
         f64 = torch.float64
-        a = command.to(f64)
+        a = command.detach().to(f64).numpy()
         B = a.shape[0]
-        x0 = self._now(B, f64)
+        x0 = self._now(B, f64).numpy()
         d = a - x0
         if self.max_step is not None:
-            d = d.clamp(-self.max_step, self.max_step)
-        probe = x0.unsqueeze(1) + torch.cat([torch.zeros(1, 3, dtype=f64), self.jac_step * torch.eye(3, dtype=f64)])
-        p, r = self._points(probe)  # (B, 4, K, 3), (B, K)
-        p0 = p[:, 0]
-        jac = (p[:, 1:] - p0.unsqueeze(1)).permute(0, 2, 3, 1) / self.jac_step  # (B, K, 3 xyz, 3 d)
-        c, v = self.spheres.centers.to(f64), self.spheres.velocities.to(f64)
-        R = self.spheres.radii.to(f64)
+            d = np.clip(d, -self.max_step, self.max_step)
+        p0, jac, r = self._linearized(x0)  # (B, K, 3), (B, K, 3 xyz, 3 d), (B, K)
+        c, v = self.spheres.centers.to(f64).numpy(), self.spheres.velocities.to(f64).numpy()
+        R = self.spheres.radii.to(f64).numpy()
         if c.ndim == 2:
-            c, v, R = c.unsqueeze(0), v.unsqueeze(0), R.unsqueeze(0)
+            c, v, R = c[None], v[None], R[None]
         if c.shape[0] not in (1, B):
             raise ValueError(f"SafetyFilter: the spheres hold {c.shape[0]} environments' obstacles (centers "
                              f"{tuple(self.spheres.centers.shape)}), the command has B={B}")
-        c, v, R = c.expand(B, -1, -1), v.expand(B, -1, -1), R.expand(B, -1)
-        c1 = c + v * self.spheres.dt  # (B, M, 3) one step later
-        gap = r.unsqueeze(2) + R.unsqueeze(1) + self.margin  # (B, K, M)
-        h_now = (p0.unsqueeze(2) - c.unsqueeze(1)).norm(dim=-1) - gap
-        rel = p0.unsqueeze(2) - c1.unsqueeze(1)  # (B, K, M, 3)
-        n = rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        A = torch.einsum("bkmi,bkij->bkmj", n, jac)  # (B, K, M, 3)
+        c1 = c + v * self.spheres.dt  # (b, M, 3) one step later
+        gap = r[:, :, None] + R[:, None, :] + self.margin  # (B, K, M)
+        h_now = np.linalg.norm(p0[:, :, None] - c[:, None], axis=-1) - gap
+        rel = p0[:, :, None] - c1[:, None]  # (B, K, M, 3)
+        n = rel / np.maximum(np.linalg.norm(rel, axis=-1, keepdims=True), 1e-9)
+        A = n @ jac  # (B, K, M, 3): n_kj^T J_k
         b = (1 - self.gamma) * h_now + gap - (n * rel).sum(-1)
         if self.min_gain > 0:  # a dropped barrier: A = 0 and a bound no displacement can break
-            weak = A.norm(dim=-1) < self.min_gain
-            A = torch.where(weak.unsqueeze(-1), 0.0, A)
-            b = torch.where(weak, _FREE, b)
+            weak = np.linalg.norm(A, axis=-1) < self.min_gain
+            A = np.where(weak[..., None], 0.0, A)
+            b = np.where(weak, _FREE, b)
         return A.reshape(B, -1, 3), b.reshape(B, -1), d
 
     def _now(self, B: int, dtype: torch.dtype) -> torch.Tensor:
@@ -208,39 +244,68 @@ class SafetyFilter:
         return out
 
     def _filter(self, command: torch.Tensor) -> torch.Tensor:
-        A, b, d_cmd = self.barriers(command)
-        unsafe = ((A @ d_cmd.unsqueeze(-1)).squeeze(-1) < b).any(-1)
-        self.last_changed = unsafe
-        if not bool(unsafe.any()):
+        A, b, d_cmd = self._barriers(command)
+        unsafe = ((A @ d_cmd[..., None])[..., 0] < b).any(-1)
+        self.last_changed = torch.from_numpy(unsafe)
+        if not unsafe.any():
             return command
         A, b, d_cmd = A[unsafe], b[unsafe], d_cmd[unsafe]
-        d = self._project(A, b, d_cmd)
-        worst = (b - (A @ d.unsqueeze(-1)).squeeze(-1)).amax(-1)
+        d = None
+        if self.max_step is not None:  # first without the rows no displacement in the box can break (far points,
+            near = (b > -np.abs(A).sum(-1) * self.max_step).any(0)  # dropped barriers): most of them
+            d = self._project(A[:, near], b[:, near], d_cmd)
+            if ((A[:, ~near] @ d[..., None])[..., 0] < b[:, ~near]).any():  # an infeasible compromise left the box
+                d = None  # and breaks a row left out: solve with every row (the same strictly convex objective)
+        if d is None:
+            d = self._project(A, b, d_cmd)
+        worst = (b - (A @ d[..., None])[..., 0]).max(-1)
         self.filtered += int(unsafe.sum())
         self.infeasible += int((worst > 1e-3).sum())
         out = command.clone()
-        x0 = self._now(command.shape[0], torch.float64)[unsafe]
-        out[unsafe] = (x0 + d).to(command.dtype)
+        x0 = self._now(command.shape[0], torch.float64).numpy()[unsafe]
+        out[self.last_changed] = torch.from_numpy(x0 + d).to(command.dtype)
         return out
 
-    def _project(self, A: torch.Tensor, b: torch.Tensor, d_cmd: torch.Tensor) -> torch.Tensor:
-        """Semismooth Newton on ``||d - d_cmd||^2 + rho (||relu(b - A d)||^2 + box violations^2)``: (n, 3)."""
-        eye = torch.eye(3, dtype=A.dtype)
+    def _penalty(self, A: np.ndarray, b: np.ndarray, d_cmd: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The exact-penalty objective at d (n, 3): its value (n,), gradient (n, 3), the barrier rows' violations
+        (n, C) and the box's (n, 3) (positive where violated)."""
+        viol = np.maximum(b - (A @ d[..., None])[..., 0], 0.0)
+        s = self.max_step
+        over = np.zeros_like(d) if s is None else np.maximum(np.abs(d) - s, 0.0) * np.sign(d)
+        value = ((d - d_cmd) ** 2).sum(-1) + self.rho * ((viol ** 2).sum(-1) + (over ** 2).sum(-1))
+        grad = 2 * (d - d_cmd) - 2 * self.rho * (np.swapaxes(A, 1, 2) @ viol[..., None])[..., 0] + 2 * self.rho * over
+        return value, grad, viol, over
+
+    def _project(self, A: np.ndarray, b: np.ndarray, d_cmd: np.ndarray) -> np.ndarray:
+        """Damped semismooth Newton on ``||d - d_cmd||^2 + rho (||relu(b - A d)||^2 + box violations^2)``: (n, 3).
+
+        The objective is convex and continuously differentiable (squared hinges), so each Newton step (the
+        minimiser of the quadratic model on the current active set) is taken with Armijo backtracking: without it the
+        active set can cycle between two non-optimal points (seen on the reach scenes: a 3 cm barrier violation
+        returned where a command violating nothing exists). Stops when the step is below 1e-12 m."""
+        eye = np.eye(3)
         s, rho = self.max_step, self.rho
-        d = d_cmd.clone()
-        active = None
+        d = d_cmd.copy()
+        At = np.ascontiguousarray(A.transpose(0, 2, 1))  # NumPy's matmul takes its slow loop on a strided view
+        value, grad, viol, over = self._penalty(A, b, d_cmd, d)
         for _ in range(self.iters):
-            act = (A @ d.unsqueeze(-1)).squeeze(-1) < b  # (n, C)
-            hi = d > s if s is not None else torch.zeros_like(d, dtype=torch.bool)
-            lo = d < -s if s is not None else hi
-            key = torch.cat([act, hi, lo], -1)
-            if active is not None and torch.equal(key, active):
+            act = viol > 0  # (n, C)
+            box = (over != 0).astype(A.dtype)
+            Aa = A * act[..., None]
+            lhs = eye + rho * (At @ Aa) + rho * box[..., None] * eye
+            bound = np.where(over > 0, s or 0.0, np.where(over < 0, -(s or 0.0), 0.0))
+            rhs = d_cmd + rho * (At @ (b * act)[..., None])[..., 0] + rho * box * bound
+            step = np.linalg.solve(lhs, rhs[..., None])[..., 0] - d
+            if np.abs(step).max() < 1e-12:
                 break
-            active = key
-            Aa = A * act.unsqueeze(-1)
-            box = (hi | lo).to(A.dtype)
-            lhs = eye + rho * (Aa.transpose(1, 2) @ Aa) + rho * torch.diag_embed(box)
-            bound = torch.where(hi, s or 0.0, torch.where(lo, -(s or 0.0), 0.0))
-            rhs = d_cmd + rho * (Aa.transpose(1, 2) @ (b * act).unsqueeze(-1)).squeeze(-1) + rho * box * bound
-            d = torch.linalg.solve(lhs, rhs)
+            t = np.ones(len(d))
+            slope = (grad * step).sum(-1)
+            for _ in range(30):  # Armijo: halve where the objective did not drop enough
+                cand = d + t[:, None] * step
+                v, g, vi, ov = self._penalty(A, b, d_cmd, cand)
+                bad = v > value + 1e-4 * t * slope + 1e-18
+                if not bad.any():
+                    break
+                t = np.where(bad, 0.5 * t, t)
+            d, value, grad, viol, over = cand, v, g, vi, ov
         return d

@@ -3,10 +3,10 @@
 import sys
 
 import torch
+from toy_point import collect_point_reach, point_reach_policy
 
 from radp_core import SequenceDataset, TrainConfig, train
 from radp_core.atomic import OutputLocked
-from tests.toy_point import collect_point_reach, point_reach_policy
 
 
 def fit(out: str) -> None:

@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import tiny_policy
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from safetensors.torch import load_file, save_file
+from toy_point import collect_point_reach, point_reach_policy
 
 from radp_bench import cli
 from radp_bench.data import collect_demos, load_demos
@@ -26,8 +28,6 @@ from radp_core.atomic import OutputLocked, check_writable, locked
 from radp_core.realtime import AsyncControlLoop, Chunker
 from radp_guide import AvoidConfig, LinearizedArm, SafetyFilter, ShieldConfig, Spheres
 from radp_guide._checks import check_fields
-from tests.conftest import tiny_policy
-from tests.toy_point import collect_point_reach, point_reach_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -271,8 +271,8 @@ def test_a_second_writer_is_refused_naming_the_first_and_a_stale_lock_is_taken(t
 
 
 def test_two_processes_training_into_one_folder_one_is_refused(tmp_path):
-    code = ("import sys, torch; sys.path.insert(0, {root!r}); from tests.reliability_worker import fit; "
-            "fit({out!r})").format(root=str(ROOT), out=str(tmp_path / "run"))
+    code = ("import sys; sys.path.insert(0, {tests!r}); from reliability_worker import fit; "
+            "fit({out!r})").format(tests=str(ROOT / "tests"), out=str(tmp_path / "run"))
     procs = [subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True) for _ in range(2)]
     results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
     codes = sorted(r for r, _ in results)

@@ -2,6 +2,7 @@
 
 import itertools
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -332,3 +333,40 @@ def test_the_scene_guide_passes_min_gain_fitted_spheres_and_sight_beyond_goal_on
             cls(**bad)
 
 
+
+
+def _projector(max_step, rho):
+    sph = Spheres(torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([0.05]))
+    return SafetyFilter(sph, current=torch.zeros(3), max_step=float(max_step), rho=float(rho))
+
+
+def test_the_projection_reaches_the_minimum_where_undamped_newton_cycled():
+    """Four projections recorded on the reach scenes (benchmarks/filtered_tick.py, seed 70000) where the undamped
+    active-set Newton of radp <= 0.4 stopped in a two-cycle, 0.03-3192 times the minimum's objective (a barrier
+    violated by up to 3 cm where a command violating none existed). Damped, the gradient of the convex objective
+    vanishes: the minimum."""
+    data = np.load(Path(__file__).with_name("data_shield_cycles.npz"))
+    f = _projector(data["max_step"], data["rho"])
+    for i in range(4):
+        A, b, dc = data[f"A{i}"][None], data[f"b{i}"][None], data[f"d{i}"][None]
+        d = f._project(A, b, dc)
+        value, grad, viol, _ = f._penalty(A, b, dc, d)
+        assert np.abs(grad).max() < 1e-6 * (1 + f.rho * np.abs(viol).max()), i
+        rng = np.random.default_rng(i)  # and no nearby point is lower
+        probes = d + rng.normal(0, 1e-4, (200, 3))
+        v = f._penalty(np.repeat(A, 200, 0), np.repeat(b, 200, 0), np.repeat(dc, 200, 0), probes)[0]
+        assert value[0] <= v.min() + 1e-12
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), rows=st.integers(1, 40), step=st.floats(0.002, 0.05))
+def test_the_projection_is_the_minimiser_of_its_penalty(seed, rows, step):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(2, rows, 3))
+    b = rng.normal(0, step, (2, rows))
+    dc = rng.uniform(-step, step, (2, 3))
+    f = _projector(step, 1e6)
+    d = f._project(A, b, dc)
+    value, grad, viol, over = f._penalty(A, b, dc, d)
+    scale = 1 + f.rho * (np.abs(viol).max() + np.abs(over).max())
+    assert np.abs(grad).max() < 1e-6 * scale
