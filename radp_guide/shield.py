@@ -20,11 +20,12 @@ distance). With ``max_step`` the displacement is first clipped per axis to what 
 (MetaWorld's ``action_scale``), and the filtered displacement must stay inside that box too.
 
 The filtered displacement solves ``min ||d - d_cmd||^2`` subject to these half-spaces: a three-variable quadratic
-programme, solved per environment by semismooth Newton on its exact-penalty form (``rho`` times the squared
-violations): the active set changes a few times, then each iteration is one (3, 3) solve; the result is the
-exact projection up to violations of order ``1 / rho``. Where no displacement satisfies every barrier (a
-sphere closes faster than the arm can retreat, or spheres on both sides), the result is the least-violating
-compromise. Commands already safe pass through untouched (bit for bit).
+programme, solved per environment by damped semismooth Newton on its exact-penalty form (``rho`` times the
+squared violations; Armijo backtracking, since the undamped active-set iteration can cycle): each iteration is
+one (3, 3) solve, in float64 NumPy (a few hundred rows on three variables: torch's per-call overhead would cost
+more than the work); the result is the exact projection up to violations of order ``1 / rho``. Where no
+displacement satisfies every barrier (a sphere closes faster than the arm can retreat, or spheres on both sides),
+the result is the least-violating compromise. Commands already safe pass through untouched (bit for bit).
 """
 
 from __future__ import annotations
