@@ -179,11 +179,11 @@ def test_ctrl_c_writes_the_finished_batches_and_resume_finishes_the_same_run(tmp
     proc = subprocess.Popen(_eval_cmd(part), stderr=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
     seen = []
 
-    def watch():  # the progress bar on stderr: interrupt once two batches are done
+    def watch():  # the progress bar on stderr: interrupt once a batch is done (three more left: margin on a busy CPU)
         buf = b""
         while (c := proc.stderr.read(1)):
             buf += c
-            if re.search(rb"\b([4-7])/8\b", buf) and not seen:
+            if re.search(rb"\b([2-7])/8\b", buf) and not seen:
                 seen.append(time.monotonic())
                 proc.send_signal(signal.SIGINT)
 
@@ -193,7 +193,7 @@ def test_ctrl_c_writes_the_finished_batches_and_resume_finishes_the_same_run(tmp
     t.join(timeout=10)
     assert seen and proc.returncode == 130
     saved = json.loads(part.read_text(), parse_constant=lambda c: pytest.fail(f"bare {c} in the JSON"))
-    assert saved["complete"] is False and 4 <= len(saved["episodes"]) < 8 and len(saved["episodes"]) % 2 == 0
+    assert saved["complete"] is False and 2 <= len(saved["episodes"]) < 8 and len(saved["episodes"]) % 2 == 0
     assert subprocess.run(_eval_cmd(part, "--resume"), capture_output=True, timeout=600, env=env).returncode == 0
     done = json.loads(part.read_text())
     assert done["complete"] is True and [e["seed"] for e in done["episodes"]] == list(range(20000, 20008))

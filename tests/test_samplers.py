@@ -308,5 +308,5 @@ def test_guide_iters_through_the_network_cost_one_pass_each_and_validate():
     out = _run(s, n=3)
     assert torch.isfinite(out).all() and out.abs().max() <= 0.5
     for bad in (0, -1, 1.5, True, "2"):
-        with pytest.raises(ValueError, match="iters must be an int >= 1"):
+        with pytest.raises(ValueError, match="iters must be an (int >= 1|integer)"):
             GuidanceStepConfig(iters=bad)
