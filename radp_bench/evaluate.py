@@ -41,7 +41,7 @@ from radp_bench.rollout import EpisodeResult
 from radp_bench.task import get_task
 from radp_bench.tuning import TuneConfig, best, tuning_grid
 from radp_core import Policy
-from radp_core.atomic import check_writable, locked, write_text
+from radp_core.atomic import check_writable, fault, locked, write_text
 from radp_core.config_io import from_json_object, read_json_object, to_json_object
 from radp_guide._checks import check_fields
 
@@ -332,6 +332,7 @@ def _run_eval(cfg: EvalConfig, progress: bool) -> dict:
     def keep(batch):
         episodes.extend(_episode_json(r) for r in batch)
         count(batch)
+        fault("eval:batch")  # tests: a Ctrl-C (RADP_FAULT_SIGNAL=INT) after an exact number of batches
 
     try:
         for m, kind in cells:

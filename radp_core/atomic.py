@@ -18,7 +18,8 @@ pid in their name; the next successful write of the same target removes those wh
 
 Fault injection (tests only): with ``RADP_FAULT=<point>`` or ``RADP_FAULT=<point>:<n>`` in the environment the
 process kills itself with SIGKILL the n-th time (default first) it reaches ``fault(<point>)``: a crash at an
-exact moment of a write, for the kill-and-resume tests (docs/reliability.md lists the points).
+exact moment of a write, for the kill-and-resume tests (docs/reliability.md lists the points); with
+``RADP_FAULT_SIGNAL=INT`` it sends itself SIGINT there instead (a Ctrl-C at an exact moment).
 """
 
 from __future__ import annotations
@@ -44,7 +45,10 @@ _reached: Counter = Counter()
 
 
 def fault(point: str) -> None:
-    """Kill this process (SIGKILL, no clean-up) if ``RADP_FAULT`` names ``point``; a no-op otherwise."""
+    """Kill this process (SIGKILL, no clean-up) if ``RADP_FAULT`` names ``point``; a no-op otherwise.
+
+    With ``RADP_FAULT_SIGNAL=INT`` the process sends itself SIGINT instead (what Ctrl-C sends: Python raises
+    ``KeyboardInterrupt`` at that point, and the clean-up runs)."""
     spec = os.environ.get("RADP_FAULT")
     if not spec:
         return
@@ -55,7 +59,7 @@ def fault(point: str) -> None:
         return
     _reached[point] += 1
     if _reached[point] == (int(n) if n else 1):
-        os.kill(os.getpid(), signal.SIGKILL)
+        os.kill(os.getpid(), signal.SIGINT if os.environ.get("RADP_FAULT_SIGNAL") == "INT" else signal.SIGKILL)
 
 
 def _default_mode(folder: bool = False) -> int:

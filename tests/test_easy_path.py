@@ -3,12 +3,9 @@ interrupted and resumed."""
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
-import threading
-import time
 from dataclasses import fields, replace
 from pathlib import Path
 
@@ -176,24 +173,16 @@ def test_ctrl_c_writes_the_finished_batches_and_resume_finishes_the_same_run(tmp
     full = tmp_path / "full.json"
     assert subprocess.run(_eval_cmd(full), capture_output=True, timeout=600, env=env).returncode == 0
     part = tmp_path / "part.json"
-    proc = subprocess.Popen(_eval_cmd(part), stderr=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
-    seen = []
-
-    def watch():  # the progress bar on stderr: interrupt once a batch is done (three more left: margin on a busy CPU)
-        buf = b""
-        while (c := proc.stderr.read(1)):
-            buf += c
-            if re.search(rb"\b([2-7])/8\b", buf) and not seen:
-                seen.append(time.monotonic())
-                proc.send_signal(signal.SIGINT)
-
-    t = threading.Thread(target=watch)
-    t.start()
-    proc.wait(timeout=600)
-    t.join(timeout=10)
-    assert seen and proc.returncode == 130
+    # Ctrl-C after the second batch: the process sends itself SIGINT at that moment (RADP_FAULT), which Python turns
+    # into the KeyboardInterrupt a Ctrl-C gives (a thread watching the progress bar to send it from outside lagged
+    # past the last batch on a busy CPU)
+    ctrl_c = {**env, "RADP_FAULT": "eval:batch:2", "RADP_FAULT_SIGNAL": "INT"}
+    out = subprocess.run(_eval_cmd(part), capture_output=True, text=True, timeout=600, env=ctrl_c,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # a suite started in the
+    # background of a non-interactive shell ignores SIGINT, and its children inherit that: give the child Ctrl-C back
+    assert out.returncode == 130 and "interrupted: wrote 4 finished episodes" in out.stderr, out.stderr[-500:]
     saved = json.loads(part.read_text(), parse_constant=lambda c: pytest.fail(f"bare {c} in the JSON"))
-    assert saved["complete"] is False and 2 <= len(saved["episodes"]) < 8 and len(saved["episodes"]) % 2 == 0
+    assert saved["complete"] is False and len(saved["episodes"]) == 4
     assert subprocess.run(_eval_cmd(part, "--resume"), capture_output=True, timeout=600, env=env).returncode == 0
     done = json.loads(part.read_text())
     assert done["complete"] is True and [e["seed"] for e in done["episodes"]] == list(range(20000, 20008))
