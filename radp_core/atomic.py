@@ -201,14 +201,9 @@ def check_writable(path: str | Path, what: str = "output") -> Path:
     read-only mounts and full quotas all show). Nothing is left behind; missing folders are not created.
     """
     path = Path(path)
-    anc = path.parent
-    while not anc.exists():
-        if anc == anc.parent:
-            break
-        anc = anc.parent
-    for p in (path.parent, *path.parent.parents):
-        if p.exists() and not p.is_dir():
-            raise ValueError(f"{what} {str(path)!r}: {str(p)!r} is a file, not a folder")
+    anc = next(p for p in (path.parent, *path.parent.parents) if p.exists())  # the nearest existing ancestor
+    if not anc.is_dir():
+        raise ValueError(f"{what} {str(path)!r}: {str(anc)!r} is a file, not a folder")
     try:
         fd, probe = tempfile.mkstemp(dir=anc, prefix=".radp-write-probe-")
     except OSError as e:

@@ -607,9 +607,8 @@ class AsyncControlLoop:
             late = t > due
             st.late_plans += int(late)
             if not late or self.overrun == "continue":
-                rejected = int(self.schedule.rejected.sum())
                 self.schedule.commit(plan, t)
-                st.rejected_plans += int(self.schedule.rejected.sum()) - rejected
+                st.rejected_plans = int(self.schedule.rejected.sum())  # the schedule counts them this run
 
         origin = self.clock()
         try:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
 from radp_guide._checks import as_data, nonnegative, positive
@@ -108,8 +109,6 @@ class LinearizedArm:
         """The map at end-effector positions ``x`` (B, 3) m, in float64 NumPy: sphere centres (B, K, 3) m, their
         Jacobians w.r.t. the end-effector (B, K, 3, 3) (the gains: the map is affine) and radii (B, K) m (what
         :class:`~radp_guide.shield.SafetyFilter` needs each tick, without a torch call per term)."""
-        import numpy as np
-
         x = np.asarray(x, dtype=np.float64)
         B = x.shape[0]
         base, gains = self.base.double().numpy(), self.gains.double().numpy()

@@ -118,19 +118,6 @@ class SafetyFilter:
                 raise ValueError(f"current must have shape (3,) or (B, 3) in metres, got {tuple(c.shape)}")
             self.current = c
 
-    def _points(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Protected points (B, H, K, 3) and radii (B, K) for end-effector positions x (B, H, 3)."""
-        pts, rad = [], []
-        B, H = x.shape[:2]
-        if self.point_radius is not None:
-            pts.append(x.unsqueeze(2))
-            rad.append(torch.full((B, 1), self.point_radius, dtype=x.dtype))
-        for i in range(len(self.bodies)):
-            p, r = self._body_points(i, x)
-            pts.append(p)
-            rad.append(r)
-        return torch.cat(pts, 2), torch.cat(rad, 1)
-
     def _body_points(self, i: int, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``bodies[i]`` at end-effector positions x (B, H, 3) m, checked: points (B, H, K, 3) m, radii (B, K) m."""
         B, H = x.shape[:2]
@@ -148,7 +135,7 @@ class SafetyFilter:
         """The protected points at the end-effector now ``x0`` (B, 3) m, their Jacobians w.r.t. the end-effector
         and their radii: (B, K, 3) m, (B, K, 3, 3), (B, K) m. A body map with a ``linearize(x0)`` method (an affine
         map such as :class:`~radp_guide.arm.LinearizedArm`) gives them exactly; any other is differenced by
-        ``jac_step`` metres through :meth:`_points`."""
+        ``jac_step`` metres (:meth:`_body_points`)."""
         B = x0.shape[0]
         pts, jacs, rads = [], [], []
         if self.point_radius is not None:
