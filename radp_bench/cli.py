@@ -1,4 +1,5 @@
-"""The ``radp`` command line: ``radp collect``, ``radp train``, ``radp eval`` (``radp CMD --help`` for options).
+"""The ``radp`` command line: ``radp collect``, ``radp export-dataset``, ``radp train``, ``radp eval`` (``radp CMD
+--help`` for options).
 
 Each subcommand's flags are the fields of one dataclass (tyro): ``radp eval`` is
 :class:`radp_bench.evaluate.EvalConfig` itself, nested configs as dotted flags (``--radp.guide.avoid.arm.weight 3``;
@@ -22,7 +23,7 @@ from radp_core.atomic import check_writable, recover
 from radp_core.training import TrainConfig
 from radp_guide._checks import check_fields
 
-__all__ = ["main", "CollectArgs", "TrainArgs", "EvalConfig"]
+__all__ = ["main", "CollectArgs", "ExportArgs", "TrainArgs", "EvalConfig"]
 
 _TRAIN_DEFAULTS = {f.name: f.default for f in fields(TrainConfig)}
 
@@ -42,6 +43,8 @@ class CollectArgs:
     seed: int = 0
     overwrite: bool = False
     """replace --out if it holds a dataset (a folder of other files is never replaced)"""
+    format: Literal["zarr", "lerobot"] = "zarr"
+    """zarr (radp's layout) or lerobot (a LeRobotDataset v3 folder: parquet + meta JSONs)"""
 
     def __post_init__(self) -> None:  # every option checked before any episode is collected
         check_fields(self)
@@ -53,6 +56,35 @@ class CollectArgs:
             raise ValueError(f"--n-episodes must be >= 1, got {self.n_episodes}")
         if self.episode_len < 2:
             raise ValueError(f"--episode-len must be >= 2 steps, got {self.episode_len}")
+        _option(check_output, "--out", self.out, self.overwrite)
+        check_writable(self.out, "--out")
+
+
+@dataclass
+class ExportArgs:
+    """Convert demonstrations between radp's zarr and a LeRobotDataset v3 folder (either way)."""
+
+    data: Path
+    """source dataset (zarr or LeRobotDataset v3 folder)"""
+    out: Path
+    """output dataset folder"""
+    format: Literal["lerobot", "zarr"] = "lerobot"
+    task: str | None = None
+    """the registered task of a LeRobot dataset radp did not write (its features are mapped to this task's
+    observation parts); radp's own datasets name their task"""
+    overwrite: bool = False
+    """replace --out if it holds a dataset"""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        from radp_bench.data import check_output
+        from radp_bench.task import get_task
+
+        if self.task is not None:
+            _option(get_task, "--task", self.task)
+        recover(self.data)
+        if not self.data.exists():
+            raise ValueError(f"--data: dataset {str(self.data)!r} does not exist")
         _option(check_output, "--out", self.out, self.overwrite)
         check_writable(self.out, "--out")
 
@@ -98,6 +130,9 @@ class TrainArgs:
     resume: bool = False
     threads: int = 0
     """torch CPU threads (0 = torch's default)"""
+    log: Literal["csv", "tensorboard", "wandb"] = "csv"
+    """metrics also to TensorBoard (OUT/tensorboard) or wandb (extras radp[tensorboard] / radp[wandb]);
+    metrics.csv is always written"""
 
     def __post_init__(self) -> None:  # every option checked before the dataset is read or a step is taken
         check_fields(self)
@@ -142,15 +177,23 @@ class TrainArgs:
     def train_config(self) -> TrainConfig:
         return TrainConfig(steps=self.steps, batch_size=self.batch_size, lr=self.lr, seed=self.seed,
                            out_dir=str(self.out), resume=self.resume, checkpoint_every=self.checkpoint_every,
-                           snapshot_every=self.snapshot_every)
+                           snapshot_every=self.snapshot_every, log=self.log)
 
 
 def collect_cmd(args: CollectArgs) -> None:
     from radp_bench.data import collect_demos
 
     path = collect_demos(args.out, args.n_episodes, args.episode_len, args.seed, task=args.task,
-                         overwrite=args.overwrite)
-    print(f"wrote {args.n_episodes} demonstrations to {path}")
+                         overwrite=args.overwrite, format=args.format)
+    print(f"wrote {args.n_episodes} demonstrations to {path} ({args.format})")
+
+
+def export_cmd(args: ExportArgs) -> None:
+    from radp_bench.data import convert_dataset, load_demos
+
+    path = convert_dataset(args.data, args.out, args.format, task=args.task, overwrite=args.overwrite)
+    _, _, ends = load_demos(path, args.task)
+    print(f"wrote {len(ends)} episodes, {int(ends[-1])} frames to {path} ({args.format})")
 
 
 def train_cmd(args: TrainArgs) -> None:
@@ -163,7 +206,7 @@ def train_cmd(args: TrainArgs) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     task = get_task(args.task)
-    obs, act, ends = load_demos(args.data)
+    obs, act, ends = load_demos(args.data, task.name)
     space = task.make_env().action_space
     pc = args.policy_config(obs.shape[1], act.shape[1], space.low.tolist(), space.high.tolist(), task.name)
     torch.manual_seed(args.seed)  # the initial weights
@@ -231,7 +274,8 @@ def main(argv: list[str] | None = None) -> None:
             args.check()  # checkpoints loaded, each method run two steps: every combination, before any episode
         else:
             args = tyro.extras.subcommand_cli_from_dict(
-                {"collect": CollectArgs, "train": TrainArgs, "eval": EvalConfig}, args=argv,
+                {"collect": CollectArgs, "export-dataset": ExportArgs, "train": TrainArgs, "eval": EvalConfig},
+                args=argv,
                 description="radp: RA-DP on MetaWorld tasks with unseen obstacles (radp eval --help: its own options)",
                 config=(tyro.conf.EnumChoicesFromValues,),
             )
@@ -241,7 +285,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"radp: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
     try:
-        {CollectArgs: collect_cmd, TrainArgs: train_cmd, EvalConfig: eval_cmd}[type(args)](args)
+        {CollectArgs: collect_cmd, ExportArgs: export_cmd, TrainArgs: train_cmd,
+         EvalConfig: eval_cmd}[type(args)](args)
     except ValueError as e:  # bad input found while working (a corrupt dataset or checkpoint): a message, no trace
         print(f"radp: error: {e}", file=sys.stderr)
         raise SystemExit(1) from None

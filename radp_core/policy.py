@@ -15,6 +15,12 @@ no unknown key, JSON types exact; :mod:`radp_core.config_io`).
 
 Loading is strict: a missing, unexpected or mis-shaped tensor raises ``ValueError`` naming it before any
 weight is copied, and nothing is unpickled.
+
+A checkpoint may also hold ``README.md``, its model card (the Hugging Face Hub's convention: how it was trained,
+on which data, with which results); it is kept when the folder is re-saved. ``Policy.from_pretrained("org/name")``
+finds a checkpoint that is not a local folder in the Hugging Face Hub cache (``huggingface_hub.snapshot_download``:
+downloaded once, then read from ``~/.cache/huggingface/hub``), and ``save_pretrained(..., push_to_hub="org/name")``
+uploads one.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,10 +45,13 @@ from radp_core.normalizer import MinMaxNormalizer
 from radp_core.schedule import NoiseSchedule, ScheduleConfig
 from radp_guide._checks import check_fields
 
-__all__ = ["PolicyConfig", "Policy", "CONFIG_NAME", "WEIGHTS_NAME"]
+__all__ = ["PolicyConfig", "Policy", "CONFIG_NAME", "WEIGHTS_NAME", "CARD_NAME", "resolve_checkpoint"]
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
+CARD_NAME = "README.md"  # the model card, optional
+_HUB_FILES = [CONFIG_NAME, WEIGHTS_NAME, CARD_NAME]
+_REPO_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
 _FORMAT = "radp-policy"
 _VERSION = 1
 _DIGEST = "config_sha256"  # metadata key of model.safetensors: the config it was saved with
@@ -130,6 +140,40 @@ def _check_dims(policy: PolicyConfig, unet: UNetConfig, schedule: ScheduleConfig
     tau = schedule.check_horizon(policy.horizon)
     unet.check_horizon(policy.horizon)
     return tau
+
+
+def resolve_checkpoint(name: str | Path, revision: str | None = None, cache_dir: str | Path | None = None,
+                       local_files_only: bool = False) -> Path:
+    """The local folder of a checkpoint: ``name`` itself when it is a folder (or a path that does not look like a
+    Hub id), else the Hugging Face Hub repository ``name`` (``"org/name"``) through ``huggingface_hub``'s cache.
+
+    Args:
+        name: a folder, or a Hub model id ``"org/name"`` that is not a local folder.
+        revision: the Hub branch, tag or commit (None: ``main``).
+        cache_dir: the Hub cache (None: ``HF_HUB_CACHE``, normally ``~/.cache/huggingface/hub``).
+        local_files_only: never contact the Hub; only what the cache holds (``HF_HUB_OFFLINE=1`` does the same).
+
+    Raises ``ValueError`` naming the id and the cache when it is neither a folder nor found there.
+    """
+    p = Path(name)
+    if p.exists() or not isinstance(name, str) or not _REPO_ID.match(name):
+        return p
+    recover(p)
+    if p.exists():  # an interrupted local save, put back
+        return p
+    try:
+        from huggingface_hub import snapshot_download
+    except ImportError:  # pragma: no cover - a dependency of radp
+        raise ValueError(f"checkpoint {name!r} is not a local folder, and huggingface_hub (to look it up on the Hub) "
+                         "is not installed: pip install huggingface_hub") from None
+    try:
+        return Path(snapshot_download(name, revision=revision, cache_dir=cache_dir, local_files_only=local_files_only,
+                                      allow_patterns=_HUB_FILES))
+    except Exception as e:  # noqa: BLE001 - not found, offline, bad revision: one message for the user
+        where = cache_dir if cache_dir is not None else "the default Hugging Face cache (HF_HUB_CACHE)"
+        raise ValueError(f"checkpoint {name!r} does not exist as a local folder, and the Hub repository {name!r} "
+                         f"(revision {revision or 'main'}) could not be found in {where} or downloaded: "
+                         f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
 
 
 class Policy(nn.Module):
@@ -221,22 +265,53 @@ class Policy(nn.Module):
             "schedule": to_json_object(self.schedule_config),
         }
 
-    def save_pretrained(self, directory: str | Path) -> Path:
-        """Write ``config.json`` and ``model.safetensors`` into ``directory``; returns the path.
+    def save_pretrained(self, directory: str | Path, model_card: str | None = None,
+                        push_to_hub: str | None = None, private: bool = True, token: str | None = None) -> Path:
+        """Write ``config.json`` and ``model.safetensors`` (and ``README.md``) into ``directory``; returns the path.
 
-        Atomic (:func:`radp_core.atomic.replace_dir`): both files are written into a sibling folder that then
+        Atomic (:func:`radp_core.atomic.replace_dir`): the files are written into a sibling folder that then
         takes the place of ``directory``; a save that fails half-way leaves the old checkpoint as it was. The
         weights' metadata holds a digest of the config, so a folder whose two files come from different saves
         fails to load. A folder holding other files is never replaced (``ValueError``).
+
+        Args:
+            directory: the checkpoint folder.
+            model_card: the text of ``README.md`` (Markdown: how it was trained, data, results). None keeps the
+                folder's existing card, or writes a short one from the config.
+            push_to_hub: a Hub model id ``"org/name"``: after the save, upload the folder there
+                (``huggingface_hub.HfApi.upload_folder``; needs network and a token with write access: ``token``
+                or ``hf auth login``). The repository is created if missing, ``private`` by default.
         """
         d = self.check_save_target(directory)
+        if push_to_hub is not None and not (isinstance(push_to_hub, str) and _REPO_ID.match(push_to_hub)):
+            raise ValueError(f"push_to_hub must be a Hub model id 'org/name', got {push_to_hub!r}")
         cfg = self._config_dict()
+        if model_card is None:
+            old = d / CARD_NAME
+            model_card = old.read_text() if old.is_file() else self.default_model_card()
         tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in self.state_dict().items()}
         with replace_dir(d) as tmp:
             (tmp / CONFIG_NAME).write_text(json.dumps(cfg, indent=2) + "\n")
             fault("save_pretrained:between")
             save_file(tensors, str(tmp / WEIGHTS_NAME), metadata={"format": _FORMAT, _DIGEST: _digest(cfg)})
+            (tmp / CARD_NAME).write_text(model_card)
+        if push_to_hub is not None:
+            from huggingface_hub import HfApi
+
+            api = HfApi(token=token)
+            api.create_repo(push_to_hub, private=private, exist_ok=True)
+            api.upload_folder(repo_id=push_to_hub, folder_path=str(d), allow_patterns=_HUB_FILES,
+                              commit_message="radp save_pretrained")
         return d
+
+    def default_model_card(self) -> str:
+        """A short ``README.md`` from the config alone (what ``save_pretrained`` writes when given no card)."""
+        c = self.config
+        kind = "RA-DP (per-action noise levels)" if c.noise_levels == "mixed" else "Diffusion Policy (shared level)"
+        return (f"---\nlibrary_name: radp\ntags: [robotics, diffusion-policy, radp]\n---\n\n# radp policy: {c.task}\n\n"
+                f"{kind}, {c.prediction} prediction. Observation {c.obs_dim} values, action {c.action_dim}, "
+                f"horizon {c.horizon}, {c.n_obs_steps} observation steps, K = {self.K} noise levels.\n\n"
+                "```python\nfrom radp_core import Policy\npolicy = Policy.from_pretrained(PATH_OR_HUB_ID)\n```\n")
 
     @staticmethod
     def check_save_target(directory: str | Path) -> Path:
@@ -245,7 +320,8 @@ class Policy(nn.Module):
         d = Path(directory)
         if d.exists() and not d.is_dir():
             raise ValueError(f"checkpoint path {str(d)!r} exists and is not a folder")
-        other = sorted(p.name for p in d.iterdir() if p.name not in (CONFIG_NAME, WEIGHTS_NAME)) if d.is_dir() else []
+        ours = (CONFIG_NAME, WEIGHTS_NAME, CARD_NAME)
+        other = sorted(p.name for p in d.iterdir() if p.name not in ours) if d.is_dir() else []
         if other:
             raise ValueError(f"{str(d)!r} holds other files {other[:5]}; a checkpoint folder is replaced as a whole, "
                              "so save into a new or a checkpoint-only folder")
@@ -292,11 +368,14 @@ class Policy(nn.Module):
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu",
-                        allow_legacy: bool = False) -> Policy:
+                        allow_legacy: bool = False, revision: str | None = None, cache_dir: str | Path | None = None,
+                        local_files_only: bool = False) -> Policy:
         """Load a checkpoint folder strictly; raises ``ValueError`` on any mismatch or corrupt file.
 
         Args:
-            directory: the folder (``config.json`` + ``model.safetensors``).
+            directory: the folder (``config.json`` + ``model.safetensors``), or a Hub model id ``"org/name"`` that
+                is not a local folder, found through the Hugging Face cache (:func:`resolve_checkpoint`;
+                ``revision``, ``cache_dir`` and ``local_files_only`` go there).
             map_location: the device the policy is moved to (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...); one this
                 machine lacks is a ``ValueError`` naming it, checked before the files are read.
             allow_legacy: load weights saved without the config digest (radp before it was recorded), with a
@@ -305,7 +384,7 @@ class Policy(nn.Module):
                 ``Policy.from_pretrained(d, allow_legacy=True).save_pretrained(d)`` after checking its config.
         """
         device = _check_device(map_location)
-        d = Path(directory)
+        d = resolve_checkpoint(directory, revision, cache_dir, local_files_only)
         (pc, uc, sc), raw = cls._read_config(d)
         wpath = d / WEIGHTS_NAME
         if not wpath.is_file():

@@ -13,7 +13,8 @@ Distributed: run the same script under ``torchrun --nproc_per_node N``; :func:`t
 ``WORLD_SIZE``/``RANK`` from the environment, initialises ``gloo`` (CPU) or ``nccl`` (CUDA), wraps the network
 in DistributedDataParallel and gives each rank its own data stream; rank 0 logs and writes checkpoints.
 
-Outputs in ``out_dir``: ``metrics.csv`` (step, loss, lr, seconds; each row flushed when logged),
+Outputs in ``out_dir``: ``metrics.csv`` (step, loss, lr, seconds; each row flushed when logged; also sent to
+TensorBoard or wandb with ``TrainConfig.log``),
 ``policy/`` (EMA weights, :meth:`Policy.from_pretrained` format, saved atomically) and
 ``train_state/state.safetensors``: ONE file holding raw and EMA weights, optimiser and LR-scheduler state, the
 RNG states of every rank, and as JSON metadata the step, the running loss and both configs; it is replaced
@@ -26,11 +27,13 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import importlib.util
 import io
 import json
 import math
 import os
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,6 +53,9 @@ from radp_core.policy import Policy
 from radp_guide._checks import check_fields
 
 __all__ = ["TrainConfig", "SequenceDataset", "sample_levels", "train"]
+
+#: the metrics sinks of TrainConfig.log and the package each one needs (csv: none)
+_LOGGERS = {"csv": "", "tensorboard": "tensorboard", "wandb": "wandb"}
 
 #: rank r of a run with seed s draws from generator seed ``s * _RANK_SEED_STRIDE + r`` (a prime, so the
 #: streams of different (seed, rank) pairs never coincide for fewer than that many ranks)
@@ -74,6 +80,10 @@ class TrainConfig:
         out_dir: output folder; resume: continue from ``out_dir/train_state`` if it exists.
         device: ``"cpu"``, ``"cuda"`` or ``"auto"``.
         progress: show a tqdm progress bar (rank 0).
+        log: where the metrics rows also go: ``"csv"`` (only ``metrics.csv``, the default), ``"tensorboard"``
+            (event files in ``out_dir/tensorboard``; the ``tensorboard`` package, ``pip install 'radp[tensorboard]'``)
+            or ``"wandb"`` (a Weights & Biases run in ``out_dir``, resumed with the training; ``pip install
+            'radp[wandb]'``; ``WANDB_MODE=offline`` without network). ``metrics.csv`` is always written.
     """
 
     steps: int = 3000
@@ -91,9 +101,15 @@ class TrainConfig:
     resume: bool = False
     device: str = "auto"
     progress: bool = True
+    log: str = "csv"
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if self.log not in _LOGGERS:
+            raise ValueError(f"log must be one of {sorted(_LOGGERS)}, got {self.log!r}")
+        if _LOGGERS[self.log] and importlib.util.find_spec(_LOGGERS[self.log]) is None:
+            raise ValueError(f"log={self.log!r} needs the {_LOGGERS[self.log]!r} package, which is not installed: "
+                             f"pip install 'radp[{self.log}]' (or use log='csv')")
         for name in ("steps", "batch_size", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -203,7 +219,8 @@ STATE_NAME = "state.safetensors"
 METRICS_NAME = "metrics.csv"
 _METRICS_HEADER = ["step", "loss", "lr", "seconds"]
 #: TrainConfig fields a resume may change (the rest must match the run being resumed)
-_RESUMABLE = ("steps", "log_every", "checkpoint_every", "snapshot_every", "out_dir", "resume", "device", "progress")
+_RESUMABLE = ("steps", "log_every", "checkpoint_every", "snapshot_every", "out_dir", "resume", "device", "progress",
+              "log")
 
 
 def _save_state(path: Path, progress: dict, config: TrainConfig, policy: Policy, model, ema, opt, sched,
@@ -361,6 +378,47 @@ def _open_metrics(path: Path, resumed_step: int):
     return open(path, "a", newline="")  # noqa: SIM115 - closed by train()
 
 
+class _Metrics:
+    """Rank 0's metrics rows: ``metrics.csv`` always, and TensorBoard or wandb when ``config.log`` says so
+    (imported here only, so neither is a dependency of radp)."""
+
+    def __init__(self, out: Path, start: int, config: TrainConfig, policy: Policy):
+        self.file = _open_metrics(out / METRICS_NAME, start)
+        self.csv = csv.writer(self.file)
+        self.tb = self.wandb = None
+        if config.log == "tensorboard":
+            from torch.utils.tensorboard import SummaryWriter
+
+            # purge_step: events a resumed run logs again replace the ones after its checkpoint
+            self.tb = SummaryWriter(log_dir=str(out / "tensorboard"), purge_step=start + 1 if start else None)
+        elif config.log == "wandb":
+            import wandb
+
+            run_id = out / "wandb_run_id"  # one wandb run per out_dir, resumed with the training
+            if not run_id.is_file():
+                write_text(run_id, uuid.uuid4().hex[:12])
+            self.wandb = wandb.init(project=os.environ.get("WANDB_PROJECT", "radp"), dir=str(out),
+                                    id=run_id.read_text().strip(), resume="allow", name=out.name,
+                                    config={"train": to_json_object(config), **_math_config(policy)})
+
+    def log(self, step: int, loss: float, lr: float, seconds: float) -> None:
+        self.csv.writerow([step, f"{loss:.6f}", f"{lr:.3e}", f"{seconds:.1f}"])
+        self.file.flush()  # a row is on disk once logged: a crash loses no logged row
+        if self.tb is not None:
+            self.tb.add_scalar("train/loss", loss, step)
+            self.tb.add_scalar("train/lr", lr, step)
+            self.tb.flush()
+        if self.wandb is not None:
+            self.wandb.log({"train/loss": loss, "train/lr": lr, "train/seconds": seconds}, step=step)
+
+    def close(self) -> None:
+        self.file.close()
+        if self.tb is not None:
+            self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
 def train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Policy:
     """Fit ``policy`` (normalisers included) on ``dataset``; returns the policy holding the EMA weights.
 
@@ -409,8 +467,7 @@ def _train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Pol
     writer = None
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        f = _open_metrics(out / METRICS_NAME, start)
-        writer = csv.writer(f)
+        writer = _Metrics(out, start, config, policy)
     bar = tqdm(total=config.steps, initial=start, desc="train", disable=rank != 0 or not config.progress,
                dynamic_ncols=True)
     t0 = time.perf_counter() - resumed.get("seconds", 0.0)
@@ -443,9 +500,7 @@ def _train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Pol
         if done % config.log_every == 0 or done == config.steps:
             n = config.log_every if done % config.log_every == 0 else done % config.log_every
             if writer is not None:
-                writer.writerow([done, f"{running / n:.6f}", f"{sched.get_last_lr()[0]:.3e}",
-                                 f"{time.perf_counter() - t0:.1f}"])
-                f.flush()  # a row is on disk once logged: a crash loses no logged row
+                writer.log(done, running / n, sched.get_last_lr()[0], time.perf_counter() - t0)
             bar.set_postfix(loss=f"{running / n:.4f}")
             running = 0.0
         if config.checkpoint_every and done % config.checkpoint_every == 0 and done < config.steps:
@@ -456,7 +511,7 @@ def _train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Pol
             _export(policy, ema, out / "snapshots" / f"step_{done:06d}")
     bar.close()
     if writer is not None:
-        f.close()
+        writer.close()
     checkpoint(config.steps)
     model.load_state_dict(ema.module.state_dict())
     policy.eval()

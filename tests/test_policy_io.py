@@ -20,7 +20,7 @@ def _saved(tmp_path):
 def test_round_trip_gives_identical_outputs(tmp_path):
     p, d = _saved(tmp_path)
     q = Policy.from_pretrained(d)
-    assert sorted(x.name for x in d.iterdir()) == ["config.json", "model.safetensors"]
+    assert sorted(x.name for x in d.iterdir()) == ["README.md", "config.json", "model.safetensors"]
     x, k, o = torch.randn(2, 8, 2), torch.randint(0, 32, (2, 8)), torch.randn(2, 2, 4)
     p.eval()
     with torch.no_grad():
