@@ -13,10 +13,17 @@ Between two calls the policy thread waits for the next request; torch's OpenMP t
 waking them costs every parallel region of the next call (measured: a 15 ms call took 24 ms in the loop with 2
 threads). ``OMP_WAIT_POLICY=ACTIVE`` keeps them spinning (the call stays at 15 ms; the price is a busy core).
 
+``--lerobot PATH``: a LeRobot DiffusionPolicy (its ``pretrained_model`` folder, trained on radp's exported reach
+demonstrations) instead, as Guided-DP (DDIM over its horizon, 8 actions per plan, the same guide) through
+:mod:`radp_core.lerobot`; run it in the LeRobot venv (issue #32).
+
 Usage::
 
     OMP_WAIT_POLICY=ACTIVE python benchmarks/async_loop.py --ticks 10000 --hz 80 --delay 2 --threads 2 \
         --json docs/data/realtime/async_loop.json
+    .venv-lerobot/bin/python benchmarks/async_loop.py \
+        --lerobot runs/lerobot-dp-reach/checkpoints/last/pretrained_model --ticks 2000 --hz 20 --delay 2 \
+        --json docs/data/lerobot32/async_loop.json
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ from _timing import report
 
 from radp_bench.guides import GuideSpec, SceneGuide
 from radp_bench.task import get_task
-from radp_core import Policy, QueueSampler
+from radp_core import DiffusionPolicySampler, Policy, QueueSampler
 from radp_core.realtime import AsyncControlLoop, Chunker, LoopStats
 from radp_guide import ArmConfig, AvoidConfig, GuidanceStepConfig
 
@@ -44,10 +51,16 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=10000)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--lerobot", type=Path, default=None, help="a LeRobot DiffusionPolicy folder, run as Guided-DP")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     task = get_task("reach-v3")
-    policy = Policy.from_pretrained("checkpoints/reach-v3-radp")
+    if a.lerobot is not None:
+        from radp_bench.lerobot_data import lerobot_policy
+
+        policy = lerobot_policy(a.lerobot, "reach-v3")
+    else:
+        policy = Policy.from_pretrained("checkpoints/reach-v3-radp")
     env = task.make_env("moving")
     lo, hi = (b.numpy() for b in policy.action_bounds())
     total = LoopStats()
@@ -60,8 +73,11 @@ def main() -> None:
         spec = GuideSpec(avoid=AvoidConfig(arm=ArmConfig(weight=3.0)))
         guide = SceneGuide(spec, task, [state["scene"]], env.dt, env.max_speed, level_weight=policy.noise.signal_rate,
                            arms=lambda state=state: [state["arm"]])
-        sampler = QueueSampler(policy, guide=guide.term, step=GuidanceStepConfig(eta=0.5), seed=0,
-                               max_action_change=0.02)
+        if a.lerobot is not None:
+            sampler = DiffusionPolicySampler(policy, guide=guide.term, step=GuidanceStepConfig(eta=0.5), seed=0)
+        else:
+            sampler = QueueSampler(policy, guide=guide.term, step=GuidanceStepConfig(eta=0.5), seed=0,
+                                   max_action_change=0.02)
 
         def prepare(window, tick, guide=guide, state=state):  # on the worker: the latest snapshot
             guide.update([state["scene"]], window[:, -1])
@@ -77,7 +93,7 @@ def main() -> None:
                 state.update(done=True, success=bool(info["success"]))
                 state["loop"].stop()
 
-        chunker = Chunker(sampler, "queue", prepare=prepare)
+        chunker = Chunker(sampler, "chunk" if a.lerobot is not None else "queue", prepare=prepare)
         loop = state["loop"] = AsyncControlLoop(chunker, get_obs, send, lo, hi, 1.0 / a.hz, delay=a.delay,
                                                 overrun=a.overrun)
         st = loop.run(min(500, a.ticks - total.ticks))
@@ -88,7 +104,8 @@ def main() -> None:
         episodes.append({"seed": seed, "ticks": st.ticks, "goal_reached": state["success"],
                          "tcp_collision_steps": state["collision_steps"]})
         seed += 1
-    out = {"hz": a.hz, "delay": a.delay, "overrun": a.overrun, "threads": a.threads, **total.summary(),
+    out = {"policy": str(a.lerobot or "checkpoints/reach-v3-radp"), "hz": a.hz, "delay": a.delay,
+           "overrun": a.overrun, "threads": a.threads, **total.summary(),
            "episodes": len(episodes), "goal_reached": float(np.mean([e["goal_reached"] for e in episodes])),
            "per_episode": episodes}
     report(out, a.json, skip=("per_episode",))

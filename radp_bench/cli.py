@@ -214,8 +214,26 @@ def train_cmd(args: TrainArgs) -> None:
     ds = SequenceDataset(obs, act, ends, args.horizon, args.n_obs_steps)
     policy = train(policy, ds, args.train_config())
     if args.export is not None:
-        policy.save_pretrained(args.export)  # atomic, like the run's own policy/
+        card = _model_card(policy, args, len(ends), len(obs))
+        policy.save_pretrained(args.export, model_card=card)  # atomic, like the run's own policy/
         print(f"exported policy to {args.export}")
+
+
+def _model_card(policy, args: TrainArgs, episodes: int, frames: int) -> str:
+    """The exported checkpoint's README.md: the config summary, the command, the data and the final loss."""
+    import csv
+    import shlex
+
+    with open(args.out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    last = rows[-1] if rows else {}
+    command = "radp " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else "radp train ..."
+    return (policy.default_model_card() + f"\n## Training\n\n```bash\n{command}\n```\n\n"
+            f"Data: `{args.data}` ({episodes} demonstrations, {frames} frames). Method {args.method}, "
+            f"{args.steps} steps at batch {args.batch_size}, lr {args.lr}, seed {args.seed}; final training loss "
+            f"{last.get('loss', 'n/a')} at step {last.get('step', 'n/a')} (`{args.out}/metrics.csv`).\n\n"
+            "## Results\n\nEvaluate with `radp eval --radp.checkpoint PATH` (or `--dp.checkpoint`); strict success "
+            "and how it is measured: docs/results.md.\n")
 
 
 def eval_cmd(args: EvalConfig) -> None:

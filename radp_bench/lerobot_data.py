@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["is_lerobot_dataset", "write_lerobot", "read_lerobot", "feature_names", "CODEBASE_VERSION"]
+__all__ = ["is_lerobot_dataset", "write_lerobot", "read_lerobot", "feature_names", "lerobot_policy", "CODEBASE_VERSION"]
 
 CODEBASE_VERSION = "v3.0"
 STATE, ENV_STATE, ACTION = "observation.state", "observation.environment_state", "action"
@@ -215,3 +215,20 @@ def read_lerobot(path: str | Path, obs_parts: dict[str, slice], obs_dim: int
     extra = p / "meta" / "radp.json"
     attrs = json.loads(extra.read_text()) if extra.is_file() else {}
     return obs, act, ends, attrs
+
+
+def lerobot_policy(pretrained: str | Path, task: str = "reach-v3", device: str = "cpu"):
+    """A LeRobot ``DiffusionPolicy`` trained on ``task``'s demonstrations in this module's features (``radp collect
+    --format lerobot`` or ``radp export-dataset``) as a radp policy (:class:`radp_core.lerobot.LeRobotDiffusion`):
+    its observation split by :func:`feature_names`, its action bounds the task environment's. Runs under the DP
+    and Guided-DP samplers, the real-time protocol and ``radp_bench.methods.run_episodes`` (needs lerobot)."""
+    from radp_bench.task import get_task
+    from radp_core.lerobot import LeRobotDiffusion
+
+    spec = get_task(task)
+    env = spec.make_env("none")
+    Do = env.observation_space.shape[0]
+    si, _, ei, _ = feature_names(spec.obs_parts, Do)
+    return LeRobotDiffusion.from_lerobot(pretrained, obs_dim=Do, state_index=si, env_index=ei,
+                                         action_low=env.action_space.low.tolist(),
+                                         action_high=env.action_space.high.tolist(), task=spec.name, device=device)

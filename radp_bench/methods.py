@@ -371,7 +371,7 @@ def _build(task: Task, method: Method, policy: Policy, envs: list[TaskEnv], sett
     term = None if guide is None else guide.term
     prefix = None
     if rtc:
-        H, D = policy.config.horizon, policy.config.action_dim
+        H, D = policy.config.horizon - getattr(policy, "action_offset", 0), policy.config.action_dim
         prefix = MatchPrefix(torch.zeros(len(envs), H, D), torch.zeros(H))
         term = run.rtc_weight * prefix if term is None else term + run.rtc_weight * prefix
     filt = getattr(guide, "shield", None) if shield else None

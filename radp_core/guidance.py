@@ -50,11 +50,14 @@ class Guidance:
             correction on x0 is carried into the DDIM update with its coefficient ``c0``).
         actions: the action normaliser's :class:`AffineMap` (normalised -> environment units).
         stats: the sampler's counters.
+        offset: leading actions of the sequence that lie in the past (a LeRobot policy's, ``action_offset``): the
+            guide sees ``traj[:, offset:]``, the actions from the current tick on.
     """
 
     def __init__(self, guide: Guide, step: GuidanceStepConfig | None, gradient: GradientMode, actions: AffineMap,
-                 stats: SamplerStats):
+                 stats: SamplerStats, offset: int = 0):
         self.guide, self.gradient, self.actions, self.stats = guide, check_gradient_mode(gradient), actions, stats
+        self.offset = offset
         self.step_config = step or GuidanceStepConfig()
         self._takes_levels = _takes_levels(guide)
         # a compiled f(x, levels, hist, features) -> (x0, cost, StepResult) for gradient="network" (fuse())
@@ -64,7 +67,9 @@ class Guidance:
         self.fused_calls = 0  # corrections the compiled function made
 
     def cost(self, traj: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
-        """traj (B, H, D) environment units -> (B,) cost, shape-checked."""
+        """traj (B, H, D) environment units -> (B,) cost of ``traj[:, offset:]``, shape-checked."""
+        if self.offset:
+            traj, levels = traj[:, self.offset :], levels[:, self.offset :]
         cost = self.guide(traj, levels=levels) if self._takes_levels else self.guide(traj)
         cost = torch.as_tensor(cost)
         if cost.shape != (traj.shape[0],):

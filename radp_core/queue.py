@@ -86,6 +86,9 @@ class QueueSampler(SamplerBase):
                  candidates: int = 1, stride: int = 1,
                  cache_levels: bool = True, jit: bool = False, switch_margin: float = 0.0,
                  resample: float | None = None, action_filter=None, compile: bool = False, substeps: bool = False):
+        if not getattr(policy, "supports_queue", True):
+            raise ValueError(f"{type(policy).__name__} takes one noise level per sequence; RA-DP's queue holds one "
+                             "level per action and needs a network trained for that: use the dp or guided-dp sampler")
         check_candidates(candidates, switch_margin, resample)
         _check_stride(stride, policy.config.horizon)
         if candidates > 1 and guide is not None:

@@ -222,7 +222,7 @@ class Chunker:
             raise ValueError("substeps execute the queue's clean slots: they need predict_obs (mode 'queue')")
         self.sampler, self.mode, self.prefix_term, self.prepare = sampler, mode, prefix_term, prepare
         self.predict_obs, self.substeps = predict_obs, bool(substeps)
-        self.H = sampler.H
+        self.H = sampler.H - getattr(sampler, "offset", 0)  # actions a plan holds from its tick on
         self.delay = 0
         self._base_step = None  # the sampler's own guidance step, scaled by the stride at each reset
         self._stride = self._offset = 0  # queue mode: set by reset from the expected delay

@@ -73,10 +73,13 @@ class SamplerBase:
         self.stats = SamplerStats()
         cfg = policy.config
         self.H, self.D, self.K, self.tau = cfg.horizon, cfg.action_dim, policy.K, policy.tau
+        #: leading actions of the sequence that lie in the past (0 for radp policies; radp_core.lerobot)
+        self.offset = int(getattr(policy, "action_offset", 0))
         actions = policy.action_normalizer.frozen()
         self.history = ObservationHistory(policy, self.stats, obs_limits)
         self.denoiser = Denoiser(policy, self.stats)
-        self.guidance = None if guide is None else Guidance(guide, step, gradient, actions, self.stats)
+        self.guidance = None if guide is None else Guidance(guide, step, gradient, actions, self.stats,
+                                                            offset=self.offset)
         self.output = ActionOutput(actions, *policy.action_bounds(), self.stats, max_change=max_action_change,
                                    max_accel=max_action_accel, action_filter=action_filter)
         self.generator = torch.Generator().manual_seed(seed)

@@ -94,3 +94,29 @@ def test_push_to_hub_uploads_the_saved_folder(tmp_path, monkeypatch):
     assert calls[2][:3] == ("upload", "me/reach", ["README.md", "config.json", "model.safetensors"])
     with pytest.raises(ValueError, match="push_to_hub must be a Hub model id"):
         p.save_pretrained(tmp_path / "up2", push_to_hub="not an id")
+
+
+@pytest.mark.parametrize("name", ["reach-v3-radp", "reach-v3-dp", "reach-v3-radp-x0", "franka-reach-radp",
+                                  "franka-reach-dp"])
+def test_shipped_checkpoints_carry_a_model_card(name):
+    from radp_bench.methods import CHECKPOINTS
+
+    card = (CHECKPOINTS / name / "README.md").read_text()
+    assert card.startswith("---\nlibrary_name: radp") and "radp train" in card and "radp collect" in card
+    assert "## Results" in card and "%" in card
+    Policy.from_pretrained(CHECKPOINTS / name)  # the card does not disturb the strict load
+
+
+def test_train_export_writes_a_model_card_with_the_command(tmp_path, monkeypatch):
+    import sys
+
+    from radp_bench.cli import main
+    from radp_bench.data import collect_demos
+
+    data = collect_demos(tmp_path / "d.zarr", n_episodes=3, episode_len=12, progress=False)
+    argv = ["train", "--data", str(data), "--out", str(tmp_path / "run"), "--steps", "2", "--batch-size", "4",
+            "--checkpoint-every", "0", "--export", str(tmp_path / "exp")]
+    monkeypatch.setattr(sys, "argv", ["radp", *argv])
+    main(argv)
+    card = (tmp_path / "exp" / "README.md").read_text()
+    assert f"radp train --data {data}" in card and "3 demonstrations, 36 frames" in card and "at step 2" in card
