@@ -3,7 +3,7 @@
 The code lives by concern: the algebra in :mod:`radp_guide.algebra`, spheres and distances in
 :mod:`radp_guide.geometry`, obstacle terms in :mod:`radp_guide.obstacles`, speed and acceleration limits in
 :mod:`radp_guide.motion`, waypoints, the workspace box and the prefix match in :mod:`radp_guide.targets`,
-whole-arm repulsion in :mod:`radp_guide.arm`.
+whole-arm repulsion in :mod:`radp_guide.arm`, point sets, boxes and capsules in :mod:`radp_guide.shapes`.
 """
 
 from radp_guide.algebra import Scaled, Sum, Term, Through, Tiled, Weight
@@ -11,10 +11,11 @@ from radp_guide.arm import ArmRepel, LinearizedArm, dls_gains
 from radp_guide.geometry import Spheres
 from radp_guide.motion import AccelLimit, ServoModel, SpeedLimit
 from radp_guide.obstacles import Repel, RepelPath, RepelSwept, SphereCost
+from radp_guide.shapes import RepelBoxes, RepelCapsules, RepelPoints
 from radp_guide.targets import JointLimits, MatchPrefix, Waypoint, WorkspaceBox, prefix_weights
 
 __all__ = [
     "Term", "Sum", "Scaled", "Spheres", "SphereCost", "Repel", "RepelPath", "RepelSwept", "Waypoint", "SpeedLimit",
     "AccelLimit", "WorkspaceBox", "Through", "Weight", "ArmRepel", "LinearizedArm", "dls_gains", "Tiled",
-    "JointLimits", "MatchPrefix", "prefix_weights", "ServoModel",
+    "JointLimits", "MatchPrefix", "prefix_weights", "ServoModel", "RepelPoints", "RepelBoxes", "RepelCapsules",
 ]
