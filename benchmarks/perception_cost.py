@@ -1,0 +1,77 @@
+"""Cost per tick of perceiving obstacles from depth (issue #30): sensing, segmentation, downsampling, guide update.
+
+On MetaWorld's ``reach-wall-v3`` (its own wall, two of its cameras), for each backend (``raycast``:
+``mujoco.mj_multiRay``; ``render``: osmesa depth + segmentation) and resolution, one tick is: the depth images of
+both cameras, the segmentation by geom id, the robot's and the table's points removed, the voxel grid and
+farthest-point sampling to the budget, and the update of a ``RepelPoints`` term with one guided cost and gradient
+on a (1, 16, 3) plan (what the guide does with the cloud each tick). Median and p99 over ``--ticks`` ticks, each
+after an env step (the arm moves). The target is <= 3 ms per tick at batch 1.
+
+Usage::
+
+    MUJOCO_GL=osmesa python benchmarks/perception_cost.py --ticks 100 --json docs/data/perception30/cost.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from _timing import report
+
+from radp_bench.perception import DepthConfig, DepthSensor, padded
+from radp_bench.task import get_task
+from radp_guide.shapes import RepelPoints
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=100)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--sizes", nargs="+", default=["32x24", "64x48", "96x72"])
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    env = get_task("mw-reach-wall-v3").make_env("none")
+    out = {"task": "mw-reach-wall-v3", "threads": a.threads, "ticks": a.ticks, "runs": []}
+    for backend in ("raycast", "render"):
+        for size in a.sizes:
+            w, h = (int(v) for v in size.split("x"))
+            obs, _ = env.reset(seed=0)
+            m, d = env._mw.model, env._mw.data
+            cfg = DepthConfig(backend=backend, width=w, height=h)
+            sensor = DepthSensor(m, d, cfg)
+            term = RepelPoints(torch.zeros(1, cfg.budget, 3), torch.zeros(1, cfg.budget, dtype=torch.bool))
+            plan = torch.tensor(obs[:3], dtype=torch.float32).expand(1, 16, 3).clone().requires_grad_(True)
+            sense, total, counts = [], [], []
+            for t in range(a.ticks + 5):
+                obs, *_ = env.step(np.array([0.0, 0.3, 0.0, 0.0]) if t % 40 < 20 else np.array([0.0, -0.3, 0, 0]))
+                t0 = time.perf_counter()
+                cloud = sensor.read()
+                t1 = time.perf_counter()
+                pts, valid = padded([cloud.points], cfg.budget)
+                term.update(obstacle_points=torch.as_tensor(pts, dtype=torch.float32),
+                            obstacle_valid=torch.as_tensor(valid))
+                (g,) = torch.autograd.grad(term(plan).sum(), plan)
+                t2 = time.perf_counter()
+                if t >= 5:
+                    sense.append((t1 - t0) * 1e3)
+                    total.append((t2 - t0) * 1e3)
+                    counts.append(len(cloud.points))
+            sensor.close()
+            row = {"backend": backend, "size": size, "rays_per_tick": 2 * w * h,
+                   "sense_ms_median": float(np.median(sense)), "sense_ms_p99": float(np.percentile(sense, 99)),
+                   "tick_ms_median": float(np.median(total)), "tick_ms_p99": float(np.percentile(total, 99)),
+                   "points_median": float(np.median(counts))}
+            out["runs"].append(row)
+            print(f"{backend:8s} {size:6s} sense {row['sense_ms_median']:6.2f} ms (p99 {row['sense_ms_p99']:6.2f})  "
+                  f"tick {row['tick_ms_median']:6.2f} ms (p99 {row['tick_ms_p99']:6.2f})  "
+                  f"{row['points_median']:.0f} points", flush=True)
+    report(out, a.json, skip=("runs",))
+
+
+if __name__ == "__main__":
+    main()

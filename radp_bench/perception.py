@@ -1,0 +1,241 @@
+"""Obstacles as a robot sees them: depth cameras in the MuJoCo scene -> segmented, downsampled obstacle points.
+
+:class:`DepthSensor` turns a MuJoCo model's cameras into a point cloud each tick, the pipeline of the paper's robot
+experiment (Section IV-C: two RGB-D cameras, the obstacle's points segmented, each point a small sphere):
+
+1. **Depth.** For every pixel of every camera, the distance to the first surface along its ray, by one of two
+   backends: ``"raycast"`` (``mujoco.mj_multiRay``, one call per camera, no GL context) or ``"render"``
+   (``mujoco.Renderer``'s depth and segmentation images, OpenGL: osmesa on a CPU). Both give the same points
+   (pinhole cameras of the model's ``fovy``; ``tests/test_perception.py``); ``benchmarks/perception_cost.py``
+   times them.
+2. **Segmentation.** Each point carries the id of the geom it hit. In simulation that id stands in for the paper's
+   Grounded-SAM masks: this is ground-truth segmentation. Points of the robot's own bodies (the subtree of
+   ``robot_root``) are removed, and so are the bodies in ``ignore`` (the table, the floor). With ``keep`` only
+   those bodies' points are kept (a prompt naming the obstacle).
+3. **Downsampling.** A voxel grid of ``voxel`` metres (one point per occupied cell, the cell's mean), then
+   farthest-point sampling to at most ``budget`` points.
+
+The points are in the frame the task's actions live in: MuJoCo's world frame for MetaWorld's Sawyer (its
+mocap targets and tcp observation are world coordinates), or the frame of body ``frame`` (e.g. the robot's base).
+They feed :class:`radp_guide.RepelPoints` (slot ``obstacle_points``, padded with ``obstacle_valid``). No oracle
+centre, radius or velocity is read anywhere in this path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from radp_guide._checks import check_fields
+
+__all__ = ["DepthConfig", "DepthSensor", "PointCloud", "voxel_downsample", "farthest_points", "padded"]
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """The depth sensor.
+
+    Attributes:
+        cameras: names of the model's cameras (the paper uses two).
+        width, height: pixels per camera.
+        backend: ``"raycast"`` (mj_multiRay) or ``"render"`` (OpenGL depth + segmentation).
+        max_range: metres; farther hits (and misses) give no point.
+        voxel: metres, the downsampling grid (0: none).
+        budget: at most this many points after downsampling (farthest-point sampling).
+        robot_root: the body whose subtree is the robot: its points are removed.
+        ignore: bodies whose points are removed too (the table, the floor and MetaWorld's low table rim).
+        keep: if given, only these bodies' points are kept (the segmentation prompt).
+        frame: ``"world"`` or a body name: the points' frame.
+    """
+
+    cameras: tuple[str, ...] = ("corner", "corner2")
+    width: int = 64
+    height: int = 48
+    backend: str = "raycast"
+    max_range: float = 2.5
+    voxel: float = 0.02
+    budget: int = 256
+    robot_root: str = "base"
+    ignore: tuple[str, ...] = ("tablelink", "world", "RetainingWall")
+    keep: tuple[str, ...] | None = None
+    frame: str = "world"
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        if not self.cameras:
+            raise ValueError("DepthConfig.cameras must name at least one camera of the model")
+        if self.width < 2 or self.height < 2:
+            raise ValueError(f"DepthConfig.width and height must be >= 2 pixels, got {self.width} x {self.height}")
+        if self.backend not in ("raycast", "render"):
+            raise ValueError(f"DepthConfig.backend must be 'raycast' or 'render', got {self.backend!r}")
+        if not self.max_range > 0 or self.voxel < 0 or self.budget < 1:
+            raise ValueError(f"DepthConfig needs max_range > 0 m, voxel >= 0 m and budget >= 1 point; got "
+                             f"{self.max_range}, {self.voxel}, {self.budget}")
+
+
+@dataclass
+class PointCloud:
+    """points (N, 3) metres in the sensor's frame; geoms (N,) int the geom each point lies on."""
+
+    points: np.ndarray
+    geoms: np.ndarray
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, *extra: np.ndarray) -> tuple[np.ndarray, ...]:
+    """One point per occupied voxel (its points' mean) -> (M, 3), and each ``extra`` (N, ...) array's value of
+    the cell's first point. ``voxel`` metres; 0 returns the input."""
+    if voxel <= 0 or len(points) == 0:
+        return (points, *extra)
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    sums = np.zeros((len(first), 3))
+    np.add.at(sums, inverse, points)
+    counts = np.bincount(inverse, minlength=len(first))[:, None]
+    return (sums / counts, *[e[first] for e in extra])
+
+
+def farthest_points(points: np.ndarray, k: int) -> np.ndarray:
+    """Indices of ``k`` points by farthest-point sampling (deterministic: starts at the point nearest the mean)."""
+    n = len(points)
+    if n <= k:
+        return np.arange(n)
+    chosen = np.empty(k, dtype=np.int64)
+    chosen[0] = int(np.argmin(((points - points.mean(0)) ** 2).sum(1)))
+    d = ((points - points[chosen[0]]) ** 2).sum(1)
+    for i in range(1, k):
+        chosen[i] = int(np.argmax(d))
+        d = np.minimum(d, ((points - points[chosen[i]]) ** 2).sum(1))
+    return chosen
+
+
+def padded(clouds: list[np.ndarray], size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A batch of clouds (each (N_b, 3)) as (B, P, 3) points and a (B, P) bool mask (P = the largest N_b, or
+    ``size``): the ``obstacle_points`` / ``obstacle_valid`` slots of :class:`radp_guide.RepelPoints`."""
+    P = max([len(c) for c in clouds] + [1]) if size is None else size
+    pts = np.zeros((len(clouds), P, 3))
+    valid = np.zeros((len(clouds), P), dtype=bool)
+    for b, c in enumerate(clouds):
+        n = min(len(c), P)
+        pts[b, :n], valid[b, :n] = c[:n], True
+    return pts, valid
+
+
+def _subtree(model, root: int) -> np.ndarray:
+    ids = np.zeros(model.nbody, dtype=bool)
+    for b in range(model.nbody):
+        p = b
+        while p != 0 and p != root:
+            p = int(model.body_parentid[p])
+        ids[b] = p == root or b == root
+    return ids
+
+
+class DepthSensor:
+    """Depth cameras of a MuJoCo scene -> the obstacles' points (module docstring).
+
+    Args:
+        model, data: the scene (MuJoCo ``MjModel`` / ``MjData``; read at each :meth:`read`, after a step).
+        config: :class:`DepthConfig`.
+    """
+
+    def __init__(self, model, data, config: DepthConfig | None = None):
+        self.model, self.data, self.config = model, data, config or DepthConfig()
+        c = self.config
+        self.cams = []
+        for name in c.cameras:
+            cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+            if cid < 0:
+                names = [model.camera(i).name for i in range(model.ncam)]
+                raise ValueError(f"DepthConfig.cameras: the model has no camera {name!r}; it has {names}")
+            self.cams.append(cid)
+
+        def body(name: str, what: str) -> int:
+            bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+            if bid < 0:
+                raise ValueError(f"DepthConfig.{what}: the model has no body {name!r}")
+            return bid
+
+        robot = _subtree(model, body(c.robot_root, "robot_root"))
+        drop = robot.copy()
+        for name in c.ignore:
+            drop[body(name, "ignore")] = True
+        keep = np.ones(model.nbody, dtype=bool) if c.keep is None else np.zeros(model.nbody, dtype=bool)
+        for name in c.keep or ():
+            keep[body(name, "keep")] = True
+        #: per geom: True if its points are obstacle points
+        self.obstacle_geom = keep[model.geom_bodyid] & ~drop[model.geom_bodyid]
+        self.robot_geom = robot[model.geom_bodyid]
+        self.frame_body = None if c.frame == "world" else body(c.frame, "frame")
+        # each pixel's ray in its camera's frame (MuJoCo cameras look along -z, y up)
+        W, H = c.width, c.height
+        u = (np.arange(W) + 0.5 - W / 2)
+        v = (np.arange(H) + 0.5 - H / 2)
+        self._rays = {}
+        for cid in self.cams:
+            f = (H / 2) / np.tan(np.deg2rad(model.cam_fovy[cid]) / 2)
+            uu, vv = np.meshgrid(u, v)  # (H, W): row 0 is the top of the image
+            self._rays[cid] = np.stack([uu / f, -vv / f, -np.ones_like(uu)], -1).reshape(-1, 3)
+        self._renderer = None
+        self.last_raw = 0  # points hit before segmentation and downsampling (the last read)
+
+    # ------------------------------------------------------------------ depth per backend
+    def _raycast(self, cid: int) -> tuple[np.ndarray, np.ndarray]:
+        rot = self.data.cam_xmat[cid].reshape(3, 3)
+        dirs = self._rays[cid] @ rot.T  # world directions, not unit: dist is in units of ||dir||
+        n = len(dirs)
+        geom = np.empty(n, dtype=np.int32)
+        dist = np.empty(n, dtype=np.float64)
+        origin = self.data.cam_xpos[cid].astype(np.float64)
+        mujoco.mj_multiRay(self.model, self.data, origin, np.ascontiguousarray(dirs.reshape(-1)), None, 1, -1, geom,
+                           dist, n, self.config.max_range)
+        ok = (geom >= 0) & (dist >= 0)
+        pts = origin + dirs[ok] * dist[ok, None]
+        ok_range = np.linalg.norm(pts - origin, axis=1) <= self.config.max_range
+        return pts[ok_range], geom[ok][ok_range]
+
+    def _render(self, cid: int) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, c.height, c.width)
+        r = self._renderer
+        r.update_scene(self.data, camera=cid)
+        r.enable_depth_rendering()
+        depth = r.render().reshape(-1).astype(np.float64)  # metres along the optical axis
+        r.disable_depth_rendering()
+        r.enable_segmentation_rendering()
+        seg = r.render()  # (H, W, 2): object id, object type
+        r.disable_segmentation_rendering()
+        obj, kind = seg[..., 0].reshape(-1), seg[..., 1].reshape(-1)
+        ok = (kind == int(mujoco.mjtObj.mjOBJ_GEOM)) & (obj >= 0) & (depth > 0)
+        rays = self._rays[cid][ok] * depth[ok, None]  # z = -depth: the ray scaled to the hit
+        rot = self.data.cam_xmat[cid].reshape(3, 3)
+        pts = self.data.cam_xpos[cid] + rays @ rot.T
+        in_range = np.linalg.norm(rays, axis=1) <= c.max_range
+        return pts[in_range], obj[ok][in_range].astype(np.int32)
+
+    # ------------------------------------------------------------------ the cloud
+    def raw(self) -> PointCloud:
+        """Every camera's hits (world frame), before segmentation: points (N, 3), geoms (N,)."""
+        parts = [self._raycast(cid) if self.config.backend == "raycast" else self._render(cid) for cid in self.cams]
+        return PointCloud(np.concatenate([p for p, _ in parts]), np.concatenate([g for _, g in parts]))
+
+    def read(self) -> PointCloud:
+        """The obstacles' points now: segmented (robot and ``ignore`` removed), downsampled, in ``frame``."""
+        cloud = self.raw()
+        self.last_raw = len(cloud.points)
+        mask = self.obstacle_geom[cloud.geoms]
+        pts, geoms = voxel_downsample(cloud.points[mask], self.config.voxel, cloud.geoms[mask])
+        idx = farthest_points(pts, self.config.budget)
+        pts, geoms = pts[idx], geoms[idx]
+        if self.frame_body is not None:
+            R = self.data.xmat[self.frame_body].reshape(3, 3)
+            pts = (pts - self.data.xpos[self.frame_body]) @ R
+        return PointCloud(pts, geoms)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

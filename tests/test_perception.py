@@ -1,0 +1,109 @@
+"""Depth perception (issue #30): MetaWorld's own wall perceived by two depth cameras, segmented by geom id (ground
+truth), the robot's own points removed, downsampled; both backends agree; the points feed RepelPoints."""
+
+import numpy as np
+import pytest
+import torch
+
+from radp_bench.perception import DepthConfig, DepthSensor, farthest_points, padded, voxel_downsample
+from radp_bench.task import get_task
+from radp_guide.shapes import RepelPoints, box_sdf
+
+
+@pytest.fixture(scope="module")
+def wall_scene():
+    env = get_task("mw-reach-wall-v3").make_env("none")
+    env.reset(seed=0)
+    m, d = env._mw.model, env._mw.data
+    g = next(g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name == "wall")
+    box = (torch.tensor(d.geom_xpos[g])[None, None], torch.tensor(m.geom_size[g])[None, None],
+           torch.tensor(d.geom_xmat[g].reshape(3, 3))[None, None])
+    return m, d, box
+
+
+def _wall_sdf(points, box):
+    return box_sdf(torch.tensor(points[None]), *box)[0, :, 0].numpy()
+
+
+@pytest.mark.parametrize("backend", ["raycast", "render"])
+def test_the_wall_is_seen_where_it_is(wall_scene, backend):
+    m, d, box = wall_scene
+    s = DepthSensor(m, d, DepthConfig(backend=backend, keep=("wall",)))
+    cloud = s.read()
+    s.close()
+    assert len(cloud.points) >= 15 and s.last_raw > 1000
+    assert {m.body(m.geom_bodyid[g]).name for g in cloud.geoms} == {"wall"}
+    # raycast hits lie on the box exactly; rendered depth is float32 (mm)
+    assert np.abs(_wall_sdf(cloud.points, box)).max() < (1e-9 if backend == "raycast" else 5e-3)
+
+
+def test_backends_see_the_same_scene(wall_scene):
+    m, d, box = wall_scene
+    clouds = {}
+    for backend in ("raycast", "render"):
+        s = DepthSensor(m, d, DepthConfig(backend=backend, voxel=0.0, budget=10**6))
+        clouds[backend] = s.raw()
+        s.close()
+    a, b = clouds["raycast"], clouds["render"]
+    assert abs(len(a.points) - len(b.points)) < 0.15 * len(a.points)
+    # every rendered wall point is within a pixel's footprint of a ray-cast one
+    wa, wb = a.points[_wall_sdf(a.points, box) < 1e-6], b.points[np.abs(_wall_sdf(b.points, box)) < 5e-3]
+    near = np.sqrt(((wb[:, None] - wa[None]) ** 2).sum(-1)).min(1)
+    assert len(wb) > 20 and np.median(near) < 0.01
+
+
+def test_robot_table_and_ignored_bodies_are_removed_and_the_budget_holds(wall_scene):
+    m, d, _ = wall_scene
+    s = DepthSensor(m, d, DepthConfig(budget=12))
+    raw, cloud = s.raw(), s.read()
+    assert s.robot_geom[raw.geoms].any()  # the cameras see the arm ...
+    bodies = {m.body(m.geom_bodyid[g]).name for g in cloud.geoms}
+    assert not s.robot_geom[cloud.geoms].any() and not bodies & {"tablelink", "world", "RetainingWall"}
+    assert len(cloud.points) == 12 and "wall" in bodies  # ... the cloud does not
+
+
+def test_points_in_the_robot_base_frame(wall_scene):
+    m, d, _ = wall_scene
+    world = DepthSensor(m, d, DepthConfig(keep=("wall",))).read().points
+    base = DepthSensor(m, d, DepthConfig(keep=("wall",), frame="right_arm_base_link")).read().points
+    b = next(i for i in range(m.nbody) if m.body(i).name == "right_arm_base_link")
+    np.testing.assert_allclose(base @ d.xmat[b].reshape(3, 3).T + d.xpos[b], world, atol=1e-12)
+
+
+def test_perceived_points_guide_a_path_off_the_wall(wall_scene):
+    m, d, box = wall_scene
+    cloud = DepthSensor(m, d, DepthConfig(keep=("wall",))).read()
+    pts, valid = padded([cloud.points, cloud.points[:5]], size=64)
+    term = RepelPoints(torch.tensor(pts), torch.tensor(valid), radius=0.01, margin=0.05)
+    centre = box[0][0, 0]
+    through = torch.stack([centre + torch.tensor([0.0, t, 0.0], dtype=torch.float64) for t in (-0.1, 0.0, 0.1)])
+    far = through + torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64)
+    cost = term.per_step(torch.stack([through, far]))
+    assert cost[0, 1] > 0.5 and (cost[1] == 0).all()
+
+
+def test_voxels_fps_and_padding():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0, 0.1, (500, 3))
+    ids = np.arange(500)
+    q, first = voxel_downsample(p, 0.05, ids)
+    assert len(q) <= 8 and set(np.floor(q / 0.05).astype(int).reshape(-1).tolist()) <= {0, 1}
+    np.testing.assert_array_equal(np.floor(p[first] / 0.05), np.floor(q / 0.05))  # one cell, one point
+    idx = farthest_points(p, 10)
+    assert len(set(idx.tolist())) == 10 and np.array_equal(idx, farthest_points(p, 10))
+    gaps = np.sqrt(((p[idx][:, None] - p[idx][None]) ** 2).sum(-1)) + np.eye(10)
+    assert gaps.min() > 0.02  # spread out: no two of 10 within 2 cm in a 10 cm cube
+    pts, valid = padded([p[:3], p[:0]])
+    assert pts.shape == (2, 3, 3) and valid.sum(1).tolist() == [3, 0]
+
+
+def test_config_and_model_errors(wall_scene):
+    m, d, _ = wall_scene
+    with pytest.raises(ValueError, match="has no camera 'nope'.*corner"):
+        DepthSensor(m, d, DepthConfig(cameras=("nope",)))
+    with pytest.raises(ValueError, match="DepthConfig.keep: the model has no body 'shelf'"):
+        DepthSensor(m, d, DepthConfig(keep=("shelf",)))
+    with pytest.raises(ValueError, match="backend must be 'raycast' or 'render'"):
+        DepthConfig(backend="lidar")
+    with pytest.raises(ValueError, match="width and height must be >= 2"):
+        DepthConfig(width=1)
