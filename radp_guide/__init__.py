@@ -20,6 +20,7 @@ from radp_guide.step import GuidanceStepConfig, StepResult, guidance_step
 from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obstacles, motion, targets
     AccelLimit,
     ArmRepel,
+    IntegrateDeltas,
     JointLimits,
     LinearizedArm,
     MatchPrefix,
@@ -57,7 +58,7 @@ __all__ = [
     "SightConfig", "SmoothConfig", "SphereScene", "headline_avoidance",
     "AccelLimit", "ArmRepel", "LinearizedArm", "dls_gains",
     "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "JointLimits", "LinkSpheres", "MatchPrefix", "Repel",
-    "RepelPath", "RepelPoints", "RepelBoxes", "RepelCapsules",
+    "RepelPath", "RepelPoints", "RepelBoxes", "RepelCapsules", "IntegrateDeltas",
     "RepelSwept",
     "SafetyFilter", "Scaled", "ServoModel",
     "Spheres", "SpeedLimit", "StepResult", "Sum", "Term", "Through", "Tiled", "Waypoint", "WorkspaceBox",

@@ -13,7 +13,7 @@ from radp_guide._checks import as_data, integer, positive
 from radp_guide.algebra import Term
 from radp_guide.geometry import EPS, dist, squared_hinge
 
-__all__ = ["SpeedLimit", "AccelLimit", "ServoModel"]
+__all__ = ["SpeedLimit", "AccelLimit", "ServoModel", "IntegrateDeltas"]
 
 
 def _state(value, name: str, dim: int) -> torch.Tensor | None:
@@ -183,3 +183,45 @@ class ServoModel:
             q, q_prev = q + a * (cmd[:, h] - q) + b * (q - q_prev), q
             out.append(q)
         return torch.stack(out, dim=1)
+
+
+class IntegrateDeltas:
+    """Where position-delta actions lead: a map for :class:`~radp_guide.algebra.Through`, so a Cartesian term
+    charges the positions a MetaWorld-style plan reaches (``RepelPoints(...).through(IntegrateDeltas(0.01))``).
+
+    Actions (B, H, A) whose first three values are a displacement command in [-1, 1] (MetaWorld: ``a[:3]``, the
+    gripper in ``a[3]`` ignored) -> positions (B, H, 3) metres, ``p_h = current + scale * sum_{i <= h}
+    clamp(a_i[:3], -1, 1)`` from the measured position ``current`` (slot-like: :meth:`set_state`, (3,) or (B, 3)
+    metres). ``clamp`` is what the environment applies; its gradient is zero where a command saturates.
+
+    Args:
+        scale: metres per unit action per step (MetaWorld's ``action_scale``, 1/100).
+        in_dim: A, the action dimension (MetaWorld: 4).
+        current: optional initial measured position.
+    """
+
+    def __init__(self, scale: float, in_dim: int = 4, current=None):
+        self.scale = positive(scale, "scale", "metres per unit action per step")
+        if not isinstance(in_dim, int) or in_dim < 3:
+            raise ValueError(f"in_dim must be an int >= 3 (the first three values: the displacement), got {in_dim!r}")
+        self.in_dim = in_dim
+        self.current = None
+        if current is not None:
+            self.set_state(current)
+
+    def set_state(self, current) -> None:
+        """The measured position now: (3,) or (B, 3) metres (the tcp MetaWorld observes in ``obs[:3]``)."""
+        c = as_data(current, "current")
+        if c.ndim not in (1, 2) or c.shape[-1] != 3:
+            raise ValueError(f"current must be (3,) or (B, 3) metres, got {tuple(c.shape)}")
+        self.current = c
+
+    def __call__(self, actions: torch.Tensor) -> torch.Tensor:
+        if self.current is None:
+            raise ValueError("IntegrateDeltas: call set_state(current) before mapping a plan")
+        B = actions.shape[0]
+        c = self.current.to(actions)
+        if c.ndim == 2 and c.shape[0] not in (1, B):
+            raise ValueError(f"IntegrateDeltas: current is given for {c.shape[0]} environments, the plan for {B}")
+        steps = self.scale * actions[..., :3].clamp(-1.0, 1.0)
+        return c.reshape(-1, 1, 3) + torch.cumsum(steps, dim=1)

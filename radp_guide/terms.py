@@ -9,7 +9,7 @@ whole-arm repulsion in :mod:`radp_guide.arm`, point sets, boxes and capsules in 
 from radp_guide.algebra import Scaled, Sum, Term, Through, Tiled, Weight
 from radp_guide.arm import ArmRepel, LinearizedArm, dls_gains
 from radp_guide.geometry import Spheres
-from radp_guide.motion import AccelLimit, ServoModel, SpeedLimit
+from radp_guide.motion import AccelLimit, IntegrateDeltas, ServoModel, SpeedLimit
 from radp_guide.obstacles import Repel, RepelPath, RepelSwept, SphereCost
 from radp_guide.shapes import RepelBoxes, RepelCapsules, RepelPoints
 from radp_guide.targets import JointLimits, MatchPrefix, Waypoint, WorkspaceBox, prefix_weights
@@ -18,4 +18,5 @@ __all__ = [
     "Term", "Sum", "Scaled", "Spheres", "SphereCost", "Repel", "RepelPath", "RepelSwept", "Waypoint", "SpeedLimit",
     "AccelLimit", "WorkspaceBox", "Through", "Weight", "ArmRepel", "LinearizedArm", "dls_gains", "Tiled",
     "JointLimits", "MatchPrefix", "prefix_weights", "ServoModel", "RepelPoints", "RepelBoxes", "RepelCapsules",
+    "IntegrateDeltas",
 ]

@@ -218,3 +218,19 @@ def test_data_for_another_batch_is_refused():
     term = RepelPoints(torch.zeros(3, 4, 3))
     with pytest.raises(ValueError, match="given for 3 environments, traj for 2"):
         term(torch.zeros(2, 5, 3))
+
+
+def test_integrate_deltas_charges_the_positions_metaworld_actions_reach():
+    from radp_guide import IntegrateDeltas
+
+    f = IntegrateDeltas(0.01, current=torch.tensor([0.0, 0.6, 0.2], dtype=D64))
+    a = torch.tensor([[[1.0, 0.0, 0.0, 0.3], [1.0, 2.0, 0.0, -1.0], [0.0, -0.5, 0.0, 0.0]]], dtype=D64)
+    pos = f(a)
+    np.testing.assert_allclose(pos[0].numpy(), [[0.01, 0.6, 0.2], [0.02, 0.61, 0.2], [0.02, 0.605, 0.2]])
+    # a wall term through the map: gradcheck on the actions (away from the clamp's kink)
+    wall = RepelBoxes(torch.tensor([[0.03, 0.6, 0.2]], dtype=D64), torch.tensor([[0.01, 0.2, 0.2]], dtype=D64),
+                      margin=0.05).through(f)
+    x = (torch.rand(2, 5, 4, dtype=D64) * 1.6 - 0.8).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: wall.per_step(t), (x,), eps=1e-6, atol=1e-5)
+    with pytest.raises(ValueError, match="call set_state"):
+        IntegrateDeltas(0.01)(x)
