@@ -18,7 +18,8 @@ experiment (Section IV-C: two RGB-D cameras, the obstacle's points segmented, ea
 The points are in the frame the task's actions live in: MuJoCo's world frame for MetaWorld's Sawyer (its
 mocap targets and tcp observation are world coordinates), or the frame of body ``frame`` (e.g. the robot's base).
 They feed :class:`radp_guide.RepelPoints` (slot ``obstacle_points``, padded with ``obstacle_valid``). No oracle
-centre, radius or velocity is read anywhere in this path.
+centre, radius or velocity is read anywhere in this path: a moving obstacle's velocity is estimated from
+successive clouds (:class:`CloudVelocity`: the slope of each segment's centroid over a window).
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ import numpy as np
 
 from radp_guide._checks import check_fields
 
-__all__ = ["DepthConfig", "DepthSensor", "PointCloud", "voxel_downsample", "farthest_points", "padded"]
+__all__ = ["DepthConfig", "DepthSensor", "PointCloud", "CloudVelocity", "voxel_downsample", "farthest_points",
+           "padded"]
 
 
 @dataclass(frozen=True)
@@ -121,6 +123,54 @@ def padded(clouds: list[np.ndarray], size: int | None = None) -> tuple[np.ndarra
         n = min(len(c), P)
         pts[b, :n], valid[b, :n] = c[:n], True
     return pts, valid
+
+
+class CloudVelocity:
+    """Velocities of a segmented cloud's points from successive clouds: per segment (the geom the points lie on,
+    i.e. one rigid object part), the least-squares slope of its centroid over the last ``window`` clouds, ``dt``
+    apart. A segment seen in fewer than 3 of them, or with fewer than ``min_points`` points, is still.
+
+    Why a window: a depth pixel covers centimetres at a metre or two (64 x 48 pixels, 45 degree field of view: about
+    3 cm at 2 m), so the visible part of an object, and with it the centroid, jumps by up to a pixel's footprint
+    from one cloud to the next, while the object itself moves millimetres per control tick. The slope over a
+    window of 0.1-0.2 s averages those jumps out; the estimate then lags a change of velocity by about half the
+    window.
+
+    Args:
+        dt: seconds between two clouds (the control period); window: clouds in the fit (>= 3); min_points: int.
+    """
+
+    def __init__(self, dt: float, window: int = 12, min_points: int = 3):
+        if not dt > 0 or not isinstance(window, int) or window < 3 or min_points < 1:
+            raise ValueError(f"CloudVelocity needs dt > 0 s, an int window >= 3 clouds and min_points >= 1; got "
+                             f"{dt}, {window}, {min_points}")
+        self.dt, self.window, self.min_points = dt, window, min_points
+        self._tick = 0
+        self._history: dict[int, list[tuple[int, np.ndarray]]] = {}
+
+    def reset(self) -> None:
+        self._tick = 0
+        self._history.clear()
+
+    def __call__(self, cloud: PointCloud) -> np.ndarray:
+        """The cloud's point velocities (N, 3) m/s; records the cloud for the next estimates."""
+        out = np.zeros_like(cloud.points)
+        now = self._tick
+        self._tick += 1
+        for g in np.unique(cloud.geoms):
+            sel = cloud.geoms == g
+            if sel.sum() < self.min_points:
+                continue
+            h = self._history.setdefault(int(g), [])
+            h.append((now, cloud.points[sel].mean(0)))
+            del h[: max(0, len(h) - self.window)]
+            if len(h) >= 3:
+                t = np.array([k for k, _ in h], dtype=np.float64) * self.dt
+                c = np.stack([v for _, v in h])
+                tc = t - t.mean()
+                out[sel] = (tc[:, None] * (c - c.mean(0))).sum(0) / (tc**2).sum()
+        self._history = {g: h for g, h in self._history.items() if h[-1][0] > now - self.window}
+        return out
 
 
 def _subtree(model, root: int) -> np.ndarray:

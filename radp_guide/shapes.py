@@ -33,9 +33,9 @@ _FAR = 1e3  # metres: the distance given to a masked-out point (finite, so gradi
 
 def points_sdf(x: torch.Tensor, points: torch.Tensor, radius: float, softness: float,
                valid: torch.Tensor | None = None) -> torch.Tensor:
-    """Smooth distance from x (B, H, 3) to the nearest of points (b, P, 3) minus ``radius`` -> (B, H) metres;
-    ``valid`` (b, P) bool masks padded points (none valid: ``_FAR``)."""
-    d = dist(x.unsqueeze(2), points.unsqueeze(1)) - radius  # (B, H, P)
+    """Smooth distance from x (B, H, 3) to the nearest of points (b, P, 3), or (b, H, P, 3) when they move, minus
+    ``radius`` -> (B, H) metres; ``valid`` (b, P) bool masks padded points (none valid: ``_FAR``)."""
+    d = dist(x.unsqueeze(2), points if points.ndim == 4 else points.unsqueeze(1)) - radius  # (B, H, P)
     if valid is not None:
         d = torch.where(valid.unsqueeze(1), d, torch.full_like(d, _FAR))
     return -softness * torch.logsumexp(-d / softness, dim=-1)
@@ -104,31 +104,49 @@ class RepelPoints(_ShapeTerm):
         points: (P, 3) or (B, P, 3) metres (slot ``obstacle_points``; an update may change P).
         valid: optional (P,) or (B, P) bool mask of real points among padded ones (slot ``obstacle_valid``; reset
             to all-valid when ``obstacle_points`` changes shape without it).
+        velocities: optional, the points' velocities, same shape as ``points``, m/s (slot
+            ``obstacle_velocities``, e.g. :class:`radp_bench.perception.CloudVelocity` from successive clouds):
+            step h is charged against the points moved on to ``p + v dt (h + 1)``, as :class:`Spheres` extrapolate;
+            dt: seconds per step (needed with velocities).
         radius: metres, each point's sphere (the paper models a point as a small sphere); margin: metres;
         omega: weight; softness: metres, the smooth minimum's temperature (smaller: closer to the true nearest).
     """
 
-    slots = ("obstacle_points", "obstacle_valid")
+    slots = ("obstacle_points", "obstacle_valid", "obstacle_velocities")
 
     def __init__(self, points, valid=None, radius: float = 0.01, margin: float = 0.05, omega: float = 1.0,
-                 softness: float = 0.005, name: str | None = None):
+                 softness: float = 0.005, name: str | None = None, velocities=None, dt: float | None = None):
         super().__init__(margin, omega, name)
+        self.dt = None if dt is None else positive(dt, "dt", "seconds per step")
         self.radius = positive(radius, "radius", "metres")
         if self.radius > MAX_RADIUS:
             raise ValueError(f"radius {self.radius} exceeds {MAX_RADIUS} m: radii are in metres")
         self.softness = positive(softness, "softness", "metres")
-        self.obstacle_points = self.obstacle_valid = None
+        self.obstacle_points = self.obstacle_valid = self.obstacle_velocities = None
         self._set("obstacle_points", points)
         if valid is not None:
             self._set("obstacle_valid", valid)
+        if velocities is not None:
+            self._set("obstacle_velocities", velocities)
 
     def _set_many(self, values):
-        if "obstacle_points" in values:  # points first: the mask is checked against them
-            self._set("obstacle_points", values["obstacle_points"])
-        if "obstacle_valid" in values:
-            self._set("obstacle_valid", values["obstacle_valid"])
+        for key in self.slots:  # points first: the mask and the velocities are checked against them
+            if key in values:
+                self._set(key, values[key])
 
     def _set(self, key, value):
+        if key == "obstacle_velocities":
+            if value is None:
+                self.obstacle_velocities = None
+                return
+            if self.dt is None:
+                raise ValueError("obstacle_velocities need dt (seconds per step) given to RepelPoints")
+            v = _batched(as_data(value, "obstacle_velocities"), "obstacle_velocities", (3,), "m/s")
+            if v.shape[1] != self.obstacle_points.shape[1] or v.shape[0] not in (1, self.obstacle_points.shape[0]):
+                raise ValueError(f"obstacle_velocities must match obstacle_points {tuple(self.obstacle_points.shape)}"
+                                 f", got {tuple(v.shape)}")
+            self.obstacle_velocities = v
+            return
         if key == "obstacle_valid":
             m = torch.as_tensor(value, dtype=torch.bool)
             m = m.unsqueeze(0) if m.ndim == 1 else m
@@ -140,14 +158,17 @@ class RepelPoints(_ShapeTerm):
             return
         p = _batched(as_data(value, "obstacle_points"), "obstacle_points", (3,), "metres")
         if self.obstacle_points is None or p.shape[:2] != self.obstacle_points.shape[:2]:
-            self.obstacle_valid = None
+            self.obstacle_valid = self.obstacle_velocities = None
         self.obstacle_points = p
 
     def _cost(self, traj):
-        self._fit(traj, self.obstacle_points, self.obstacle_valid)
+        self._fit(traj, self.obstacle_points, self.obstacle_valid, self.obstacle_velocities)
         if self.obstacle_points.shape[1] == 0:
             return traj.new_zeros(traj.shape[:2])
         pts = self._expand(traj, self.obstacle_points)
+        if self.obstacle_velocities is not None:  # (B, H, P, 3): each step against the points moved on
+            steps = torch.arange(1, traj.shape[1] + 1, dtype=traj.dtype, device=traj.device) * self.dt
+            pts = pts.unsqueeze(1) + self._expand(traj, self.obstacle_velocities).unsqueeze(1) * steps[:, None, None]
         valid = None if self.obstacle_valid is None else self.obstacle_valid.to(traj.device).expand(pts.shape[0], -1)
         return self._hinge(points_sdf(traj, pts, self.radius, self.softness, valid))
 

@@ -107,3 +107,50 @@ def test_config_and_model_errors(wall_scene):
         DepthConfig(backend="lidar")
     with pytest.raises(ValueError, match="width and height must be >= 2"):
         DepthConfig(width=1)
+
+
+_MOVING = """<mujoco><worldbody>
+  <camera name="top" pos="0 0 2"/><camera name="side" pos="0 -2 0.5" xyaxes="1 0 0 0 0.25 1"/>
+  <geom name="floor" type="plane" size="2 2 0.1"/>
+  <body name="robot" pos="0.8 0.8 0.1"><geom type="sphere" size="0.05"/></body>
+  <body name="crate" mocap="true" pos="0 0 0.4"><geom type="box" size="0.1 0.08 0.06"/></body>
+</worldbody></mujoco>"""
+
+
+def test_a_moving_obstacles_velocity_is_estimated_from_successive_clouds():
+    import mujoco
+
+    from radp_bench.perception import CloudVelocity
+
+    m = mujoco.MjModel.from_xml_string(_MOVING)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    s = DepthSensor(m, d, DepthConfig(cameras=("top", "side"), robot_root="robot", ignore=("world",)))
+    dt, v = 0.0125, np.array([0.3, -0.2, 0.0])
+    track = CloudVelocity(dt, window=12)
+    for t in range(24):
+        d.mocap_pos[0] = np.array([0.0, 0.0, 0.4]) + v * dt * t
+        mujoco.mj_forward(m, d)
+        cloud = s.read()
+        est = track(cloud)
+        assert {m.body(m.geom_bodyid[g]).name for g in cloud.geoms} == {"crate"}
+    # the centroid of each visible face moves with the crate: the estimate is the true velocity
+    err = np.linalg.norm(est - v, axis=1)
+    assert np.median(err) < 0.05 and err.max() < 0.1, err  # m/s, with 64 x 48 pixels of ~3 cm at 2 m
+    for _ in range(12):
+        still = track(cloud)  # the same cloud again and again: standing still
+    assert np.abs(still).max() < 1e-9
+
+
+def test_repel_points_extrapolates_moving_points_like_spheres():
+    g = torch.Generator().manual_seed(0)
+    pts = torch.randn(2, 5, 3, generator=g, dtype=torch.float64) * 0.05
+    vel = torch.randn(2, 5, 3, generator=g, dtype=torch.float64) * 0.5
+    x = (torch.randn(2, 4, 3, generator=g, dtype=torch.float64) * 0.05).requires_grad_(True)
+    moving = RepelPoints(pts, velocities=vel, dt=0.1, margin=0.1)
+    assert torch.autograd.gradcheck(lambda t: moving.per_step(t), (x,), eps=1e-6, atol=1e-5)
+    for h in range(4):
+        still = RepelPoints(pts + vel * 0.1 * (h + 1), margin=0.1)
+        torch.testing.assert_close(moving.per_step(x)[:, h], still.per_step(x)[:, h])
+    with pytest.raises(ValueError, match="need dt"):
+        RepelPoints(pts, velocities=vel)
