@@ -8,7 +8,9 @@ DP checkpoint:
 - ``dp``: the LeRobot network, unguided (DDIM over its 16-step horizon, 8 actions per plan);
 - ``guided-dp``: the same network guided at every DDIM step by the published Guided-DP setting
   (:func:`radp_bench.presets.guided_dp_scene`: the headline avoidance, tuned for radp's own DP, not for this
-  policy).
+  policy), its safety filter on every executed command included;
+- ``guided-dp-noshield``: the same guide without the safety filter, so what guidance alone
+  does to the LeRobot network's plans.
 
 Run in the LeRobot venv with radp installed (``benchmarks/lerobot_venv.sh``, then ``pip install -e .`` there)::
 
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -39,7 +42,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", type=Path, required=True, help="the LeRobot pretrained_model folder")
     ap.add_argument("--obstacles", nargs="+", default=["none", "static-v2"])
-    ap.add_argument("--methods", nargs="+", default=["dp", "guided-dp"], choices=["dp", "guided-dp"])
+    ap.add_argument("--methods", nargs="+", default=["dp", "guided-dp", "guided-dp-noshield"],
+                    choices=["dp", "guided-dp", "guided-dp-noshield"])
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=70000)
     ap.add_argument("--batch", type=int, default=50)
@@ -50,27 +54,34 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     policy = lerobot_policy(a.policy, "reach-v3")
     setting = guided_dp_scene()
+    noshield = replace(setting, guide=replace(setting.guide, avoid=replace(setting.guide.avoid, shield=None)))
     run = RunConfig(batch=a.batch, latency=a.latency)
     seeds = list(range(a.seed, a.seed + a.episodes))
     results = {}
     for obstacle in a.obstacles:
         for method in a.methods:
+            if obstacle == "none" and method != "dp" and "dp" in a.methods:
+                continue  # without obstacles nothing is guided: the same episodes as dp
             t0 = time.perf_counter()
-            rs = run_episodes(method, policy, seeds, obstacle, setting=setting, run=run, task="reach-v3")
+            m, cfg = ("guided-dp", noshield) if method == "guided-dp-noshield" else (method, setting)
+            rs = run_episodes(m, policy, seeds, obstacle, setting=cfg, run=run, task="reach-v3")
             s = summarize(rs)
             s["seconds"] = time.perf_counter() - t0
             results[f"{method}/{obstacle}"] = s
-            print(f"{method:10s} {obstacle:12s} success {s['success']:.2f}  strict {s['strict_success']:.2f} "
+            print(f"{method:18s} {obstacle:12s} success {s['success']:.2f}  strict {s['strict_success']:.2f} "
                   f"[{s['strict_success_ci95'][0]:.2f}, {s['strict_success_ci95'][1]:.2f}]  ({s['seconds']:.0f} s)",
                   flush=True)
+            write(a, results)  # after every cell: an interrupted run keeps what it finished
+
+
+def write(a: argparse.Namespace, results: dict) -> None:
     out = {"policy": str(a.policy), "lerobot_config": json.loads((a.policy / "config.json").read_text()),
-           "setting": "radp_bench.presets.guided_dp_scene", "seeds": [a.seed, a.seed + a.episodes - 1],
-           "latency": a.latency, "results": results}
+           "setting": "radp_bench.presets.guided_dp_scene (guided-dp-noshield: its avoid.shield = None)",
+           "seeds": [a.seed, a.seed + a.episodes - 1], "latency": a.latency, "results": results}
     if a.json is not None:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(out, indent=2, default=float) + "\n")
-        print(f"wrote {a.json}")
-
+        print(f"wrote {a.json}", flush=True)
 
 if __name__ == "__main__":
     main()

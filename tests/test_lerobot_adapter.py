@@ -147,3 +147,28 @@ def test_radp_never_imports_lerobot():
     code = ("import sys, radp_core, radp_guide, radp_bench, radp_core.lerobot, radp_bench.lerobot_data; "
             "print(any(m == 'lerobot' or m.startswith('lerobot.') for m in sys.modules))")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
+
+
+def test_adapter_runs_under_the_delay_protocol_and_the_async_loop():
+    import numpy as np
+
+    from radp_core import DiffusionPolicySampler
+    from radp_core.realtime import AsyncControlLoop, Chunker, LatencyController
+
+    _, a = _pair()
+    lo, hi = np.array([-1.0, -2.0]), np.array([1.0, 2.0])
+    # the delay protocol: a call every 4 ticks, each committed 2 ticks after its observation
+    ctrl = LatencyController(Chunker(DiffusionPolicySampler(a, action_horizon=4), "chunk"), lo, hi, 0.0125, 2)
+    obs = np.random.default_rng(0).uniform(0, 1, (30, 2, 4))
+    ctrl.reset(obs[0])
+    acts = np.stack([ctrl.step(o) for o in obs])
+    assert acts.shape == (30, 2, 2) and np.isfinite(acts).all() and (acts >= lo).all() and (acts <= hi).all()
+    # the chunker plans the H - action_offset = 7 actions from the call's tick on
+    ch = Chunker(DiffusionPolicySampler(a, action_horizon=4), "chunk")
+    assert ch.H == 7 and ch.reset(obs[0], 2).actions.shape == (2, 7, 2)
+    # the asynchronous control loop, one robot
+    sent = []
+    loop = AsyncControlLoop(Chunker(DiffusionPolicySampler(a, action_horizon=4), "chunk"),
+                            lambda: np.full(4, 0.5), sent.append, lo, hi, period=0.01, delay=1)
+    st = loop.run(30)
+    assert st.ticks == 30 == len(sent) and st.invalid == 0 and np.isfinite(np.stack(sent)).all()
