@@ -1,7 +1,8 @@
 """Cost per tick of perceiving obstacles from depth (issue #30): sensing, segmentation, downsampling, guide update.
 
 On MetaWorld's ``reach-wall-v3`` (its own wall, two of its cameras), for each backend (``raycast``:
-``mujoco.mj_multiRay``; ``render``: osmesa depth + segmentation) and resolution, one tick is: the depth images of
+``mujoco.mj_multiRay``, also with geom group 1, the robot's meshes and the table, see-through; ``render``: osmesa
+depth + segmentation) and resolution, one tick is: the depth images of
 both cameras, the segmentation by geom id, the robot's and the table's points removed, the voxel grid and
 farthest-point sampling to the budget, and the update of a ``RepelPoints`` term with one guided cost and gradient
 on a (1, 16, 3) plan (what the guide does with the cloud each tick). Median and p99 over ``--ticks`` ticks, each
@@ -37,12 +38,12 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     env = get_task("mw-reach-wall-v3").make_env("none")
     out = {"task": "mw-reach-wall-v3", "threads": a.threads, "ticks": a.ticks, "runs": []}
-    for backend in ("raycast", "render"):
+    for backend, skip in (("raycast", ()), ("raycast", (1,)), ("render", ())):
         for size in a.sizes:
             w, h = (int(v) for v in size.split("x"))
             obs, _ = env.reset(seed=0)
             m, d = env._mw.model, env._mw.data
-            cfg = DepthConfig(backend=backend, width=w, height=h)
+            cfg = DepthConfig(backend=backend, width=w, height=h, skip_groups=skip)
             sensor = DepthSensor(m, d, cfg)
             term = RepelPoints(torch.zeros(1, cfg.budget, 3), torch.zeros(1, cfg.budget, dtype=torch.bool))
             plan = torch.tensor(obs[:3], dtype=torch.float32).expand(1, 16, 3).clone().requires_grad_(True)
@@ -62,12 +63,13 @@ def main() -> None:
                     total.append((t2 - t0) * 1e3)
                     counts.append(len(cloud.points))
             sensor.close()
-            row = {"backend": backend, "size": size, "rays_per_tick": 2 * w * h,
+            row = {"backend": backend, "skip_groups": list(skip), "size": size, "rays_per_tick": 2 * w * h,
                    "sense_ms_median": float(np.median(sense)), "sense_ms_p99": float(np.percentile(sense, 99)),
                    "tick_ms_median": float(np.median(total)), "tick_ms_p99": float(np.percentile(total, 99)),
                    "points_median": float(np.median(counts))}
             out["runs"].append(row)
-            print(f"{backend:8s} {size:6s} sense {row['sense_ms_median']:6.2f} ms (p99 {row['sense_ms_p99']:6.2f})  "
+            print(f"{backend:8s} skip {str(skip):5s} {size:6s} "
+                  f"sense {row['sense_ms_median']:6.2f} ms (p99 {row['sense_ms_p99']:6.2f})  "
                   f"tick {row['tick_ms_median']:6.2f} ms (p99 {row['tick_ms_p99']:6.2f})  "
                   f"{row['points_median']:.0f} points", flush=True)
     report(out, a.json, skip=("runs",))

@@ -50,6 +50,9 @@ class DepthConfig:
         ignore: bodies whose points are removed too (the table, the floor and MetaWorld's low table rim).
         keep: if given, only these bodies' points are kept (the segmentation prompt).
         frame: ``"world"`` or a body name: the points' frame.
+        skip_groups: MuJoCo geom groups (0-5) the rays pass through, as if those geoms were not there (MetaWorld's
+            robot meshes and table are group 1: skipping it makes ray casting ~9x faster, at the price of seeing
+            obstacles behind the arm that a real camera would not).
     """
 
     cameras: tuple[str, ...] = ("corner", "corner2")
@@ -63,9 +66,12 @@ class DepthConfig:
     ignore: tuple[str, ...] = ("tablelink", "world", "RetainingWall")
     keep: tuple[str, ...] | None = None
     frame: str = "world"
+    skip_groups: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if any(not 0 <= g <= 5 for g in self.skip_groups):
+            raise ValueError(f"DepthConfig.skip_groups must be MuJoCo geom groups 0-5, got {self.skip_groups}")
         if not self.cameras:
             raise ValueError("DepthConfig.cameras must name at least one camera of the model")
         if self.width < 2 or self.height < 2:
@@ -228,6 +234,8 @@ class DepthSensor:
             f = (H / 2) / np.tan(np.deg2rad(model.cam_fovy[cid]) / 2)
             uu, vv = np.meshgrid(u, v)  # (H, W): row 0 is the top of the image
             self._rays[cid] = np.stack([uu / f, -vv / f, -np.ones_like(uu)], -1).reshape(-1, 3)
+        self._groups = np.ones(6, dtype=np.uint8)
+        self._groups[list(c.skip_groups)] = 0
         self._renderer = None
         self.last_raw = 0  # points hit before segmentation and downsampling (the last read)
 
@@ -239,7 +247,8 @@ class DepthSensor:
         geom = np.empty(n, dtype=np.int32)
         dist = np.empty(n, dtype=np.float64)
         origin = self.data.cam_xpos[cid].astype(np.float64)
-        mujoco.mj_multiRay(self.model, self.data, origin, np.ascontiguousarray(dirs.reshape(-1)), None, 1, -1, geom,
+        groups = self._groups if self.config.skip_groups else None
+        mujoco.mj_multiRay(self.model, self.data, origin, np.ascontiguousarray(dirs.reshape(-1)), groups, 1, -1, geom,
                            dist, n, self.config.max_range)
         ok = (geom >= 0) & (dist >= 0)
         pts = origin + dirs[ok] * dist[ok, None]
@@ -251,7 +260,9 @@ class DepthSensor:
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, c.height, c.width)
         r = self._renderer
-        r.update_scene(self.data, camera=cid)
+        option = mujoco.MjvOption()
+        option.geomgroup[:] = self._groups
+        r.update_scene(self.data, camera=cid, scene_option=option)
         r.enable_depth_rendering()
         depth = r.render().reshape(-1).astype(np.float64)  # metres along the optical axis
         r.disable_depth_rendering()

@@ -62,6 +62,17 @@ def test_robot_table_and_ignored_bodies_are_removed_and_the_budget_holds(wall_sc
     assert len(cloud.points) == 12 and "wall" in bodies  # ... the cloud does not
 
 
+@pytest.mark.parametrize("backend", ["raycast", "render"])
+def test_skipped_geom_groups_are_transparent(wall_scene, backend):
+    m, d, box = wall_scene
+    s = DepthSensor(m, d, DepthConfig(backend=backend, skip_groups=(1,)))
+    raw = s.raw()
+    s.close()
+    assert len(raw.points) > 100 and not (m.geom_group[raw.geoms] == 1).any()  # the arm and the table: see-through
+    wall = np.abs(_wall_sdf(raw.points, box)) < 5e-3
+    assert wall.sum() > 20  # the wall is still seen
+
+
 def test_points_in_the_robot_base_frame(wall_scene):
     m, d, _ = wall_scene
     world = DepthSensor(m, d, DepthConfig(keep=("wall",))).read().points
