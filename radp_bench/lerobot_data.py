@@ -144,7 +144,7 @@ def write_lerobot(path: Path, obs: np.ndarray, act: np.ndarray, ends: np.ndarray
     (path / "meta" / "radp.json").write_text(json.dumps(attrs, indent=2, sort_keys=True))
 
 
-def _column(table, name: str, path: Path) -> np.ndarray:
+def _column(table, name: str) -> np.ndarray:
     col = table.column(name).combine_chunks()
     if hasattr(col, "flatten") and hasattr(col.type, "list_size"):  # fixed_size_list
         return col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), col.type.list_size)
@@ -201,11 +201,11 @@ def read_lerobot(path: str | Path, obs_parts: dict[str, slice], obs_dim: int
         raise ValueError(f"{str(p)!r}: its features {sorted(k for k in (STATE, ENV_STATE) if k in features)} do not "
                          f"fit the task's observation ({obs_dim} values, parts {sorted(obs_parts)}): missing "
                          f"{missing[:6]}{' ...' if len(missing) > 6 else ''}; it has {sorted(available)[:6]} ...")
-    data = {k: _column(table, k, p) for k in {key for key, _ in available.values()}}
+    data = {k: _column(table, k) for k in {key for key, _ in available.values()}}
     obs = np.stack([data[available[n][0]][:, available[n][1]] for n in want], axis=1).astype(np.float32)
-    act = _column(table, ACTION, p).astype(np.float32)
-    episode = _column(table, "episode_index", p).astype(np.int64)
-    frame = _column(table, "frame_index", p).astype(np.int64)
+    act = _column(table, ACTION).astype(np.float32)
+    episode = _column(table, "episode_index").astype(np.int64)
+    frame = _column(table, "frame_index").astype(np.int64)
     order = np.lexsort((frame, episode))  # frames in episode order, whatever the file order
     obs, act, episode = obs[order], act[order], episode[order]
     if np.any(np.diff(episode) < 0) or len(obs) != info.get("total_frames", len(obs)):

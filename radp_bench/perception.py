@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from radp_bench.envs.mujoco_shapes import _subtree
 from radp_guide._checks import check_fields
 
 __all__ = ["DepthConfig", "DepthSensor", "PointCloud", "CloudVelocity", "voxel_downsample", "farthest_points",
@@ -179,16 +180,6 @@ class CloudVelocity:
         return out
 
 
-def _subtree(model, root: int) -> np.ndarray:
-    ids = np.zeros(model.nbody, dtype=bool)
-    for b in range(model.nbody):
-        p = b
-        while p != 0 and p != root:
-            p = int(model.body_parentid[p])
-        ids[b] = p == root or b == root
-    return ids
-
-
 class DepthSensor:
     """Depth cameras of a MuJoCo scene -> the obstacles' points (module docstring).
 
@@ -214,7 +205,8 @@ class DepthSensor:
                 raise ValueError(f"DepthConfig.{what}: the model has no body {name!r}")
             return bid
 
-        robot = _subtree(model, body(c.robot_root, "robot_root"))
+        robot = np.zeros(model.nbody, dtype=bool)
+        robot[_subtree(model, body(c.robot_root, "robot_root"))] = True
         drop = robot.copy()
         for name in c.ignore:
             drop[body(name, "ignore")] = True
