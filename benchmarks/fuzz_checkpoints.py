@@ -135,12 +135,13 @@ def check_load(folder: Path, outcomes: Counter) -> None:
     outcomes["loaded"] += 1
 
 
-def make_fuzzers(root: Path, examples: int, outcomes: Counter):
-    """The three fuzz functions (hypothesis tests) writing into ``root``."""
+def make_fuzzers(root: Path, examples: int, outcomes: Counter, derandomize: bool = False):
+    """The three fuzz functions (hypothesis tests) writing into ``root`` (``derandomize``: the same examples on every
+    run, for the test suite; the benchmark draws new ones each time)."""
     base = tiny_policy().save_pretrained(root / "valid")
     valid_cfg = json.loads((base / CONFIG).read_text())
     valid_w = (base / WEIGHTS).read_bytes()
-    opts = settings(max_examples=examples, deadline=None, database=None,
+    opts = settings(max_examples=examples, deadline=None, database=None, derandomize=derandomize,
                     suppress_health_check=list(HealthCheck))
 
     def folder(config: bytes, weights: bytes) -> Path:

@@ -12,7 +12,8 @@ from fuzz_checkpoints import make_fuzzers  # noqa: E402
 
 def test_fuzzed_configs_and_weights_raise_only_value_error(tmp_path):
     outcomes: Counter = Counter()
-    fuzz_config, fuzz_weights = make_fuzzers(tmp_path, 200, outcomes)
+    # derandomized: with fresh random draws a run can hold no loadable input (one CI run of three here did)
+    fuzz_config, fuzz_weights = make_fuzzers(tmp_path, 200, outcomes, derandomize=True)
     fuzz_config()
     fuzz_weights()
     assert outcomes["ValueError"] > 100  # the mutations really are rejected, and some inputs really load
