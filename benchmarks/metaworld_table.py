@@ -10,6 +10,12 @@ lists the groups: :data:`GROUPS`) and both methods (RA-DP and DP, the same netwo
    success per snapshot, the mean of the best five (the paper's protocol) and the final snapshot's, in
    ``docs/data/metaworld/<name>_<method>.json``, written as each run finishes.
 
+With ``--obs points`` the same schedule runs the point-cloud half of Table I (issue #31): the ``mw-pc-<name>`` tasks
+(MetaWorld's corner4 depth camera, 512 points; :mod:`radp_bench.envs.metaworld_tasks`), whose demonstrations store
+the points in the zarr and whose networks get DP3's encoder (:mod:`radp_core.encoder`), so "dp" is DP3: DP with that
+encoder. Its runs go to ``runs/metaworld-pc`` and ``docs/data/metaworld_pc`` unless ``--runs`` / ``--data-out`` say
+otherwise.
+
 Everything already on disk is skipped (demonstrations, finished trainings, evaluated runs), so the script can be
 rerun until the table is complete.
 
@@ -21,6 +27,8 @@ Usage::
     python benchmarks/metaworld_table.py --methods radp --threads 1 &
     python benchmarks/metaworld_table.py --methods dp --threads 1
     python benchmarks/metaworld_table.py --tasks button-press-v3 --steps 20 --evals 2 --episodes 2   # a smoke run
+    # the point-cloud table: RA-DP against DP3 on the same 12 tasks, one thread
+    python benchmarks/metaworld_table.py --obs points --threads 1
     # Table III: RA-DP at mix ratios 0.0 ... 1.0 on three easy tasks, two training seeds (same budget)
     python benchmarks/metaworld_table.py --tasks button-press-v3 drawer-open-v3 reach-v3 \\
         --mix-ratios 0 0.2 0.4 0.6 0.8 1.0 --train-seeds 0 1 --eval-last 1
@@ -56,6 +64,11 @@ TABLE = {"easy": ["button-press-v3", "drawer-open-v3", "reach-v3"],
          "very hard": ["shelf-place-v3", "stick-pull-v3", "disassemble-v3"]}
 
 
+def task_id(name: str, a: argparse.Namespace) -> str:
+    """The registered task of a MetaWorld name: ``mw-<name>`` (state) or ``mw-pc-<name>`` (point clouds)."""
+    return f"mw-pc-{name}" if a.obs == "points" else f"mw-{name}"
+
+
 def _radp(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "radp_bench.cli", *args], check=True)
 
@@ -64,7 +77,7 @@ def collect(name: str, a: argparse.Namespace) -> Path:
     """The task's demonstrations, collected once (``radp collect`` writes its dataset atomically)."""
     demos = a.runs / name / "demos.zarr"
     if not demos.exists():
-        _radp("collect", "--task", f"mw-{name}", "--out", str(demos), "--n-episodes", str(a.demos),
+        _radp("collect", "--task", task_id(name, a), "--out", str(demos), "--n-episodes", str(a.demos),
               "--episode-len", str(a.episode_len), "--seed", "0")
     return demos
 
@@ -110,7 +123,7 @@ def run_one(name: str, method: str, a: argparse.Namespace, mix: float = DEFAULT_
     final = run / "snapshots" / f"step_{a.steps:06d}"
     if not final.exists():
         resume = ["--resume"] if (run / "train_state" / "state.safetensors").is_file() else []
-        _radp("train", "--task", f"mw-{name}", "--data", str(demos), "--method", method, "--out", str(run),
+        _radp("train", "--task", task_id(name, a), "--data", str(demos), "--method", method, "--out", str(run),
               "--steps", str(a.steps), "--batch-size", str(a.batch_size), "--snapshot-every", str(every),
               "--threads", str(a.threads), "--seed", str(seed),
               *(["--mix-ratio", str(mix)] if method == "radp" else []), *resume)
@@ -122,7 +135,7 @@ def run_one(name: str, method: str, a: argparse.Namespace, mix: float = DEFAULT_
         policy = Policy.from_pretrained(snap)
         s = summarize(run_episodes("radp-unguided" if method == "radp" else "dp", policy, seeds, "none",
                                    run=RunConfig(batch=min(a.episodes, 50), reference=False, arm_check=False),
-                                   task=f"mw-{name}"))
+                                   task=task_id(name, a)))
         evals.append({"step": int(snap.name.split("_")[1]), "success": s["success"], "ci95": s["success_ci95"]})
         print(f"[eval] {name} {method} {snap.name}: {s['success']:.2f}", flush=True)
     top5 = sorted((e["success"] for e in evals), reverse=True)[:5]
@@ -130,7 +143,7 @@ def run_one(name: str, method: str, a: argparse.Namespace, mix: float = DEFAULT_
            "demos": a.demos, "steps": a.steps, "batch_size": a.batch_size,
            "episodes": a.episodes, "evals": evals, "top5_mean": float(np.mean(top5)), "final": evals[-1]["success"],
            "train_seconds": round(_train_seconds(run), 1), "eval_seconds": round(time.perf_counter() - t0, 1),
-           "threads": a.threads}
+           "threads": a.threads, "obs": a.obs}
     a.data_out.mkdir(parents=True, exist_ok=True)
     out_json.write_text(json.dumps(res, indent=1) + "\n")
     return res
@@ -306,8 +319,11 @@ def main() -> None:
                     help="evaluate only the last N snapshots (0: all; Table III: 1, the final policy)")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--runs", type=Path, default=Path("runs/metaworld"))
-    ap.add_argument("--data-out", type=Path, default=Path("docs/data/metaworld"))
+    ap.add_argument("--obs", choices=["state", "points"], default="state",
+                    help="observations: MetaWorld's state, or depth-camera points (the DP3 half of Table I)")
+    ap.add_argument("--runs", type=Path, default=None, help="default runs/metaworld (runs/metaworld-pc for points)")
+    ap.add_argument("--data-out", type=Path, default=None,
+                    help="default docs/data/metaworld (docs/data/metaworld_pc for points)")
     ap.add_argument("--collect-only", action="store_true", help="only collect every task's demonstrations")
     ap.add_argument("--mix-ratios", nargs="+", type=float, default=None,
                     help="Table III: train RA-DP at each ratio (and each --train-seeds) instead of --methods")
@@ -316,6 +332,9 @@ def main() -> None:
     ap.add_argument("--plot", type=Path, default=None, help="with --report: the Table III plot")
     ap.add_argument("--plot-table1", type=Path, default=None, help="with --report: the per-task Table I plot")
     a = ap.parse_args()
+    pc = a.obs == "points"
+    a.runs = a.runs or Path("runs/metaworld-pc" if pc else "runs/metaworld")
+    a.data_out = a.data_out or Path("docs/data/metaworld_pc" if pc else "docs/data/metaworld")
     torch.set_num_threads(a.threads)
     if a.all:
         a.tasks = all_tasks()

@@ -210,7 +210,8 @@ def train_cmd(args: TrainArgs) -> None:
     space = task.make_env().action_space
     pc = args.policy_config(obs.shape[1], act.shape[1], space.low.tolist(), space.high.tolist(), task.name)
     torch.manual_seed(args.seed)  # the initial weights
-    policy = Policy(pc, UNetConfig(down_dims=args.down_dims), ScheduleConfig(num_train_steps=args.num_train_steps))
+    unet = UNetConfig(down_dims=args.down_dims, points=task.point_encoder())
+    policy = Policy(pc, unet, ScheduleConfig(num_train_steps=args.num_train_steps))
     ds = SequenceDataset(obs, act, ends, args.horizon, args.n_obs_steps)
     policy = train(policy, ds, args.train_config())
     if args.export is not None:

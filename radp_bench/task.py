@@ -99,6 +99,12 @@ class Task(ABC):
         return SceneGuide(spec, self, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
                           level_weight=level_weight, arms=arms)
 
+    def point_encoder(self):
+        """The point-cloud encoder a policy of this task's observations needs (a :class:`radp_core.PointCloudConfig`,
+        where its observations carry points), or None: the observation vector is the network's input. ``radp train``
+        builds the network with it."""
+        return None
+
     def predict_obs(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The observation (B, Do) one control tick after executing ``action`` (B, D) from ``obs`` (B, Do), for a
         delayed policy that plans for the state its first action will act in

@@ -1,6 +1,7 @@
 """radp_core: RA-DP's noise schedule, network, training, action-queue sampler and the DP baselines."""
 
 from radp_core.baselines import DiffusionPolicySampler
+from radp_core.encoder import PointCloudConfig, PointCloudEncoder
 from radp_core.network import ConditionalUnet1D, UNetConfig
 from radp_core.normalizer import MinMaxNormalizer
 from radp_core.policy import Policy, PolicyConfig
@@ -20,5 +21,5 @@ __all__ = [
     "ConditionalUnet1D", "DiffusionPolicySampler", "MinMaxNormalizer", "NoiseSchedule", "Policy",
     "PolicyConfig", "QueueSampler", "SAMPLERS", "ScheduleConfig", "SequenceDataset", "TrainConfig",
     "UNetConfig", "make_sampler", "SamplerConfig", "CandidatesConfig", "train", "Sampler", "SamplerBase",
-    "SamplerName", "SamplerStats",
+    "SamplerName", "SamplerStats", "PointCloudConfig", "PointCloudEncoder",
 ]

@@ -8,7 +8,8 @@ convolution, so at every resolution each temporal position is FiLM-modulated by 
 noise level. Observations enter as a global FiLM condition, as in DP.
 
 Shapes: ``x`` (B, H, D) noisy normalised actions, ``levels`` (B, H) integer noise levels, ``obs`` (B, N, Do)
-normalised observation history; the output is (B, H, D).
+normalised observation history; the output is (B, H, D). With ``UNetConfig.points`` each observation is first
+encoded by DP3's point-cloud encoder (:mod:`radp_core.encoder`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from radp_core.encoder import PointCloudConfig, PointCloudEncoder
 from radp_guide._checks import check_fields
 
 __all__ = ["UNetConfig", "ConditionalUnet1D"]
@@ -35,6 +37,8 @@ class UNetConfig:
         n_groups: GroupNorm groups; must divide every entry of ``down_dims``.
         step_embed_dim: E, width of the per-action diffusion-step embedding.
         cond_dim: width of the observation feature vector fed to FiLM.
+        points: observations with a point cloud, encoded by DP3's encoder (:class:`PointCloudConfig`); None:
+            the flat observation vector is the network's input (state observations).
     """
 
     down_dims: tuple[int, ...] = (64, 128, 256)
@@ -42,6 +46,7 @@ class UNetConfig:
     n_groups: int = 8
     step_embed_dim: int = 64
     cond_dim: int = 128
+    points: PointCloudConfig | None = None
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -112,7 +117,12 @@ class ConditionalUnet1D(nn.Module):
         E, C = config.step_embed_dim, config.cond_dim
         k, g = config.kernel_size, config.n_groups
         self.step_mlp = nn.Sequential(nn.Linear(E, 2 * E), nn.Mish(), nn.Linear(2 * E, E))
-        self.obs_mlp = nn.Sequential(nn.Linear(obs_dim * n_obs_steps, 2 * C), nn.Mish(), nn.Linear(2 * C, C))
+        if config.points is not None:
+            config.points.check_obs_dim(obs_dim)
+        self.obs_encoder = None if config.points is None else PointCloudEncoder(config.points)
+        per_step = obs_dim if config.points is None else config.points.feature_dim
+        self.obs_mlp = nn.Sequential(nn.Linear(per_step * n_obs_steps, 2 * C), nn.Mish(), nn.Linear(2 * C, C))
+        self._memo: tuple | None = None  # the last point-cloud encoding (see encode)
         dims = (action_dim, *config.down_dims)
         n = len(config.down_dims)
         self.down = nn.ModuleList()
@@ -167,12 +177,30 @@ class ConditionalUnet1D(nn.Module):
             step = step_up(step)
         return tuple(out)
 
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs (B, N, Do) normalised history -> the global condition (B, cond_dim).
+
+        With a point-cloud encoder the result is kept for the next call with the very same history tensor (same
+        object, unmodified, same weights and autograd mode, eval mode): DP denoises H times on one history, and
+        DP3 encodes its observation once per plan. Never while tracing or compiling."""
+        if self.obs_encoder is None:
+            return self.obs_mlp(obs.flatten(1))
+        if self.training or torch.jit.is_tracing() or torch.compiler.is_compiling():
+            return self.obs_mlp(self.obs_encoder(obs).flatten(1))
+        w0, w1 = self.obs_encoder.point_mlp[0].weight, self.obs_mlp[-1].weight  # a weight update bumps these
+        key = (obs._version, w0._version, w1._version, torch.is_grad_enabled(), torch.is_inference_mode_enabled())
+        if self._memo is not None and self._memo[0] is obs and self._memo[1] == key:
+            return self._memo[2]
+        cond = self.obs_mlp(self.obs_encoder(obs).flatten(1))
+        self._memo = (obs, key, cond)
+        return cond
+
     def forward(self, x: torch.Tensor, levels: torch.Tensor, obs: torch.Tensor,
                 features: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
         """x: (B, H, D); levels: (B, H) ints; obs: (B, N, Do) -> (B, H, D).
 
         ``features``: :meth:`level_features` of these levels, computed earlier (None: computed here)."""
-        cond = self.obs_mlp(obs.flatten(1))
+        cond = self.encode(obs)
         films = iter(self.level_features(levels) if features is None else features)
         h = x.transpose(1, 2)  # (B, D, H)
         skips = []

@@ -2,9 +2,10 @@
 
 A checkpoint is a folder with two files:
 
-- ``config.json``: ``{"format": "radp-policy", "version": 1, "policy": {...}, "unet": {...},
+- ``config.json``: ``{"format": "radp-policy", "version": 2, "policy": {...}, "unet": {...},
   "schedule": {...}}``, plain JSON of the three config dataclasses. No class or module name is ever read
-  from it; the classes are fixed here.
+  from it; the classes are fixed here. Version 1 (before point-cloud observations) is read too: its ``unet``
+  has no ``points`` key and means ``points: null``; nothing else differs.
 - ``model.safetensors``: the network weights under ``model.*`` and the normaliser statistics under
   ``obs_normalizer.*`` / ``action_normalizer.*`` (float32); its metadata holds ``config_sha256``, the digest
   of the config it was saved with, checked on load; a file without it (an older radp) loads only with
@@ -53,7 +54,8 @@ CARD_NAME = "README.md"  # the model card, optional
 _HUB_FILES = [CONFIG_NAME, WEIGHTS_NAME, CARD_NAME]
 _REPO_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
 _FORMAT = "radp-policy"
-_VERSION = 1
+_VERSION = 2
+_READS = (1, 2)  # config.json versions this radp reads (1: no unet.points, i.e. a state network)
 _DIGEST = "config_sha256"  # metadata key of model.safetensors: the config it was saved with
 
 
@@ -139,6 +141,8 @@ def _check_device(map_location) -> torch.device:
 def _check_dims(policy: PolicyConfig, unet: UNetConfig, schedule: ScheduleConfig) -> int:
     tau = schedule.check_horizon(policy.horizon)
     unet.check_horizon(policy.horizon)
+    if unet.points is not None:
+        unet.points.check_obs_dim(policy.obs_dim)
     return tau
 
 
@@ -231,6 +235,21 @@ class Policy(nn.Module):
             bad = (~torch.isfinite(obs)).nonzero()[:4].tolist()
             raise ValueError(f"{name} contains NaN or inf at (env, feature) indices {bad}")
         return obs
+
+    @torch.no_grad()
+    def fit_normalizers(self, obs: torch.Tensor, actions: torch.Tensor) -> Policy:
+        """Fit both normalisers on training data: obs (T, Do) and actions (T, D), environment units.
+
+        Per feature min / max, except a point cloud's coordinates (``unet.points``): one range per coordinate
+        (x, y, z) over all points, so every point is normalised alike (:mod:`radp_core.encoder`)."""
+        self.obs_normalizer.fit(obs)
+        self.action_normalizer.fit(actions)
+        pc = self.unet_config.points
+        if pc is not None:
+            for n in (self.obs_normalizer.low, self.obs_normalizer.high):
+                xyz = n[pc.points_offset : pc.points_end].view(pc.n_points, 3)
+                xyz.copy_((xyz.amin(0) if n is self.obs_normalizer.low else xyz.amax(0)).expand_as(xyz))
+        return self
 
     # ------------------------------------------------------------------ network
     def predict_x0(self, x: torch.Tensor, levels: torch.Tensor, obs_hist: torch.Tensor,
@@ -350,14 +369,18 @@ class Policy(nn.Module):
         raw = read_json_object(path)
         if raw.get("format") != _FORMAT:
             raise ValueError(f"{path} is not a radp policy config (missing 'format': '{_FORMAT}')")
-        if raw.get("version") != _VERSION or isinstance(raw.get("version"), bool):
-            raise ValueError(f"{path} has version {raw.get('version')!r}; this radp reads version {_VERSION}")
+        version = raw.get("version")
+        if isinstance(version, bool) or version not in _READS:
+            raise ValueError(f"{path} has version {version!r}; this radp reads versions {list(_READS)}")
         unknown = sorted(set(raw) - {"format", "version", "policy", "unet", "schedule"})
         if unknown:
             raise ValueError(f"{path} has unknown top-level key(s) {unknown}")
+        unet = raw.get("unet")
+        if version == 1 and isinstance(unet, dict) and "points" not in unet:
+            unet = {**unet, "points": None}  # version 1 had no point-cloud encoder (the digest is of the file as is)
         configs = (
             from_json_object(PolicyConfig, raw.get("policy"), str(path), "policy"),
-            from_json_object(UNetConfig, raw.get("unet"), str(path), "unet"),
+            from_json_object(UNetConfig, unet, str(path), "unet"),
             from_json_object(ScheduleConfig, raw.get("schedule"), str(path), "schedule"),
         )
         try:

@@ -446,8 +446,7 @@ def _train(policy: Policy, dataset: SequenceDataset, config: TrainConfig) -> Pol
             f"policy expects {pc.obs_dim} / {pc.action_dim}"
         )
     torch.manual_seed(config.seed)
-    policy.obs_normalizer.fit(dataset.obs)
-    policy.action_normalizer.fit(dataset.actions)
+    policy.fit_normalizers(dataset.obs, dataset.actions)
     policy.to(device).train()
     policy.model.requires_grad_(True)
     model = policy.model

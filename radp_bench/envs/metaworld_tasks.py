@@ -15,6 +15,17 @@ goal-observable environment of that name as MetaWorld gives it:
   ignores its seed, and ``Meta-World/MT1`` cycles through 50 fixed goals).
 
 No obstacles (``obstacle="none"`` only): these are the paper's obstacle-free Table I tasks.
+
+**Point-cloud observations** (issue #31, ``--task mw-pc-<name>``, the paper's Table I point-cloud half and DP3's
+MetaWorld setting): with ``points=`` (a :class:`~radp_bench.perception.DepthConfig`) the observation is
+MetaWorld's 39 state values followed by ``budget`` points (x, y, z, metres, world frame) from the depth camera,
+``39 + 3 budget`` values. The default, :data:`DP3_DEPTH`, is MetaWorld's ``corner4`` camera (the viewpoint DP3
+renders from), 96 x 96 rays, the robot's and the table's points removed by geom-id segmentation (ground truth,
+standing in for DP3's crop box), farthest-point sampling to 512 points and padding with the cloud's own points
+(:func:`~radp_bench.perception.fixed_size`). A policy trained on it reads only the points and the
+proprioception ``obs[0:4]`` (hand xyz, gripper; :meth:`MetaWorldPointsTask.point_encoder`): the state values
+stay in the vector for MetaWorld's scripted expert, which needs them to collect demonstrations, as DP3 keeps
+its ``full_state`` beside the points.
 """
 
 from __future__ import annotations
@@ -26,11 +37,19 @@ import warnings
 import gymnasium as gym
 import numpy as np
 
+from radp_bench.perception import DepthConfig, DepthSensor, fixed_size
 from radp_bench.task import SphereScene, Task, register_task
 
-__all__ = ["MetaWorldEnv", "MetaWorldTask", "metaworld_task_names", "MAX_EPISODE_STEPS"]
+__all__ = ["MetaWorldEnv", "MetaWorldTask", "MetaWorldPointsTask", "metaworld_task_names", "MAX_EPISODE_STEPS",
+           "DP3_DEPTH", "STATE_DIM"]
 
 MAX_EPISODE_STEPS = 500
+#: MetaWorld's state observation: hand xyz, gripper, two objects' poses, the previous frame's, goal xyz
+STATE_DIM = 39
+#: the depth camera of the point-cloud tasks (module docstring): robot and table meshes (geom group 1) seen through
+DP3_DEPTH = DepthConfig(cameras=("corner4",), width=96, height=96, voxel=0.0, budget=512, skip_groups=(1,))
+#: where the points of an empty cloud are put (metres, world frame: the table's centre)
+_EMPTY_CLOUD = (0.0, 0.7, 0.0)
 
 
 def metaworld_task_names() -> list[str]:
@@ -45,13 +64,14 @@ class MetaWorldEnv(gym.Env):
 
     Args:
         task_name: a MetaWorld v3 name (:func:`metaworld_task_names`); terminate_on_success: end the episode at the
-            first success step; max_episode_steps: truncation (<= 500).
+            first success step; max_episode_steps: truncation (<= 500); points: a depth camera whose points
+            (``budget`` of them) follow the state in the observation, (39 + 3 budget,); None: the state alone.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, task_name: str = "reach-v3", terminate_on_success: bool = True,
-                 max_episode_steps: int = MAX_EPISODE_STEPS):
+                 max_episode_steps: int = MAX_EPISODE_STEPS, points: DepthConfig | None = None):
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
         key = f"{task_name}-goal-observable"
@@ -68,7 +88,12 @@ class MetaWorldEnv(gym.Env):
         self.task_name = task_name
         self.terminate_on_success = bool(terminate_on_success)
         self.max_episode_steps = max_episode_steps
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, self._mw.observation_space.shape, dtype=np.float64)
+        if points is not None and not isinstance(points, DepthConfig):
+            raise ValueError(f"points must be a DepthConfig (radp_bench.perception) or None, got {points!r}")
+        self.points = points
+        self._sensor = None if points is None else DepthSensor(self._mw.model, self._mw.data, points)
+        n_obs = STATE_DIM + (0 if points is None else 3 * points.budget)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n_obs,), dtype=np.float64)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
         self.dt = float(self._mw.dt)
         self._steps = 0
@@ -94,7 +119,20 @@ class MetaWorldEnv(gym.Env):
             warnings.simplefilter("ignore")
             obs, info = self._mw.reset()
         self._steps = 0
-        return np.asarray(obs, dtype=np.float64), {"success": False, "collision": False, "clearance": math.inf}
+        return self._observe(obs), {"success": False, "collision": False, "clearance": math.inf}
+
+    def _observe(self, state) -> np.ndarray:
+        """MetaWorld's state (39,), followed by the depth camera's points when ``points`` is set."""
+        state = np.asarray(state, dtype=np.float64)
+        if self._sensor is None:
+            return state
+        cloud = fixed_size(self._sensor.read().points, self.points.budget, np.array(_EMPTY_CLOUD))
+        return np.concatenate([state, cloud.reshape(-1)])
+
+    def close(self) -> None:
+        if self._sensor is not None:
+            self._sensor.close()
+        super().close()
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -111,7 +149,7 @@ class MetaWorldEnv(gym.Env):
         out = {"success": success, "collision": False, "clearance": math.inf, "mw_reward": float(reward)}
         terminated = success and self.terminate_on_success
         truncated = self._steps >= self.max_episode_steps
-        return np.asarray(obs, dtype=np.float64), float(reward), terminated, truncated, out
+        return self._observe(obs), float(reward), terminated, truncated, out
 
 
 class MetaWorldTask(Task):
@@ -131,10 +169,29 @@ class MetaWorldTask(Task):
         return MetaWorldEnv(self.mw_name, **kwargs)
 
     def expert(self, obs: np.ndarray) -> np.ndarray:
-        """obs (B, 39) -> MetaWorld's scripted actions (B, 4), clipped to [-1, 1] as the env executes them."""
+        """obs (B, 39 [+ points]) -> MetaWorld's scripted actions (B, 4) from the state part, clipped to [-1, 1] as
+        the env executes them."""
         o = np.asarray(obs, dtype=np.float64)
-        a = np.stack([np.asarray(self._expert.get_action(x), dtype=np.float64) for x in o.reshape(-1, o.shape[-1])])
+        o = o.reshape(-1, o.shape[-1])[:, :STATE_DIM]
+        a = np.stack([np.asarray(self._expert.get_action(x), dtype=np.float64) for x in o])
         return np.clip(a, -1.0, 1.0)
+
+
+class MetaWorldPointsTask(MetaWorldTask):
+    """Base of the registered ``mw-pc-<name>`` tasks: MetaWorld with point-cloud observations (module docstring)."""
+
+    depth: DepthConfig = DP3_DEPTH
+
+    def make_env(self, obstacle: str = "none", obstacle_speed: float = 0.0, **kwargs) -> MetaWorldEnv:
+        self.check_obstacle(obstacle)
+        return MetaWorldEnv(self.mw_name, points=kwargs.pop("points", self.depth), **kwargs)
+
+    def point_encoder(self):
+        """DP3's encoder on the camera's points and the proprioception (hand xyz, gripper): a
+        :class:`radp_core.PointCloudConfig`."""
+        from radp_core.encoder import PointCloudConfig
+
+        return PointCloudConfig(n_points=self.depth.budget, points_offset=STATE_DIM, state_dims=(0, 1, 2, 3))
 
 
 def _register_all() -> None:
@@ -142,6 +199,9 @@ def _register_all() -> None:
         cls_name = "MW" + "".join(p.capitalize() for p in re.split(r"[-_]", name))
         doc = f"MetaWorld's {name} (radp_bench.envs.metaworld_tasks)."
         register_task(type(cls_name, (MetaWorldTask,), {"name": f"mw-{name}", "mw_name": name, "__doc__": doc}))
+        doc = f"MetaWorld's {name} with point-cloud observations (radp_bench.envs.metaworld_tasks)."
+        register_task(type(cls_name + "Points", (MetaWorldPointsTask,),
+                           {"name": f"mw-pc-{name}", "mw_name": name, "__doc__": doc}))
 
 
 _register_all()
