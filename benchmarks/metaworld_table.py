@@ -11,7 +11,7 @@ lists the groups: :data:`GROUPS`) and both methods (RA-DP and DP, the same netwo
    ``docs/data/metaworld/<name>_<method>.json``, written as each run finishes.
 
 With ``--obs points`` the same schedule runs the point-cloud half of Table I (issue #31): the ``mw-pc-<name>`` tasks
-(MetaWorld's corner4 depth camera, 512 points; :mod:`radp_bench.envs.metaworld_tasks`), whose demonstrations store
+(MetaWorld's corner4 depth camera, 256 points; :mod:`radp_bench.envs.metaworld_tasks`), whose demonstrations store
 the points in the zarr and whose networks get DP3's encoder (:mod:`radp_core.encoder`), so "dp" is DP3: DP with that
 encoder. Its runs go to ``runs/metaworld-pc`` and ``docs/data/metaworld_pc`` unless ``--runs`` / ``--data-out`` say
 otherwise.

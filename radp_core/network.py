@@ -122,7 +122,7 @@ class ConditionalUnet1D(nn.Module):
         self.obs_encoder = None if config.points is None else PointCloudEncoder(config.points)
         per_step = obs_dim if config.points is None else config.points.feature_dim
         self.obs_mlp = nn.Sequential(nn.Linear(per_step * n_obs_steps, 2 * C), nn.Mish(), nn.Linear(2 * C, C))
-        self._memo: tuple | None = None  # the last point-cloud encoding (see encode)
+        self._memo: tuple | None = None  # the last point-cloud encoding: obs, its version, mode, features, cond
         dims = (action_dim, *config.down_dims)
         n = len(config.down_dims)
         self.down = nn.ModuleList()
@@ -180,19 +180,32 @@ class ConditionalUnet1D(nn.Module):
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
         """obs (B, N, Do) normalised history -> the global condition (B, cond_dim).
 
-        With a point-cloud encoder the result is kept for the next call with the very same history tensor (same
-        object, unmodified, same weights and autograd mode, eval mode): DP denoises H times on one history, and
-        DP3 encodes its observation once per plan. Never while tracing or compiling."""
+        With a point-cloud encoder, encodings are reused where that cannot change the result (same weights and
+        autograd mode, eval mode; never while tracing or compiling):
+
+        - the very same history tensor, unmodified: the condition itself (DP denoises H times on one history;
+          DP3 encodes its observation once per plan);
+        - a history that is the previous one moved on by one tick (its first N - 1 observations equal, exactly,
+          the previous one's last N - 1): only the newest observation is encoded (RA-DP's tick)."""
         if self.obs_encoder is None:
             return self.obs_mlp(obs.flatten(1))
         if self.training or torch.jit.is_tracing() or torch.compiler.is_compiling():
             return self.obs_mlp(self.obs_encoder(obs).flatten(1))
         w0, w1 = self.obs_encoder.point_mlp[0].weight, self.obs_mlp[-1].weight  # a weight update bumps these
-        key = (obs._version, w0._version, w1._version, torch.is_grad_enabled(), torch.is_inference_mode_enabled())
-        if self._memo is not None and self._memo[0] is obs and self._memo[1] == key:
-            return self._memo[2]
-        cond = self.obs_mlp(self.obs_encoder(obs).flatten(1))
-        self._memo = (obs, key, cond)
+        mode = (w0._version, w1._version, torch.is_grad_enabled(), torch.is_inference_mode_enabled())
+        m = self._memo
+        if m is not None and m[2] == mode and m[0]._version == m[1]:
+            last, _, _, feats, cond = m
+            if last is obs:
+                return cond
+            if obs.shape == last.shape and obs.shape[1] > 1 and torch.equal(obs[:, :-1], last[:, 1:]):
+                feats = torch.cat([feats[:, 1:], self.obs_encoder(obs[:, -1:])], dim=1)
+            else:
+                feats = self.obs_encoder(obs)
+        else:
+            feats = self.obs_encoder(obs)
+        cond = self.obs_mlp(feats.flatten(1))
+        self._memo = (obs, obs._version, mode, feats, cond)
         return cond
 
     def forward(self, x: torch.Tensor, levels: torch.Tensor, obs: torch.Tensor,

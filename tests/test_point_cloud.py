@@ -123,12 +123,15 @@ def test_a_point_cloud_checkpoint_round_trips_strictly(tmp_path):
 
 
 class _Count:
+    """Calls of a module and the observations they encoded."""
+
     def __init__(self, module):
-        self.n = 0
+        self.n, self.obs = 0, 0
         module.register_forward_hook(self._hook)
 
-    def _hook(self, *_):
+    def _hook(self, _, args, out):
         self.n += 1
+        self.obs += args[0].shape[0] * args[0].shape[1]
 
 
 def test_dp_encodes_each_observation_once_per_plan_and_radp_once_per_tick():
@@ -139,19 +142,37 @@ def test_dp_encodes_each_observation_once_per_plan_and_radp_once_per_tick():
     s = DiffusionPolicySampler(dp, action_horizon=4, seed=0)
     obs = torch.randn(2, OFF + 3 * P)
     s.reset(obs)
-    for _ in range(8):
-        s.step(obs)
+    for t in range(8):
+        s.step(obs + 0.01 * t)
     assert s.stats.network_calls == 2 * 8  # two plans of H = 8 denoising steps
-    assert calls.n == 2  # ... and one encoding per plan
+    assert calls.n == 2 and calls.obs == 2 * 2 * 2  # ... and one encoding of the (B, N) history per plan
     rp = _policy("mixed")
     rp.fit_normalizers(torch.randn(50, OFF + 3 * P), torch.rand(50, 2) * 2 - 1)
     calls = _Count(rp.model.obs_encoder)
     q = QueueSampler(rp, seed=0)
     q.reset(obs)
-    n0 = calls.n
-    for _ in range(5):
-        q.step(obs + 0.01)
-    assert calls.n - n0 == 5
+    n0, o0 = calls.n, calls.obs
+    for t in range(5):
+        q.step(obs + 0.01 * t)
+    assert calls.n - n0 == 5 and calls.obs - o0 == 5 * 2  # only the newest observation of each of B = 2 envs
+
+
+def test_encoding_only_the_newest_observation_gives_the_full_encoding():
+    torch.manual_seed(7)
+    p = _policy()
+    x, levels = torch.randn(2, 8, 2), torch.randint(0, 33, (2, 8))
+    seq = torch.randn(2, 6, OFF + 3 * P)
+    with torch.no_grad():
+        for t in range(5):
+            hist = seq[:, t : t + 2].clone()  # a new tensor each tick, the previous one moved on by one
+            fast = p.model(x, levels, hist)
+            p.model._memo = None
+            torch.testing.assert_close(fast, p.model(x, levels, hist), rtol=0, atol=1e-6)
+        p.model(x, levels, seq[:, :2].clone())
+        other = seq[:, 3:5].clone()  # not a shift of the last one: encoded whole
+        fast = p.model(x, levels, other)
+        p.model._memo = None
+        torch.testing.assert_close(fast, p.model(x, levels, other), rtol=0, atol=1e-6)
 
 
 def test_the_cached_encoding_follows_new_weights_and_new_observations():
@@ -227,7 +248,7 @@ def test_metaworld_point_cloud_observations_are_the_scene_without_the_robot():
     t = get_task("mw-pc-drawer-open-v3")
     env = t.make_env()
     obs, _ = env.reset(seed=2)
-    assert obs.shape == (39 + 3 * 512,) and env.observation_space.shape == obs.shape
+    assert obs.shape == (39 + 3 * 256,) and env.observation_space.shape == obs.shape
     pts = obs[39:].reshape(-1, 3)
     hand = obs[:3]
     assert np.linalg.norm(pts - hand, axis=1).min() > 0.02  # the gripper's own points are removed
@@ -239,7 +260,7 @@ def test_metaworld_point_cloud_observations_are_the_scene_without_the_robot():
     o2, *_ = env.step(t.expert(obs[None])[0])
     assert o2.shape == obs.shape and np.isfinite(o2).all()
     enc = t.point_encoder()
-    assert enc.points_offset == 39 and enc.n_points == 512 and enc.state_dims == (0, 1, 2, 3)
+    assert enc.points_offset == 39 and enc.n_points == 256 and enc.state_dims == (0, 1, 2, 3)
 
 
 def test_the_frozen_tick_of_a_point_cloud_policy_equals_the_eager_tick():

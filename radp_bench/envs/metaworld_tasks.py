@@ -19,13 +19,18 @@ No obstacles (``obstacle="none"`` only): these are the paper's obstacle-free Tab
 **Point-cloud observations** (issue #31, ``--task mw-pc-<name>``, the paper's Table I point-cloud half and DP3's
 MetaWorld setting): with ``points=`` (a :class:`~radp_bench.perception.DepthConfig`) the observation is
 MetaWorld's 39 state values followed by ``budget`` points (x, y, z, metres, world frame) from the depth camera,
-``39 + 3 budget`` values. The default, :data:`DP3_DEPTH`, is MetaWorld's ``corner4`` camera (the viewpoint DP3
-renders from), 96 x 96 rays, the robot's and the table's points removed by geom-id segmentation (ground truth,
-standing in for DP3's crop box), farthest-point sampling to 512 points and padding with the cloud's own points
-(:func:`~radp_bench.perception.fixed_size`). A policy trained on it reads only the points and the
-proprioception ``obs[0:4]`` (hand xyz, gripper; :meth:`MetaWorldPointsTask.point_encoder`): the state values
-stay in the vector for MetaWorld's scripted expert, which needs them to collect demonstrations, as DP3 keeps
-its ``full_state`` beside the points.
+``39 + 3 budget`` values. The default, :data:`DP3_DEPTH`, is MetaWorld's ``corner4`` camera (a corner view close
+to the table; one camera, as DP3 uses on MetaWorld), 96 x 96 rays, the robot's and the table's points removed by
+geom-id segmentation (ground truth, standing in for DP3's crop box), farthest-point sampling to 256 points and
+padding with the cloud's own points (:func:`~radp_bench.perception.fixed_size`).
+
+256, not DP3's 512, to fit a 2-core CPU: DP3's encoder costs time linear in the points (at 512 it made a training
+step 5x slower than the state network's, 1.7 s against 0.35 s at batch 64 on one thread), and these clouds hold
+about 80-500 object points before sampling.
+
+A policy trained on it reads only the points and the proprioception ``obs[0:4]`` (hand xyz, gripper;
+:meth:`MetaWorldPointsTask.point_encoder`): the state values stay in the vector for MetaWorld's scripted expert,
+which needs them to collect demonstrations, as DP3 keeps its ``full_state`` beside the points.
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ MAX_EPISODE_STEPS = 500
 #: MetaWorld's state observation: hand xyz, gripper, two objects' poses, the previous frame's, goal xyz
 STATE_DIM = 39
 #: the depth camera of the point-cloud tasks (module docstring): robot and table meshes (geom group 1) seen through
-DP3_DEPTH = DepthConfig(cameras=("corner4",), width=96, height=96, voxel=0.0, budget=512, skip_groups=(1,))
+DP3_DEPTH = DepthConfig(cameras=("corner4",), width=96, height=96, voxel=0.0, budget=256, skip_groups=(1,))
 #: where the points of an empty cloud are put (metres, world frame: the table's centre)
 _EMPTY_CLOUD = (0.0, 0.7, 0.0)
 
