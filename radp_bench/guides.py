@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from radp_bench.perception import PerceivedScenes, PerceptionConfig
 from radp_guide import AvoidConfig, JointConfig, SceneAvoidance, Spheres, SphereScene, Term
 from radp_guide._checks import check_fields
 from radp_guide.scene import sphere_slots
@@ -44,11 +45,15 @@ class GuideSpec:
             arm, smoothness, safety filter; each None = off); None on a joint-space task.
         joint: the joint-space avoidance (:class:`~radp_guide.recipe.JointConfig`); None on a Cartesian task.
         level_weight: see :class:`LevelWeight`.
+        perception: the obstacles from depth cameras, as point spheres (:class:`~radp_bench.perception.
+            PerceptionConfig`), for the terms and the safety filter alike; None: the environment's scene itself
+            (the oracle: exact centres, radii and velocities).
     """
 
     avoid: AvoidConfig | None = AvoidConfig()
     joint: JointConfig | None = None
     level_weight: LevelWeight = LevelWeight.SIGNAL
+    perception: PerceptionConfig | None = None
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -64,6 +69,9 @@ class GuideSpec:
         if (self.avoid is None) == (self.joint is None):
             raise ValueError("GuideSpec needs exactly one of avoid (a Cartesian task's AvoidConfig) and joint (a "
                              "joint-space task's JointConfig)")
+        if self.perception is not None and self.avoid is None:
+            raise ValueError("GuideSpec.perception feeds the Cartesian avoidance (GuideSpec.avoid); a joint-space "
+                             "guide takes its scene from the environment")
 
     @property
     def margin(self) -> float:
@@ -89,7 +97,9 @@ class SceneGuide:
         scenes: the B environments' scenes at reset (their largest sphere count sets M); dt: seconds per control
         step; max_speed: the end-effector's max speed per axis (m/s); level_weight: ``levels (B, H) -> (B, H)``,
         used when ``spec.level_weight`` is ``SIGNAL``; arms: with ``spec.avoid.arm``, a function returning the B
-        environments' :class:`~radp_guide.scene.ArmLinearization` now (called at construction and every update).
+        environments' :class:`~radp_guide.scene.ArmLinearization` now (called at construction and every update);
+        perceive: a :class:`~radp_bench.perception.PerceivedScenes` (``spec.perception``): every update reads the
+        scenes from it, and the scenes handed to :meth:`update` (the environments' own) are not used.
 
     Attributes:
         term: the DSL expression (the samplers' ``guide``); shield: the safety filter or None (see
@@ -98,21 +108,28 @@ class SceneGuide:
 
     def __init__(self, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], dt: float, max_speed: float,
                  level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                 arms: Callable[[], Sequence] | None = None):
+                 arms: Callable[[], Sequence] | None = None, perceive: PerceivedScenes | None = None):
         if spec.avoid is None:
             raise ValueError(f"task {task.name!r} is Cartesian: its guide needs GuideSpec.avoid (an AvoidConfig), "
                              "not GuideSpec.joint")
         self.spec, self.task = spec, task
         self.arms = arms if spec.avoid.arm is not None else None
+        self.perceive = perceive
+        if perceive is not None:
+            scenes = perceive()
         self.avoidance = SceneAvoidance(spec.avoid, scenes, dt, max_speed,
                                         arms=None if self.arms is None else self.arms(),
-                                        level_weight=spec.level_weights(level_weight))
+                                        level_weight=spec.level_weights(level_weight),
+                                        capacity=1 if perceive is None else perceive.M)
         self.term, self.shield, self.B, self.M = (self.avoidance.term, self.avoidance.shield, self.avoidance.B,
                                                   self.avoidance.M)
         self.lead = 0.0  # seconds the term sees the spheres ahead (a delayed plan's first action executes then)
 
     def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
-        """The scenes of the B environments, and the ee and the goal of obs (B, Do), into the slots."""
+        """The scenes of the B environments (or, with ``perceive``, what their cameras see now), and the ee and the
+        goal of obs (B, Do), into the slots."""
+        if self.perceive is not None:
+            scenes = self.perceive()
         self.avoidance.update(scenes, self.task.part(obs, "ee"), self.task.part(obs, "goal"),
                               arms=None if self.arms is None else self.arms(), lead=self.lead)
 

@@ -32,7 +32,7 @@ import numpy as np
 from radp_guide._checks import check_fields
 
 __all__ = ["DepthConfig", "DepthSensor", "PointCloud", "CloudVelocity", "voxel_downsample", "farthest_points",
-           "fixed_size", "padded"]
+           "fixed_size", "padded", "PerceptionConfig", "PerceivedScenes"]
 
 
 @dataclass(frozen=True)
@@ -319,3 +319,81 @@ class DepthSensor:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """A guide's obstacles perceived from depth instead of read from the environment (``GuideSpec.perception``).
+
+    Every tick each environment's cameras give a segmented, downsampled cloud (:class:`DepthSensor`); each point
+    becomes a sphere of ``point_radius`` (the paper's model of a segmented obstacle, Section IV-C), moving at the
+    velocity :class:`CloudVelocity` estimates for its segment. The guide's terms and its safety filter take these
+    spheres; the environment's own obstacles (centres, radii, velocities) are read only by the metrics.
+
+    Attributes:
+        depth: the sensor. Its ``keep`` None means the environment's obstacle bodies
+            (:class:`~radp_bench.envs.obstacle_bodies.ObstacleBodies`: the segmentation prompt "the obstacles"),
+            so other objects of the scene are not avoided.
+        point_radius: metres, the sphere around each point (>= half the spacing of the points, so their union
+            covers the seen surface; the voxel is the spacing).
+        velocity_window: clouds in the velocity fit (>= 3); 0: every point is still.
+    """
+
+    depth: DepthConfig = DepthConfig(cameras=("corner", "corner2"), width=64, height=48, voxel=0.02, budget=96,
+                                     skip_groups=(1,))
+    point_radius: float = 0.02
+    velocity_window: int = 12
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        if not 0 < self.point_radius <= 0.2:
+            raise ValueError(f"PerceptionConfig.point_radius must be in (0, 0.2] metres, got {self.point_radius}")
+        if self.velocity_window != 0 and self.velocity_window < 3:
+            raise ValueError(f"PerceptionConfig.velocity_window must be 0 (still points) or >= 3 clouds, got "
+                             f"{self.velocity_window}")
+
+
+class PerceivedScenes:
+    r"""B environments' obstacles as their depth cameras see them, as :class:`~radp_guide.scene.SphereScene`\ s of
+    point spheres (:class:`PerceptionConfig`).
+
+    Args:
+        config: :class:`PerceptionConfig`; envs: environments with ``mujoco_env`` (its ``model`` and ``data``), ``dt``
+            and, where ``config.depth.keep`` is None, ``obstacle_bodies``.
+
+    Attributes:
+        M: spheres per scene at most (the point budget); sensors: the B :class:`DepthSensor`\ s.
+    """
+
+    def __init__(self, config: PerceptionConfig, envs):
+        from dataclasses import replace
+
+        self.config = config
+        self.sensors, self.velocity = [], []
+        for i, env in enumerate(envs):
+            keep = config.depth.keep
+            if keep is None:
+                bodies = getattr(env, "obstacle_bodies", None)
+                if bodies is None:
+                    raise ValueError(f"PerceptionConfig.depth.keep is None (the obstacle bodies) but environment {i} "
+                                     f"({type(env).__name__}) has no obstacle_bodies: name the bodies to keep")
+                keep = bodies.body_names
+            mw = env.mujoco_env
+            self.sensors.append(DepthSensor(mw.model, mw.data, replace(config.depth, keep=tuple(keep))))
+            self.velocity.append(CloudVelocity(env.dt, config.velocity_window) if config.velocity_window else None)
+        self.M = config.depth.budget
+
+    def __call__(self):
+        """The B scenes now (one cloud read per environment; the velocity fits take it in)."""
+        from radp_guide.scene import SphereScene
+
+        out = []
+        for sensor, vel in zip(self.sensors, self.velocity, strict=True):
+            cloud = sensor.read()
+            v = np.zeros_like(cloud.points) if vel is None else vel(cloud)
+            out.append(SphereScene(cloud.points, np.full(len(cloud.points), self.config.point_radius), v))
+        return out
+
+    def close(self) -> None:
+        for s in self.sensors:
+            s.close()

@@ -90,14 +90,20 @@ class Task(ABC):
 
         The default is the Cartesian :class:`~radp_bench.guides.SceneGuide` of ``spec.avoid`` on end-effector
         targets (observation parts ``"ee"``, ``"goal"``; the envs' ``arm_linearization(spheres=)`` for the arm
-        term). Joint-space tasks override it (e.g. :class:`~radp_bench.guides.JointSceneGuide`)."""
+        term; with ``spec.perception`` the scenes come from the envs' depth cameras). Joint-space tasks override it
+        (e.g. :class:`~radp_bench.guides.JointSceneGuide`)."""
         from radp_bench.guides import SceneGuide
 
         arm = None if spec.avoid is None else spec.avoid.arm
         kw = {} if arm is None or arm.spheres == "enclosing" else {"spheres": arm.spheres}
         arms = None if arm is None else (lambda: [env.arm_linearization(**kw) for env in envs])
+        perceive = None
+        if spec.perception is not None:
+            from radp_bench.perception import PerceivedScenes
+
+            perceive = PerceivedScenes(spec.perception, envs)
         return SceneGuide(spec, self, [env.scene() for env in envs], envs[0].dt, envs[0].max_speed,
-                          level_weight=level_weight, arms=arms)
+                          level_weight=level_weight, arms=arms, perceive=perceive)
 
     def point_encoder(self):
         """The point-cloud encoder a policy of this task's observations needs (a :class:`radp_core.PointCloudConfig`,

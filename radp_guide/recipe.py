@@ -278,6 +278,8 @@ class SceneAvoidance:
         arms: with ``config.arm``, the B :class:`~radp_guide.scene.ArmLinearization` s now.
         level_weight: None, or ``levels (B, H) -> (B, H)`` weights the whole expression is multiplied by (e.g. a
             policy's signal rate).
+        capacity: at least this many sphere slots per environment (M), e.g. a perceived cloud's point budget,
+            whatever the first scenes hold.
 
     Attributes:
         term: the DSL expression on planned end-effector targets ``(B, H, 3)`` metres; cost ``(B, H)``.
@@ -288,7 +290,7 @@ class SceneAvoidance:
 
     def __init__(self, config: AvoidConfig, scenes: Sequence[SphereScene], dt: float, max_speed: float,
                  arms: Sequence[ArmLinearization] | None = None,
-                 level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None):
+                 level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None, capacity: int = 1):
         if not isinstance(config, AvoidConfig):
             raise ValueError(f"config must be an AvoidConfig, got {type(config).__name__}")
         positive(dt, "dt", "seconds per control step")
@@ -296,7 +298,9 @@ class SceneAvoidance:
         if config.arm is not None and arms is None:
             raise ValueError("AvoidConfig.arm needs the environments' arm linearisations (arms=, B ArmLinearization)")
         self.config = config
-        self.B, self.M = len(scenes), max(1, max((len(s) for s in scenes), default=0))
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"capacity must be an int >= 1 (sphere slots per environment), got {capacity!r}")
+        self.B, self.M = len(scenes), max(capacity, max((len(s) for s in scenes), default=0))
         if self.B == 0:
             raise ValueError("scenes must hold one SphereScene per environment (B >= 1), got none")
         sph = Spheres(*sphere_slots(scenes, self.M).values(), dt=dt)

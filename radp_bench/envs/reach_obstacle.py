@@ -47,8 +47,9 @@ import numpy as np
 import torch
 
 from radp_bench.envs.mujoco_shapes import BodyShapes, enclosing_spheres, fitted_spheres
+from radp_bench.envs.obstacle_bodies import ObstacleBodies, with_obstacle_slots
 from radp_bench.envs.scenes import SceneConfig, SceneDraw, sample_scene
-from radp_bench.envs.sphere_env import SphereEnv, draw_sphere
+from radp_bench.envs.sphere_env import SphereEnv
 from radp_bench.task import ArmGeometry, ArmLinearization, SphereScene, Task, register_task
 from radp_guide.arm import dls_gains
 from radp_guide.collision import Clearance
@@ -128,10 +129,19 @@ def expert_path(start: np.ndarray, goal: np.ndarray, n_steps: int = 300, tol: fl
     return np.stack(pts)
 
 
-def _make_metaworld(seed: int):
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+#: sphere bodies in the model (radp_bench.envs.obstacle_bodies): a scene's spheres, visible to cameras
+SPHERE_SLOTS = 16
+_REACH_CLS = None
 
-    env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE["reach-v3-goal-observable"](seed=seed)
+
+def _make_metaworld(seed: int):
+    global _REACH_CLS
+    if _REACH_CLS is None:
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+        _REACH_CLS = with_obstacle_slots(ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE["reach-v3-goal-observable"],
+                                         {"sphere": SPHERE_SLOTS})
+    env = _REACH_CLS(seed=seed)
     env._freeze_rand_vec = False
     env.seeded_rand_vec = True
     return env
@@ -190,6 +200,7 @@ class ReachObstacleEnv(SphereEnv):
         self.render_mode = render_mode
         self.render_size = render_size
         self._mw = _make_metaworld(0 if seed is None else seed)
+        self._bodies = ObstacleBodies(self._mw.model, self._mw.data)  # the spheres as (non-colliding) MuJoCo bodies
         self._mw.max_path_length = MAX_EPISODE_STEPS
         self.dt = float(self._mw.dt)
         self.action_scale = float(self._mw.action_scale)
@@ -229,6 +240,11 @@ class ReachObstacleEnv(SphereEnv):
     @property
     def goal(self) -> np.ndarray:
         return np.asarray(self._mw._target_pos, dtype=np.float64).copy()
+
+    @property
+    def obstacle_bodies(self) -> ObstacleBodies:
+        """The spheres' MuJoCo bodies (what cameras see; :mod:`radp_bench.envs.obstacle_bodies`)."""
+        return self._bodies
 
     @property
     def mujoco_env(self):
@@ -504,9 +520,7 @@ class ReachObstacleEnv(SphereEnv):
         if self._renderer is None:
             self._renderer = mujoco.Renderer(mw.model, *self.render_size)
         r = self._renderer
-        r.update_scene(mw.data, camera="corner")
-        for c, rad in zip(self._centers, self._radii, strict=True):
-            draw_sphere(r.scene, c, rad, (0.1, 0.8, 0.2, 0.6))
+        r.update_scene(mw.data, camera="corner")  # the spheres are bodies of the model: rendered with it
         return np.flipud(r.render()).copy()  # the corner camera renders upside down
 
 

@@ -96,6 +96,14 @@ class SphereEnv(gym.Env):
         self._radii = np.asarray(radii, np.float64).reshape(-1)
         self._vels = np.asarray(velocities, np.float64).reshape(-1, 3)
         self._stops = np.full(len(self._radii), np.inf) if stops is None else np.asarray(stops, np.float64)
+        self._sync_bodies()
+
+    def _sync_bodies(self) -> None:
+        """Put the spheres' MuJoCo bodies (``self._bodies``, an :class:`~radp_bench.envs.obstacle_bodies.
+        ObstacleBodies`, where the env has them) where the spheres are now."""
+        bodies = getattr(self, "_bodies", None)
+        if bodies is not None:
+            bodies.place("sphere", self._centers, self._radii[:, None])
 
     def _sphere_info(self, point: np.ndarray) -> dict:
         """``clearance`` (m from ``point`` to the nearest sphere surface; inf without spheres) and ``collision``."""
@@ -118,6 +126,7 @@ class SphereEnv(gym.Env):
         ``(obs, reward, terminated, truncated, info)`` with ``info = info_fn()`` (its ``"success"`` decides)."""
         frac = np.clip(self._stops - self._steps, 0.0, 1.0)[:, None]
         self._centers = self._centers + self._vels * (self.dt if np.all(frac == 1.0) else frac * self.dt)
+        self._sync_bodies()
         self._steps += 1
         info = info_fn()
         success = bool(info["success"])
