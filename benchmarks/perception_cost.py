@@ -8,9 +8,16 @@ farthest-point sampling to the budget, and the update of a ``RepelPoints`` term 
 on a (1, 16, 3) plan (what the guide does with the cloud each tick). Median and p99 over ``--ticks`` ticks, each
 after an env step (the arm moves). The target is <= 3 ms per tick at batch 1.
 
+With ``--scene`` it times the perceived scene guide instead: the reach task's ``scene-v2`` spheres (MuJoCo bodies)
+seen by the default :class:`~radp_bench.perception.PerceptionConfig` (two cameras, 64 x 48 rays, robot and table
+see-through, 2 cm voxels, 96 points, each a 2 cm sphere, velocities from the clouds), and one tick is the cloud read
+plus the published RA-DP guide's update (every slot of the repulsion, line of sight, arm term and safety filter,
+:meth:`radp_bench.guides.SceneGuide.update`), at batch 1.
+
 Usage::
 
     MUJOCO_GL=osmesa python benchmarks/perception_cost.py --ticks 100 --json docs/data/perception30/cost.json
+    MUJOCO_GL=osmesa python benchmarks/perception_cost.py --scene --json docs/data/perception30/scene_cost.json
 """
 
 from __future__ import annotations
@@ -28,14 +35,64 @@ from radp_bench.task import get_task
 from radp_guide.shapes import RepelPoints
 
 
+def scene_guide(a: argparse.Namespace) -> None:
+    """The perceived scene guide's tick at batch 1 (module docstring)."""
+    from dataclasses import replace
+
+    from radp_bench.perception import PerceptionConfig
+    from radp_bench.presets import radp_scene
+    from radp_core import Policy
+
+    task = get_task("reach-v3")
+    policy = Policy.from_pretrained("checkpoints/reach-v3-radp")
+    config = PerceptionConfig()
+    spec = replace(radp_scene().guide, perception=config)
+    sense, update, total, counts = [], [], [], []
+    for seed in range(a.seeds):
+        env = task.make_env("scene-v2", terminate_on_success=False)
+        obs, _ = env.reset(seed=seed)
+        guide = task.guide(spec, [env], policy.noise.signal_rate)
+        perceive, guide.perceive = guide.perceive, None  # timed apart: the read, then the update with it
+        for t in range(a.ticks // a.seeds + 5):
+            obs, *_ = env.step(task.expert(obs[None])[0])
+            t0 = time.perf_counter()
+            scenes = perceive()
+            t1 = time.perf_counter()
+            guide.update(scenes, obs[None])
+            t2 = time.perf_counter()
+            if t >= 5:
+                sense.append((t1 - t0) * 1e3)
+                update.append((t2 - t1) * 1e3)
+                total.append((t2 - t0) * 1e3)
+                counts.append(len(scenes[0]))
+        perceive.close()
+    out = {"task": "reach-v3", "obstacle": "scene-v2", "threads": a.threads, "ticks": len(total),
+           "perception": {"cameras": list(config.depth.cameras), "size": f"{config.depth.width}x{config.depth.height}",
+                          "budget": config.depth.budget, "voxel": config.depth.voxel,
+                          "skip_groups": list(config.depth.skip_groups), "point_radius": config.point_radius},
+           "sense_ms_median": float(np.median(sense)), "sense_ms_p99": float(np.percentile(sense, 99)),
+           "update_ms_median": float(np.median(update)), "update_ms_p99": float(np.percentile(update, 99)),
+           "tick_ms_median": float(np.median(total)), "tick_ms_p99": float(np.percentile(total, 99)),
+           "points_median": float(np.median(counts))}
+    print(f"perceived scene guide, batch 1: read {out['sense_ms_median']:.2f} ms (p99 {out['sense_ms_p99']:.2f}), "
+          f"guide update {out['update_ms_median']:.2f} ms (p99 {out['update_ms_p99']:.2f}), "
+          f"tick {out['tick_ms_median']:.2f} ms (p99 {out['tick_ms_p99']:.2f}), {out['points_median']:.0f} points")
+    report(out, a.json)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=100)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--sizes", nargs="+", default=["32x24", "64x48", "96x72"])
+    ap.add_argument("--scene", action="store_true", help="time the perceived reach-scene guide (module docstring)")
+    ap.add_argument("--seeds", type=int, default=10, help="with --scene: scenes the ticks are spread over")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    if a.scene:
+        scene_guide(a)
+        return
     env = get_task("mw-reach-wall-v3").make_env("none")
     out = {"task": "mw-reach-wall-v3", "threads": a.threads, "ticks": a.ticks, "runs": []}
     for backend, skip in (("raycast", ()), ("raycast", (1,)), ("render", ())):

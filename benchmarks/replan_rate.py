@@ -81,16 +81,31 @@ def main() -> None:
 
     x = torch.randn(1, H, D)
     levels = policy.tau * torch.arange(1, H + 1).view(1, H)
-    hist = policy.obs_normalizer.normalize(obs).unsqueeze(1).expand(1, cfg.n_obs_steps, -1)
+    # a new observation at every call, as on a robot: a network with a point-cloud encoder reuses the encodings of
+    # an unchanged history (radp_core.network.ConditionalUnet1D.encode), which a repeated input would turn into a
+    # cache hit; the state network has no such reuse, and the figures are the same either way there
+    pool = [obs + 1e-4 * torch.randn(obs.shape, generator=torch.Generator().manual_seed(i)) for i in range(64)]
+    turn = [0]
 
-    def net_fwd():
+    def fresh() -> torch.Tensor:
+        turn[0] += 1
+        return pool[turn[0] % len(pool)]
+
+    def net_fwd():  # one full forward: every observation of the history encoded (a new history each call)
+        hist = policy.obs_normalizer.normalize(fresh()).unsqueeze(1).expand(1, cfg.n_obs_steps, -1)
         with torch.inference_mode():
             policy.model(x, levels, hist)
 
     def net_fwd_bwd():
+        hist = policy.obs_normalizer.normalize(fresh()).unsqueeze(1).expand(1, cfg.n_obs_steps, -1)
         xg = x.clone().requires_grad_(True)
         out = policy.model(xg, levels, hist)
         torch.autograd.grad(out.sum(), xg)
+
+    def replan(sampler):  # a replan after Ha ticks: the history holds the last N observations, all new
+        for _ in range(cfg.n_obs_steps):
+            sampler.history.push(fresh())
+        sampler.plan()
 
     radp = QueueSampler(policy, seed=0)
     radp.reset(obs)
@@ -111,10 +126,10 @@ def main() -> None:
     measures = {
         "net_fwd_ms": net_fwd,
         "net_fwd_bwd_ms": net_fwd_bwd,
-        "radp_tick_ms": lambda: radp.step(obs),
-        "radp_guided_tick_ms": lambda: radp_g.step(obs),
-        "dp_replan_ms": dp.plan,
-        "guided_dp_replan_ms": dp_g.plan,
+        "radp_tick_ms": lambda: radp.step(fresh()),
+        "radp_guided_tick_ms": lambda: radp_g.step(fresh()),
+        "dp_replan_ms": lambda: replan(dp),
+        "guided_dp_replan_ms": lambda: replan(dp_g),
         "env_step_ms": env_step,
     }
     if not guided:
