@@ -224,10 +224,31 @@ def plot_table1(runs: dict, path: Path) -> None:
     print(f"wrote {path}")
 
 
+def report_all(runs: dict, baseline: str = "DP") -> None:
+    """Every task both methods have finished (of all 50), by difficulty group (:func:`group_of`) and on average:
+    the final policy's success pooled over the group's episodes with its 95 % interval, and the best-5 mean."""
+    done = sorted(t for (t, tag) in runs if tag == "radp" and (t, "dp") in runs)
+    print(f"| group | tasks done | RA-DP final [95 % CI] | {baseline} final [95 % CI] | RA-DP best-5 | "
+          f"{baseline} best-5 | paper RA-DP / DP (state) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for g in (*TABLE, "all"):
+        ts = [t for t in done if g == "all" or group_of(t) == g]
+        if not ts:
+            continue
+        r, d = [runs[(t, "radp")] for t in ts], [runs[(t, "dp")] for t in ts]
+        (fr, (rl, rh)), (fd, (dl, dh)) = pooled_final(r), pooled_final(d)
+        paper = f"{PAPER_TABLE1[g][1]} / {PAPER_TABLE1[g][0]} %" if g in PAPER_TABLE1 else "66.1 / 63.2 %"
+        print(f"| {g} | {len(ts)} | {100 * fr:.1f} % [{100 * rl:.0f}-{100 * rh:.0f}] | {100 * fd:.1f} % "
+              f"[{100 * dl:.0f}-{100 * dh:.0f}] | {100 * np.mean([x['top5_mean'] for x in r]):.1f} % | "
+              f"{100 * np.mean([x['top5_mean'] for x in d]):.1f} % | {paper} |")
+
+
 def report(data: Path, plot: Path | None, plot1: Path | None = None) -> None:
     """Print the markdown tables of docs/notebook.md from the JSON files in ``data`` (plot Table I to ``plot1``,
     Table III to ``plot``)."""
     runs = _load(data)
+    report_all(runs, "DP3" if any(r.get("obs") == "points" for r in runs.values()) else "DP")
+    print()
     if plot1 is not None:
         plot_table1(runs, plot1)
     print("| group | task | RA-DP best-5 mean | RA-DP final | DP best-5 mean | DP final | train min (RA-DP / DP) |")
