@@ -125,11 +125,13 @@ class SceneGuide:
                                                   self.avoidance.M)
         self.lead = 0.0  # seconds the term sees the spheres ahead (a delayed plan's first action executes then)
 
-    def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
-        """The scenes of the B environments (or, with ``perceive``, what their cameras see now), and the ee and the
-        goal of obs (B, Do), into the slots."""
+    def update(self, scenes: Sequence[SphereScene] | None, obs: np.ndarray) -> None:
+        """The scenes of the B environments (with ``perceive``: what their cameras see now, and ``scenes`` is not
+        used, may be None), and the ee and the goal of obs (B, Do), into the slots."""
         if self.perceive is not None:
             scenes = self.perceive()
+        elif scenes is None:
+            raise ValueError("SceneGuide.update needs the B scenes (it perceives none: GuideSpec.perception is None)")
         self.avoidance.update(scenes, self.task.part(obs, "ee"), self.task.part(obs, "goal"),
                               arms=None if self.arms is None else self.arms(), lead=self.lead)
 

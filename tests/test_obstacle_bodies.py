@@ -131,3 +131,14 @@ def test_perception_config_round_trips_and_checks():
         PerceptionConfig(point_radius=0.0)
     with pytest.raises(ValueError, match="velocity_window"):
         PerceptionConfig(velocity_window=2)
+
+
+def test_the_depth_example_runs_an_episode_from_the_cameras_alone():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    import depth_avoid
+
+    ok, steps = depth_avoid.main(seed=70003)  # the episode of docs/img/depth_avoid.gif
+    assert ok and 20 < steps < 500
