@@ -93,15 +93,19 @@ class PointCloud:
 
 def voxel_downsample(points: np.ndarray, voxel: float, *extra: np.ndarray) -> tuple[np.ndarray, ...]:
     """One point per occupied voxel (its points' mean) -> (M, 3), and each ``extra`` (N, ...) array's value of
-    the cell's first point. ``voxel`` metres; 0 returns the input."""
+    the cell's first point. ``voxel`` metres; 0 returns the input. Cells come in lexicographic order of their
+    (x, y, z) indices (one integer key per cell, so ``np.unique`` runs on a flat array)."""
     if voxel <= 0 or len(points) == 0:
         return (points, *extra)
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    cells = np.floor(points / voxel).astype(np.int64)
+    cells -= cells.min(0)
+    span = cells.max(0) + 1
+    keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)
-    sums = np.zeros((len(first), 3))
-    np.add.at(sums, inverse, points)
-    counts = np.bincount(inverse, minlength=len(first))[:, None]
+    n = len(first)
+    sums = np.stack([np.bincount(inverse, weights=points[:, k], minlength=n) for k in range(3)], axis=1)
+    counts = np.bincount(inverse, minlength=n)[:, None]
     return (sums / counts, *[e[first] for e in extra])
 
 
