@@ -16,8 +16,9 @@ the points in the zarr and whose networks get DP3's encoder (:mod:`radp_core.enc
 encoder. Its runs go to ``runs/metaworld-pc`` and ``docs/data/metaworld_pc`` unless ``--runs`` / ``--data-out`` say
 otherwise.
 
-Everything already on disk is skipped (demonstrations, finished trainings, evaluated runs), so the script can be
-rerun until the table is complete.
+Everything already on disk is skipped (demonstrations, finished trainings, evaluated snapshots: each run keeps
+``evals.json`` as they finish, and evaluated runs), so the script can be stopped and rerun until the table is
+complete.
 
 Usage::
 
@@ -127,22 +128,32 @@ def run_one(name: str, method: str, a: argparse.Namespace, mix: float = DEFAULT_
               "--steps", str(a.steps), "--batch-size", str(a.batch_size), "--snapshot-every", str(every),
               "--threads", str(a.threads), "--seed", str(seed),
               *(["--mix-ratio", str(mix)] if method == "radp" else []), *resume)
-    t0 = time.perf_counter()
     seeds = list(range(10_000, 10_000 + a.episodes))
     evals = []
     snaps = sorted((run / "snapshots").iterdir())
+    # each snapshot's evaluation is kept in the run as it finishes, so a stopped run goes on from the next one
+    cache_path = run / "evals.json"
+    cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
+    eval_seconds = 0.0
     for snap in snaps[-a.eval_last:] if a.eval_last else snaps:
-        policy = Policy.from_pretrained(snap)
-        s = summarize(run_episodes("radp-unguided" if method == "radp" else "dp", policy, seeds, "none",
-                                   run=RunConfig(batch=min(a.episodes, 50), reference=False, arm_check=False),
-                                   task=task_id(name, a)))
-        evals.append({"step": int(snap.name.split("_")[1]), "success": s["success"], "ci95": s["success_ci95"]})
-        print(f"[eval] {name} {method} {snap.name}: {s['success']:.2f}", flush=True)
+        key = f"{snap.name}:{a.episodes}"
+        if key not in cache:
+            ts = time.perf_counter()
+            policy = Policy.from_pretrained(snap)
+            s = summarize(run_episodes("radp-unguided" if method == "radp" else "dp", policy, seeds, "none",
+                                       run=RunConfig(batch=min(a.episodes, 50), reference=False, arm_check=False),
+                                       task=task_id(name, a)))
+            cache[key] = {"step": int(snap.name.split("_")[1]), "success": s["success"], "ci95": s["success_ci95"],
+                          "seconds": round(time.perf_counter() - ts, 1)}
+            cache_path.write_text(json.dumps(cache, indent=1) + "\n")
+        evals.append({k: cache[key][k] for k in ("step", "success", "ci95")})
+        eval_seconds += cache[key].get("seconds", 0.0)
+        print(f"[eval] {name} {method} {snap.name}: {evals[-1]['success']:.2f}", flush=True)
     top5 = sorted((e["success"] for e in evals), reverse=True)[:5]
     res = {"task": name, "method": method, "mix_ratio": mix if method == "radp" else None, "train_seed": seed,
            "demos": a.demos, "steps": a.steps, "batch_size": a.batch_size,
            "episodes": a.episodes, "evals": evals, "top5_mean": float(np.mean(top5)), "final": evals[-1]["success"],
-           "train_seconds": round(_train_seconds(run), 1), "eval_seconds": round(time.perf_counter() - t0, 1),
+           "train_seconds": round(_train_seconds(run), 1), "eval_seconds": round(eval_seconds, 1),
            "threads": a.threads, "obs": a.obs}
     a.data_out.mkdir(parents=True, exist_ok=True)
     out_json.write_text(json.dumps(res, indent=1) + "\n")
