@@ -10,7 +10,8 @@ from radp_bench.task import get_task, task_names
 
 
 def test_all_fifty_tasks_are_registered_with_their_layout():
-    names = [t for t in task_names() if t.startswith("mw-") and not t.startswith("mw-pc-")]
+    names = [t for t in task_names() if t.startswith("mw-") and not t.startswith("mw-pc-")
+             and t != "mw-pick-place-obstacles"]
     assert len(names) == 50 and "mw-button-press-v3" in names
     env = gym.make("radp/MetaWorld-v0", task_name="drawer-open-v3").unwrapped
     obs, _ = env.reset(seed=3)

@@ -1,9 +1,11 @@
 """Gymnasium environments and their tasks. Importing this package registers ``radp/ReachObstacle-v0`` (task
 ``reach-v3``), ``radp/FrankaReach-v0`` (task ``franka-reach``) and ``radp/MetaWorld-v0`` (tasks ``mw-<name>``,
-every MetaWorld v3 task)."""
+every MetaWorld v3 task; ``mw-pc-<name>`` with point clouds) and the grasp-and-lift task
+``mw-pick-place-obstacles``."""
 
 from radp_bench.envs.franka_reach import FrankaReachEnv, FrankaReachTask
 from radp_bench.envs.metaworld_tasks import MetaWorldEnv, MetaWorldTask, metaworld_task_names
+from radp_bench.envs.pick_obstacles import PickObstacleEnv, PickObstaclesTask
 from radp_bench.envs.reach_obstacle import (
     MAX_EPISODE_STEPS,
     OBSTACLE_KINDS,
@@ -17,5 +19,6 @@ FRANKA_ENV_ID = "radp/FrankaReach-v0"
 METAWORLD_ENV_ID = "radp/MetaWorld-v0"  # registered by ``import radp_bench`` (radp_bench.ENVIRONMENTS)
 
 __all__ = ["ENV_ID", "FRANKA_ENV_ID", "METAWORLD_ENV_ID", "FrankaReachEnv", "FrankaReachTask", "MAX_EPISODE_STEPS",
-           "MetaWorldEnv", "MetaWorldTask", "OBSTACLE_KINDS", "ObstacleState", "ReachObstacleEnv", "ReachTask",
+           "MetaWorldEnv", "MetaWorldTask", "OBSTACLE_KINDS",
+           "PickObstacleEnv", "PickObstaclesTask", "ObstacleState", "ReachObstacleEnv", "ReachTask",
            "metaworld_task_names"]

@@ -1,0 +1,293 @@
+"""The paper's grasp-and-lift among unseen obstacles (Section IV-C, issue #30), on MetaWorld's ``pick-place-v3``.
+
+The robot grasps the puck and carries it to the goal in the air, as MetaWorld's pick-place task (and its
+scripted expert) does; a policy is trained on obstacle-free demonstrations (``--task mw-pick-place-v3``, the same
+observation and action). Here 1-3 obstacles of mixed shapes (sphere, box, capsule, cylinder) stand between the
+lifted puck and the goal, as MuJoCo bodies (:mod:`radp_bench.envs.obstacle_bodies`: cameras see them; they do not
+collide physically, and every contact is counted exactly):
+
+- **observation** (39,) and **action** (4,): MetaWorld's, unchanged (the obstacles are not observed);
+- **obstacle kinds**, the paper's C1-C4: ``"static"``; ``"moving"`` (each crosses the carrying path at 0.1-0.25
+  m/s, timed to pass the crossing point when the expert's puck would); ``"appear"`` (static, put in the way at a
+  step drawn between a third of the way and 5 steps before the expert's puck would get there); ``"vanish"``
+  (static, there from the start and taken away in the same window: the direct way opens again); ``"mixed"`` (one
+  of the four per episode); ``"none"``;
+- **placement**: on the expert's own carrying path (its obstacle-free rollout of the seed, from the lift to the
+  goal, at 30-70 % of its length), up to 2 cm off it, at least 6 cm (surface) from the goal and from the puck's
+  start, above the table; sizes 2.5-4.5 cm (sphere radius, box half-size, capsule and cylinder radius with a
+  3-6 cm half-length);
+- **contact** (``info["collision"]``): MuJoCo's exact distance (``mj_geomDistance``) between every obstacle and
+  the puck or the gripper (hand, fingers, pads); the rest of the arm through :meth:`arm_clearance` (the rollout's
+  whole-arm check). ``info["clearance"]``: metres from the puck and the gripper to the nearest obstacle;
+- **success**: MetaWorld's (the puck within 7 cm of the goal); strict success adds no contact at all.
+
+Seeding: the scene of a seed is the same in every instance (the obstacles from their own stream, ``[seed, salt]``).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from radp_bench.envs.metaworld_tasks import MAX_EPISODE_STEPS, MetaWorldTask
+from radp_bench.envs.mujoco_shapes import _subtree
+from radp_bench.envs.obstacle_bodies import KINDS, ObstacleBodies, with_obstacle_slots
+from radp_bench.task import SphereScene, register_task
+from radp_guide.collision import Clearance
+
+__all__ = ["PickObstacleEnv", "PickObstaclesTask", "PICK_KINDS", "SLOTS"]
+
+#: obstacle kinds (the paper's C1-C4, and one of them per episode)
+PICK_KINDS = ("none", "static", "moving", "appear", "vanish", "mixed")
+#: slots per shape kind in the model
+SLOTS = 3
+_SALT = 0x9C4  # the obstacles' random stream
+_GRIPPER = "hand"  # the gripper: this body's subtree (hand, claws, pads), counted with the puck
+_NEAR = 0.2  # m: mj_geomDistance's search range (a clearance beyond it reads as this)
+
+
+def _pick_class():
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+    return with_obstacle_slots(ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE["pick-place-v3-goal-observable"],
+                               {k: SLOTS for k in KINDS})
+
+
+_CLS = None
+
+
+class PickObstacleEnv(gym.Env):
+    """MetaWorld pick-place with unseen obstacles (module docstring).
+
+    Args:
+        obstacle: one of :data:`PICK_KINDS`; terminate_on_success: end at the first success step;
+        max_episode_steps: truncation (<= 500).
+    """
+
+    metadata = {"render_modes": []}
+    arm_info = True
+
+    def __init__(self, obstacle: str = "static", terminate_on_success: bool = True,
+                 max_episode_steps: int = MAX_EPISODE_STEPS):
+        global _CLS
+        if obstacle not in PICK_KINDS:
+            raise ValueError(f"obstacle must be one of {PICK_KINDS}, got {obstacle!r}")
+        if not (isinstance(max_episode_steps, int) and 1 <= max_episode_steps <= MAX_EPISODE_STEPS):
+            raise ValueError(f"max_episode_steps must be an int in [1, {MAX_EPISODE_STEPS}], got {max_episode_steps!r}")
+        if _CLS is None:
+            _CLS = _pick_class()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self._mw = _CLS(seed=0)
+            self._shadow = _CLS(seed=0)  # the expert's obstacle-free rollout of each seed, for the placement
+        for mw in (self._mw, self._shadow):
+            mw._freeze_rand_vec = False
+            mw.seeded_rand_vec = True
+        self.kind, self.terminate_on_success, self.max_episode_steps = obstacle, bool(terminate_on_success), \
+            max_episode_steps
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (39,), dtype=np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
+        self.dt = float(self._mw.dt)
+        self.obstacle_bodies = ObstacleBodies(self._mw.model, self._mw.data)
+        m = self._mw.model
+        gripper = np.zeros(m.nbody, dtype=bool)
+        gripper[_subtree(m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, _GRIPPER))] = True
+        robot = np.zeros(m.nbody, dtype=bool)
+        robot[_subtree(m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "right_l0"))] = True
+        puck = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "objGeom")
+        body = m.geom_bodyid
+        self._near_geoms = np.array([g for g in range(m.ngeom) if gripper[body[g]] or g == puck])
+        self._arm_geoms = np.array([g for g in range(m.ngeom) if robot[body[g]] and not gripper[body[g]]])
+        self._obstacles: list[dict] = []
+        self._steps, self._done, self._next_seed = 0, True, 0
+        self._fromto = np.zeros(6)
+        from metaworld.policies import SawyerPickPlaceV3Policy
+
+        self._expert = SawyerPickPlaceV3Policy()
+
+    @property
+    def mujoco_env(self):
+        """The wrapped MetaWorld environment (its ``model`` and ``data``)."""
+        return self._mw
+
+    @property
+    def max_speed(self) -> float:
+        return float(self._mw.action_scale) / self.dt
+
+    # ------------------------------------------------------------------ the scene
+    def _expert_path(self, seed: int) -> np.ndarray:
+        """The expert's obstacle-free puck positions (T, 3) m for ``seed`` (the shadow environment)."""
+        sh = self._shadow
+        sh.seed(seed)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            obs, _ = sh.reset()
+            path = []
+            for _ in range(MAX_EPISODE_STEPS):
+                a = np.clip(self._expert.get_action(obs), -1.0, 1.0)
+                obs, _, _, _, info = sh.step(a.astype(np.float32))
+                path.append(obs[4:7].copy())
+                if info["success"]:
+                    break
+        return np.array(path)
+
+    def _draw(self, seed: int) -> list[dict]:
+        kind = self.kind
+        if kind == "none":
+            return []
+        rng = np.random.default_rng([seed, _SALT])
+        if kind == "mixed":
+            kind = ("static", "moving", "appear", "vanish")[int(rng.integers(4))]
+        path = self._expert_path(seed)
+        start, goal = self._mw.obj_init_pos.copy(), self._mw._target_pos.copy()
+        lifted = np.flatnonzero(path[:, 2] > start[2] + 0.05)
+        carry = path[lifted[0]:] if len(lifted) else path
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(carry, axis=0), axis=1))])
+        out = []
+        for _ in range(int(rng.integers(1, 4))):
+            for _try in range(50):
+                shape = list(KINDS)[int(rng.integers(4))]
+                s = rng.uniform(0.025, 0.045)
+                size = {"sphere": [s], "box": rng.uniform(0.025, 0.045, 3), "capsule": [s, rng.uniform(0.03, 0.06)],
+                        "cylinder": [s, rng.uniform(0.03, 0.06)]}[shape]
+                reach = _bounding_radius(shape, np.asarray(size, float))
+                i = int(np.searchsorted(arc, rng.uniform(0.3, 0.7) * arc[-1]))
+                i = min(i, len(carry) - 1)
+                center = carry[i] + rng.uniform(-0.02, 0.02, 3)
+                ok = (np.linalg.norm(center - goal) - reach > 0.06 and np.linalg.norm(center - start) - reach > 0.06
+                      and center[2] - reach > 0.0 and all(np.linalg.norm(center - o["center"]) > 0.08 for o in out))
+                if ok:
+                    break
+            else:
+                continue
+            angle = rng.uniform(0, np.pi)
+            quat = np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])  # about z
+            ob = {"shape": shape, "center": center, "size": np.asarray(size, float), "quat": quat,
+                  "velocity": np.zeros(3), "start": 0, "stop": math.inf}
+            t_cross = (lifted[0] if len(lifted) else 0) + i  # steps until the expert's puck passes there
+            if kind == "moving":
+                direction = carry[min(i + 1, len(carry) - 1)] - carry[max(i - 1, 0)]
+                side = np.cross(direction, [0.0, 0.0, 1.0])
+                side /= max(np.linalg.norm(side), 1e-9)
+                speed = rng.uniform(0.1, 0.25)
+                ob["velocity"] = side * speed * rng.choice([-1.0, 1.0])
+                ob["center"] = center - ob["velocity"] * t_cross * self.dt
+            elif kind == "appear":  # put in the way while the puck is on its way there
+                ob["start"] = int(rng.integers(max(1, t_cross // 3), max(2, t_cross - 5)))
+            elif kind == "vanish":  # taken away before the puck gets there: the direct way opens again
+                ob["stop"] = int(rng.integers(max(1, t_cross // 3), max(2, t_cross - 5)))
+            out.append(ob)
+        return out
+
+    def _present(self) -> list[dict]:
+        return [o for o in self._obstacles if o["start"] <= self._steps < o["stop"]]
+
+    def _place(self) -> None:
+        by_kind = {k: [] for k in KINDS}
+        for o in self._present():
+            by_kind[o["shape"]].append(o)
+        for k, obs in by_kind.items():
+            self.obstacle_bodies.place(k, [o["center"] for o in obs], [o["size"] for o in obs],
+                                       [o["quat"] for o in obs] if obs else None)
+
+    def scene(self) -> SphereScene:
+        """The obstacles present now as their bounding spheres (for the rollout's bookkeeping; contact is exact)."""
+        obs = self._present()
+        if not obs:
+            return SphereScene.empty()
+        r = [_bounding_radius(o["shape"], o["size"]) for o in obs]
+        return SphereScene(np.array([o["center"] for o in obs]), np.array(r), np.array([o["velocity"] for o in obs]))
+
+    def arm(self):
+        return None
+
+    # ------------------------------------------------------------------ contact
+    def _distance(self, geoms: np.ndarray) -> float:
+        """Metres between ``geoms`` and the obstacles present (negative: penetration; _NEAR when farther)."""
+        m, d = self._mw.model, self._mw.data
+        best = _NEAR
+        present = self._present()
+        if not present:
+            return math.inf
+        slots = {k: 0 for k in KINDS}
+        obstacle_geoms = []
+        for o in present:  # the order place() fills the slots in
+            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"obstacle_{o['shape']}_{slots[o['shape']]}")
+            obstacle_geoms.append(int(m.body_geomadr[b]))
+            slots[o["shape"]] += 1
+        for g in geoms:
+            for og in obstacle_geoms:
+                best = min(best, mujoco.mj_geomDistance(m, d, int(g), og, _NEAR, self._fromto))
+        return float(best)
+
+    def arm_clearance(self) -> Clearance:
+        """Exact clearance of the arm's other links (not the gripper, counted in ``info``) from the obstacles."""
+        dist = self._distance(self._arm_geoms)
+        return Clearance(max(dist, 0.0), dist < 0.0)
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        s = self._next_seed if seed is None else int(seed)
+        self._next_seed = s + 1
+        self._mw.seed(s)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            obs, _ = self._mw.reset()
+        self._steps, self._done = 0, False
+        self._obstacles = self._draw(s)  # from the shadow environment's rollout: this one is untouched
+        self._place()
+        return np.asarray(obs, dtype=np.float64), {"success": False, **self._contact()}
+
+    def _contact(self) -> dict:
+        dist = self._distance(self._near_geoms)
+        return {"collision": bool(dist < 0.0), "clearance": float(dist)}
+
+    def step(self, action):
+        if self._done:
+            raise gym.error.ResetNeeded("call reset() before step() (and after an episode ends)")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (4,) or not np.isfinite(a).all():
+            raise ValueError(f"action must be MetaWorld's finite (4,) [hand xyz delta, gripper] in [-1, 1], got "
+                             f"{np.asarray(action).tolist()}")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            obs, reward, _, _, info = self._mw.step(np.clip(a, -1.0, 1.0).astype(np.float32))
+        self._steps += 1
+        for o in self._obstacles:
+            o["center"] = o["center"] + o["velocity"] * self.dt
+        self._place()
+        out = {"success": bool(info.get("success", 0.0) > 0), **self._contact(), "mw_reward": float(reward)}
+        if self.arm_info:
+            c = self.arm_clearance()
+            out.update(arm_clearance=c.distance, arm_collision=c.collision)
+            self.last_arm_clearance = c
+        terminated = out["success"] and self.terminate_on_success
+        truncated = self._steps >= self.max_episode_steps and not terminated
+        self._done = terminated or truncated
+        return np.asarray(obs, dtype=np.float64), float(reward), terminated, truncated, out
+
+
+def _bounding_radius(shape: str, size: np.ndarray) -> float:
+    if shape == "sphere":
+        return float(size[0])
+    if shape == "box":
+        return float(np.linalg.norm(size[:3]))
+    return float(size[0] + size[1]) if shape == "capsule" else float(np.hypot(size[0], size[1]))
+
+
+@register_task
+class PickObstaclesTask(MetaWorldTask):
+    """Grasp-and-lift among unseen obstacles: :class:`PickObstacleEnv` and MetaWorld's pick-place expert (which does
+    not see them). Train on ``mw-pick-place-v3``'s demonstrations (the same observation and action)."""
+
+    name = "mw-pick-place-obstacles"
+    mw_name = "pick-place-v3"
+    obstacle_kinds = PICK_KINDS
+
+    def make_env(self, obstacle: str = "static", obstacle_speed: float = 0.0, **kwargs) -> PickObstacleEnv:
+        return PickObstacleEnv(self.check_obstacle(obstacle), **kwargs)
