@@ -26,7 +26,7 @@ from radp_guide.scene import sphere_slots
 if TYPE_CHECKING:
     from radp_bench.task import Task
 
-__all__ = ["LevelWeight", "GuideSpec", "SceneGuide", "JointSceneGuide", "ShieldGuard"]
+__all__ = ["LevelWeight", "GuideSpec", "SceneGuide", "JointSceneGuide", "ShieldGuard", "DeltaPointGuide", "Offset"]
 
 
 class LevelWeight(StrEnum):
@@ -244,3 +244,76 @@ class JointSceneGuide:
         self.term.update(**sphere_slots(scenes, self.M, self.lead),
                          current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32),
                          **({"measured": q} if self.swept else {}))
+
+
+class Offset:
+    """A map for :class:`~radp_guide.algebra.Through`: positions (B, H, 3) m -> the same moved by ``offset`` (3,) m
+    (a point fixed below the hand while its orientation is fixed, e.g. the fingertips or a grasped object)."""
+
+    in_dim = 3
+
+    def __init__(self, offset):
+        self.offset = torch.as_tensor(np.asarray(offset, dtype=np.float64).reshape(3), dtype=torch.float32)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.offset.to(x)
+
+
+class DeltaPointGuide:
+    """The guide of a task whose actions are position deltas (MetaWorld: ``a[:3]`` moves the hand by
+    ``action_scale * a[:3]``, ``a[3]`` the gripper), fed from depth (``spec.perception`` is required): every tick
+    the B environments' clouds (:class:`~radp_bench.perception.PerceivedScenes`) go into one
+    :class:`~radp_guide.shapes.RepelPoints` (each point a sphere of ``perception.point_radius``, moving at its
+    segment's estimated velocity), which charges the positions a plan reaches from the measured hand
+    (:class:`~radp_guide.motion.IntegrateDeltas`), moved by each of ``offsets`` (the hand, the fingertips, a held
+    object), with ``spec.avoid.repel.margin``. One line of the DSL::
+
+        sum(RepelPoints(cloud).through(Offset(o)).through(IntegrateDeltas(scale)) for o in offsets) * level_weight
+
+    Args:
+        spec: :class:`GuideSpec` with ``perception``; task: its observation part ``"ee"`` (the hand, metres);
+        envs: the B environments (``mujoco_env``, ``dt``, ``obstacle_bodies``); scale: metres per unit action per
+        step; offsets: (K, 3) metres below/around the hand to charge; level_weight: as for :class:`SceneGuide`.
+
+    Attributes:
+        term: the DSL expression on (B, H, 4) actions; shield: None (no command filter for delta actions yet).
+    """
+
+    def __init__(self, spec: GuideSpec, task: Task, envs, scale: float, offsets=((0.0, 0.0, 0.0),),
+                 level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None):
+        from radp_guide import IntegrateDeltas
+        from radp_guide.shapes import RepelPoints
+
+        if spec.perception is None or spec.avoid is None:
+            raise ValueError("DeltaPointGuide needs GuideSpec.perception (the obstacles from depth) and "
+                             "GuideSpec.avoid (its repulsion margin)")
+        self.spec, self.task, self.B = spec, task, len(envs)
+        self.perceive = PerceivedScenes(spec.perception, envs)
+        P, dt = self.perceive.M, envs[0].dt
+        self.delta = IntegrateDeltas(scale, in_dim=4, current=torch.zeros(self.B, 3))
+        self.repel = RepelPoints(torch.zeros(self.B, P, 3), torch.zeros(self.B, P, dtype=torch.bool),
+                                 radius=spec.perception.point_radius, margin=spec.avoid.repel.margin,
+                                 velocities=torch.zeros(self.B, P, 3), dt=dt)
+        term: Term | None = None
+        for o in offsets:
+            t = self.repel.through(Offset(o)) if any(o) else self.repel
+            term = t if term is None else term + t
+        term = term.through(self.delta)
+        weights = spec.level_weights(level_weight)
+        self.term = term if weights is None else term * weights
+        self.shield = None
+        self.lead = 0.0
+
+    def update(self, scenes, obs: np.ndarray) -> None:
+        """Read the cameras (``scenes``, the environments' own, is not used; may be None) and the hand of obs
+        (B, Do) into the slots."""
+        from radp_bench.perception import padded
+
+        perceived = self.perceive()
+        P = self.perceive.M
+        pts, valid = padded([s.centers for s in perceived], P)
+        vel, _ = padded([s.velocities for s in perceived], P)
+        f32 = torch.float32
+        self.repel.update(obstacle_points=torch.as_tensor(pts, dtype=f32), obstacle_valid=torch.as_tensor(valid),
+                          obstacle_velocities=torch.as_tensor(vel, dtype=f32))
+        self.delta.set_state(torch.as_tensor(self.task.part(obs, "ee"), dtype=f32))

@@ -88,3 +88,31 @@ def test_bad_input():
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"\(4,\)"):
         env.step(np.zeros(3))
+
+
+def test_the_guide_charges_planned_deltas_that_carry_the_hand_into_a_perceived_obstacle():
+    import torch
+
+    from radp_bench.guides import GuideSpec
+
+    task = get_task("mw-pick-place-obstacles")
+    envs = [task.make_env("static"), task.make_env("static")]
+    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, (0, 2), strict=True)])
+    for env in envs:  # an obstacle 8 cm straight ahead (+y) of the hand, where the cameras see it
+        o = env._obstacles[0]
+        o["center"] = env.mujoco_env.data.body("hand").xpos + np.array([0.0, 0.08, 0.0])
+        env._place()
+    guide = task.guide(GuideSpec(level_weight="none"), envs, None)
+    guide.update(None, obs)
+    assert int(guide.repel.obstacle_valid.sum(1).min()) > 5  # both clouds seen
+    H = 16
+    toward = torch.zeros(2, H, 4)
+    toward[..., 1] = 0.9  # +y at nearly full speed: 14 cm in 16 steps, through the obstacle
+    away = -toward
+    c_toward, c_away = guide.term(toward), guide.term(away)
+    assert (c_toward > 10 * c_away.clamp_min(1e-9)).all()  # away starts near it, then leaves the margin
+    x = (0.4 * toward).requires_grad_(True)  # 6 cm on: up to the seen surface, not through it
+    (g,) = torch.autograd.grad(guide.term(x).sum(), x)
+    # descending the cost pulls the plan back in -y: its first actions, and the plan as a whole
+    assert torch.isfinite(g).all() and (g[:, :4, 1] > 0).all() and (g[..., 1].sum(1) > 0).all()
+    assert g[..., 3].abs().max() == 0  # the gripper command is not charged

@@ -36,10 +36,11 @@ import numpy as np
 from radp_bench.envs.metaworld_tasks import MAX_EPISODE_STEPS, MetaWorldTask
 from radp_bench.envs.mujoco_shapes import _subtree
 from radp_bench.envs.obstacle_bodies import KINDS, ObstacleBodies, with_obstacle_slots
+from radp_bench.perception import DepthConfig, PerceptionConfig
 from radp_bench.task import SphereScene, register_task
 from radp_guide.collision import Clearance
 
-__all__ = ["PickObstacleEnv", "PickObstaclesTask", "PICK_KINDS", "SLOTS"]
+__all__ = ["PickObstacleEnv", "PickObstaclesTask", "PICK_KINDS", "PICK_PERCEPTION", "SLOTS"]
 
 #: obstacle kinds (the paper's C1-C4, and one of them per episode)
 PICK_KINDS = ("none", "static", "moving", "appear", "vanish", "mixed")
@@ -48,6 +49,10 @@ SLOTS = 3
 _SALT = 0x9C4  # the obstacles' random stream
 _GRIPPER = "hand"  # the gripper: this body's subtree (hand, claws, pads), counted with the puck
 _NEAR = 0.2  # m: mj_geomDistance's search range (a clearance beyond it reads as this)
+#: the guide's cameras: MetaWorld's close corner4 view and the corner view, 96 x 72 rays each, robot and table
+#: see-through, 1.5 cm voxels, at most 64 points (the obstacles are 2.5-4.5 cm: 10-40 points each tick)
+PICK_PERCEPTION = PerceptionConfig(depth=DepthConfig(cameras=("corner4", "corner"), width=96, height=72,
+                                                     voxel=0.015, budget=64, skip_groups=(1,)))
 
 
 def _pick_class():
@@ -289,5 +294,22 @@ class PickObstaclesTask(MetaWorldTask):
     mw_name = "pick-place-v3"
     obstacle_kinds = PICK_KINDS
 
+    #: metres from the hand (``obs[0:3]``) to the points the guide keeps clear: the hand, the fingertips (the tcp,
+    #: 4.5 cm below) and the bottom of a held puck (4 cm tall, below the tcp)
+    GUIDED_OFFSETS = ((0.0, 0.0, 0.0), (0.0, 0.0, -0.045), (0.0, 0.0, -0.085))
+
     def make_env(self, obstacle: str = "static", obstacle_speed: float = 0.0, **kwargs) -> PickObstacleEnv:
         return PickObstacleEnv(self.check_obstacle(obstacle), **kwargs)
+
+    def guide(self, spec, envs, level_weight):
+        """The obstacles from depth (``spec.perception``; :data:`PICK_PERCEPTION` when None: this task has no oracle
+        guide), charged at the hand, the fingertips and the held puck along the
+        positions the planned deltas reach (:class:`~radp_bench.guides.DeltaPointGuide`)."""
+        from dataclasses import replace
+
+        from radp_bench.guides import DeltaPointGuide
+
+        if spec.perception is None:
+            spec = replace(spec, perception=PICK_PERCEPTION)
+        return DeltaPointGuide(spec, self, envs, float(envs[0].mujoco_env.action_scale), self.GUIDED_OFFSETS,
+                               level_weight)
