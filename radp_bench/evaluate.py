@@ -115,8 +115,12 @@ class EvalConfig:
             if missing:
                 raise ValueError(f"--tune.obstacles {self.tune.obstacles}: task {self.task!r} lacks {missing}")
         for m in self.methods:
-            if m.checkpoint is not None:
-                Policy.read_config(self.checkpoint(m))  # a missing or broken checkpoint fails now, before any episode
+            # a missing or broken checkpoint fails now, before any episode; a task's shipped default that does not
+            # exist (a task without shipped checkpoints, e.g. a MetaWorld task, while --radp.checkpoint is yet to be
+            # read from the flags over this default config) fails in check(), naming the flag
+            if m.checkpoint is not None and not (self.setting(m).checkpoint is None
+                                                 and not self.checkpoint(m).exists()):
+                Policy.read_config(self.checkpoint(m))
             sampler = self.setting(m).sampler
             if m.checkpoint == "dp" and (sampler.candidates is not None or sampler.compile):
                 raise ValueError(f"--dp.sampler.candidates / --dp.sampler.compile: options of the RA-DP queue, not of "
@@ -225,6 +229,9 @@ def _load_policies(cfg: EvalConfig, task) -> dict[Method, Policy | None]:
             continue
         path = cfg.checkpoint(m)
         if path not in loaded:
+            if cfg.setting(m).checkpoint is None and not path.exists():
+                raise ValueError(f"task {cfg.task!r} has no shipped {m.checkpoint} checkpoint ({path}): give one with "
+                                 f"--{m.checkpoint}.checkpoint PATH")
             loaded[path] = Policy.from_pretrained(path)
             env = env or task.make_env(cfg.obstacles[0])
             try:
