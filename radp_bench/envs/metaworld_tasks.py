@@ -46,7 +46,7 @@ from radp_bench.perception import DepthConfig, DepthSensor, fixed_size
 from radp_bench.task import SphereScene, Task, register_task
 
 __all__ = ["MetaWorldEnv", "MetaWorldTask", "MetaWorldPointsTask", "metaworld_task_names", "MAX_EPISODE_STEPS",
-           "DP3_DEPTH", "STATE_DIM"]
+           "DP3_DEPTH", "STATE_DIM", "seeded_metaworld", "seeded_reset"]
 
 MAX_EPISODE_STEPS = 500
 #: MetaWorld's state observation: hand xyz, gripper, two objects' poses, the previous frame's, goal xyz
@@ -62,6 +62,26 @@ def metaworld_task_names() -> list[str]:
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
     return sorted(k.removesuffix("-goal-observable") for k in ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE)
+
+
+def seeded_metaworld(env_cls: type):
+    """An instance of a MetaWorld goal-observable class whose every ``seeded_reset(env, s)`` gives seed ``s``'s own
+    object and goal placement, the same in every instance (the module docstring's seeding)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = env_cls(seed=0)
+    env._freeze_rand_vec = False
+    env.seeded_rand_vec = True
+    return env
+
+
+def seeded_reset(env, seed: int) -> np.ndarray:
+    """Reset a :func:`seeded_metaworld` environment to episode ``seed``; its first observation (39,)."""
+    env.seed(int(seed))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        obs, _ = env.reset()
+    return obs
 
 
 class MetaWorldEnv(gym.Env):
@@ -85,11 +105,7 @@ class MetaWorldEnv(gym.Env):
                              f"{task_name!r}")
         if not (isinstance(max_episode_steps, int) and 1 <= max_episode_steps <= MAX_EPISODE_STEPS):
             raise ValueError(f"max_episode_steps must be an int in [1, {MAX_EPISODE_STEPS}], got {max_episode_steps!r}")
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            self._mw = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[key](seed=0)
-        self._mw._freeze_rand_vec = False
-        self._mw.seeded_rand_vec = True
+        self._mw = seeded_metaworld(ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[key])
         self.task_name = task_name
         self.terminate_on_success = bool(terminate_on_success)
         self.max_episode_steps = max_episode_steps
@@ -119,10 +135,7 @@ class MetaWorldEnv(gym.Env):
         super().reset(seed=seed)
         s = self._next_seed if seed is None else int(seed)
         self._next_seed = s + 1
-        self._mw.seed(s)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            obs, info = self._mw.reset()
+        obs = seeded_reset(self._mw, s)
         self._steps = 0
         return self._observe(obs), {"success": False, "collision": False, "clearance": math.inf}
 

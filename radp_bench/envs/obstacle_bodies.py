@@ -94,6 +94,10 @@ class ObstacleBodies:
         if not self.body_names:
             raise ValueError("the model has no obstacle slots: build its environment with with_obstacle_slots")
 
+    def geom(self, kind: str, i: int) -> int:
+        """The geom id of slot ``i`` of ``kind`` (the i-th obstacle of that kind :meth:`place` was given)."""
+        return self._ids[kind][i][1]
+
     def place(self, kind: str, centers, sizes, quats=None) -> None:
         """Put the ``kind`` obstacles at ``centers`` (M, 3) m with ``sizes`` (M, 3) m (MuJoCo's geom size: a
         sphere's radius first; a box's half-sizes; a capsule's or cylinder's radius and half-length) and

@@ -33,7 +33,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from radp_bench.envs.metaworld_tasks import MAX_EPISODE_STEPS, MetaWorldTask
+from radp_bench.envs.metaworld_tasks import MAX_EPISODE_STEPS, MetaWorldTask, seeded_metaworld, seeded_reset
 from radp_bench.envs.mujoco_shapes import _subtree
 from radp_bench.envs.obstacle_bodies import KINDS, ObstacleBodies, with_obstacle_slots
 from radp_bench.perception import DepthConfig, PerceptionConfig
@@ -85,13 +85,8 @@ class PickObstacleEnv(gym.Env):
             raise ValueError(f"max_episode_steps must be an int in [1, {MAX_EPISODE_STEPS}], got {max_episode_steps!r}")
         if _CLS is None:
             _CLS = _pick_class()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            self._mw = _CLS(seed=0)
-            self._shadow = _CLS(seed=0)  # the expert's obstacle-free rollout of each seed, for the placement
-        for mw in (self._mw, self._shadow):
-            mw._freeze_rand_vec = False
-            mw.seeded_rand_vec = True
+        self._mw = seeded_metaworld(_CLS)
+        self._shadow = seeded_metaworld(_CLS)  # the expert's obstacle-free rollout of each seed, for the placement
         self.kind, self.terminate_on_success, self.max_episode_steps = obstacle, bool(terminate_on_success), \
             max_episode_steps
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (39,), dtype=np.float64)
@@ -127,10 +122,9 @@ class PickObstacleEnv(gym.Env):
     def _expert_path(self, seed: int) -> np.ndarray:
         """The expert's obstacle-free puck positions (T, 3) m for ``seed`` (the shadow environment)."""
         sh = self._shadow
-        sh.seed(seed)
+        obs = seeded_reset(sh, seed)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            obs, _ = sh.reset()
             path = []
             for _ in range(MAX_EPISODE_STEPS):
                 a = np.clip(self._expert.get_action(obs), -1.0, 1.0)
@@ -221,8 +215,7 @@ class PickObstacleEnv(gym.Env):
         slots = {k: 0 for k in KINDS}
         obstacle_geoms = []
         for o in present:  # the order place() fills the slots in
-            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"obstacle_{o['shape']}_{slots[o['shape']]}")
-            obstacle_geoms.append(int(m.body_geomadr[b]))
+            obstacle_geoms.append(self.obstacle_bodies.geom(o["shape"], slots[o["shape"]]))
             slots[o["shape"]] += 1
         for g in geoms:
             for og in obstacle_geoms:
@@ -239,10 +232,7 @@ class PickObstacleEnv(gym.Env):
         super().reset(seed=seed)
         s = self._next_seed if seed is None else int(seed)
         self._next_seed = s + 1
-        self._mw.seed(s)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            obs, _ = self._mw.reset()
+        obs = seeded_reset(self._mw, s)
         self._steps, self._done = 0, False
         self._obstacles = self._draw(s)  # from the shadow environment's rollout: this one is untouched
         self._place()
