@@ -147,16 +147,23 @@ class ShieldGuard:
         task: gives the observation part ``"ee"``.
         refresh: optional ``refresh(obs (B, Do))`` called first at every tick (a deployment loop refreshing the
             filter's own spheres and arm map from the latest measurement).
+
+    With ``momentum`` > 0 and a filter made with ``settle=True``, the guard also places the filter's barriers ahead
+    of the measured end-effector: at ``ee + momentum * (ee - ee one tick ago)`` (m; the filter's ``settle`` slot),
+    since an arm behind an integrating actuator (MetaWorld's mocap) keeps moving after its command changes: it
+    trails its target by up to ~3 cm at 1 cm per step and overshoots a stop by about that much.
     """
 
     def __init__(self, shield, task: Task, refresh: Callable[[np.ndarray], None] | None = None,
-                 max_change: float | None = None):
+                 max_change: float | None = None, momentum: float = 0.0):
         self.shield, self.task, self.refresh, self.max_change = shield, task, refresh, max_change
+        self.momentum = float(momentum)
         self._last: np.ndarray | None = None
+        self._prev_ee: np.ndarray | None = None  # (B, 3) m, the end-effector one tick ago
 
     def reset(self) -> None:
         self.shield.reset()
-        self._last = None
+        self._last = self._prev_ee = None
 
     def __call__(self, action: np.ndarray, obs: np.ndarray) -> np.ndarray:
         """action (B, 3) m, obs (B, Do) of this tick -> the filtered action (B, 3) m (with ``max_change``: first
@@ -169,7 +176,13 @@ class ShieldGuard:
             norm = np.linalg.norm(step, axis=-1, keepdims=True)
             a = np.where(norm > self.max_change, self._last + step * (self.max_change / np.maximum(norm, 1e-12)), a)
         f32 = torch.float32
-        self.shield.set(current=torch.as_tensor(self.task.part(obs, "ee"), dtype=f32))
+        ee = np.asarray(self.task.part(obs, "ee"), dtype=np.float64)
+        ahead = {}
+        if getattr(self.shield, "settles", False):
+            prev = ee if self._prev_ee is None or self._prev_ee.shape != ee.shape else self._prev_ee
+            ahead = {"settle": torch.as_tensor(ee + self.momentum * (ee - prev), dtype=f32)}
+            self._prev_ee = ee.copy()
+        self.shield.set(current=torch.as_tensor(ee, dtype=f32), **ahead)
         out = self.shield(torch.as_tensor(a, dtype=f32)).to(torch.float64).numpy()
         self._last = out.copy()
         return out

@@ -380,8 +380,9 @@ def _build(task: Task, method: Method, policy: Policy, envs: list[TaskEnv], sett
     sampler = make_sampler(method.sampler(guided or rtc), policy, guide=term, config=config,
                            action_filter=None if in_loop else filt)
     rt = setting.realtime
-    guard = ShieldGuard(filt, task, max_change=config.max_action_change if rt.loop_slew else None) if in_loop \
-        else None
+    shield_cfg = getattr(getattr(setting.guide, "avoid", None), "shield", None)
+    guard = ShieldGuard(filt, task, max_change=config.max_action_change if rt.loop_slew else None,
+                        momentum=getattr(shield_cfg, "momentum", 0.0)) if in_loop else None
     if guide is not None and rt.scene_lead and isinstance(run.latency, int) and hasattr(guide, "lead"):
         guide.lead = run.latency * envs[0].dt
     predict = task.predict_obs if rt.predict_state and run.latency is not None and method.checkpoint == "radp" \

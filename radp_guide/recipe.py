@@ -177,12 +177,16 @@ class ShieldConfig:
         gamma: the barrier's decay rate per step, in (0, 1] (smaller: a slower approach).
         smoothing: in [0, 1), the previous executed displacement's weight in a low-pass before the barriers (0: off).
         min_gain: in [0, 1), barriers of pairs the end-effector moves apart by less than this gain are dropped.
+        momentum: control steps (>= 0; 0: off) of the measured end-effector velocity the barriers are placed
+            ahead of it, for an arm that keeps moving after its command changes (MetaWorld's mocap); the control
+            loop's guard (:class:`radp_bench.guides.ShieldGuard`) fills the filter's ``settle`` slot with it.
     """
 
     margin: float = 0.01
     gamma: float = 0.3
     smoothing: float = 0.0
     min_gain: float = 0.0
+    momentum: float = 0.0
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -192,6 +196,7 @@ class ShieldConfig:
             raise ValueError(f"ShieldConfig.gamma must be in (0, 1] (dimensionless CBF rate), got {self.gamma}")
         _unit_interval(self.smoothing, "ShieldConfig.smoothing", "the previous displacement's weight")
         _unit_interval(self.min_gain, "ShieldConfig.min_gain", "dimensionless gain; 0: off")
+        nonnegative(self.momentum, "ShieldConfig.momentum", "control steps")
 
 
 @dataclass(frozen=True)
@@ -328,7 +333,7 @@ class SceneAvoidance:
             own = Spheres(*sphere_slots(scenes, self.M).values(), dt=dt)
             self.shield = SafetyFilter(own, bodies=() if arm_map is None else (arm_map,), margin=f.margin,
                                        gamma=f.gamma, max_step=max_speed * dt, smoothing=f.smoothing,
-                                       min_gain=f.min_gain, current=torch.zeros(self.B, 3))
+                                       min_gain=f.min_gain, current=torch.zeros(self.B, 3), settle=f.momentum > 0)
         self._last_ee: torch.Tensor | None = None
         if config.smooth is not None:
             sm = config.smooth

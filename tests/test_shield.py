@@ -370,3 +370,51 @@ def test_the_projection_is_the_minimiser_of_its_penalty(seed, rows, step):
     value, grad, viol, over = f._penalty(A, b, dc, d)
     scale = 1 + f.rho * (np.abs(viol).max() + np.abs(over).max())
     assert np.abs(grad).max() < 1e-6 * scale
+
+
+def _lagging_run(momentum: float, steps: int = 60):
+    """A point behind an integrating actuator (MetaWorld's mocap, in one dimension of three): each command moves
+    the target by its displacement (clipped to 1 cm per axis), and the point closes 30 % of its lag to the target
+    per step, so it keeps moving after a command stops. Driven at a static sphere through ShieldGuard with
+    ``momentum``: the smallest gap (m) to the margin along the way, the last one, and the guard."""
+    from radp_bench.guides import ShieldGuard
+    from radp_bench.task import get_task
+
+    sph = Spheres(torch.tensor([[0.0, 0.2, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64), dt=DT)
+    f = SafetyFilter(sph, margin=0.01, gamma=0.3, max_step=0.01, current=torch.zeros(1, 3, dtype=D64),
+                     settle=momentum > 0)
+    guard = ShieldGuard(f, get_task("reach-v3"), momentum=momentum)
+    x, target, gaps = np.zeros(3), np.zeros(3), []
+    for _ in range(steps):
+        obs = np.concatenate([x, np.zeros(3)])[None]
+        a = guard(np.array([[0.0, x[1] + 0.05, 0.0]]), obs)[0]  # full speed straight at the sphere
+        target = target + np.clip(a - x, -0.01, 0.01)
+        x = x + 0.3 * (target - x)
+        gaps.append(_gap(torch.tensor(x), sph) - 0.01)
+    return min(gaps), gaps[-1], guard
+
+
+def test_momentum_keeps_a_lagging_actuator_outside_the_margin_where_the_one_step_model_overshoots():
+    lo_plain, _, _ = _lagging_run(momentum=0.0)
+    lo, last, guard = _lagging_run(momentum=3.0)
+    assert lo_plain < -0.005  # the one-step model lets the trailing point run over 5 mm into the margin
+    assert lo >= -1e-6 and last < 5e-3  # barriers ahead along the measured velocity: never inside, and it approached
+    assert guard.shield.settle is not None
+    guard.reset()
+    assert guard.shield.settle is None and guard._prev_ee is None
+
+
+def test_settle_puts_the_barriers_at_the_target_and_is_forgotten_at_reset():
+    sph = Spheres(torch.tensor([[0.0, 0.1, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64), dt=DT)
+    f = SafetyFilter(sph, margin=0.01, gamma=1.0, max_step=0.01, current=torch.zeros(1, 3, dtype=D64), settle=True)
+    cmd = torch.tensor([[0.0, 0.01, 0.0]], dtype=D64)
+    assert f(cmd) is cmd  # no target set: the barriers are at the end-effector, 3 cm from the margin
+    f.set(settle=torch.tensor([[0.0, 0.035, 0.0]], dtype=D64))  # the target already 5 mm from the margin
+    out = f(cmd)[0]
+    torch.testing.assert_close(out, torch.tensor([0.0, 0.005, 0.0], dtype=D64), atol=1e-6, rtol=0)
+    f.reset()
+    assert f.settle is None and f(cmd) is cmd
+    with pytest.raises(ValueError, match="settle"):
+        SafetyFilter(sph, settle=1)
+    with pytest.raises(ValueError, match=r"settle must have shape"):
+        f.set(settle=torch.zeros(2, 2))
