@@ -33,17 +33,21 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--seed", type=int, default=80000)
     ap.add_argument("--compile", action="store_true", help="RA-DP with SamplerConfig(compile=True)")
+    ap.add_argument("--gradient", choices=["network", "x0"], default=None,
+                    help="RA-DP's guidance gradient (SamplerConfig.gradient; default: the preset's)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     task = get_task("reach-v3")
     policies = {k: Policy.from_pretrained(shipped_checkpoint("reach-v3", k)) for k in ("radp", "dp")}
-    out = {"threads": a.threads, "compile": a.compile, "period_ms": 12.5, "results": {}}
+    out = {"threads": a.threads, "compile": a.compile, "gradient": a.gradient, "period_ms": 12.5, "results": {}}
     for name in a.methods:
         m = Method(name)
         setting = radp_scene() if m.checkpoint == "radp" else guided_dp_scene()
         if a.compile and m.checkpoint == "radp":
             setting = replace(setting, sampler=replace(setting.sampler, compile=True))
+        if a.gradient is not None and m.checkpoint == "radp":
+            setting = replace(setting, sampler=replace(setting.sampler, gradient=a.gradient))
         for obstacle in a.obstacles:
             rows = [measure_latency(task, m, policies[m.checkpoint], a.seed + r, obstacle, setting, RunConfig(),
                                     warmup=a.warmup, calls=a.calls) for r in range(a.rounds)]

@@ -7,12 +7,14 @@ each are in docs/results.md, with the commands that measured them.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from radp_bench.guides import GuideSpec
-from radp_bench.methods import MethodConfig
+from radp_bench.methods import MethodConfig, RealtimeConfig
 from radp_core import SamplerConfig
 from radp_guide import GuidanceStepConfig, JointConfig, headline_avoidance
 
-__all__ = ["radp_scene", "guided_dp_scene", "radp_franka", "guided_dp_franka", "PRESETS"]
+__all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "radp_franka", "guided_dp_franka", "PRESETS"]
 
 
 def radp_scene() -> MethodConfig:
@@ -20,6 +22,16 @@ def radp_scene() -> MethodConfig:
     avoidance with lanes of 0.3 s, a Polyak step of eta 0.25 capped at 0.3, and a slew limit of 2 cm per tick."""
     return MethodConfig(guide=GuideSpec(avoid=headline_avoidance(lane=0.3)),
                         sampler=SamplerConfig(step=GuidanceStepConfig(eta=0.25, max_norm=0.3), max_action_change=0.02))
+
+
+def radp_scene_realtime() -> MethodConfig:
+    """RA-DP on the Sawyer's scenes when the world does not wait (issue #27's rerun, docs/results.md "Real time"):
+    :func:`radp_scene` with the guidance gradient taken w.r.t. the predicted clean actions (``gradient="x0"``: no
+    backward pass through the network, so a call takes ~60 % of the time and its measured delay stays at d = 2 on
+    the 2-core CPU where the network gradient's is d = 3) and each call conditioned on the state predicted for
+    the tick its first action executes (``RealtimeConfig(predict_state=True)``)."""
+    base = radp_scene()
+    return replace(base, sampler=replace(base.sampler, gradient="x0"), realtime=RealtimeConfig(predict_state=True))
 
 
 def guided_dp_scene() -> MethodConfig:
@@ -51,5 +63,6 @@ PRESETS = {
     "scene-v2": ("reach-v3", ("scene-v2",), {"radp": radp_scene, "dp": guided_dp_scene}),
     "presets-v2": ("reach-v3", ("none", "static-v2", "dynamic-v2", "oncoming-v2"),
                    {"radp": radp_scene, "dp": guided_dp_scene}),
+    "scene-v2-realtime": ("reach-v3", ("scene-v2", "moving-v2"), {"radp": radp_scene_realtime, "dp": guided_dp_scene}),
     "franka": ("franka-reach", ("static", "moving"), {"radp": radp_franka, "dp": guided_dp_franka}),
 }
