@@ -26,7 +26,7 @@ import torch
 from _timing import median_p95, timer
 
 from radp_bench.guides import GuideSpec
-from radp_bench.presets import radp_scene
+from radp_bench.presets import radp_scene, radp_scene_realtime
 from radp_bench.task import get_task
 from radp_core import DiffusionPolicySampler, Policy, QueueSampler
 from radp_guide import ArmConfig, AvoidConfig, GuidanceStepConfig, JointConfig
@@ -45,6 +45,9 @@ SETUPS = {
     # the headline scene guide (radp_bench.presets.radp_scene: lanes, line of sight, fitted arm, filter)
     "reach-v3+headline": ("checkpoints/reach-v3-radp", "checkpoints/reach-v3-dp", "scene-v2",
                           radp_scene().guide, "network"),
+    # the same guide with the real-time setting's gradient w.r.t. the predicted clean actions (radp_scene_realtime)
+    "reach-v3+realtime": ("checkpoints/reach-v3-radp", "checkpoints/reach-v3-dp", "scene-v2",
+                          radp_scene_realtime().guide, radp_scene_realtime().sampler.gradient),
 }
 
 
