@@ -148,8 +148,8 @@ class ShieldGuard:
         refresh: optional ``refresh(obs (B, Do))`` called first at every tick (a deployment loop refreshing the
             filter's own spheres and arm map from the latest measurement).
 
-    With ``momentum`` > 0 and a filter made with ``settle=True``, the guard also places the filter's barriers ahead
-    of the measured end-effector: at ``ee + momentum * (ee - ee one tick ago)`` (m; the filter's ``settle`` slot),
+    With ``momentum`` > 0 (:class:`~radp_guide.recipe.ShieldConfig`'s) the guard also places the filter's barriers
+    ahead of the measured end-effector: at ``ee + momentum * (ee - ee one tick ago)`` (m; the filter's ``settle`` slot),
     since an arm behind an integrating actuator (MetaWorld's mocap) keeps moving after its command changes: it
     trails its target by up to ~3 cm at 1 cm per step and overshoots a stop by about that much.
     """
@@ -178,7 +178,7 @@ class ShieldGuard:
         f32 = torch.float32
         ee = np.asarray(self.task.part(obs, "ee"), dtype=np.float64)
         ahead = {}
-        if getattr(self.shield, "settles", False):
+        if self.momentum > 0:
             prev = ee if self._prev_ee is None or self._prev_ee.shape != ee.shape else self._prev_ee
             ahead = {"settle": torch.as_tensor(ee + self.momentum * (ee - prev), dtype=f32)}
             self._prev_ee = ee.copy()

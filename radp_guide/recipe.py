@@ -333,7 +333,7 @@ class SceneAvoidance:
             own = Spheres(*sphere_slots(scenes, self.M).values(), dt=dt)
             self.shield = SafetyFilter(own, bodies=() if arm_map is None else (arm_map,), margin=f.margin,
                                        gamma=f.gamma, max_step=max_speed * dt, smoothing=f.smoothing,
-                                       min_gain=f.min_gain, current=torch.zeros(self.B, 3), settle=f.momentum > 0)
+                                       min_gain=f.min_gain, current=torch.zeros(self.B, 3))
         self._last_ee: torch.Tensor | None = None
         if config.smooth is not None:
             sm = config.smooth

@@ -68,13 +68,12 @@ class SafetyFilter:
             (``J = I``) is always kept.
         iters: damped Newton iterations at most (the recorded hard cases of the reach scenes need up to 40);
             rho: the penalty weight (dimensionless, > 0).
-        settle: False (default): the end-effector is assumed to reach ``current + d`` within the step. True: the
-            barriers are put on where it *settles*, for an actuator that integrates displacements (MetaWorld's
-            mocap: each command moves the arm's target by ``d``, clipped to ``max_step``, and the measured
-            end-effector trails that target by up to ~3 cm at 1 cm per step, and keeps moving when the command
-            stops). Slot ``settle`` (B, 3) m is that target now (the point the end-effector reaches if every later
-            command holds it); the displacement moves it, and the arm spheres are placed there through the body map.
-            The control loop tracks it (:class:`radp_bench.guides.ShieldGuard`); left unset it equals ``current``.
+        (slot ``settle``, optional) the point (B, 3) m the protected points are placed at before the displacement
+            acts, instead of ``current``: for an arm that keeps moving after its command changes (MetaWorld's
+            mocap integrates the commanded displacements, and the measured end-effector trails that target by up
+            to ~3 cm at 1 cm per step), e.g. the end-effector moved ahead along its measured velocity
+            (:class:`radp_bench.guides.ShieldGuard`'s ``momentum``). Unset (the default, and after ``reset``):
+            ``current``. The command's displacement is still taken from ``current``.
 
     Attributes:
         filtered: commands changed since construction; infeasible: of those, ones left violating a barrier
@@ -86,7 +85,7 @@ class SafetyFilter:
     def __init__(self, spheres: Spheres, bodies: Sequence[Callable] = (), point_radius: float | None = 0.0,
                  margin: float = 0.01, gamma: float = 0.3, max_step: float | None = None, current=None,
                  iters: int = 50, rho: float = 1e6, jac_step: float = 0.01, smoothing: float = 0.0,
-                 min_gain: float = 0.0, settle: bool = False):
+                 min_gain: float = 0.0):
         if not isinstance(spheres, Spheres):
             raise ValueError(f"SafetyFilter needs a Spheres obstacle set, got {type(spheres).__name__}")
         if any(not callable(b) for b in bodies):
@@ -110,9 +109,6 @@ class SafetyFilter:
                              f"gain 1), got {min_gain}")
         if self.smoothing >= 1:
             raise ValueError(f"smoothing must be in [0, 1) (the previous displacement's weight), got {smoothing}")
-        if not isinstance(settle, bool):
-            raise ValueError(f"settle must be True or False, got {settle!r}")
-        self.settles = settle
         self._prev_d: torch.Tensor | None = None  # (B, 3) m, the displacement let through at the last call
         self.current: torch.Tensor | None = None
         self.settle: torch.Tensor | None = None
@@ -122,8 +118,8 @@ class SafetyFilter:
         self.last_changed = torch.zeros(0, dtype=torch.bool)
 
     def set(self, current=None, settle=None) -> None:
-        """Replace the end-effector position now and (with ``settle=True``) the actuator's target now, each
-        (B, 3) or (3,) metres."""
+        """Replace the end-effector position now and the point the barriers act from (``settle``), each (B, 3)
+        or (3,) metres."""
         for name, value in (("current", current), ("settle", settle)):
             if value is not None:
                 c = as_data(value, name)
@@ -191,8 +187,8 @@ class SafetyFilter:
         d = a - x0
         if self.max_step is not None:
             d = np.clip(d, -self.max_step, self.max_step)
-        # the protected points where the displacement acts from: now, or where the actuator's target settles them
-        p0, jac, r = self._linearized(self._settle(x0) if self.settles else x0)  # (B, K, 3), (B, K, 3, 3), (B, K)
+        # the protected points where the displacement acts from: now, or at the settle slot's point
+        p0, jac, r = self._linearized(self._settle(x0))  # (B, K, 3), (B, K, 3 xyz, 3 d), (B, K)
         c, v = self.spheres.centers.to(f64).numpy(), self.spheres.velocities.to(f64).numpy()
         R = self.spheres.radii.to(f64).numpy()
         if c.ndim == 2:
@@ -230,8 +226,8 @@ class SafetyFilter:
         return np.broadcast_to(s.to(torch.float64).numpy(), x0.shape).copy()
 
     def reset(self) -> None:
-        """Forget the previous displacement (``smoothing``) and the actuator's target (``settle``): the next call
-        starts a new episode."""
+        """Forget the previous displacement (``smoothing``) and the ``settle`` point: the next call starts a new
+        episode."""
         self._prev_d = None
         self.settle = None
 

@@ -381,8 +381,7 @@ def _lagging_run(momentum: float, steps: int = 60):
     from radp_bench.task import get_task
 
     sph = Spheres(torch.tensor([[0.0, 0.2, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64), dt=DT)
-    f = SafetyFilter(sph, margin=0.01, gamma=0.3, max_step=0.01, current=torch.zeros(1, 3, dtype=D64),
-                     settle=momentum > 0)
+    f = SafetyFilter(sph, margin=0.01, gamma=0.3, max_step=0.01, current=torch.zeros(1, 3, dtype=D64))
     guard = ShieldGuard(f, get_task("reach-v3"), momentum=momentum)
     x, target, gaps = np.zeros(3), np.zeros(3), []
     for _ in range(steps):
@@ -406,7 +405,7 @@ def test_momentum_keeps_a_lagging_actuator_outside_the_margin_where_the_one_step
 
 def test_settle_puts_the_barriers_at_the_target_and_is_forgotten_at_reset():
     sph = Spheres(torch.tensor([[0.0, 0.1, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64), dt=DT)
-    f = SafetyFilter(sph, margin=0.01, gamma=1.0, max_step=0.01, current=torch.zeros(1, 3, dtype=D64), settle=True)
+    f = SafetyFilter(sph, margin=0.01, gamma=1.0, max_step=0.01, current=torch.zeros(1, 3, dtype=D64))
     cmd = torch.tensor([[0.0, 0.01, 0.0]], dtype=D64)
     assert f(cmd) is cmd  # no target set: the barriers are at the end-effector, 3 cm from the margin
     f.set(settle=torch.tensor([[0.0, 0.035, 0.0]], dtype=D64))  # the target already 5 mm from the margin
@@ -414,7 +413,5 @@ def test_settle_puts_the_barriers_at_the_target_and_is_forgotten_at_reset():
     torch.testing.assert_close(out, torch.tensor([0.0, 0.005, 0.0], dtype=D64), atol=1e-6, rtol=0)
     f.reset()
     assert f.settle is None and f(cmd) is cmd
-    with pytest.raises(ValueError, match="settle"):
-        SafetyFilter(sph, settle=1)
     with pytest.raises(ValueError, match=r"settle must have shape"):
         f.set(settle=torch.zeros(2, 2))
