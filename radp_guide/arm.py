@@ -38,8 +38,16 @@ def dls_gains(point_jacobians: torch.Tensor, tcp_jacobian: torch.Tensor, damping
         point_jacobians: (B, K, 3, n) positional Jacobians of K arm points w.r.t. the n arm joints (m/rad);
         tcp_jacobian: (B, 6, n) the end-effector's Jacobian, position rows then orientation rows (a held
             orientation: its rows ask for zero rotation); damping: metres (the DLS regulariser).
+
+    Tensors give a tensor; float64 NumPy arrays give an array (the same arithmetic, without torch's per-call cost).
     """
     J6 = tcp_jacobian
+    if isinstance(J6, np.ndarray):  # NumPy in, NumPy out (a control loop's per-tick refresh: no torch call)
+        J6t = np.swapaxes(J6, -1, -2)
+        pinv = J6t @ np.linalg.inv(J6 @ J6t + damping**2 * np.eye(J6.shape[-2]))  # (B, n, 6)
+        pj = np.asarray(point_jacobians)
+        B, K, _, n = pj.shape  # one (3K, n) @ (n, 3) product per arm: NumPy's batched 3 x n products are slow
+        return (pj.reshape(B, K * 3, n) @ pinv[..., :3]).reshape(B, K, 3, 3)
     eye = torch.eye(J6.shape[-2], dtype=J6.dtype, device=J6.device)
     pinv = J6.transpose(-1, -2) @ torch.linalg.inv(J6 @ J6.transpose(-1, -2) + damping**2 * eye)  # (B, n, 6)
     return point_jacobians @ pinv[..., :3].unsqueeze(1)

@@ -20,12 +20,13 @@ distance). With ``max_step`` the displacement is first clipped per axis to what 
 (MetaWorld's ``action_scale``), and the filtered displacement must stay inside that box too.
 
 The filtered displacement solves ``min ||d - d_cmd||^2`` subject to these half-spaces: a three-variable quadratic
-programme, solved per environment by damped semismooth Newton on its exact-penalty form (``rho`` times the
-squared violations; Armijo backtracking, since the undamped active-set iteration can cycle): each iteration is
-one (3, 3) solve, in float64 NumPy (a few hundred rows on three variables: torch's per-call overhead would cost
-more than the work); the result is the exact projection up to violations of order ``1 / rho``. Where no
-displacement satisfies every barrier (a sphere closes faster than the arm can retreat, or spheres on both sides),
-the result is the least-violating compromise. Commands already safe pass through untouched (bit for bit).
+programme, solved per environment exactly by the Goldfarb-Idnani dual active-set method (``quadprog``, compiled:
+a few tens of microseconds for a few hundred rows on three variables). Where no displacement satisfies every
+barrier (a sphere closes faster than the arm can retreat, or spheres on both sides) that programme has no
+solution, and the result is the least-violating compromise: damped semismooth Newton on the exact-penalty form
+(``rho`` times the squared violations; Armijo backtracking, since the undamped active-set iteration can cycle),
+each iteration one (3, 3) solve in float64 NumPy, exact up to violations of order ``1 / rho``. Commands already
+safe pass through untouched (bit for bit).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
+import quadprog
 import torch
 
 from radp_guide._checks import as_data, integer, nonnegative, positive
@@ -41,6 +43,11 @@ from radp_guide.geometry import Spheres
 __all__ = ["SafetyFilter"]
 
 _FREE = -1e9  # metres: the bound of a dropped barrier (``0 . d >= _FREE`` always holds)
+
+
+def _norm(x: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis (np.linalg.norm's per-call cost is several times this on small arrays)."""
+    return np.sqrt(np.einsum("...i,...i->...", x, x))
 
 
 class SafetyFilter:
@@ -66,8 +73,8 @@ class SafetyFilter:
             met by the end-effector, and as a "least-violating compromise" it would drive the displacement to
             ``max_step`` along that row on every step without clearing the point. The end-effector point itself
             (``J = I``) is always kept.
-        iters: damped Newton iterations at most (the recorded hard cases of the reach scenes need up to 40);
-            rho: the penalty weight (dimensionless, > 0).
+        iters: the least-violating compromise's damped Newton iterations at most (the recorded hard cases of the
+            reach scenes need up to 40); rho: its penalty weight (dimensionless, > 0).
         (slot ``settle``, optional) the point (B, 3) m the protected points are placed at before the displacement
             acts, instead of ``current``: for an arm that keeps moving after its command changes (MetaWorld's
             mocap integrates the commanded displacements, and the measured end-effector trails that target by up
@@ -198,13 +205,14 @@ class SafetyFilter:
                              f"{tuple(self.spheres.centers.shape)}), the command has B={B}")
         c1 = c + v * self.spheres.dt  # (b, M, 3) one step later
         gap = r[:, :, None] + R[:, None, :] + self.margin  # (B, K, M)
-        h_now = np.linalg.norm(p0[:, :, None] - c[:, None], axis=-1) - gap
+        h_now = _norm(p0[:, :, None] - c[:, None]) - gap
         rel = p0[:, :, None] - c1[:, None]  # (B, K, M, 3)
-        n = rel / np.maximum(np.linalg.norm(rel, axis=-1, keepdims=True), 1e-9)
+        dist = np.maximum(_norm(rel), 1e-9)
+        n = rel / dist[..., None]
         A = n @ jac  # (B, K, M, 3): n_kj^T J_k
-        b = (1 - self.gamma) * h_now + gap - (n * rel).sum(-1)
+        b = (1 - self.gamma) * h_now + gap - dist
         if self.min_gain > 0:  # a dropped barrier: A = 0 and a bound no displacement can break
-            weak = np.linalg.norm(A, axis=-1) < self.min_gain
+            weak = _norm(A) < self.min_gain
             A = np.where(weak[..., None], 0.0, A)
             b = np.where(weak, _FREE, b)
         return A.reshape(B, -1, 3), b.reshape(B, -1), d
@@ -257,14 +265,9 @@ class SafetyFilter:
         if not unsafe.any():
             return command
         A, b, d_cmd = A[unsafe], b[unsafe], d_cmd[unsafe]
-        d = None
-        if self.max_step is not None:  # first without the rows no displacement in the box can break (far points,
-            near = (b > -np.abs(A).sum(-1) * self.max_step).any(0)  # dropped barriers): most of them
-            d = self._project(A[:, near], b[:, near], d_cmd)
-            if ((A[:, ~near] @ d[..., None])[..., 0] < b[:, ~near]).any():  # an infeasible compromise left the box
-                d = None  # and breaks a row left out: solve with every row (the same strictly convex objective)
-        if d is None:
-            d = self._project(A, b, d_cmd)
+        d, solved = self._exact(A, b, d_cmd)
+        if not solved.all():  # no displacement meets every barrier: the least-violating compromise
+            d[~solved] = self._compromise(A[~solved], b[~solved], d_cmd[~solved])
         worst = (b - (A @ d[..., None])[..., 0]).max(-1)
         self.filtered += int(unsafe.sum())
         self.infeasible += int((worst > 1e-3).sum())
@@ -272,6 +275,36 @@ class SafetyFilter:
         x0 = self._now(command.shape[0], torch.float64).numpy()[unsafe]
         out[self.last_changed] = torch.from_numpy(x0 + d).to(command.dtype)
         return out
+
+    def _exact(self, A: np.ndarray, b: np.ndarray, d_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The exact projection per row (Goldfarb-Idnani, ``quadprog``): d (n, 3) m and solved (n,) bool (False
+        where the barriers and the box admit no displacement; d is ``d_cmd`` there). A (n, C, 3), b (n, C) m."""
+        d, solved = d_cmd.copy(), np.zeros(len(d_cmd), dtype=bool)
+        s, eye = self.max_step, np.eye(3)
+        # the rows that can bind: a dropped barrier (A = 0) never does, nor one the box keeps satisfied
+        gain = np.abs(A).sum(-1)
+        live = (gain > 0) & ((b > -gain * s) if s is not None else True)
+        for i in range(len(d)):
+            C, lo = A[i, live[i]], b[i, live[i]]
+            if s is not None:  # -s <= d <= s per axis
+                C, lo = np.concatenate([C, eye, -eye]), np.concatenate([lo, np.full(6, -s)])
+            try:
+                d[i] = quadprog.solve_qp(eye, d_cmd[i], np.ascontiguousarray(C.T), lo)[0]
+            except ValueError:  # "constraints are inconsistent": no feasible displacement
+                continue
+            solved[i] = True
+        return d, solved
+
+    def _compromise(self, A: np.ndarray, b: np.ndarray, d_cmd: np.ndarray) -> np.ndarray:
+        """The least-violating displacement (n, 3) m where no displacement meets every barrier: the penalty form's
+        minimiser (:meth:`_project`), first without the rows no displacement in the box can break (far points,
+        dropped barriers), then, if the compromise breaks one of those, with every row."""
+        if self.max_step is not None:
+            near = (b > -np.abs(A).sum(-1) * self.max_step).any(0)
+            d = self._project(A[:, near], b[:, near], d_cmd)
+            if not ((A[:, ~near] @ d[..., None])[..., 0] < b[:, ~near]).any():
+                return d
+        return self._project(A, b, d_cmd)
 
     def _penalty(self, A: np.ndarray, b: np.ndarray, d_cmd: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, ...]:
         """The exact-penalty objective at d (n, 3): its value (n,), gradient (n, 3), the barrier rows' violations

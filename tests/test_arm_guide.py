@@ -335,3 +335,32 @@ def test_fitted_arm_spheres_cover_every_sawyer_geom_and_are_tighter():
         assert inside.mean() > 0.995, shape.name
     with pytest.raises(ValueError, match="spheres"):
         env.arm_linearization(spheres="boxes")
+
+
+def test_the_arm_refresh_equals_per_sphere_mj_jac_and_torch_dls_gains():
+    """arm_linearization's vectorised Jacobians and NumPy gains against MuJoCo's own mj_jac per sphere and the
+    torch dls_gains: the same numbers (to rounding)."""
+    import mujoco
+
+    from radp_bench.envs import ReachObstacleEnv
+
+    env = ReachObstacleEnv("none")
+    env.reset(seed=3)
+    for _ in range(10):
+        env.step(env.tcp + np.array([0.01, 0.01, -0.005]))
+    lin = env.arm_linearization(spheres="fitted")
+    m, d = env.mujoco_env.model, env.mujoco_env.data
+    geoms = env._arm_spheres["fitted"][2]
+    dofs = np.array([m.jnt_dofadr[m.joint(f"right_j{i}").id] for i in range(7)])
+    jac = []
+    for c, g in zip(lin.centers, geoms, strict=True):
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jac(m, d, jp, jr, c, int(m.geom_bodyid[g]))
+        jac.append(jp[:, dofs])
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jac(m, d, jp, jr, lin.tcp, m.body("hand").id)
+    J6 = np.concatenate([jp[:, dofs], jr[:, dofs]])
+    ref = dls_gains(torch.tensor(np.array(jac))[None], torch.tensor(J6)[None], 0.01)[0].numpy()
+    assert np.abs(ref).max() > 0.5
+    np.testing.assert_allclose(lin.gains, ref, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(dls_gains(np.array(jac)[None], J6[None], 0.01)[0], ref, atol=1e-12, rtol=0)

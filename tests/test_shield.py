@@ -82,7 +82,7 @@ def test_the_projection_is_the_qp_optimum_with_several_spheres(seed):
         assert torch.isfinite(f(cmd)).all()
         return
     executed = f(cmd)[0].clamp(-0.01, 0.01)  # the displacement the robot executes (from the origin)
-    torch.testing.assert_close(executed, torch.tensor(ref), atol=2e-5, rtol=0)
+    torch.testing.assert_close(executed, torch.tensor(ref), atol=1e-9, rtol=0)  # the exact projection
 
 
 def test_a_point_driven_into_a_static_sphere_never_crosses_its_margin():
@@ -415,3 +415,26 @@ def test_settle_puts_the_barriers_at_the_target_and_is_forgotten_at_reset():
     assert f.settle is None and f(cmd) is cmd
     with pytest.raises(ValueError, match=r"settle must have shape"):
         f.set(settle=torch.zeros(2, 2))
+
+
+def test_the_exact_projection_solves_the_recorded_cases_and_leaves_infeasible_ones_to_the_compromise():
+    """The active-set solve meets every barrier of the four recorded hard cases, with an objective no higher than
+    the penalty minimiser's; a pair of opposite barriers no displacement can meet is reported unsolved, and the
+    filter then returns the penalty form's compromise."""
+    data = np.load(Path(__file__).with_name("data_shield_cycles.npz"))
+    f = _projector(data["max_step"], data["rho"])
+    for i in range(4):
+        A, b, dc = data[f"A{i}"][None], data[f"b{i}"][None], data[f"d{i}"][None]
+        d, solved = f._exact(A, b, dc)
+        assert solved.all(), i
+        assert ((A @ d[..., None])[..., 0] >= b - 1e-12).all() and (np.abs(d) <= f.max_step + 1e-12).all()
+        d_pen = f._project(A, b, dc)
+        assert ((d - dc) ** 2).sum() <= ((d_pen - dc) ** 2).sum() + 1e-9
+    # d_x >= 0.005 and -d_x >= 0.005: infeasible
+    A = np.array([[[1.0, 0, 0], [-1.0, 0, 0]]])
+    b = np.array([[0.005, 0.005]])
+    dc = np.array([[0.002, 0.001, 0.0]])
+    d, solved = f._exact(A, b, dc)
+    assert not solved.any() and np.array_equal(d, dc)
+    comp = f._compromise(A, b, dc)
+    assert abs(comp[0, 0]) < 1e-6 and abs(comp[0, 1] - 0.001) < 1e-9  # the violations balanced, y kept

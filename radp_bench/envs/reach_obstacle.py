@@ -44,7 +44,6 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
-import torch
 
 from radp_bench.envs.mujoco_shapes import BodyShapes, enclosing_spheres, fitted_spheres
 from radp_bench.envs.obstacle_bodies import ObstacleBodies, with_obstacle_slots
@@ -294,17 +293,21 @@ class ReachObstacleEnv(SphereEnv):
         m, d = self._mw.model, self._mw.data
         centres, radii, geoms = self._arm_sphere_model(spheres)
         dofs, chain, roots = self._arm_jacobian_model(spheres, geoms)
-        # every sphere's point Jacobian at once, MuJoCo's mj_jac term by term (bit for bit): for each dof of the
-        # sphere's body chain, cdof_lin + cdof_ang x (point - subtree_com of the root body)
+        # every sphere's point Jacobian at once, MuJoCo's mj_jac term by term: for each dof of the sphere's body
+        # chain, cdof_lin + cdof_ang x (point - subtree_com of the root body); the cross product as its three
+        # components (np.cross on (K, 7, 3) costs ~10x more than this whole refresh's arithmetic)
         cdof = d.cdof[dofs]  # (7, 6): angular, linear
-        offset = centres - d.subtree_com[roots]  # (K, 3)
-        point_jac = np.where(chain[:, :, None], cdof[None, :, 3:6] + np.cross(cdof[None, :, 0:3], offset[:, None]),
-                             0.0).transpose(0, 2, 1).copy()  # (K, 3, 7), C order like mj_jac's rows
+        w, lin = cdof[:, 0:3].T, cdof[:, 3:6].T  # (3, 7) each
+        o = (centres - d.subtree_com[roots])[:, :, None]  # (K, 3, 1)
+        point_jac = np.stack([w[1] * o[:, 2] - w[2] * o[:, 1], w[2] * o[:, 0] - w[0] * o[:, 2],
+                              w[0] * o[:, 1] - w[1] * o[:, 0]], axis=1)  # (K, 3, 7): ang x offset
+        point_jac += lin
+        point_jac *= chain[:, None, :]
         jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         tcp = self.tcp
         mujoco.mj_jac(m, d, jp, jr, tcp, m.body("hand").id)
-        tcp_jac = np.concatenate([jp[:, dofs], jr[:, dofs]])
-        gains = dls_gains(torch.from_numpy(point_jac)[None], torch.from_numpy(tcp_jac)[None], damping)[0].numpy()
+        tcp_jac = np.concatenate([jp[:, dofs], jr[:, dofs]])  # (6, 7)
+        gains = dls_gains(point_jac[None], tcp_jac[None], damping)[0]
         return ArmLinearization(centres, radii.copy(), gains, tcp)
 
     def _arm_jacobian_model(self, spheres: str, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
