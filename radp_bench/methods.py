@@ -88,12 +88,17 @@ class RealtimeConfig:
         loop_slew: the sampler's slew limit (SamplerConfig.max_action_change) also in the control loop, before the
             safety filter, against the action executed at the last tick (a delayed chunk was limited against the
             last planned one).
+        min_delay: control periods, int >= 0: a plan that is back sooner is held until then, and the method plans
+            for that delay (:class:`radp_core.realtime.LatencyController`'s ``min_delay``; on a robot,
+            :class:`~radp_core.realtime.AsyncControlLoop`'s ``delay``). With predict_state the policy then
+            conditions on the state its committed actions lead to, not on the measured one. 0: off.
     """
 
     predict_state: bool = False
     scene_lead: bool = False
     substeps: bool = False
     loop_slew: bool = False
+    min_delay: int = 0
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -102,6 +107,8 @@ class RealtimeConfig:
         for name in ("predict_state", "scene_lead", "substeps", "loop_slew"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"RealtimeConfig.{name} must be True or False, got {getattr(self, name)!r}")
+        if isinstance(self.min_delay, bool) or not isinstance(self.min_delay, int) or self.min_delay < 0:
+            raise ValueError(f"RealtimeConfig.min_delay must be an int >= 0 (control periods), got {self.min_delay!r}")
 
 
 @dataclass(frozen=True)
@@ -384,10 +391,10 @@ def _build(task: Task, method: Method, policy: Policy, envs: list[TaskEnv], sett
     guard = ShieldGuard(filt, task, max_change=config.max_action_change if rt.loop_slew else None,
                         momentum=getattr(shield_cfg, "momentum", 0.0)) if in_loop else None
     if guide is not None and rt.scene_lead and isinstance(run.latency, int) and hasattr(guide, "lead"):
-        guide.lead = run.latency * envs[0].dt
+        guide.lead = max(run.latency, rt.min_delay) * envs[0].dt
     predict = task.predict_obs if rt.predict_state and run.latency is not None and method.checkpoint == "radp" \
         else None
-    return guide, _controller(method, sampler, policy, envs, run, prefix, guard, predict, rt.substeps)
+    return guide, _controller(method, sampler, policy, envs, run, prefix, guard, predict, rt.substeps, rt.min_delay)
 
 
 class _Deferred:
@@ -408,7 +415,7 @@ class _Deferred:
 
 
 def _controller(method: Method, sampler, policy: Policy, envs: list[TaskEnv], run: RunConfig, prefix=None,
-                guard=None, predict_obs=None, substeps: bool = False):
+                guard=None, predict_obs=None, substeps: bool = False, min_delay: int = 0):
     """The sampler as the rollout's controller: synchronous, or under ``run.latency``."""
     if run.latency is None:
         if method is Method.GUIDED_DP_RTC:
@@ -418,4 +425,5 @@ def _controller(method: Method, sampler, policy: Policy, envs: list[TaskEnv], ru
     lo, hi = policy.action_bounds()
     chunker = Chunker(sampler, method.chunk_mode, prefix, predict_obs=predict_obs,
                       substeps=predict_obs is not None and substeps)
-    return LatencyController(chunker, lo.numpy(), hi.numpy(), envs[0].dt, run.latency, guard=guard)
+    return LatencyController(chunker, lo.numpy(), hi.numpy(), envs[0].dt, run.latency, guard=guard,
+                             min_delay=min_delay)

@@ -29,9 +29,12 @@ def radp_scene_realtime() -> MethodConfig:
     :func:`radp_scene` with the guidance gradient taken w.r.t. the predicted clean actions (``gradient="x0"``: no
     backward pass through the network, so a call takes ~60 % of the time and its measured delay stays at d = 2 on
     the 2-core CPU where the network gradient's is d = 3) and each call conditioned on the state predicted for
-    the tick its first action executes (``RealtimeConfig(predict_state=True)``)."""
+    the tick its first action executes (``RealtimeConfig(predict_state=True)``), at least 2 ticks ahead
+    (``min_delay=2``: a plan back sooner is held until then; below d = 2 the policy conditioned on the measured
+    tcp, which the safety filter held in front of a sphere, and stalled there in 5 % of validation episodes)."""
     base = radp_scene()
-    return replace(base, sampler=replace(base.sampler, gradient="x0"), realtime=RealtimeConfig(predict_state=True))
+    return replace(base, sampler=replace(base.sampler, gradient="x0"),
+                   realtime=RealtimeConfig(predict_state=True, min_delay=2))
 
 
 def guided_dp_scene() -> MethodConfig:

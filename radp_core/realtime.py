@@ -342,6 +342,9 @@ class LatencyController:
         clock: seconds, monotonic (default ``time.perf_counter``; a fake one in tests).
         guard: a :data:`Guard` applied at every tick to the action about to execute, with the tick's observation
             (e.g. the safety filter; module docstring).
+        min_delay: int >= 0, control periods: a plan back sooner is held until ``min_delay`` periods after its
+            call started, and the chunker plans for that delay (its queue's stride, and with ``predict_obs`` the
+            state it predicts). What :class:`AsyncControlLoop`'s ``delay`` does on a robot. 0: off.
 
     Attributes:
         delays: d of every call (the first plan's excluded); new_plan: (B,) bool, whether the action returned by
@@ -351,9 +354,12 @@ class LatencyController:
     """
 
     def __init__(self, chunker: Chunker, low, high, period: float, latency: int | str = 0,
-                 clock: Callable[[], float] = time.perf_counter, guard: Guard | None = None):
+                 clock: Callable[[], float] = time.perf_counter, guard: Guard | None = None, min_delay: int = 0):
         if latency != "measured" and (isinstance(latency, bool) or not isinstance(latency, int) or latency < 0):
             raise ValueError(f"latency must be an int >= 0 (control steps) or 'measured', got {latency!r}")
+        if isinstance(min_delay, bool) or not isinstance(min_delay, int | np.integer) or min_delay < 0:
+            raise ValueError(f"min_delay must be an int >= 0 (control periods), got {min_delay!r}")
+        self.min_delay = int(min_delay)
         delay_steps(0.0, period)  # validates the period
         if guard is not None and not callable(guard):
             raise ValueError(f"guard must be None or a callable (action (B, D), obs (B, Do)) -> (B, D), got {guard!r}")
@@ -366,14 +372,14 @@ class LatencyController:
 
     def reset(self, obs: np.ndarray) -> None:
         obs = np.asarray(obs, dtype=np.float64)
-        d0 = 0 if self.latency == "measured" else self.latency
+        d0 = max(0 if self.latency == "measured" else self.latency, self.min_delay)
         first = self.chunker.reset(obs, d0)
         if self.latency == "measured":  # one timed call sets the expected delay; the episode then starts over
             trial = ActionSchedule(self.schedule.low, self.schedule.high)
             trial.reset(first, first.actions[:, 0])
             t0 = self.clock()
             self.chunker.call(self.chunker.window, 0, trial)
-            d0 = delay_steps(max(self.clock() - t0, 0.0), self.period)
+            d0 = max(delay_steps(max(self.clock() - t0, 0.0), self.period), self.min_delay)
             first = self.chunker.reset(obs, d0)
         self.schedule.reset(first, first.actions[:, 0])
         _reset_guard(self.guard)
@@ -401,6 +407,7 @@ class LatencyController:
             t0 = self.clock()
             plan = self.chunker.call(window, t, self.schedule)
             d = self.latency if self.latency != "measured" else delay_steps(max(self.clock() - t0, 0.0), self.period)
+            d = max(d, self.min_delay)
             self.delays.append(d)
             self.next_call = max(t + self.chunker.interval(), t + d)
             if d == 0:

@@ -537,3 +537,31 @@ def test_the_loop_slew_limit_acts_on_what_was_executed():
     assert np.allclose(a0, [[0.0, 0.6, 0.2]]) and np.allclose(a1, [[0.02, 0.6, 0.2]], atol=1e-6)
     guard.reset()
     assert np.allclose(guard(np.array([[0.05, 0.6, 0.2]]), obs), [[0.05, 0.6, 0.2]], atol=1e-6)  # a new episode
+
+
+@pytest.mark.parametrize("latency", [0, 1, "measured"])
+def test_min_delay_holds_a_faster_plan_and_equals_a_run_at_that_delay(latency):
+    """A policy back in fewer than min_delay periods gives exactly the episode of a fixed delay of min_delay: the
+    same calls, the same plans taking over at the same ticks, the same actions (the chunker plans for the floor)."""
+    p, period = _policy(), 0.0125
+
+    def run(lat, floor):
+        clock = FakeClock()
+        ch = SlowChunker(QueueSampler(p, seed=0), "queue", clock=clock, k=0,
+                         period=period, predict_obs=lambda o, a: o)
+        c = LatencyController(ch, LO, HI, period, latency=lat, clock=clock, min_delay=floor)
+        obs = _obs_seq(40)
+        c.reset(obs[0])
+        ch.calls.clear()
+        acts = np.stack([c.step(o) for o in obs])
+        return acts, list(ch.calls), c.delays
+
+    a_floor, calls_floor, delays = run(latency, 2)
+    a_fixed, calls_fixed, _ = run(2, 0)
+    assert set(delays) == {2} and calls_floor == calls_fixed
+    if latency != "measured":  # (a measured run's timed trial call at reset draws noise of its own)
+        np.testing.assert_array_equal(a_floor, a_fixed)
+    a_none, calls_none, _ = run(latency, 0)
+    assert calls_none != calls_fixed and not np.array_equal(a_none, a_fixed)  # without the floor: another episode
+    with pytest.raises(ValueError, match="min_delay"):
+        LatencyController(Chunker(QueueSampler(p, seed=0), "queue"), LO, HI, period, min_delay=-1)
