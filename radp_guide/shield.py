@@ -281,9 +281,7 @@ class SafetyFilter:
         where the barriers and the box admit no displacement; d is ``d_cmd`` there). A (n, C, 3), b (n, C) m."""
         d, solved = d_cmd.copy(), np.zeros(len(d_cmd), dtype=bool)
         s, eye = self.max_step, np.eye(3)
-        # the rows that can bind: a dropped barrier (A = 0) never does, nor one the box keeps satisfied
-        gain = np.abs(A).sum(-1)
-        live = (gain > 0) & ((b > -gain * s) if s is not None else True)
+        live = self._can_bind(A, b)
         for i in range(len(d)):
             C, lo = A[i, live[i]], b[i, live[i]]
             if s is not None:  # -s <= d <= s per axis
@@ -295,12 +293,18 @@ class SafetyFilter:
             solved[i] = True
         return d, solved
 
+    def _can_bind(self, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(n, C) bool: the barrier rows some displacement inside the box could break (a dropped barrier, A = 0,
+        never can; nor can a far one, ``b <= -||A||_1 max_step``)."""
+        gain = np.abs(A).sum(-1)
+        return (gain > 0) & (b > -gain * self.max_step) if self.max_step is not None else gain > 0
+
     def _compromise(self, A: np.ndarray, b: np.ndarray, d_cmd: np.ndarray) -> np.ndarray:
         """The least-violating displacement (n, 3) m where no displacement meets every barrier: the penalty form's
         minimiser (:meth:`_project`), first without the rows no displacement in the box can break (far points,
         dropped barriers), then, if the compromise breaks one of those, with every row."""
         if self.max_step is not None:
-            near = (b > -np.abs(A).sum(-1) * self.max_step).any(0)
+            near = self._can_bind(A, b).any(0)
             d = self._project(A[:, near], b[:, near], d_cmd)
             if not ((A[:, ~near] @ d[..., None])[..., 0] < b[:, ~near]).any():
                 return d
