@@ -168,7 +168,8 @@ class EvalConfig:
         return self.radp if method.checkpoint == "radp" else self.dp
 
     def checkpoint(self, method: Method) -> Path:
-        return self.setting(method).checkpoint_path(self.task, method.checkpoint)
+        return self.setting(method).checkpoint_path(get_task(self.task).checkpoint_task or self.task,
+                                                    method.checkpoint)
 
 
 def preset(name: str, **overrides) -> EvalConfig:

@@ -11,10 +11,12 @@ from dataclasses import replace
 
 from radp_bench.guides import GuideSpec
 from radp_bench.methods import MethodConfig, RealtimeConfig
+from radp_bench.perception import PerceptionConfig
 from radp_core import SamplerConfig
 from radp_guide import GuidanceStepConfig, JointConfig, headline_avoidance
 
-__all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "radp_franka", "guided_dp_franka", "PRESETS"]
+__all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "perceived", "radp_franka", "guided_dp_franka",
+           "PRESETS"]
 
 
 def radp_scene() -> MethodConfig:
@@ -44,6 +46,13 @@ def guided_dp_scene() -> MethodConfig:
                         sampler=SamplerConfig(step=GuidanceStepConfig(eta=0.5)))
 
 
+def perceived(setting: MethodConfig, perception: PerceptionConfig | None = None) -> MethodConfig:
+    """``setting`` with its obstacles perceived from depth (:class:`~radp_bench.perception.PerceptionConfig`, its
+    defaults unless given) instead of read from the environment: the guide and the safety filter take the seen
+    points as small spheres; no oracle centre, radius or velocity is read (issue #30)."""
+    return replace(setting, guide=replace(setting.guide, perception=perception or PerceptionConfig()))
+
+
 def _franka() -> MethodConfig:
     return MethodConfig(guide=GuideSpec(avoid=None, joint=JointConfig(margin=0.03, swept=6, lead=8, servo="add"),
                                         level_weight="none"),
@@ -67,5 +76,7 @@ PRESETS = {
     "presets-v2": ("reach-v3", ("none", "static-v2", "dynamic-v2", "oncoming-v2"),
                    {"radp": radp_scene, "dp": guided_dp_scene}),
     "scene-v2-realtime": ("reach-v3", ("scene-v2", "moving-v2"), {"radp": radp_scene_realtime, "dp": guided_dp_scene}),
+    "reach-wall": ("reach-wall-v3", ("wall",), {"radp": lambda: perceived(radp_scene()),
+                                                "dp": lambda: perceived(guided_dp_scene())}),
     "franka": ("franka-reach", ("static", "moving"), {"radp": radp_franka, "dp": guided_dp_franka}),
 }

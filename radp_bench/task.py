@@ -66,13 +66,16 @@ class Task(ABC):
         name: registry key (``--task``); obstacle_kinds: what ``make_env(obstacle=...)`` accepts;
         obs_parts: named slices of the observation, at least ``"ee"`` and ``"goal"`` (metres);
         demo_env_kwargs: extra ``make_env`` arguments for collecting demonstrations (e.g. not ending an episode
-        at the goal, so the expert's holding is recorded).
+        at the goal, so the expert's holding is recorded);
+        checkpoint_task: the task whose shipped checkpoints this one evaluates (None: its own), for a test task
+        in another task's spaces whose policies never saw it (``reach-wall-v3`` runs ``reach-v3``'s).
     """
 
     name: ClassVar[str]
     obstacle_kinds: ClassVar[tuple[str, ...]] = ("none",)
     obs_parts: ClassVar[dict[str, slice]]
     demo_env_kwargs: ClassVar[dict] = {}
+    checkpoint_task: ClassVar[str | None] = None
 
     @abstractmethod
     def make_env(self, obstacle: str = "none", obstacle_speed: float = 0.3, **kwargs) -> TaskEnv:

@@ -184,26 +184,56 @@ class RigidShapes:
         """positions (G, 3) m and rotations (G, 3, 3) of the shapes' frames; centers (M, 3) m, radii (M,) m."""
         try:
             fcl = _fcl()
-            pos = np.asarray(positions, np.float64).reshape(-1, 3)
-            rot = np.asarray(rotations, np.float64).reshape(-1, 3, 3)
             centers = np.asarray(centers, np.float64).reshape(-1, 3)
             radii = np.broadcast_to(np.asarray(radii, np.float64).reshape(-1), (len(centers),))
-            if not len(centers):
-                return Clearance(float("inf"), False)
-            lower = np.linalg.norm(pos[:, None] - centers[None], axis=-1) - self.bounds[:, None] - radii[None]  # (G, M)
-            best = Clearance(float(max(lower.min(), cutoff)), False)
-            objs = self._objs()
-            placed = set()
-            for g, j in zip(*np.nonzero(lower < max(cutoff, 0.0)), strict=True):
-                if g not in placed:
-                    objs[g].setTransform(fcl.Transform(rot[g], pos[g]))
-                    placed.add(g)
-                sphere = fcl.CollisionObject(fcl.Sphere(float(radii[j])), fcl.Transform(centers[j]))
-                d, hit = _pair(objs[g], sphere)
-                if hit and not best.collision:
-                    best = Clearance(0.0, True, (int(g), int(j)), part=self.shapes[g].name)
-                elif not best.collision and d < best.distance:
-                    best = Clearance(d, False, (int(g), int(j)), part=self.shapes[g].name)
-            return best
+            return self._closest(positions, rotations, centers, radii,
+                                 lambda j: fcl.CollisionObject(fcl.Sphere(float(radii[j])), fcl.Transform(centers[j])),
+                                 cutoff)
         except Exception as e:  # noqa: BLE001 - fcl failures must never reach the control loop
             return Clearance(float("nan"), False, error=f"{type(e).__name__}: {e}")
+
+    def clearance_to(self, positions, rotations, obstacles, obstacle_positions, obstacle_rotations,
+                     cutoff: float = 0.1) -> Clearance:
+        """Clearance to posed obstacle shapes of any kind (a wall's box, a shelf's mesh): ``obstacles`` a sequence
+        of M :class:`Shape` s, ``obstacle_positions`` (M, 3) m and ``obstacle_rotations`` (M, 3, 3) of their
+        frames; positions (G, 3) m and rotations (G, 3, 3) of this set's shapes' frames. ``pair[1]`` indexes
+        ``obstacles``."""
+        try:
+            fcl = _fcl()
+            obstacles = tuple(obstacles)
+            opos = np.asarray(obstacle_positions, np.float64).reshape(-1, 3)
+            orot = np.asarray(obstacle_rotations, np.float64).reshape(-1, 3, 3)
+            if not len(opos) == len(orot) == len(obstacles):
+                raise ValueError(f"{len(obstacles)} obstacles need as many positions (M, 3) and rotations (M, 3, 3), "
+                                 f"got {len(opos)} and {len(orot)}")
+            bounds = np.array([o.bound for o in obstacles], np.float64)
+            return self._closest(positions, rotations, opos, bounds,
+                                 lambda j: fcl.CollisionObject(_fcl_geometry(obstacles[j]),
+                                                               fcl.Transform(orot[j], opos[j])), cutoff)
+        except Exception as e:  # noqa: BLE001 - fcl failures must never reach the control loop
+            return Clearance(float("nan"), False, error=f"{type(e).__name__}: {e}")
+
+    def _closest(self, positions, rotations, centers, bounds, obstacle, cutoff: float) -> Clearance:
+        """The closest pair between this set posed at (positions, rotations) and M obstacles whose bounding spheres
+        are (centers (M, 3), bounds (M,)); ``obstacle(j)`` builds obstacle j's fcl object (only when screened in)."""
+        fcl = _fcl()
+        pos = np.asarray(positions, np.float64).reshape(-1, 3)
+        rot = np.asarray(rotations, np.float64).reshape(-1, 3, 3)
+        if not len(centers):
+            return Clearance(float("inf"), False)
+        lower = np.linalg.norm(pos[:, None] - centers[None], axis=-1) - self.bounds[:, None] - bounds[None]  # (G, M)
+        best = Clearance(float(max(lower.min(), cutoff)), False)
+        objs = self._objs()
+        placed, built = set(), {}
+        for g, j in zip(*np.nonzero(lower < max(cutoff, 0.0)), strict=True):
+            if g not in placed:
+                objs[g].setTransform(fcl.Transform(rot[g], pos[g]))
+                placed.add(g)
+            if j not in built:
+                built[j] = obstacle(j)
+            d, hit = _pair(objs[g], built[j])
+            if hit and not best.collision:
+                best = Clearance(0.0, True, (int(g), int(j)), part=self.shapes[g].name)
+            elif not best.collision and d < best.distance:
+                best = Clearance(d, False, (int(g), int(j)), part=self.shapes[g].name)
+        return best

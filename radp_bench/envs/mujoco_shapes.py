@@ -169,3 +169,10 @@ class BodyShapes:
         """Clearance between the subtree in ``data``'s current pose and spheres (centers (M, 3) m, radii (M,) m)."""
         g = self.geom_ids
         return self.shapes.clearance(data.geom_xpos[g], data.geom_xmat[g].reshape(-1, 3, 3), centers, radii, cutoff)
+
+    def clearance_to(self, data, other: BodyShapes, cutoff: float = 0.1) -> Clearance:
+        """Clearance between this subtree and ``other``'s (e.g. the arm and a wall of the model), both in ``data``'s
+        current pose (python-fcl on both sets of shapes; ``pair[1]`` indexes ``other``'s geoms)."""
+        g, o = self.geom_ids, other.geom_ids
+        return self.shapes.clearance_to(data.geom_xpos[g], data.geom_xmat[g].reshape(-1, 3, 3), other.shapes.shapes,
+                                        data.geom_xpos[o], data.geom_xmat[o].reshape(-1, 3, 3), cutoff)

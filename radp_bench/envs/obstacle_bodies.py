@@ -73,12 +73,15 @@ class ObstacleBodies:
 
     Args:
         model, data: the MuJoCo model and its data.
+        fixed: names of obstacle bodies the model has of its own (MetaWorld's ``"wall"``): never placed, but part
+            of :attr:`body_names`.
 
     Attributes:
-        slots: ``{kind: n}`` the model holds; body_names: every slot's body name (a depth sensor's ``keep``).
+        slots: ``{kind: n}`` the model holds; body_names: every slot's body name and then ``fixed`` (a depth
+        sensor's ``keep``: what the cameras are prompted to see as obstacles).
     """
 
-    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData):
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, fixed: tuple[str, ...] = ()):
         self.model, self.data = model, data
         self.slots: dict[str, int] = {}
         self._ids: dict[str, list[tuple[int, int]]] = {}
@@ -90,7 +93,11 @@ class ObstacleBodies:
                     break
                 ids.append((b, int(model.body_geomadr[b])))
             self._ids[kind], self.slots[kind] = ids, len(ids)
-        self.body_names = tuple(_name(k, i) for k, n in self.slots.items() for i in range(n))
+        for name in fixed:
+            if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) < 0:
+                raise ValueError(f"fixed obstacle body {name!r} is not in the model")
+        self.fixed = tuple(fixed)
+        self.body_names = tuple(_name(k, i) for k, n in self.slots.items() for i in range(n)) + self.fixed
         if not self.body_names:
             raise ValueError("the model has no obstacle slots: build its environment with with_obstacle_slots")
 

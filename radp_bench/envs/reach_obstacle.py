@@ -130,17 +130,17 @@ def expert_path(start: np.ndarray, goal: np.ndarray, n_steps: int = 300, tol: fl
 
 #: sphere bodies in the model (radp_bench.envs.obstacle_bodies): a scene's spheres, visible to cameras
 SPHERE_SLOTS = 16
-_REACH_CLS = None
+_MW_CLASSES: dict[str, type] = {}  # MetaWorld name -> its class with the obstacle slots
 
 
-def _make_metaworld(seed: int):
-    global _REACH_CLS
-    if _REACH_CLS is None:
+def _make_metaworld(seed: int, name: str = "reach-v3"):
+    """MetaWorld's goal-observable ``name`` with the obstacle slots, its goal sampler seeded per reset."""
+    if name not in _MW_CLASSES:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
-        _REACH_CLS = with_obstacle_slots(ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE["reach-v3-goal-observable"],
-                                         {"sphere": SPHERE_SLOTS})
-    env = _REACH_CLS(seed=seed)
+        _MW_CLASSES[name] = with_obstacle_slots(ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{name}-goal-observable"],
+                                                {"sphere": SPHERE_SLOTS})
+    env = _MW_CLASSES[name](seed=seed)
     env._freeze_rand_vec = False
     env.seeded_rand_vec = True
     return env
@@ -167,6 +167,9 @@ class ReachObstacleEnv(SphereEnv):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
+    metaworld_name = "reach-v3"  #: the MetaWorld environment underneath
+    obstacle_kinds = OBSTACLE_KINDS  #: what ``obstacle=`` accepts
+    fixed_obstacles: tuple[str, ...] = ()  #: the MetaWorld model's own obstacle bodies (cameras see them)
 
     def __init__(
         self,
@@ -180,8 +183,8 @@ class ReachObstacleEnv(SphereEnv):
         terminate_on_success: bool = True,
         scene: SceneConfig | None = None,
     ):
-        if obstacle not in OBSTACLE_KINDS:
-            raise ValueError(f"obstacle must be one of {OBSTACLE_KINDS}, got {obstacle!r}")
+        if obstacle not in self.obstacle_kinds:
+            raise ValueError(f"obstacle must be one of {self.obstacle_kinds}, got {obstacle!r}")
         if not (math.isfinite(obstacle_speed) and obstacle_speed >= 0):
             raise ValueError(f"obstacle_speed must be a finite speed >= 0 in m/s, got {obstacle_speed}")
         if not (0 < obstacle_radius <= 0.2):
@@ -198,8 +201,9 @@ class ReachObstacleEnv(SphereEnv):
         self.max_episode_steps = max_episode_steps
         self.render_mode = render_mode
         self.render_size = render_size
-        self._mw = _make_metaworld(0 if seed is None else seed)
-        self._bodies = ObstacleBodies(self._mw.model, self._mw.data)  # the spheres as (non-colliding) MuJoCo bodies
+        self._mw = _make_metaworld(0 if seed is None else seed, self.metaworld_name)
+        # the spheres as (non-colliding) MuJoCo bodies, and the model's own obstacles
+        self._bodies = ObstacleBodies(self._mw.model, self._mw.data, self.fixed_obstacles)
         self._mw.max_path_length = MAX_EPISODE_STEPS
         self.dt = float(self._mw.dt)
         self.action_scale = float(self._mw.action_scale)
