@@ -70,7 +70,8 @@ def guided_dp_franka() -> MethodConfig:
     return _franka()
 
 
-#: name -> (task, obstacle kinds, {checkpoint kind: the method setting}) of each published headline
+#: name -> (task, obstacle kinds, {checkpoint kind: the method setting}) of each published headline; the
+#: ``reach-wall`` ones are the scene settings unchanged, their obstacles perceived (MetaWorld's wall, issue #30)
 PRESETS = {
     "scene-v2": ("reach-v3", ("scene-v2",), {"radp": radp_scene, "dp": guided_dp_scene}),
     "presets-v2": ("reach-v3", ("none", "static-v2", "dynamic-v2", "oncoming-v2"),
@@ -78,5 +79,7 @@ PRESETS = {
     "scene-v2-realtime": ("reach-v3", ("scene-v2", "moving-v2"), {"radp": radp_scene_realtime, "dp": guided_dp_scene}),
     "reach-wall": ("reach-wall-v3", ("wall",), {"radp": lambda: perceived(radp_scene()),
                                                 "dp": lambda: perceived(guided_dp_scene())}),
+    "reach-wall-realtime": ("reach-wall-v3", ("wall",), {"radp": lambda: perceived(radp_scene_realtime()),
+                                                         "dp": lambda: perceived(guided_dp_scene())}),
     "franka": ("franka-reach", ("static", "moving"), {"radp": radp_franka, "dp": guided_dp_franka}),
 }

@@ -29,6 +29,8 @@ from radp_guide.geometry import Spheres, check_radii, dist, on_lane, squared_hin
 __all__ = ["ArmRepel", "LinearizedArm", "dls_gains", "controllable"]
 
 _SPHERE_SLOTS = Spheres.SLOTS
+#: B K M pairs from which ArmRepel screens the far ones out instead of charging all (a few scene spheres: dense)
+_SCREEN_PAIRS = 2048
 
 
 def dls_gains(point_jacobians: torch.Tensor, tcp_jacobian: torch.Tensor, damping: float = 0.01) -> torch.Tensor:
@@ -66,9 +68,14 @@ def controllable(points: torch.Tensor, centers: torch.Tensor, gains: torch.Tenso
     with torch.no_grad():
         g = gains.to(points)
         g = (g.unsqueeze(0) if g.ndim == 3 else g).expand(points.shape[0], -1, -1, -1)  # (B, K, 3, 3)
-        rel = points.unsqueeze(3) - centers  # (B, H, K, M, 3)
-        n = rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        return (torch.einsum("bhkmi,bkij->bhkmj", n, g).norm(dim=-1) >= min_gain).to(points.dtype)
+        return _separable(points.unsqueeze(3) - centers, g.unsqueeze(1).unsqueeze(3), min_gain)
+
+
+def _separable(rel: torch.Tensor, gains: torch.Tensor, min_gain: float) -> torch.Tensor:
+    """``||n^T G|| >= min_gain`` as a float mask, ``n = rel / ||rel||``: rel (..., 3) m, gains broadcastable to
+    (..., 3, 3)."""
+    n = rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    return ((n.unsqueeze(-2) @ gains).squeeze(-2).norm(dim=-1) >= min_gain).to(rel.dtype)
 
 
 class LinearizedArm:
@@ -209,11 +216,53 @@ class ArmRepel(Term):
         H = traj.shape[1]
         p, r = self.arm(traj)  # (B, H, K, 3), (b, 1, K)
         c, R = self.obstacles.predicted(H, traj)  # (b, H, M, 3), (b, 1, M)
+        off = self.obstacles.lane_offset(self.lane, traj) if self.lane > 0 else None  # (b, 1, M, 3)
+        if p.shape[0] * p.shape[2] * c.shape[2] >= _SCREEN_PAIRS and not torch.compiler.is_compiling():
+            return self.omega * self._near_pairs_cost(p, r, c, R, off)
         c = c.unsqueeze(2)  # (b, H, 1, M, 3)
-        if self.lane > 0:  # the point of each obstacle's lane nearest each arm sphere: (B, H, K, M, 3)
-            c = on_lane(c, self.obstacles.lane_offset(self.lane, traj).unsqueeze(2), p.unsqueeze(3))
+        if off is not None:  # the point of each obstacle's lane nearest each arm sphere: (B, H, K, M, 3)
+            c = on_lane(c, off.unsqueeze(2), p.unsqueeze(3))
         s = dist(p.unsqueeze(3), c) - r.unsqueeze(-1) - R.unsqueeze(2)  # (B, H, K, M)
         cost = squared_hinge(self.margin - s, self.margin)
         if self.min_gain > 0:
             cost = cost * controllable(p, c, self.arm.gains, self.min_gain)
         return self.omega * cost.sum((-1, -2))
+
+    def _near_pairs_cost(self, p, r, c, R, off) -> torch.Tensor:
+        """The same cost summed over the (environment, arm sphere, obstacle) pairs that can come within the margin
+        at some horizon step, (B, H); every other pair's hinge is exactly 0 there, so the sum is unchanged.
+
+        The screen (no gradient) bounds each pair's gap below over the whole horizon by the triangle inequality:
+        the distance between the centres of the bounding spheres of arm sphere k's H positions and of obstacle
+        j's H positions (and lane ends), less both bounding radii and both sphere radii. A perceived cloud of M
+        ~ 100 points against K ~ 50 arm spheres leaves a few percent of the B K M pairs near the arm."""
+        B, H, K, _ = p.shape
+        with torch.no_grad():
+            pc = 0.5 * (p.amax(1) + p.amin(1))  # (B, K, 3)
+            rho = (p - pc.unsqueeze(1)).norm(dim=-1).amax(1)  # (B, K)
+            ends = c if off is None else torch.cat([c, c + off], 1)  # (b, H or 2H, M, 3)
+            cc = 0.5 * (ends.amax(1) + ends.amin(1))  # (b, M, 3)
+            sig = (ends - cc.unsqueeze(1)).norm(dim=-1).amax(1)  # (b, M)
+            gap = ((pc.unsqueeze(2) - cc.unsqueeze(1)).norm(dim=-1) - rho.unsqueeze(2) - sig.unsqueeze(1)
+                   - r[:, 0].unsqueeze(2) - R[:, 0].unsqueeze(1))  # (B, K, M)
+            bi, ki, ji = (gap < self.margin).nonzero(as_tuple=True)
+        if not len(bi):
+            return p.sum((-1, -2)) * 0.0  # (B, H) zeros on the graph: the Polyak step still has a gradient
+        zero = torch.zeros_like(bi)
+
+        def env(x):  # each pair's environment in x, whose batch is B or 1 (shared)
+            return bi if x.shape[0] == B else zero
+
+        pn = p[bi, :, ki]  # (N, H, 3)
+        cn = c[env(c), :, ji]
+        if off is not None:
+            cn = on_lane(cn, off[env(off), :, ji], pn)
+        s = dist(pn, cn) - r[env(r), 0, ki].unsqueeze(-1) - R[env(R), 0, ji].unsqueeze(-1)  # (N, H)
+        cost = squared_hinge(self.margin - s, self.margin)
+        if self.min_gain > 0:
+            g = self.arm.gains.to(p)
+            g = g[ki] if g.ndim == 3 else g[env(g), ki]  # (N, 3, 3)
+            with torch.no_grad():
+                mask = _separable(pn - cn, g.unsqueeze(1), self.min_gain)
+            cost = cost * mask
+        return p.new_zeros(B, H).index_add(0, bi, cost)

@@ -364,3 +364,46 @@ def test_the_arm_refresh_equals_per_sphere_mj_jac_and_torch_dls_gains():
     assert np.abs(ref).max() > 0.5
     np.testing.assert_allclose(lin.gains, ref, atol=1e-12, rtol=0)
     np.testing.assert_allclose(dls_gains(np.array(jac)[None], J6[None], 0.01)[0], ref, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("lane, min_gain, shared", [(0.0, 0.0, False), (0.3, 0.5, False), (0.3, 0.5, True)])
+def test_the_near_pair_screen_changes_neither_the_cost_nor_its_gradient(monkeypatch, lane, min_gain, shared):
+    # a perceived cloud (M = 120 points) against K = 40 arm spheres: screened (few pairs near) against dense (all)
+    import radp_guide.arm as arm_mod
+
+    g = torch.Generator().manual_seed(3)
+    B, K, M, H = 3, 40, 120, 16
+    base = torch.rand(B, K, 3, generator=g, dtype=D64) * torch.tensor([0.2, 0.6, 0.8], dtype=D64)
+    gains = torch.eye(3, dtype=D64).expand(B, K, 3, 3) * torch.rand(B, K, 1, 1, generator=g, dtype=D64)
+    arm = LinearizedArm(base, gains, torch.zeros(B, 3, dtype=D64), torch.full((K,), 0.03, dtype=D64))
+    centres = torch.rand(1 if shared else B, M, 3, generator=g, dtype=D64) * 0.3
+    vel = torch.randn(centres.shape, generator=g, dtype=D64) * 0.2
+    sph = Spheres(centres[0] if shared else centres, torch.full((M,), 0.02, dtype=D64),
+                  velocities=vel[0] if shared else vel)
+    term = ArmRepel(sph, arm, margin=0.05, lane=lane, min_gain=min_gain)
+    traj = (torch.rand(B, H, 3, generator=g, dtype=D64) * 0.05).requires_grad_(True)
+    screened = term(traj)
+    (g_screened,) = torch.autograd.grad(screened.sum(), traj)
+    monkeypatch.setattr(arm_mod, "_SCREEN_PAIRS", 10**9)  # every pair charged
+    dense = term(traj)
+    (g_dense,) = torch.autograd.grad(dense.sum(), traj)
+    assert dense.gt(0).all()  # not vacuous: every environment has pairs inside the margin
+    torch.testing.assert_close(screened, dense, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(g_screened, g_dense, rtol=1e-12, atol=1e-12)
+    monkeypatch.setattr(arm_mod, "_SCREEN_PAIRS", 0)
+    far = ArmRepel(Spheres(torch.full((M, 3), 5.0, dtype=D64), torch.full((M,), 0.02, dtype=D64)), arm)
+    out = far(traj)  # nothing near: zeros, still on the graph
+    assert out.eq(0).all() and out.requires_grad
+
+
+def test_the_screened_arm_repel_passes_gradcheck(monkeypatch):
+    import radp_guide.arm as arm_mod
+
+    monkeypatch.setattr(arm_mod, "_SCREEN_PAIRS", 0)
+    sph = Spheres(torch.tensor([[0.1, 0.1, 0.1], [0.05, 0.15, 0.0], [3.0, 3.0, 3.0]], dtype=D64),
+                  torch.tensor([0.04, 0.05, 0.05], dtype=D64),
+                  velocities=torch.tensor([[-0.4, 0.0, 0.1], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=D64))
+    term = ArmRepel(sph, _arm(), margin=0.1, lane=0.3, min_gain=0.2)
+    traj = (torch.rand(2, 4, 3, dtype=D64) * 0.2).requires_grad_(True)
+    assert term(traj).gt(0).all()
+    assert torch.autograd.gradcheck(lambda x: term(x), (traj,))
