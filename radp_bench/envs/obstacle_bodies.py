@@ -18,6 +18,8 @@ and do collide.
 
 from __future__ import annotations
 
+import copy
+
 import mujoco
 import numpy as np
 
@@ -29,6 +31,7 @@ KINDS = {"sphere": mujoco.mjtGeom.mjGEOM_SPHERE, "box": mujoco.mjtGeom.mjGEOM_BO
 #: metres, world frame: where an unused slot waits
 PARKED = (0.0, 0.0, -10.0)
 _RGBA = (0.1, 0.8, 0.2, 0.6)
+_COMPILED: dict[tuple, mujoco.MjModel] = {}  # (model file, slots) -> the compiled model, copied for every env
 
 
 def _name(kind: str, i: int) -> str:
@@ -55,9 +58,12 @@ def with_obstacle_slots(env_cls: type, slots: dict[str, int]) -> type:
     below them: between the class and its base, and the class's own attributes are copied above it."""
 
     def _initialize_simulation(self):
-        spec = mujoco.MjSpec.from_file(self.fullpath)
-        add_slots(spec, slots)
-        model = spec.compile()
+        key = (self.fullpath, tuple(sorted(slots.items())))
+        if key not in _COMPILED:  # compiling the spec takes ~0.2 s; a copy of the compiled model ~1 ms
+            spec = mujoco.MjSpec.from_file(self.fullpath)
+            add_slots(spec, slots)
+            _COMPILED[key] = spec.compile()
+        model = copy.deepcopy(_COMPILED[key])  # each env its own: ObstacleBodies.place writes into its model
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
         return model, mujoco.MjData(model)
@@ -93,6 +99,8 @@ class ObstacleBodies:
                     break
                 ids.append((b, int(model.body_geomadr[b])))
             self._ids[kind], self.slots[kind] = ids, len(ids)
+        self._arrays = {k: (np.array([i[0] for i in v], dtype=np.int64), np.array([i[1] for i in v], dtype=np.int64))
+                        for k, v in self._ids.items()}
         for name in fixed:
             if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) < 0:
                 raise ValueError(f"fixed obstacle body {name!r} is not in the model")
@@ -123,19 +131,22 @@ class ObstacleBodies:
             raise ValueError(f"{len(c)} {kind} obstacles but the model has {len(ids)} {kind} slots "
                              "(with_obstacle_slots(..., slots=))")
         m, d = self.model, self.data
-        for j, (b, g) in enumerate(ids):
-            pos = c[j] if j < len(c) else np.asarray(PARKED)
-            quat = q[j] / np.linalg.norm(q[j]) if j < len(c) else np.array([1.0, 0.0, 0.0, 0.0])
-            if j < len(c):
-                m.geom_size[g] = s[j]
-                m.geom_rbound[g] = _rbound(kind, s[j])
-                m.geom_aabb[g] = np.concatenate([np.zeros(3), _half_extent(kind, s[j])])
-            mat = np.empty(9)
-            mujoco.mju_quat2Mat(mat, quat)
-            m.body_pos[b], m.body_quat[b] = pos, quat
-            d.xpos[b], d.xquat[b], d.xmat[b] = pos, quat, mat
-            d.xipos[b], d.ximat[b] = pos, mat
-            d.geom_xpos[g], d.geom_xmat[g] = pos, mat
+        n = len(c)
+        b, g = self._arrays[kind]  # (S,) body and geom ids
+        pos = np.tile(np.asarray(PARKED), (len(b), 1))
+        pos[:n] = c
+        quat = np.tile([1.0, 0.0, 0.0, 0.0], (len(b), 1))
+        mat = np.tile(np.eye(3).ravel(), (len(b), 1))
+        for j in range(n):  # the placed ones (a few): sizes, bounds, orientations
+            quat[j] = q[j] / np.linalg.norm(q[j])
+            mujoco.mju_quat2Mat(mat[j], quat[j])
+            m.geom_size[g[j]] = s[j]
+            m.geom_rbound[g[j]] = _rbound(kind, s[j])
+            m.geom_aabb[g[j]] = np.concatenate([np.zeros(3), _half_extent(kind, s[j])])
+        m.body_pos[b], m.body_quat[b] = pos, quat  # every slot at once: the parked ones too
+        d.xpos[b], d.xquat[b], d.xmat[b] = pos, quat, mat
+        d.xipos[b], d.ximat[b] = pos, mat
+        d.geom_xpos[g], d.geom_xmat[g] = pos, mat
 
 
 def _rbound(kind: str, s: np.ndarray) -> float:
