@@ -39,6 +39,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=70000)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--this-first", action="store_true",
+                    help="time this tree before the baseline (run both orders: the machine's speed drifts)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     if not (a.worktree / "radp_bench").is_dir():
@@ -48,16 +50,21 @@ def main() -> None:
     common = ["--obstacles", "scene-v2", "--episodes", str(a.episodes), "--seed", str(a.seed), "--threads",
               str(a.threads)]
     py = [sys.executable, "-m", "radp_bench.cli", "eval"]
-    old = _timed([*py, *OLD_FLAGS, *common, "--batch", "50", "--out", str(out / "baseline.json")], a.worktree)
-    new = _timed([*py, "--preset", "scene-v2", "--methods", "radp", *common, "--run.batch", "50", "--out",
-                  str(out / "this.json")], ROOT)
+    runs = {"baseline": lambda: _timed([*py, *OLD_FLAGS, *common, "--batch", "50", "--out", str(out / "baseline.json")],
+                                       a.worktree),
+            "this": lambda: _timed([*py, "--preset", "scene-v2", "--methods", "radp", *common, "--run.batch", "50",
+                                    "--out", str(out / "this.json")], ROOT)}
+    order = ["this", "baseline"] if a.this_first else ["baseline", "this"]
+    times = {name: runs[name]() for name in order}
+    old, new = times["baseline"], times["this"]
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from compare_episodes import main as compare
 
     same = compare(str(out / "baseline.json"), str(out / "this.json")) == 0
     res = {"episodes": a.episodes, "batch": 50, "threads": a.threads, "baseline_rev": a.baseline_rev,
            "baseline_s": old, "this_s": new, "baseline_episodes_per_min": 60 * a.episodes / old,
-           "this_episodes_per_min": 60 * a.episodes / new, "speedup": old / new, "same_episodes": same}
+           "this_episodes_per_min": 60 * a.episodes / new, "speedup": old / new, "same_episodes": same,
+           "order": order}
     print(json.dumps(res, indent=1))
     if a.json is not None:
         a.json.write_text(json.dumps(res, indent=1) + "\n")
