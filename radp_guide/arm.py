@@ -68,14 +68,14 @@ def controllable(points: torch.Tensor, centers: torch.Tensor, gains: torch.Tenso
     with torch.no_grad():
         g = gains.to(points)
         g = (g.unsqueeze(0) if g.ndim == 3 else g).expand(points.shape[0], -1, -1, -1)  # (B, K, 3, 3)
-        return _separable(points.unsqueeze(3) - centers, g.unsqueeze(1).unsqueeze(3), min_gain)
+        return _separable(points.unsqueeze(3) - centers, g, min_gain, "bhkmi,bkij->bhkmj")  # (B, H, K, M, 3) rel
 
 
-def _separable(rel: torch.Tensor, gains: torch.Tensor, min_gain: float) -> torch.Tensor:
-    """``||n^T G|| >= min_gain`` as a float mask, ``n = rel / ||rel||``: rel (..., 3) m, gains broadcastable to
-    (..., 3, 3)."""
+def _separable(rel: torch.Tensor, gains: torch.Tensor, min_gain: float, spec: str) -> torch.Tensor:
+    """``||n^T G|| >= min_gain`` as a float mask, ``n = rel / ||rel||`` (rel (..., 3) m), with ``n^T G`` the einsum
+    ``spec`` of n and ``gains`` (an explicit spec: a broadcast batched 1 x 3 matmul costs ~2x on the tick)."""
     n = rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    return ((n.unsqueeze(-2) @ gains).squeeze(-2).norm(dim=-1) >= min_gain).to(rel.dtype)
+    return (torch.einsum(spec, n, gains).norm(dim=-1) >= min_gain).to(rel.dtype)
 
 
 class LinearizedArm:
@@ -263,6 +263,6 @@ class ArmRepel(Term):
             g = self.arm.gains.to(p)
             g = g[ki] if g.ndim == 3 else g[env(g), ki]  # (N, 3, 3)
             with torch.no_grad():
-                mask = _separable(pn - cn, g.unsqueeze(1), self.min_gain)
+                mask = _separable(pn - cn, g, self.min_gain, "nhi,nij->nhj")
             cost = cost * mask
         return p.new_zeros(B, H).index_add(0, bi, cost)

@@ -90,17 +90,16 @@ class ObstacleBodies:
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, fixed: tuple[str, ...] = ()):
         self.model, self.data = model, data
         self.slots: dict[str, int] = {}
-        self._ids: dict[str, list[tuple[int, int]]] = {}
+        self._ids: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # kind -> (S,) body ids, (S,) their geom ids
         for kind in KINDS:
-            ids = []
+            bodies = []
             while True:
-                b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, _name(kind, len(ids)))
+                b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, _name(kind, len(bodies)))
                 if b < 0:
                     break
-                ids.append((b, int(model.body_geomadr[b])))
-            self._ids[kind], self.slots[kind] = ids, len(ids)
-        self._arrays = {k: (np.array([i[0] for i in v], dtype=np.int64), np.array([i[1] for i in v], dtype=np.int64))
-                        for k, v in self._ids.items()}
+                bodies.append(b)
+            b = np.array(bodies, dtype=np.int64)
+            self._ids[kind], self.slots[kind] = (b, model.body_geomadr[b].astype(np.int64)), len(bodies)
         for name in fixed:
             if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) < 0:
                 raise ValueError(f"fixed obstacle body {name!r} is not in the model")
@@ -111,28 +110,27 @@ class ObstacleBodies:
 
     def geom(self, kind: str, i: int) -> int:
         """The geom id of slot ``i`` of ``kind`` (the i-th obstacle of that kind :meth:`place` was given)."""
-        return self._ids[kind][i][1]
+        return int(self._ids[kind][1][i])
 
     def place(self, kind: str, centers, sizes, quats=None) -> None:
         """Put the ``kind`` obstacles at ``centers`` (M, 3) m with ``sizes`` (M, 3) m (MuJoCo's geom size: a
         sphere's radius first; a box's half-sizes; a capsule's or cylinder's radius and half-length) and
         orientations ``quats`` (M, 4) w-x-y-z (None: upright); park the kind's other slots. ``ValueError`` when
         M exceeds the kind's slots."""
-        ids = self._ids.get(kind)
-        if ids is None:
+        if kind not in self._ids:
             raise ValueError(f"obstacle kind must be one of {list(KINDS)}, got {kind!r}")
+        b, g = self._ids[kind]  # (S,) body and geom ids
         c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
         s = np.asarray(sizes, dtype=np.float64)
         s = s.reshape(len(c), -1) if s.size else np.zeros((0, 3))
         s = np.concatenate([s, np.repeat(s[:, :1], 3 - s.shape[1], axis=1)], axis=1) if s.shape[1] < 3 else s
         q = np.tile([1.0, 0.0, 0.0, 0.0], (len(c), 1)) if quats is None else np.asarray(quats, np.float64)
         q = q.reshape(-1, 4)
-        if len(c) > len(ids):
-            raise ValueError(f"{len(c)} {kind} obstacles but the model has {len(ids)} {kind} slots "
+        if len(c) > len(b):
+            raise ValueError(f"{len(c)} {kind} obstacles but the model has {len(b)} {kind} slots "
                              "(with_obstacle_slots(..., slots=))")
         m, d = self.model, self.data
         n = len(c)
-        b, g = self._arrays[kind]  # (S,) body and geom ids
         pos = np.tile(np.asarray(PARKED), (len(b), 1))
         pos[:n] = c
         quat = np.tile([1.0, 0.0, 0.0, 0.0], (len(b), 1))

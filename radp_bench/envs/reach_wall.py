@@ -89,12 +89,8 @@ class ReachWallEnv(ReachObstacleEnv):
         wall = min(_box_signed_distance(point, c, r, h) for c, r, h in zip(*self._wall_boxes, strict=True))
         return {"clearance": min(info["clearance"], wall), "collision": bool(info["collision"] or wall < 0.0)}
 
-    def _arm_info(self) -> dict:
-        self.last_arm_clearance = None
-        if not self.arm_info:
-            return {"arm_clearance": float("inf"), "arm_collision": False}
-        c = self.last_arm_clearance = self.arm_clearance()
-        return {"arm_clearance": float("nan") if c.error else float(c.distance), "arm_collision": bool(c.collision)}
+    def _has_obstacles(self) -> bool:
+        return True  # the wall: the arm check runs every step, with or without spheres
 
     def arm_clearance(self, cutoff: float = 0.1) -> Clearance:
         """Exact clearance between the whole arm and the wall (and any spheres set), python-fcl on MuJoCo's own

@@ -86,10 +86,15 @@ class SphereEnv(gym.Env):
         """``arm_clearance`` (m) and ``arm_collision`` of the whole arm now (the env's ``arm_clearance()``)."""
         self.last_arm_clearance = None
         check = getattr(self, "arm_clearance", None)
-        if not (self.arm_info and check is not None and len(self._radii)):
+        if not (self.arm_info and check is not None and self._has_obstacles()):
             return {"arm_clearance": float("inf"), "arm_collision": False}
         c = self.last_arm_clearance = check()
         return {"arm_clearance": float("nan") if c.error else float(c.distance), "arm_collision": bool(c.collision)}
+
+    def _has_obstacles(self) -> bool:
+        """Whether there is anything for the arm check to meet (the spheres; an env with obstacles of its own, such
+        as a wall, says so here)."""
+        return bool(len(self._radii))
 
     def _set_spheres(self, centers, radii, velocities, stops=None) -> None:
         self._centers = np.asarray(centers, np.float64).reshape(-1, 3)
