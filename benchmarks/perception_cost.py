@@ -18,6 +18,7 @@ Usage::
 
     MUJOCO_GL=osmesa python benchmarks/perception_cost.py --ticks 100 --json docs/data/perception30/cost.json
     MUJOCO_GL=osmesa python benchmarks/perception_cost.py --scene --json docs/data/perception30/scene_cost.json
+    MUJOCO_GL=osmesa python benchmarks/perception_cost.py --scene --coarse 2   # DepthConfig.coarse, and what it misses
 """
 
 from __future__ import annotations
@@ -46,13 +47,17 @@ def scene_guide(a: argparse.Namespace) -> None:
     task = get_task("reach-v3")
     policy = Policy.from_pretrained("checkpoints/reach-v3-radp")
     config = PerceptionConfig()
+    config = replace(config, depth=replace(config.depth, coarse=a.coarse))
     spec = replace(radp_scene().guide, perception=config)
-    sense, update, total, counts = [], [], [], []
+    sense, update, total, counts, rays, lost = [], [], [], [], [], []
     for seed in range(a.seeds):
         env = task.make_env("scene-v2", terminate_on_success=False)
         obs, _ = env.reset(seed=seed)
         guide = task.guide(spec, [env], policy.noise.signal_rate)
         perceive, guide.perceive = guide.perceive, None  # timed apart: the read, then the update with it
+        sensor = perceive.sensors[0]
+        # with --coarse: every pixel's read of the same scene, untimed, to count the points coarse blocks miss
+        full = DepthSensor(sensor.model, sensor.data, replace(sensor.config, coarse=1)) if a.coarse > 1 else None
         for t in range(a.ticks // a.seeds + 5):
             obs, *_ = env.step(task.expert(obs[None])[0])
             t0 = time.perf_counter()
@@ -65,18 +70,27 @@ def scene_guide(a: argparse.Namespace) -> None:
                 update.append((t2 - t1) * 1e3)
                 total.append((t2 - t0) * 1e3)
                 counts.append(len(scenes[0]))
+                rays.append(sensor.last_rays)
+                if full is not None:
+                    lost.append(len(full.read().points) - len(scenes[0]))
         perceive.close()
     out = {"task": "reach-v3", "obstacle": "scene-v2", "threads": a.threads, "ticks": len(total),
            "perception": {"cameras": list(config.depth.cameras), "size": f"{config.depth.width}x{config.depth.height}",
                           "budget": config.depth.budget, "voxel": config.depth.voxel,
-                          "skip_groups": list(config.depth.skip_groups), "point_radius": config.point_radius},
+                          "skip_groups": list(config.depth.skip_groups), "point_radius": config.point_radius,
+                          "coarse": config.depth.coarse},
            "sense_ms_median": float(np.median(sense)), "sense_ms_p99": float(np.percentile(sense, 99)),
            "update_ms_median": float(np.median(update)), "update_ms_p99": float(np.percentile(update, 99)),
            "tick_ms_median": float(np.median(total)), "tick_ms_p99": float(np.percentile(total, 99)),
-           "points_median": float(np.median(counts))}
+           "points_median": float(np.median(counts)), "rays_median": float(np.median(rays))}
+    if lost:  # against every pixel's read: ticks with fewer points, and the points missed per tick
+        out["ticks_with_points_missed"] = int(np.count_nonzero(lost))
+        out["points_missed_mean"] = float(np.mean(lost))
+        out["points_mean_full"] = float(np.mean(np.asarray(counts) + np.asarray(lost)))
     print(f"perceived scene guide, batch 1: read {out['sense_ms_median']:.2f} ms (p99 {out['sense_ms_p99']:.2f}), "
           f"guide update {out['update_ms_median']:.2f} ms (p99 {out['update_ms_p99']:.2f}), "
-          f"tick {out['tick_ms_median']:.2f} ms (p99 {out['tick_ms_p99']:.2f}), {out['points_median']:.0f} points")
+          f"tick {out['tick_ms_median']:.2f} ms (p99 {out['tick_ms_p99']:.2f}), {out['points_median']:.0f} points, "
+          f"{out['rays_median']:.0f} rays")
     report(out, a.json)
 
 
@@ -87,6 +101,8 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", default=["32x24", "64x48", "96x72"])
     ap.add_argument("--scene", action="store_true", help="time the perceived reach-scene guide (module docstring)")
     ap.add_argument("--seeds", type=int, default=10, help="with --scene: scenes the ticks are spread over")
+    ap.add_argument("--coarse", type=int, default=1,
+                    help="with --scene: DepthConfig.coarse (pixels per block side; 1: every pixel's ray)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)

@@ -53,6 +53,13 @@ class DepthConfig:
         skip_groups: MuJoCo geom groups (0-5) the rays pass through, as if those geoms were not there (MetaWorld's
             robot meshes and table are group 1: skipping it makes ray casting ~9x faster, at the price of seeing
             obstacles behind the arm that a real camera would not).
+        coarse: pixels per block side, ``"raycast"`` only; 1 (default): every pixel's ray is cast. Above 1, the
+            image is cut into ``coarse x coarse`` blocks, one ray is cast per block first (its middle pixel), and
+            then every other pixel of the blocks whose ray, or a neighbouring block's (8-neighbourhood), hit a
+            kept geom (the segmentation's obstacles). Far fewer rays where the obstacles fill a small part of the
+            image; the obstacle points are the full image's wherever every obstacle's image covers a block's
+            middle pixel (an obstacle narrower than ``coarse`` pixels can be missed). Only :meth:`DepthSensor.read`
+            uses it; :meth:`DepthSensor.raw` casts every pixel.
     """
 
     cameras: tuple[str, ...] = ("corner", "corner2")
@@ -67,9 +74,16 @@ class DepthConfig:
     keep: tuple[str, ...] | None = None
     frame: str = "world"
     skip_groups: tuple[int, ...] = ()
+    coarse: int = 1
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if isinstance(self.coarse, bool) or not isinstance(self.coarse, int) or self.coarse < 1:
+            raise ValueError(f"DepthConfig.coarse must be an int >= 1 (pixels per block side; 1: off), got "
+                             f"{self.coarse!r}")
+        if self.coarse > 1 and self.backend != "raycast":
+            raise ValueError(f"DepthConfig.coarse > 1 needs backend='raycast' (a render backend draws every pixel), "
+                             f"got backend={self.backend!r}")
         if any(not 0 <= g <= 5 for g in self.skip_groups):
             raise ValueError(f"DepthConfig.skip_groups must be MuJoCo geom groups 0-5, got {self.skip_groups}")
         if not self.cameras:
@@ -257,26 +271,20 @@ class DepthSensor:
             f = (H / 2) / np.tan(np.deg2rad(model.cam_fovy[cid]) / 2)
             uu, vv = np.meshgrid(u, v)  # (H, W): row 0 is the top of the image
             self._rays[cid] = np.stack([uu / f, -vv / f, -np.ones_like(uu)], -1).reshape(-1, 3)
+        self._blocks = _Blocks(W, H, c.coarse) if c.coarse > 1 else None
         self._groups = np.ones(6, dtype=np.uint8)
         self._groups[list(c.skip_groups)] = 0
         self._renderer = None
         self.last_raw = 0  # points hit before segmentation and downsampling (the last read)
+        self.last_rays = 0  # rays cast by the last read (every pixel of every camera, or fewer with ``coarse``)
 
     # ------------------------------------------------------------------ depth per backend
     def _raycast(self, cid: int) -> tuple[np.ndarray, np.ndarray]:
-        rot = self.data.cam_xmat[cid].reshape(3, 3)
-        dirs = self._rays[cid] @ rot.T  # world directions, not unit: dist is in units of ||dir||
-        n = len(dirs)
-        geom = np.empty(n, dtype=np.int32)
-        dist = np.empty(n, dtype=np.float64)
-        origin = self.data.cam_xpos[cid].astype(np.float64)
-        groups = self._groups if self.config.skip_groups else None
-        mujoco.mj_multiRay(self.model, self.data, origin, np.ascontiguousarray(dirs.reshape(-1)), groups, 1, -1, geom,
-                           dist, n, self.config.max_range)
-        ok = (geom >= 0) & (dist >= 0)
-        pts = origin + dirs[ok] * dist[ok, None]
-        ok_range = np.linalg.norm(pts - origin, axis=1) <= self.config.max_range
-        return pts[ok_range], geom[ok][ok_range]
+        """Every ray of camera ``cid`` -> its hits: world points (N, 3) m and geom ids (N,)."""
+        pts, geoms = self._raycast_hits(cid, np.arange(len(self._rays[cid])))
+        ok = geoms >= 0
+        self.last_rays += len(geoms)
+        return pts[ok], geoms[ok]
 
     def _render(self, cid: int) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
@@ -301,14 +309,56 @@ class DepthSensor:
         return pts[in_range], obj[ok][in_range].astype(np.int32)
 
     # ------------------------------------------------------------------ the cloud
+    def _raycast_coarse(self, cid: int) -> tuple[np.ndarray, np.ndarray]:
+        """Camera ``cid``'s hits with ``coarse`` blocks (:class:`DepthConfig`): each block's middle ray, then the
+        other rays of the blocks next to a kept hit."""
+        b = self._blocks
+        pts, geoms = self._raycast_hits(cid, b.middles)
+        hit = np.zeros(b.count, dtype=bool)
+        keep = geoms >= 0
+        keep[keep] = self.obstacle_geom[geoms[keep]]
+        hit[keep] = True
+        rest = b.rest(hit)
+        pts2, geoms2 = self._raycast_hits(cid, rest)
+        self.last_rays += len(b.middles) + len(rest)
+        pts, geoms = np.concatenate([pts, pts2]), np.concatenate([geoms, geoms2])
+        order = np.argsort(np.concatenate([b.middles, rest]), kind="stable")  # pixel order, as the full image's
+        order = order[geoms[order] >= 0]
+        return pts[order], geoms[order]
+
+    def _raycast_hits(self, cid: int, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per ray of ``pixels`` (n,): its hit (n, 3) m and geom id (n,), -1 where it hit nothing within range."""
+        n = len(pixels)
+        out, geom = np.zeros((n, 3)), np.full(n, -1, dtype=np.int32)
+        if n == 0:
+            return out, geom
+        rot = self.data.cam_xmat[cid].reshape(3, 3)
+        dirs = self._rays[cid][pixels] @ rot.T
+        dist = np.empty(n, dtype=np.float64)
+        origin = self.data.cam_xpos[cid].astype(np.float64)
+        groups = self._groups if self.config.skip_groups else None
+        mujoco.mj_multiRay(self.model, self.data, origin, np.ascontiguousarray(dirs.reshape(-1)), groups, 1, -1, geom,
+                           dist, n, self.config.max_range)
+        ok = (geom >= 0) & (dist >= 0)
+        out[ok] = origin + dirs[ok] * dist[ok, None]
+        ok &= np.linalg.norm(out - origin, axis=1) <= self.config.max_range
+        geom[~ok] = -1
+        return out, geom
+
     def raw(self) -> PointCloud:
         """Every camera's hits (world frame), before segmentation: points (N, 3), geoms (N,)."""
+        self.last_rays = 0
         parts = [self._raycast(cid) if self.config.backend == "raycast" else self._render(cid) for cid in self.cams]
         return PointCloud(np.concatenate([p for p, _ in parts]), np.concatenate([g for _, g in parts]))
 
     def read(self) -> PointCloud:
         """The obstacles' points now: segmented (robot and ``ignore`` removed), downsampled, in ``frame``."""
-        cloud = self.raw()
+        if self._blocks is None:
+            cloud = self.raw()
+        else:
+            self.last_rays = 0
+            parts = [self._raycast_coarse(cid) for cid in self.cams]
+            cloud = PointCloud(np.concatenate([p for p, _ in parts]), np.concatenate([g for _, g in parts]))
         self.last_raw = len(cloud.points)
         mask = self.obstacle_geom[cloud.geoms]
         pts, geoms = voxel_downsample(cloud.points[mask], self.config.voxel, cloud.geoms[mask])
@@ -323,6 +373,30 @@ class DepthSensor:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+class _Blocks:
+    """A (H, W) image's pixels in ``c x c`` blocks: each block's middle pixel and the pixels of chosen blocks."""
+
+    def __init__(self, W: int, H: int, c: int):
+        self.shape = (-(-H // c), -(-W // c))  # blocks per column and row (the last ones may be partial)
+        self.count = self.shape[0] * self.shape[1]
+        rows, cols = np.arange(H) // c, np.arange(W) // c
+        self.block_of = (rows[:, None] * self.shape[1] + cols[None, :]).reshape(-1)  # (H * W,) each pixel's block
+        mr = np.minimum(np.arange(self.shape[0]) * c + c // 2, H - 1)
+        mc = np.minimum(np.arange(self.shape[1]) * c + c // 2, W - 1)
+        self.middles = (mr[:, None] * W + mc[None, :]).reshape(-1)  # (count,) flat pixel index, block order
+        self._not_middle = np.ones(H * W, dtype=bool)
+        self._not_middle[self.middles] = False
+
+    def rest(self, hit: np.ndarray) -> np.ndarray:
+        """The flat indices of the pixels (middles excluded) of the blocks ``hit`` (count,) bool or next to one."""
+        g = np.pad(hit.reshape(self.shape), 1)
+        near = np.zeros(self.shape, dtype=bool)
+        for dr in (0, 1, 2):
+            for dc in (0, 1, 2):
+                near |= g[dr : dr + self.shape[0], dc : dc + self.shape[1]]
+        return np.nonzero(near.reshape(-1)[self.block_of] & self._not_middle)[0]
 
 
 @dataclass(frozen=True)

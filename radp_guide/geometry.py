@@ -74,7 +74,12 @@ class Spheres:
         self.set(centers=centers, radii=radii, velocities=velocities)
 
     def set(self, centers=None, radii=None, velocities=None) -> None:
-        """Replace any of the fields, validating shapes against the others."""
+        """Replace any of the fields, validating shapes against the others (fields given as the very tensors this
+        set already holds are kept without a second check: the terms sharing one Spheres each pass it the same
+        update)."""
+        if all(v is None or v is getattr(self, k) for k, v in
+               (("centers", centers), ("radii", radii), ("velocities", velocities))):
+            return
         c = self.centers if centers is None else as_data(centers, "centers")
         if c.ndim not in (2, 3) or c.shape[-1] != 3:
             raise ValueError(f"centers must have shape (M, 3) or (B, M, 3) in metres, got {tuple(c.shape)}")

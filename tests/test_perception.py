@@ -108,6 +108,36 @@ def test_voxels_fps_and_padding():
     assert pts.shape == (2, 3, 3) and valid.sum(1).tolist() == [3, 0]
 
 
+@pytest.mark.parametrize("coarse", [2, 3])
+def test_coarse_blocks_cast_fewer_rays_and_see_the_wall(wall_scene, coarse):
+    m, d, _ = wall_scene
+    full = DepthSensor(m, d, DepthConfig(keep=("wall",), voxel=0.0, budget=10**6))
+    part = DepthSensor(m, d, DepthConfig(keep=("wall",), voxel=0.0, budget=10**6, coarse=coarse))
+    a, b = full.read(), part.read()
+    assert part.last_rays < 0.6 * full.last_rays == 0.6 * 2 * 64 * 48
+    assert len(a.points) > 25 and len(b.points) > 0.5 * len(a.points)
+    # every point is one the full image has (the same ray, the same hit) ...
+    gap = np.sqrt(((b.points[:, None] - a.points[None]) ** 2).sum(-1)).min(1)
+    assert gap.max() < 1e-12
+    if coarse == 2:  # ... and with 2 x 2 blocks the wall's band spans enough blocks that none of its pixels is missed
+        assert np.array_equal(a.geoms, b.geoms)
+        np.testing.assert_allclose(b.points, a.points, atol=1e-12)
+
+
+def test_coarse_blocks_refine_only_next_to_a_kept_hit():
+    from radp_bench.perception import _Blocks
+
+    b = _Blocks(W=7, H=5, c=2)  # 4 x 3 blocks, the last row and column partial
+    assert b.shape == (3, 4) and len(b.middles) == 12 and b.middles[0] == 1 * 7 + 1 and b.middles[-1] == 4 * 7 + 6
+    hit = np.zeros(12, dtype=bool)
+    assert len(b.rest(hit)) == 0
+    hit[0] = True  # the top-left block: it and its three neighbours (rows 0-3, columns 0-3), middles excluded
+    rest = b.rest(hit)
+    rows, cols = rest // 7, rest % 7
+    assert rows.max() == 3 and cols.max() == 3 and len(rest) == 16 - 4
+    assert not np.isin(rest, b.middles).any()
+
+
 def test_config_and_model_errors(wall_scene):
     m, d, _ = wall_scene
     with pytest.raises(ValueError, match="has no camera 'nope'.*corner"):
@@ -118,6 +148,10 @@ def test_config_and_model_errors(wall_scene):
         DepthConfig(backend="lidar")
     with pytest.raises(ValueError, match="width and height must be >= 2"):
         DepthConfig(width=1)
+    with pytest.raises(ValueError, match="coarse must be an int >= 1"):
+        DepthConfig(coarse=0)
+    with pytest.raises(ValueError, match="coarse > 1 needs backend='raycast'"):
+        DepthConfig(coarse=2, backend="render")
 
 
 _MOVING = """<mujoco><worldbody>

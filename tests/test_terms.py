@@ -298,6 +298,23 @@ def test_bad_trajectories_and_updates_raise():
         repel + SpeedLimit(1.0, 0.1, dim=7)
 
 
+def test_terms_sharing_spheres_check_one_update_once_and_still_reject_bad_data(monkeypatch):
+    import radp_guide.geometry as geometry
+
+    sph = Spheres(torch.zeros(2, 3), torch.tensor([0.1, 0.1]))
+    term = Repel(sph) + RepelSwept(sph, anchor=torch.zeros(3))
+    checked = []
+    real = geometry.as_data
+    monkeypatch.setattr(geometry, "as_data", lambda v, name, like=None: checked.append(name) or real(v, name, like))
+    c, r = torch.tensor([[0.3, 0.0, 0.0], [0.0, 0.3, 0.0]]), torch.tensor([0.05, 0.07])
+    term.update(centers=c, radii=r)  # both terms receive the same tensors: checked once
+    assert checked.count("centers") == 1 and checked.count("radii") == 1
+    assert sph.centers is c and torch.equal(sph.radii, r)
+    with pytest.raises(ValueError, match="centers contains NaN"):  # a new tensor is checked again
+        term.update(centers=torch.tensor([[float("nan"), 0.0, 0.0], [0.0, 0.3, 0.0]]))
+    assert sph.centers is c  # all or nothing
+
+
 def test_swept_repulsion_pushes_the_first_action_sideways():
     """A path heading straight through a sphere: the swept cost's gradient on x_0 has a sideways component."""
     sph = Spheres(torch.tensor([[0.2, 0.01, 0.0]], dtype=D64), torch.tensor([0.05], dtype=D64))
