@@ -58,7 +58,8 @@ class DepthConfig:
             then every other pixel of the blocks whose ray, or a neighbouring block's (8-neighbourhood), hit a
             kept geom (the segmentation's obstacles). Far fewer rays where the obstacles fill a small part of the
             image; the obstacle points are the full image's wherever every obstacle's image covers a block's
-            middle pixel (an obstacle narrower than ``coarse`` pixels can be missed). Only :meth:`DepthSensor.read`
+            middle pixel (an obstacle narrower than ``coarse`` pixels can be missed: the perceived scene guide's
+            validation drops from 94 % to 84 % strict with 2, docs/performance.md). Only :meth:`DepthSensor.read`
             uses it; :meth:`DepthSensor.raw` casts every pixel.
     """
 
