@@ -212,15 +212,11 @@ class DetourConfig:
 
     Repulsion only pushes: with a policy that pulls straight at a goal behind a still sphere, the pull and the push
     can balance in front of it (the potential-field deadlock), and the plan wanders there. This term pulls the plan
-    round the sphere instead. Each tick, per environment: the nearest still sphere (speed below ``still_speed``)
-    whose surface the segment from the end-effector to the goal passes within ``clearance`` of (until the
-    end-effector is past it) gets a waypoint on its orbit, ``clearance`` metres beyond its surface, about 31 degrees
-    ahead of the end-effector's bearing from its centre, towards the goal: a point that keeps moving round the
-    sphere as the end-effector follows it. A sphere that reaches above the end-effector (where a top-down hand's
-    column is) is rounded horizontally at the end-effector's height; one below it, on its sphere (over the top). The
-    side is the goal's way round from where the end-effector is; nearly head-on, the side kept for that sphere
-    (so a plan passing head-on does not flip between sides), or, with none kept, over the top or to the way's left.
-    No sphere blocks: no cost.
+    through a point beside the sphere instead. Each tick, per environment: the nearest still sphere (speed below
+    ``still_speed``) whose surface the segment from the end-effector to the goal passes within ``clearance`` of,
+    ahead of the end-effector, gets a waypoint ``clearance`` metres beyond its surface, perpendicular to that
+    segment, on the side the end-effector already is. The side is kept while that sphere blocks (a plan passing
+    head-on does not flip between sides); it is chosen again for the next sphere. No sphere blocks: no cost.
 
     Attributes:
         clearance: metres from the sphere's surface to the waypoint, and the blocking distance (> 0).
@@ -455,31 +451,24 @@ class SceneAvoidance:
         j = np.where(blocks, np.linalg.norm(rel, axis=-1) - r, np.inf).argmin(-1)  # the nearest blocking sphere
         active = blocks[b, j]
         cj, rj = c[b, j], rail[b, j]
-        # a sphere reaching above the end-effector has the hand's column above the end-effector beside it: go
-        # round it horizontally, at the end-effector's height (below it there is the table); else on its sphere
-        flat = ((cj[:, 2] + r[b, j]) > ee[:, 2])[:, None]
-        plane = np.where(flat, np.array([1.0, 1.0, 0.0]), 1.0)
-        e, w = (ee - cj) * plane, way * plane
+        e = ee - cj
         e_hat = e / np.maximum(np.linalg.norm(e, axis=-1, keepdims=True), 1e-9)
-        tang = w - np.einsum("bi,bi->b", w, e_hat)[:, None] * e_hat  # the way's part around the sphere
+        tang = way - np.einsum("bi,bi->b", way, e_hat)[:, None] * e_hat  # the way's part around the sphere
         n = np.linalg.norm(tang, axis=-1, keepdims=True)
         kept_dir, kept = self._side
-        # with no side at all: over the top, or (round it horizontally) to the way's left
-        default = np.where(flat, np.stack([-u[:, 1], u[:, 0], np.zeros(self.B)], -1), np.array([0.0, 0.0, 1.0]))
-        default = default - np.einsum("bi,bi->b", default, e_hat)[:, None] * e_hat
-        d_n = np.linalg.norm(default, axis=-1, keepdims=True)
-        default = np.where(d_n > 1e-6, default / np.maximum(d_n, 1e-12), np.array([1.0, 0.0, 0.0]))
+        up = np.array([0.0, 0.0, 1.0]) - e_hat[:, 2:3] * e_hat
+        up_n = np.linalg.norm(up, axis=-1, keepdims=True)
+        up = np.where(up_n > 1e-6, up / np.maximum(up_n, 1e-12), np.array([1.0, 0.0, 0.0]))
         held = (active & (kept == j))[:, None]
-        # the way around: towards the goal; nearly head-on, the direction kept for this sphere (or the default)
+        # the way around: towards the goal; nearly head-on, the direction kept for this sphere (or over the top)
         head_on = n < _HEAD_ON * np.maximum(length, 1e-9)[:, None]
-        tau = np.where(head_on, np.where(held, kept_dir, default), tang / np.maximum(n, 1e-12)) * plane
+        tau = np.where(head_on, np.where(held, kept_dir, up), tang / np.maximum(n, 1e-12))
         tau = tau - np.einsum("bi,bi->b", tau, e_hat)[:, None] * e_hat  # tangent at the end-effector now
         tau /= np.maximum(np.linalg.norm(tau, axis=-1, keepdims=True), 1e-12)
         self._side = tau, np.where(active, j, -1)
         # on the orbit of radius rail, ahead of the end-effector's bearing towards the goal
         ahead = e_hat + _ORBIT_LEAD * tau
         via = cj + rj[:, None] * ahead / np.linalg.norm(ahead, axis=-1, keepdims=True)
-        via[:, 2] = np.where(flat[:, 0], ee[:, 2], via[:, 2])
         return np.where(active[:, None], via, ee), active
 
     def _point(self, x, name: str) -> torch.Tensor:

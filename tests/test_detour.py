@@ -26,42 +26,30 @@ def _waypoint(av, scenes, ee):
     return av._detour.points[0, 0].double().numpy(), bool(av._detour.active[0, 0])
 
 
-def test_a_sphere_below_the_hand_gets_a_waypoint_on_its_orbit_on_the_end_effectors_side():
-    low = -0.06  # the sphere's top below the end-effector: round it on its sphere
-    av, scenes = _avoidance([[0.0, 0.2, low]], [0.05])
-    via, on = _waypoint(av, scenes, [0.04, 0.0, 0.0])  # 4 cm to +x of the way above the centre
+def test_a_sphere_on_the_way_gets_a_waypoint_on_its_orbit_on_the_end_effectors_side():
+    av, scenes = _avoidance([[0.0, 0.2, 0.0]], [0.05])
+    via, on = _waypoint(av, scenes, [0.04, 0.0, 0.0])  # 4 cm to +x of the way through the centre
     assert on
-    assert np.linalg.norm(via - [0.0, 0.2, low]) == pytest.approx(0.05 + 0.06, abs=1e-6)  # radius + clearance
-    assert via[0] > 0.02 and via[2] > low  # on the +x side and above, where the end-effector already is
+    assert np.linalg.norm(via - [0.0, 0.2, 0.0]) == pytest.approx(0.05 + 0.06, abs=1e-6)  # radius + clearance
+    assert via[0] > 0.05 and abs(via[2]) < 1e-9  # on the +x side, where the end-effector already is
     # ahead of the end-effector's bearing from the centre, towards the goal
-    bearing = np.array([0.04, -0.2, -low]) / np.linalg.norm([0.04, -0.2, -low])
-    assert (via - [0.0, 0.2, low]) @ [0.0, 1.0, 0.0] > 0.11 * bearing @ [0.0, 1.0, 0.0]
-
-
-def test_a_sphere_up_to_the_hand_is_passed_beside_it_at_the_end_effectors_height():
-    av, scenes = _avoidance([[0.0, 0.2, 0.03]], [0.05])  # reaches 8 cm above the end-effector: the hand's height
-    via, on = _waypoint(av, scenes, [0.04, 0.0, 0.0])
-    assert on and via[2] == pytest.approx(0.0, abs=1e-6)  # not under it (the table) nor over it (the hand)
-    assert np.linalg.norm(via[:2] - [0.0, 0.2]) == pytest.approx(0.11, abs=1e-6) and via[0] > 0.05
+    bearing = np.array([0.04, -0.2, 0.0]) / np.linalg.norm([0.04, -0.2, 0.0])
+    assert (via - [0.0, 0.2, 0.0]) @ [0.0, 1.0, 0.0] > 0.11 * bearing @ [0.0, 1.0, 0.0]
 
 
 def test_head_on_the_side_is_kept_while_the_same_sphere_blocks():
     av, scenes = _avoidance([[0.0, 0.2, 0.0]], [0.05])
-    first, _ = _waypoint(av, scenes, [0.0, 0.0, 0.0])  # exactly head-on, nothing kept: to the way's left (-x)
-    assert first[0] < -0.05 and abs(first[2]) < 1e-6
+    first, _ = _waypoint(av, scenes, [0.0, 0.0, 0.0])  # exactly head-on, nothing kept: over the top
+    assert first[2] > 0.01 and abs(first[0]) < 1e-6
     side, _ = _waypoint(av, scenes, [0.05, 0.02, 0.0])  # a clear offset to +x: that side
     assert side[0] > 0.05
-    # nearly head-on again, now slightly to -x: the +x side kept for this sphere holds
-    again, on = _waypoint(av, scenes, [-0.003, 0.03, 0.0])
+    # nearly head-on again, now slightly to -x and below: the +x side kept for this sphere holds
+    again, on = _waypoint(av, scenes, [-0.003, 0.03, -0.002])
     assert on and again[0] > 0.05
-    # a new guide keeps nothing: the same position, head-on, goes to the left
+    # a new guide keeps nothing: the same position, head-on, goes over the top
     av2, scenes2 = _avoidance([[0.0, 0.2, 0.0]], [0.05])
-    fresh, _ = _waypoint(av2, scenes2, [-0.003, 0.03, 0.0])
-    assert fresh[0] < -0.05
-    # below the hand, head-on with nothing kept: over the top
-    av3, scenes3 = _avoidance([[0.0, 0.2, -0.06]], [0.05])
-    top, _ = _waypoint(av3, scenes3, [0.0, 0.0, 0.0])
-    assert top[2] > -0.06 + 0.05 and abs(top[0]) < 1e-6
+    fresh, _ = _waypoint(av2, scenes2, [-0.003, 0.03, -0.002])
+    assert fresh[2] > 0.05 and abs(fresh[0]) < 0.02
 
 
 @pytest.mark.parametrize("case, centers, radii, velocities", [
@@ -79,13 +67,13 @@ def test_no_waypoint_where_no_still_sphere_blocks(case, centers, radii, velociti
 
 
 def test_the_nearest_of_two_blocking_spheres_gets_it_and_padding_never_does():
-    av, scenes = _avoidance([[0.0, 0.3, -0.06], [0.0, 0.15, -0.05]], [0.04, 0.04])
+    av, scenes = _avoidance([[0.0, 0.3, 0.0], [0.0, 0.15, 0.01]], [0.04, 0.04])
     via, on = _waypoint(av, scenes, [0.0, 0.0, 0.0])
-    assert on and np.linalg.norm(via - [0.0, 0.15, -0.05]) == pytest.approx(0.10, abs=1e-6)
+    assert on and np.linalg.norm(via - [0.0, 0.15, 0.01]) == pytest.approx(0.10, abs=1e-6)
 
 
 def test_its_term_pulls_the_plan_towards_the_waypoint():
-    av, scenes = _avoidance([[0.0, 0.2, -0.03]], [0.05])
+    av, scenes = _avoidance([[0.0, 0.2, 0.0]], [0.05])
     via, _ = _waypoint(av, scenes, [0.04, 0.0, 0.0])
     plan = torch.linspace(0, 1, 16)[:, None] * torch.tensor([0.0, 0.4, 0.0])  # straight through the sphere
     plan = plan[None].clone().requires_grad_(True)
