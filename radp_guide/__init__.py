@@ -6,7 +6,6 @@ Depends on torch (and pytorch-kinematics / python-fcl for the arm); never import
 from radp_guide.recipe import (
     ArmConfig,
     AvoidConfig,
-    DetourConfig,
     JointConfig,
     RepelConfig,
     SceneAvoidance,
@@ -55,8 +54,8 @@ def __getattr__(name):  # FK pulls in pytorch-kinematics and MetaWorld's assets:
 
 
 __all__ = [
-    "ArmConfig", "ArmLinearization", "AvoidConfig", "DetourConfig", "JointConfig", "RepelConfig", "SceneAvoidance",
-    "ShieldConfig", "SightConfig", "SmoothConfig", "SphereScene", "headline_avoidance",
+    "ArmConfig", "ArmLinearization", "AvoidConfig", "JointConfig", "RepelConfig", "SceneAvoidance", "ShieldConfig",
+    "SightConfig", "SmoothConfig", "SphereScene", "headline_avoidance",
     "AccelLimit", "ArmRepel", "LinearizedArm", "dls_gains",
     "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "JointLimits", "LinkSpheres", "MatchPrefix", "Repel",
     "RepelPath", "RepelPoints", "RepelBoxes", "RepelCapsules", "IntegrateDeltas",

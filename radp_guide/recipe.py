@@ -26,7 +26,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
-import numpy as np
 import torch
 
 from radp_guide._checks import check_fields, integer, nonnegative, positive
@@ -34,16 +33,11 @@ from radp_guide.arm import ArmRepel, LinearizedArm
 from radp_guide.geometry import Spheres
 from radp_guide.motion import AccelLimit
 from radp_guide.obstacles import Repel, RepelPath, RepelSwept
-from radp_guide.scene import ArmLinearization, SphereScene, _stack_scenes, arm_slots, sphere_slots
+from radp_guide.scene import ArmLinearization, SphereScene, arm_slots, sphere_slots
 from radp_guide.shield import SafetyFilter
-from radp_guide.targets import Waypoint
 
-__all__ = ["RepelConfig", "SightConfig", "ArmConfig", "SmoothConfig", "ShieldConfig", "DetourConfig", "AvoidConfig",
-           "JointConfig", "SceneAvoidance", "headline_avoidance"]
-
-
-_HEAD_ON = 0.05  # the way's part around a sphere below this fraction of its length: head-on, the side kept holds
-_ORBIT_LEAD = 0.6  # the detour's waypoint leads the end-effector's bearing by atan(0.6) = 31 degrees of the orbit
+__all__ = ["RepelConfig", "SightConfig", "ArmConfig", "SmoothConfig", "ShieldConfig", "AvoidConfig", "JointConfig",
+           "SceneAvoidance", "headline_avoidance"]
 
 
 def _unit_interval(value, name: str, units: str) -> float:
@@ -206,39 +200,6 @@ class ShieldConfig:
 
 
 @dataclass(frozen=True)
-class DetourConfig:
-    """A waypoint beside a still sphere that blocks the straight way to the goal, on one side chosen once
-    (:class:`~radp_guide.targets.Waypoint`, refreshed every tick by :meth:`SceneAvoidance.update`).
-
-    Repulsion only pushes: with a policy that pulls straight at a goal behind a still sphere, the pull and the push
-    can balance in front of it (the potential-field deadlock), and the plan wanders there. This term pulls the plan
-    through a point beside the sphere instead. Each tick, per environment: the nearest still sphere (speed below
-    ``still_speed``) whose surface the segment from the end-effector to the goal passes within ``clearance`` of,
-    ahead of the end-effector, gets a waypoint ``clearance`` metres beyond its surface, perpendicular to that
-    segment, on the side the end-effector already is. The side is kept while that sphere blocks (a plan passing
-    head-on does not flip between sides); it is chosen again for the next sphere. No sphere blocks: no cost.
-
-    Attributes:
-        clearance: metres from the sphere's surface to the waypoint, and the blocking distance (> 0).
-        weight: the term's weight (> 0).
-        tol: metres: the waypoint is passed within this (>= 0).
-        still_speed: m/s: spheres slower than this are still (moving ones are the lanes' business; > 0).
-    """
-
-    clearance: float = 0.06
-    weight: float = 1.0
-    tol: float = 0.02
-    still_speed: float = 0.05
-
-    def __post_init__(self) -> None:
-        check_fields(self)
-        positive(self.clearance, "DetourConfig.clearance", "metres")
-        positive(self.weight, "DetourConfig.weight", "dimensionless weight")
-        nonnegative(self.tol, "DetourConfig.tol", "metres")
-        positive(self.still_speed, "DetourConfig.still_speed", "m/s")
-
-
-@dataclass(frozen=True)
 class AvoidConfig:
     """Obstacle avoidance of a Cartesian end-effector among spheres: which terms, each with its own config.
 
@@ -250,7 +211,6 @@ class AvoidConfig:
         arm: the whole arm (None: off).
         smooth: the smoothness term (None: off).
         shield: the safety filter of the executed command (None: off).
-        detour: a waypoint beside a still sphere in the way (None: off).
     """
 
     repel: RepelConfig = RepelConfig()
@@ -259,12 +219,11 @@ class AvoidConfig:
     arm: ArmConfig | None = None
     smooth: SmoothConfig | None = None
     shield: ShieldConfig | None = None
-    detour: DetourConfig | None = None
 
     def __post_init__(self) -> None:
         check_fields(self)
         for name, cls in (("repel", RepelConfig), ("sight", SightConfig), ("arm", ArmConfig),
-                          ("smooth", SmoothConfig), ("shield", ShieldConfig), ("detour", DetourConfig)):
+                          ("smooth", SmoothConfig), ("shield", ShieldConfig)):
             v = getattr(self, name)
             if not (isinstance(v, cls) or (v is None and name != "repel")):
                 raise ValueError(f"AvoidConfig.{name} must be a {cls.__name__}"
@@ -382,12 +341,6 @@ class SceneAvoidance:
             smooth = AccelLimit(sm.accel, dt, current=z, previous=None if z is None else z.clone(), name="smooth",
                                 free_start=not sm.anchor)
             term = term + sm.weight * smooth
-        self._detour, self._side = None, None
-        if config.detour is not None:
-            self._detour = Waypoint(torch.zeros(self.B, 1, 3), tol=config.detour.tol, name="detour")
-            self._detour.update(active=torch.zeros(self.B, 1, dtype=torch.bool))
-            self._side = np.zeros((self.B, 3)), np.full(self.B, -1)  # the side kept, for which sphere (-1: none)
-            term = term + config.detour.weight * self._detour
         if level_weight is not None:
             term = term * level_weight
         self.term = term
@@ -426,50 +379,6 @@ class SceneAvoidance:
             prev = ee if self._last_ee is None or self._last_ee.shape != ee.shape else self._last_ee
             self.term.update(current=ee, previous=prev)
             self._last_ee = ee.clone()
-        if self._detour is not None:
-            via, active = self._detour_points(scenes, ee.double().numpy(), self._point(goal, "goal").double().numpy())
-            self._detour.update(points=torch.as_tensor(via[:, None], dtype=torch.float32),
-                                active=torch.as_tensor(active[:, None]))
-
-    def _detour_points(self, scenes: Sequence[SphereScene], ee: np.ndarray, goal: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray]:
-        """:class:`DetourConfig`'s waypoint per environment: (B, 3) m and whether it is on (B,) bool."""
-        d = self.config.detour
-        c, r, v = _stack_scenes(scenes, self.M)  # (B, M, 3) m, (B, M) m, (B, M, 3) m/s
-        b = np.arange(self.B)
-        way = goal - ee
-        length = np.linalg.norm(way, axis=-1)  # (B,)
-        u = way / np.maximum(length, 1e-9)[:, None]
-        rel = c - ee[:, None]  # (B, M, 3)
-        t = np.einsum("bmi,bi->bm", rel, u)  # each centre's distance ahead along the way
-        seg = rel - np.clip(t, 0.0, length[:, None])[..., None] * u[:, None]  # from the way's segment to each centre
-        gap = np.linalg.norm(seg, axis=-1) - r  # the way's clearance of each surface
-        rail = r + d.clearance  # the orbit's radius
-        still = np.linalg.norm(v, axis=-1) < d.still_speed
-        # a still sphere blocks while the way to the goal passes within clearance of it, until it is a rail behind
-        blocks = still & (gap < d.clearance) & (t > -rail)
-        j = np.where(blocks, np.linalg.norm(rel, axis=-1) - r, np.inf).argmin(-1)  # the nearest blocking sphere
-        active = blocks[b, j]
-        cj, rj = c[b, j], rail[b, j]
-        e = ee - cj
-        e_hat = e / np.maximum(np.linalg.norm(e, axis=-1, keepdims=True), 1e-9)
-        tang = way - np.einsum("bi,bi->b", way, e_hat)[:, None] * e_hat  # the way's part around the sphere
-        n = np.linalg.norm(tang, axis=-1, keepdims=True)
-        kept_dir, kept = self._side
-        up = np.array([0.0, 0.0, 1.0]) - e_hat[:, 2:3] * e_hat
-        up_n = np.linalg.norm(up, axis=-1, keepdims=True)
-        up = np.where(up_n > 1e-6, up / np.maximum(up_n, 1e-12), np.array([1.0, 0.0, 0.0]))
-        held = (active & (kept == j))[:, None]
-        # the way around: towards the goal; nearly head-on, the direction kept for this sphere (or over the top)
-        head_on = n < _HEAD_ON * np.maximum(length, 1e-9)[:, None]
-        tau = np.where(head_on, np.where(held, kept_dir, up), tang / np.maximum(n, 1e-12))
-        tau = tau - np.einsum("bi,bi->b", tau, e_hat)[:, None] * e_hat  # tangent at the end-effector now
-        tau /= np.maximum(np.linalg.norm(tau, axis=-1, keepdims=True), 1e-12)
-        self._side = tau, np.where(active, j, -1)
-        # on the orbit of radius rail, ahead of the end-effector's bearing towards the goal
-        ahead = e_hat + _ORBIT_LEAD * tau
-        via = cj + rj[:, None] * ahead / np.linalg.norm(ahead, axis=-1, keepdims=True)
-        return np.where(active[:, None], via, ee), active
 
     def _point(self, x, name: str) -> torch.Tensor:
         t = torch.as_tensor(x, dtype=torch.float32)
