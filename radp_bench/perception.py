@@ -7,7 +7,7 @@ experiment (Section IV-C: two RGB-D cameras, the obstacle's points segmented, ea
    backends: ``"raycast"`` (``mujoco.mj_multiRay``, one call per camera, no GL context) or ``"render"``
    (``mujoco.Renderer``'s depth and segmentation images, OpenGL: osmesa on a CPU). Both give the same points
    (pinhole cameras of the model's ``fovy``; ``tests/test_perception.py``); ``benchmarks/perception_cost.py``
-   times them.
+   times them. Ray casting can cast coarse blocks first (:class:`DepthConfig`'s ``coarse``).
 2. **Segmentation.** Each point carries the id of the geom it hit. In simulation that id stands in for the paper's
    Grounded-SAM masks: this is ground-truth segmentation. Points of the robot's own bodies (the subtree of
    ``robot_root``) are removed, and so are the bodies in ``ignore`` (the table, the floor). With ``keep`` only
