@@ -41,7 +41,7 @@ from radp_bench.rollout import EpisodeResult
 from radp_bench.task import get_task
 from radp_bench.tuning import TuneConfig, best, tuning_grid
 from radp_core import Policy
-from radp_core.atomic import check_writable, fault, locked, write_text
+from radp_core.atomic import check_writable, fault, locked, write_bytes, write_text
 from radp_core.config_io import from_json_object, read_json_object, to_json_object
 from radp_guide._checks import check_fields
 
@@ -333,12 +333,18 @@ def _run_eval(cfg: EvalConfig, progress: bool) -> dict:
         bar.update(len(rs))
         bar.set_postfix_str(f"strict {strict[0] / strict[1]:.1%} of {strict[1]}")
 
+    tracks: dict[str, np.ndarray] = {}  # with run.record: "method/obstacle/seed" -> (T, 3 + 3 M) m
+
     def write(complete: bool):
         body = {**summary, "complete": complete, "episodes": episodes}
         write_text(cfg.out, json.dumps(json_safe(body), indent=1, allow_nan=False) + "\n")
+        if tracks:
+            _write_trajectories(cfg, tracks)
 
     def keep(batch):
         episodes.extend(_episode_json(r) for r in batch)
+        tracks.update({f"{r.method}/{r.obstacle}/{r.seed}": np.asarray(r.trajectory, dtype=np.float64)
+                       for r in batch if r.trajectory})
         count(batch)
         fault("eval:batch")  # tests: a Ctrl-C (RADP_FAULT_SIGNAL=INT) after an exact number of batches
 
@@ -368,6 +374,23 @@ def _run_eval(cfg: EvalConfig, progress: bool) -> dict:
     episodes.sort(key=lambda d: (order[(d["method"], d["obstacle"])], d["seed"]))
     write(complete=True)
     return summary
+
+
+def trajectories_path(out: Path) -> Path:
+    """Where ``radp eval --run.record`` writes the episodes' trajectories: ``<out stem>_trajectories.npz``."""
+    return out.with_name(f"{out.stem}_trajectories.npz")
+
+
+def _write_trajectories(cfg: EvalConfig, tracks: dict[str, np.ndarray]) -> None:
+    """The recorded episodes (``RunConfig.record``) as one compressed NumPy archive next to ``cfg.out``: one array
+    per episode, named ``method/obstacle/seed``, of shape (T, 3 + 3 M) metres: per step the end-effector, then
+    the M sphere centres (``np.load(path)[name]``). Episodes continued from an interrupted run (``--resume``) were
+    not recorded and are not in it."""
+    import io
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **tracks)
+    write_bytes(trajectories_path(cfg.out), buf.getvalue())
 
 
 def _write_gifs(cfg: EvalConfig, method: Method, kind: str, frames: dict[int, list]) -> None:

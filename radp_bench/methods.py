@@ -162,7 +162,8 @@ class RunConfig:
         obstacle_speed: m/s of the single-sphere presets' moving spheres.
         batch: environments simulated in lock-step (the samplers are batched).
         arm_check: count whole-arm collisions (python-fcl), what strict success needs.
-        record: keep each episode's trajectory (tcp and sphere centres per step).
+        record: keep each episode's trajectory (tcp and sphere centres per step; ``radp eval`` writes them to
+            ``<out stem>_trajectories.npz``, :func:`radp_bench.evaluate.trajectories_path`).
         reference: also run the expert obstacle-free on the same seeds, for path-length and jerk ratios.
         latency: None (the simulator waits for the policy), an int d >= 0 (every policy call takes d control
             periods while the world runs on; radp_core.realtime) or "measured" (d from each call's wall time).

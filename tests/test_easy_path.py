@@ -226,3 +226,24 @@ def test_gif_renders_the_first_episodes_of_each_cell(tmp_path):
 
     frames = imageio.mimread(gifs[0])
     assert len(frames) > 5 and frames[0].shape[:2] == (320, 320)
+
+
+def test_record_writes_every_episodes_trajectory_next_to_the_json(tmp_path):
+    from radp_bench.evaluate import run_eval, trajectories_path
+
+    out = tmp_path / "run.json"
+    run_eval(EvalConfig(methods=("expert",), obstacles=("static", "none"), episodes=2, seed=5, out=out,
+                        run=RunConfig(batch=2, reference=False, record=True)), progress=False)
+    episodes = {(d["method"], d["obstacle"], d["seed"]): d for d in json.loads(out.read_text())["episodes"]}
+    with np.load(trajectories_path(out)) as tracks:
+        assert sorted(tracks.files) == sorted(f"{m}/{o}/{s}" for m, o, s in episodes)
+        for (m, o, s), d in episodes.items():
+            t = tracks[f"{m}/{o}/{s}"]
+            # one row per step: the tcp, then each sphere's centre (none without obstacles)
+            assert t.shape == (d["steps"], 3 + (3 if o == "static" else 0))
+            assert np.isclose(np.linalg.norm(np.diff(t[:, :3], axis=0), axis=1).sum(), d["path_length"], rtol=0.05)
+    # without record, no archive
+    out2 = tmp_path / "plain.json"
+    run_eval(EvalConfig(methods=("expert",), obstacles=("none",), episodes=1, seed=5, out=out2,
+                        run=RunConfig(batch=1, reference=False)), progress=False)
+    assert not trajectories_path(out2).exists()
