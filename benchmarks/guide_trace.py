@@ -2,9 +2,9 @@
 
     python benchmarks/guide_trace.py --preset scene-v2 --obstacle static-v2 --seed 40 --every 20 [--json OUT]
 
-Runs ``--seed`` (with ``--batch`` > 1, in a batch of the seeds from ``--seed`` on, as ``radp eval`` batches them,
-and traces the first) through the very code of ``radp eval`` for RA-DP with the preset's setting, and records per
-control tick:
+Runs episode ``--seed`` (with ``--batch N --batch-start S``: in the batch of seeds S .. S+N-1, as ``radp eval``
+batches them, since an episode's noise depends on its batch) through the very code of ``radp eval`` for RA-DP with
+the preset's setting, and records per control tick:
 
 - the end-effector (m) and its clearance to the nearest sphere's surface (m);
 - every leaf term of the guide (by name): its cost on the plan the guide last saw, and the norm and sum over the
@@ -35,9 +35,10 @@ from radp_guide.shield import SafetyFilter
 
 class _Tracer:
     """Wraps the guide's top-level sum and the filter to keep, per tick, each leaf's cost and gradient and the
-    filter's binding rows (environment 0 only)."""
+    filter's binding rows (of environment ``i`` of the batch)."""
 
-    def __init__(self):
+    def __init__(self, i: int):
+        self.i = i
         self.ticks: list[dict] = []
         self._plan: dict = {}
         self._sum, self._filter = Sum.per_step, SafetyFilter._filter
@@ -47,8 +48,8 @@ class _Tracer:
 
         def per_step(term, traj, levels=None):
             out = tracer._sum(term, traj, levels)
-            if len(term.terms) > 1 and traj.shape[0] >= 1:
-                tracer._plan = tracer._terms(term, traj, levels)
+            if len(term.terms) > 1 and traj.shape[0] > tracer.i:
+                tracer._plan = tracer._terms(term, traj, levels, tracer.i)
             return out
 
         def _filter(shield, command):
@@ -58,8 +59,9 @@ class _Tracer:
             d = out.detach().double().numpy() - x0
             slack = (A @ d[..., None])[..., 0] - b
             M = shield.spheres.centers.shape[-2]
-            rows = sorted({int(i // M) for i in np.flatnonzero(slack[0] < 1e-6)})
-            tracer.ticks.append({"asked_m": d_cmd[0].tolist(), "let_through_m": d[0].tolist(), "binding": rows,
+            i = tracer.i
+            rows = sorted({int(k // M) for k in np.flatnonzero(slack[i] < 1e-6)})
+            tracer.ticks.append({"asked_m": d_cmd[i].tolist(), "let_through_m": d[i].tolist(), "binding": rows,
                                  "terms": tracer._plan})
             return out
 
@@ -69,16 +71,16 @@ class _Tracer:
         Sum.per_step, SafetyFilter._filter = self._sum, self._filter
 
     @staticmethod
-    def _terms(term, traj, levels) -> dict:
+    def _terms(term, traj, levels, b: int) -> dict:
         rows = {}
         with torch.enable_grad():
             for i, leaf in enumerate(term.terms):
-                x = traj.detach()[:1].clone().requires_grad_(True)
-                cost = leaf.per_step(x, None if levels is None else levels[:1]).sum()
+                x = traj.detach().clone().requires_grad_(True)
+                cost = leaf.per_step(x, levels)[b].sum()
                 (g,) = torch.autograd.grad(cost, x, allow_unused=True)
                 g = torch.zeros_like(x) if g is None else g
-                rows[f"{i}:{leaf.name}"] = {"cost": float(cost.detach()), "grad_norm": float(g.norm()),
-                                            "grad_sum": g[0].sum(0).tolist()}
+                rows[f"{i}:{leaf.name}"] = {"cost": float(cost.detach()), "grad_norm": float(g[b].norm()),
+                                            "grad_sum": g[b].sum(0).tolist()}
         return rows
 
 
@@ -87,7 +89,8 @@ def main() -> None:
     ap.add_argument("--preset", default="scene-v2")
     ap.add_argument("--obstacle", default="static-v2")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--batch", type=int, default=1, help="seeds from --seed in one batch (the first is traced)")
+    ap.add_argument("--batch", type=int, default=1, help="environments in the batch (1: the episode alone)")
+    ap.add_argument("--batch-start", type=int, default=None, help="the batch's first seed (default: --seed)")
     ap.add_argument("--latency", type=int, default=None, help="control periods per policy call (None: it waits)")
     ap.add_argument("--every", type=int, default=20, help="print every N-th tick")
     ap.add_argument("--threads", type=int, default=1)
@@ -98,19 +101,23 @@ def main() -> None:
     task = get_task(cfg.task)
     setting = cfg.radp
     policy = Policy.from_pretrained(setting.checkpoint or shipped_checkpoint(cfg.task, "radp"))
-    seeds = list(range(a.seed, a.seed + a.batch))
+    start = a.seed if a.batch_start is None else a.batch_start
+    seeds = list(range(start, start + a.batch))
+    if a.seed not in seeds:
+        raise SystemExit(f"--seed {a.seed} is not in the batch {start} .. {start + a.batch - 1}")
+    i = seeds.index(a.seed)
     envs = [task.make_env(a.obstacle) for _ in seeds]
     for env in envs:
         env.arm_info = True
-    tracer = _Tracer()
+    tracer = _Tracer(i)
     tracer.install()
     try:
-        (r, *_) = run_method(task, Method.RADP, policy, envs, seeds, a.obstacle, setting,
-                             RunConfig(record=True, latency=a.latency))
+        r = run_method(task, Method.RADP, policy, envs, seeds, a.obstacle, setting,
+                       RunConfig(record=True, latency=a.latency))[i]
     finally:
         tracer.remove()
     traj = np.asarray(r.trajectory)
-    env = envs[0]
+    env = envs[i]
     env.reset(seed=a.seed)
     scene = env.scene()
     goal = getattr(env, "goal", None)
