@@ -172,10 +172,17 @@ class ArmRepel(Term):
         lane: seconds, 0 (default): off. Above 0, each moving obstacle stands for its lane, the segment to where it
             will be ``lane`` seconds later (:class:`~radp_guide.obstacles.Repel`'s ``lane``): the arm steps out of
             its way instead of running ahead of it.
+        anchor: None (default), or the end-effector position (3,) or (B, 3) metres (slot ``anchor``, e.g. the
+            goal) whose own arm cost is free: each pair is charged only what it costs beyond what it costs with
+            the end-effector at the anchor, ``relu(cost_hkj - cost_kj(anchor))`` (the obstacles where they are at
+            the first step). With the arm near a sphere at a goal just behind it (the forearm over the sphere), no
+            plan that reaches the goal can remove that cost, and the Polyak step, which sizes the step as if it
+            could, would push the plan off the goal on every tick (:class:`~radp_guide.obstacles.RepelSwept`'s
+            ``beyond_anchor`` for the end-effector). The safety filter still keeps every surface at its margin.
     """
 
     def __init__(self, spheres: Spheres, arm: Callable, margin: float = 0.05, omega: float = 1.0,
-                 name: str | None = None, min_gain: float = 0.0, lane: float = 0.0):
+                 name: str | None = None, min_gain: float = 0.0, lane: float = 0.0, anchor=None):
         super().__init__(name)
         if not isinstance(spheres, Spheres):
             raise ValueError(f"{type(self).__name__} needs a Spheres obstacle set, got {type(spheres).__name__}")
@@ -189,18 +196,29 @@ class ArmRepel(Term):
         if self.min_gain > 0 and not hasattr(arm, "gains"):
             raise ValueError("ArmRepel(min_gain > 0) needs an arm map with gains (B, K, 3, 3), e.g. LinearizedArm")
         self.dim = getattr(arm, "in_dim", None)
-        self.slots = (*_SPHERE_SLOTS, *getattr(arm, "slots", ()))
+        self.anchor = None
+        self.slots = (*_SPHERE_SLOTS, *getattr(arm, "slots", ()), *(() if anchor is None else ("anchor",)))
+        if anchor is not None:
+            self._set_anchor(anchor)
+
+    def _set_anchor(self, value) -> None:
+        v = as_data(value, "anchor")
+        if v.shape[-1] != 3 or v.ndim not in (1, 2):
+            raise ValueError(f"anchor must have shape (3,) or (B, 3) in metres, got {tuple(v.shape)}")
+        self.anchor = v
 
     def _set(self, key, value):
         self._set_many({key: value})
 
     def _set_many(self, values):
         sph = {k: v for k, v in values.items() if k in _SPHERE_SLOTS}
-        mine = {k: v for k, v in values.items() if k not in _SPHERE_SLOTS}
+        mine = {k: v for k, v in values.items() if k not in _SPHERE_SLOTS and k != "anchor"}
         if sph:
             self.obstacles.set(**sph)
         if mine:
             self.arm.set(**mine)
+        if "anchor" in values:
+            self._set_anchor(values["anchor"])
 
     def _snapshot(self):
         restores = [super()._snapshot(), self.obstacles.snapshot()]
@@ -210,25 +228,42 @@ class ArmRepel(Term):
         return lambda: [r() for r in restores]
 
     def _slot_values(self):
-        return {**self.obstacles.fields(), **(self.arm.fields() if hasattr(self.arm, "fields") else {})}
+        anchor = {} if self.anchor is None else {"anchor": self.anchor}
+        return {**self.obstacles.fields(), **(self.arm.fields() if hasattr(self.arm, "fields") else {}), **anchor}
+
+    def _anchor_hinge(self, traj, c, R, off):
+        """Each pair's hinge with the end-effector at the anchor: (B, 1, K, M), or None without an anchor."""
+        if self.anchor is None:
+            return None
+        B = traj.shape[0]
+        a = self.anchor.to(traj).expand(B, 3).unsqueeze(1)  # (B, 1, 3)
+        pa, ra = self.arm(a)  # (B, 1, K, 3), (b, 1, K)
+        ca = c[:, :1].unsqueeze(2)  # (b, 1, 1, M, 3): the obstacles at the first step
+        if off is not None:
+            ca = on_lane(ca, off.unsqueeze(2), pa.unsqueeze(3))
+        sa = dist(pa.unsqueeze(3), ca) - ra.unsqueeze(-1) - R.unsqueeze(2)
+        return squared_hinge(self.margin - sa, self.margin)
 
     def _cost(self, traj):
         H = traj.shape[1]
         p, r = self.arm(traj)  # (B, H, K, 3), (b, 1, K)
         c, R = self.obstacles.predicted(H, traj)  # (b, H, M, 3), (b, 1, M)
         off = self.obstacles.lane_offset(self.lane, traj) if self.lane > 0 else None  # (b, 1, M, 3)
+        free = self._anchor_hinge(traj, c, R, off)  # (B, 1, K, M) or None
         if p.shape[0] * p.shape[2] * c.shape[2] >= _SCREEN_PAIRS and not torch.compiler.is_compiling():
-            return self.omega * self._near_pairs_cost(p, r, c, R, off)
+            return self.omega * self._near_pairs_cost(p, r, c, R, off, free)
         c = c.unsqueeze(2)  # (b, H, 1, M, 3)
         if off is not None:  # the point of each obstacle's lane nearest each arm sphere: (B, H, K, M, 3)
             c = on_lane(c, off.unsqueeze(2), p.unsqueeze(3))
         s = dist(p.unsqueeze(3), c) - r.unsqueeze(-1) - R.unsqueeze(2)  # (B, H, K, M)
         cost = squared_hinge(self.margin - s, self.margin)
+        if free is not None:
+            cost = torch.relu(cost - free)
         if self.min_gain > 0:
             cost = cost * controllable(p, c, self.arm.gains, self.min_gain)
         return self.omega * cost.sum((-1, -2))
 
-    def _near_pairs_cost(self, p, r, c, R, off) -> torch.Tensor:
+    def _near_pairs_cost(self, p, r, c, R, off, free=None) -> torch.Tensor:
         """The same cost summed over the (environment, arm sphere, obstacle) pairs that can come within the margin
         at some horizon step, (B, H); every other pair's hinge is exactly 0 there, so the sum is unchanged.
 
@@ -259,6 +294,8 @@ class ArmRepel(Term):
             cn = on_lane(cn, off[env(off), :, ji], pn)
         s = dist(pn, cn) - r[env(r), 0, ki].unsqueeze(-1) - R[env(R), 0, ji].unsqueeze(-1)  # (N, H)
         cost = squared_hinge(self.margin - s, self.margin)
+        if free is not None:
+            cost = torch.relu(cost - free[bi, 0, ki, ji].unsqueeze(-1))
         if self.min_gain > 0:
             g = self.arm.gains.to(p)
             g = g[ki] if g.ndim == 3 else g[env(g), ki]  # (N, 3, 3)

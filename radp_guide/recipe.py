@@ -126,6 +126,9 @@ class ArmConfig:
         lane: seconds, as :attr:`RepelConfig.lane` (0: off).
         spheres: which spheres the environment gives for the arm (its ``arm_linearization(spheres=)``):
             ``"enclosing"`` (bounding-box slabs) or ``"fitted"`` (fitted to the meshes: tighter).
+        beyond_goal: each pair is charged only beyond what it costs with the end-effector at the goal
+            (``ArmRepel(anchor=goal)``): an arm that is near a sphere at the goal itself is not a cost no plan can
+            remove.
     """
 
     margin: float = 0.03
@@ -133,6 +136,7 @@ class ArmConfig:
     min_gain: float = 0.0
     lane: float = 0.0
     spheres: Literal["enclosing", "fitted"] = "enclosing"
+    beyond_goal: bool = False
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -326,7 +330,7 @@ class SceneAvoidance:
             data = arm_slots(self._check_arms(arms))
             arm_map = LinearizedArm(data["base"], data["gains"], data["tcp"], data["arm_radii"])
             term = term + ArmRepel(sph, arm_map, margin=a.margin, omega=a.weight, name="arm", min_gain=a.min_gain,
-                                   lane=a.lane)
+                                   lane=a.lane, anchor=torch.zeros(self.B, 3) if a.beyond_goal else None)
         self.shield = None
         if config.shield is not None:  # on spheres of its own: the term's may be moved ahead (update's lead)
             f = config.shield
@@ -369,7 +373,7 @@ class SceneAvoidance:
             self.shield.set(current=ee)
         if c.repel.along == "path":
             self.term.update(current=ee)
-        if c.sight is not None:
+        if c.sight is not None or (c.arm is not None and c.arm.beyond_goal):
             self.term.update(anchor=self._point(goal, "goal"))
         if c.arm is not None:
             if arms is None:

@@ -407,3 +407,74 @@ def test_the_screened_arm_repel_passes_gradcheck(monkeypatch):
     traj = (torch.rand(2, 4, 3, dtype=D64) * 0.2).requires_grad_(True)
     assert term(traj).gt(0).all()
     assert torch.autograd.gradcheck(lambda x: term(x), (traj,))
+
+
+def test_anchor_frees_what_the_arm_costs_at_the_goal():
+    # unit gains, zero tcp: arm sphere k sits at x + base_k; one obstacle, so each step's pairs are the K spheres
+    B, K = 1, 2
+    base = torch.tensor([[[0.0, 0.0, 0.0], [0.0, 0.0, -0.02]]], dtype=D64)
+    arm = LinearizedArm(base, torch.eye(3, dtype=D64).expand(B, K, 3, 3), torch.zeros(B, 3, dtype=D64),
+                        torch.full((K,), 0.01, dtype=D64))
+    sph = Spheres(torch.tensor([[0.1, 0.0, 0.0]], dtype=D64), torch.tensor([0.04], dtype=D64))
+    goal = torch.tensor([[0.1, 0.0, 0.08]], dtype=D64)  # both arm spheres are within the margin there (3 and 1 cm)
+    term = ArmRepel(sph, arm, margin=0.05, anchor=goal)
+    grown = Repel(Spheres(sph.centers, sph.radii + 0.01), margin=0.05)
+    at_goal = [grown.per_step(goal[:, None] + base[0, k]) for k in range(K)]  # (B, 1) each
+    assert at_goal[0].item() > 0 and at_goal[1].item() > 0  # not vacuous: both are inside the margin at the goal
+    traj = torch.tensor([[[0.1, -0.06, 0.06], [0.1, -0.02, 0.075], goal[0].tolist()]], dtype=D64)
+    ref = sum(torch.relu(grown.per_step(traj + base[0, k]) - at_goal[k]) for k in range(K))
+    torch.testing.assert_close(term.per_step(traj), ref)
+    assert term.per_step(traj)[0, -1].item() == 0.0  # the plan at the goal costs nothing
+    assert ArmRepel(sph, arm, margin=0.05).per_step(traj)[0, -1].item() > 0  # ... where it did without the anchor
+    assert ref[0, 1].item() > 0  # closer than at the goal: still charged
+    x = (traj + 0.003 * torch.randn(traj.shape, generator=torch.Generator().manual_seed(1), dtype=D64))
+    assert torch.autograd.gradcheck(lambda t: term(t), (x.requires_grad_(True),))
+    term.update(anchor=torch.tensor([0.5, 0.5, 0.5], dtype=D64))  # far away: nothing is free any more
+    torch.testing.assert_close(term.per_step(traj), ArmRepel(sph, arm, margin=0.05).per_step(traj))
+    with pytest.raises(ValueError, match=r"anchor must have shape \(3,\) or \(B, 3\)"):
+        term.update(anchor=torch.zeros(2))
+    with pytest.raises(ValueError, match="available slots"):
+        ArmRepel(sph, arm).update(anchor=torch.zeros(3))  # without an anchor the term has no such slot
+
+
+def test_the_near_pair_screen_keeps_the_anchor(monkeypatch):
+    import radp_guide.arm as arm_mod
+
+    g = torch.Generator().manual_seed(5)
+    B, K, M, H = 2, 30, 90, 8
+    base = torch.rand(B, K, 3, generator=g, dtype=D64) * 0.3
+    arm = LinearizedArm(base, torch.eye(3, dtype=D64).expand(B, K, 3, 3), torch.zeros(B, 3, dtype=D64),
+                        torch.full((K,), 0.03, dtype=D64))
+    sph = Spheres(torch.rand(B, M, 3, generator=g, dtype=D64) * 0.3, torch.full((M,), 0.02, dtype=D64))
+    term = ArmRepel(sph, arm, margin=0.05, min_gain=0.3, anchor=torch.rand(B, 3, generator=g, dtype=D64) * 0.05)
+    traj = (torch.rand(B, H, 3, generator=g, dtype=D64) * 0.05).requires_grad_(True)
+    screened = term(traj)
+    (g_screened,) = torch.autograd.grad(screened.sum(), traj)
+    monkeypatch.setattr(arm_mod, "_SCREEN_PAIRS", 10**9)
+    dense = term(traj)
+    (g_dense,) = torch.autograd.grad(dense.sum(), traj)
+    assert dense.gt(0).all()
+    torch.testing.assert_close(screened, dense, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(g_screened, g_dense, rtol=1e-12, atol=1e-12)
+
+
+def test_arm_beyond_goal_reaches_the_arm_term_with_the_goal_every_tick():
+    from dataclasses import replace
+
+    from radp_guide import ArmConfig, SceneAvoidance, SphereScene, headline_avoidance
+    from radp_guide.scene import ArmLinearization
+
+    arm = ArmLinearization(centers=np.array([[0.0, 0.0, 0.05]]), radii=np.array([0.02]),
+                           gains=np.eye(3)[None], tcp=np.zeros(3))
+    scenes = [SphereScene(np.array([[0.0, 0.2, 0.0]]), np.array([0.05]), np.zeros((1, 3)))]
+    for sight in (None, headline_avoidance().sight):
+        config = replace(headline_avoidance(), sight=sight, shield=None,
+                         arm=ArmConfig(margin=0.03, beyond_goal=True, spheres="fitted"))
+        av = SceneAvoidance(config, scenes, dt=0.0125, max_speed=1.0, arms=[arm])
+        av.update(scenes, np.zeros((1, 3)), np.array([[0.0, 0.3, 0.01]]), arms=[arm])
+        (term,) = [t for t in av.term.leaves() if isinstance(t, ArmRepel)]
+        assert term.anchor.tolist() == [[0.0, pytest.approx(0.3), pytest.approx(0.01)]]
+    plain = SceneAvoidance(replace(headline_avoidance(), shield=None), scenes, dt=0.0125, max_speed=1.0, arms=[arm])
+    assert all(t.anchor is None for t in plain.term.leaves() if isinstance(t, ArmRepel))
+    with pytest.raises(ValueError, match="ArmConfig.beyond_goal must be true or false"):
+        ArmConfig(beyond_goal=1)
