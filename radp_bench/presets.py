@@ -21,8 +21,12 @@ __all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "perceived", 
 
 def radp_scene() -> MethodConfig:
     """RA-DP on the Sawyer's scenes (``reach-v3``; the seventh test run, scene-v2 94.5 % strict): the headline
-    avoidance with lanes of 0.3 s, a Polyak step of eta 0.25 capped at 0.3, and a slew limit of 2 cm per tick."""
-    return MethodConfig(guide=GuideSpec(avoid=headline_avoidance(lane=0.3)),
+    avoidance with lanes of 0.3 s, a Polyak step of eta 0.25 capped at 0.3, and a slew limit of 2 cm per tick.
+    Since issue #30's static-clutter work the arm term charges only beyond what the arm costs at the goal
+    (``ArmConfig(beyond_goal=True)``: static-v2 validation 92.0 % against 87.3 % on 150 seeds, docs/results.md)."""
+    avoid = headline_avoidance(lane=0.3)
+    avoid = replace(avoid, arm=replace(avoid.arm, beyond_goal=True))
+    return MethodConfig(guide=GuideSpec(avoid=avoid),
                         sampler=SamplerConfig(step=GuidanceStepConfig(eta=0.25, max_norm=0.3), max_action_change=0.02))
 
 
