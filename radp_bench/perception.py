@@ -314,11 +314,9 @@ class DepthSensor:
         """Camera ``cid``'s hits with ``coarse`` blocks (:class:`DepthConfig`): each block's middle ray, then the
         other rays of the blocks next to a kept hit."""
         b = self._blocks
-        pts, geoms = self._raycast_hits(cid, b.middles)
-        hit = np.zeros(b.count, dtype=bool)
-        keep = geoms >= 0
-        keep[keep] = self.obstacle_geom[geoms[keep]]
-        hit[keep] = True
+        pts, geoms = self._raycast_hits(cid, b.middles)  # in block order
+        hit = geoms >= 0
+        hit[hit] = self.obstacle_geom[geoms[hit]]  # each block's middle ray on a kept geom
         rest = b.rest(hit)
         pts2, geoms2 = self._raycast_hits(cid, rest)
         self.last_rays += len(b.middles) + len(rest)

@@ -13,7 +13,7 @@ import numbers
 
 import torch
 
-__all__ = ["as_data", "number", "positive", "nonnegative", "integer", "typed", "check_fields"]
+__all__ = ["as_data", "as_point", "number", "positive", "nonnegative", "integer", "typed", "check_fields"]
 
 
 def as_data(value, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
@@ -31,6 +31,14 @@ def as_data(value, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
     if not torch.isfinite(t).all():
         raise ValueError(f"{name} contains NaN or inf: {t}")
     return t
+
+
+def as_point(value, name: str) -> torch.Tensor:
+    """:func:`as_data` of a point slot: shape (3,) or (B, 3) metres, else ``ValueError`` naming ``name``."""
+    v = as_data(value, name)
+    if v.shape[-1:] != (3,) or v.ndim not in (1, 2):
+        raise ValueError(f"{name} must have shape (3,) or (B, 3) in metres, got {tuple(v.shape)}")
+    return v
 
 
 def _real(value, name: str, units: str) -> float:

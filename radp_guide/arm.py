@@ -22,7 +22,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from radp_guide._checks import as_data, nonnegative, positive
+from radp_guide._checks import as_data, as_point, nonnegative, positive
 from radp_guide.algebra import Term
 from radp_guide.geometry import Spheres, check_radii, dist, on_lane, squared_hinge
 
@@ -202,10 +202,7 @@ class ArmRepel(Term):
             self._set_anchor(anchor)
 
     def _set_anchor(self, value) -> None:
-        v = as_data(value, "anchor")
-        if v.shape[-1] != 3 or v.ndim not in (1, 2):
-            raise ValueError(f"anchor must have shape (3,) or (B, 3) in metres, got {tuple(v.shape)}")
-        self.anchor = v
+        self.anchor = as_point(value, "anchor")
 
     def _set(self, key, value):
         self._set_many({key: value})

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from radp_guide._checks import as_data, nonnegative, positive
+from radp_guide._checks import as_point, nonnegative, positive
 from radp_guide.algebra import Term
 from radp_guide.geometry import Spheres, closest_on_segment, dist, on_lane, squared_hinge
 
@@ -91,10 +91,7 @@ class _SphereTerm(Term):
         if key in _SPHERE_SLOTS:
             self.spheres.set(**{key: value})
             return
-        v = as_data(value, key)
-        if v.shape[-1] != 3 or v.ndim not in (1, 2):
-            raise ValueError(f"{key} must have shape (3,) or (B, 3) in metres, got {tuple(v.shape)}")
-        setattr(self, key, v)
+        setattr(self, key, as_point(value, key))
 
     def _spheres(self, traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B, H, _ = traj.shape
