@@ -107,11 +107,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=10000)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--json", default=None)
-    ap.add_argument("--compile", action="store_true", help="also time QueueSampler(compile=True) (network gradient)")
+    ap.add_argument("--compile", action="store_true", help="also time QueueSampler(compile=True)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    measures = {t: _measures(t, args.seed, args.compile and SETUPS[t][4] == "network") for t in args.tasks}
+    measures = {t: _measures(t, args.seed, args.compile) for t in args.tasks}
     samples = {t: {k: [] for k in m} for t, m in measures.items()}
     for m in measures.values():
         for fn in m.values():

@@ -37,9 +37,12 @@ def radp_scene_realtime() -> MethodConfig:
     the 2-core CPU where the network gradient's is d = 3) and each call conditioned on the state predicted for
     the tick its first action executes (``RealtimeConfig(predict_state=True)``), at least 2 ticks ahead
     (``min_delay=2``: a plan back sooner is held until then; below d = 2 the policy conditioned on the measured
-    tcp, which the safety filter held in front of a sphere, and stalled there in 5 % of validation episodes)."""
+    tcp, which the safety filter held in front of a sphere, and stalled there in 5 % of validation episodes).
+    ``compile="auto"``: a robot's batch-1 tick (and ``--run.latency measured``'s batch-1 calibration) runs
+    compiled where a C++ compiler exists, 2.4x faster than eager; the evaluation's batch of 50 stays eager, where
+    compiling does not pay, so its episodes are unchanged."""
     base = radp_scene()
-    return replace(base, sampler=replace(base.sampler, gradient="x0"),
+    return replace(base, sampler=replace(base.sampler, gradient="x0", compile="auto"),
                    realtime=RealtimeConfig(predict_state=True, min_delay=2))
 
 

@@ -24,6 +24,8 @@ fallback, and ``iters > 1``).
 from __future__ import annotations
 
 import copy
+import os
+import shutil
 import types
 import warnings
 
@@ -33,8 +35,8 @@ from torch import nn
 
 from radp_core.network import ConditionalUnet1D
 
-__all__ = ["GemmConv1d", "GemmConvTranspose1d", "WithFeatures", "compile_tick", "compiled_network", "frozen_network",
-           "gemm_network"]
+__all__ = ["GemmConv1d", "GemmConvTranspose1d", "WithFeatures", "compile_available", "compile_tick", "compiled_network",
+           "frozen_network", "gemm_network"]
 
 
 class WithFeatures(nn.Module):
@@ -159,6 +161,19 @@ def gemm_network(model: ConditionalUnet1D) -> ConditionalUnet1D:
 _OPTIONS = {"cpp_wrapper": True, "cpp.threads": 1}
 if hasattr(torch.compiler, "skip_guard_on_all_nn_modules_unsafe"):  # torch >= 2.8
     _OPTIONS["guard_filter_fn"] = torch.compiler.skip_guard_on_all_nn_modules_unsafe
+
+
+def compile_available() -> bool:
+    """Whether :func:`compile_tick` can work here: torch's inductor imports and a C++ compiler is found (``$CXX``,
+    else ``c++``, ``g++`` or ``clang++`` on the ``PATH``), which inductor's CPU backend needs."""
+    cxx = os.environ.get("CXX")
+    if not (cxx and shutil.which(cxx)) and not any(shutil.which(c) for c in ("c++", "g++", "clang++")):
+        return False
+    try:
+        import torch._inductor  # noqa: F401
+    except Exception:  # noqa: BLE001 - any import failure means no inductor
+        return False
+    return True
 
 
 def compile_tick(fn, batch_size: int = 1):

@@ -60,7 +60,8 @@ class Guidance:
         self.offset = offset
         self.step_config = step or GuidanceStepConfig()
         self._takes_levels = _takes_levels(guide)
-        # a compiled f(x, levels, hist, features) -> (x0, cost, StepResult) for gradient="network" (fuse())
+        # the compiled correction (fusable()): f(x, levels, hist, features) -> (x0, cost, StepResult) for
+        # gradient="network", f(x0, levels) -> (cost, StepResult) for "x0"
         self.fused: Callable | None = None
         # the first call takes the eager path, so lazy caches (the guide's, the schedule's) fill outside the graph
         self._fused_warm = False
@@ -95,7 +96,7 @@ class Guidance:
         first step; ``stats.last_cost`` is the cost of the unguided prediction.
         """
         if self.fused is not None and features is not None and self.step_config.iters == 1 and self._fused_warm:
-            out = self._correction_fused(denoiser, x, levels, hist, features)
+            out = self._correction_fused(denoiser, x, levels, hist, features, c0)
             if out is not None:
                 return out
         self._fused_warm = True
@@ -153,10 +154,25 @@ class Guidance:
 
     # ------------------------------------------------------------------ the fused, compiled correction
     def fusable(self, policy, network) -> Callable:
-        """The whole ``gradient="network"`` correction as one function of tensors, for :func:`radp_core.fast.
-        compile_tick`: ``f(x, levels, hist, features) -> (x0, cost, StepResult)``, the network (``network``, a
-        stand-in for ``policy.model`` called with the features), the guide's cost and its gradient
-        (``torch.func.grad``, no autograd tape) and the guidance step; the same numbers as :meth:`correction`."""
+        """The correction as one function of tensors, for :func:`radp_core.fast.compile_tick`; the same numbers
+        as :meth:`correction`.
+
+        ``gradient="network"``: ``f(x, levels, hist, features) -> (x0, cost, StepResult)``, the network
+        (``network``, a stand-in for ``policy.model`` called with the features), the guide's cost, its gradient
+        w.r.t. x (``torch.func.grad``, no autograd tape) and the guidance step. ``"x0"``: ``f(x0, levels) ->
+        (cost, StepResult)``, the guide's cost of the predicted clean actions x0 (B, H, D) normalised, its
+        gradient w.r.t. x0 and the step (the network runs before it, compiled on its own)."""
+        if self.gradient == "x0":
+
+            def correction_x0(x0, levels):
+                def objective(xx):
+                    cost = self.cost(self.actions.unnormalize(xx), levels)
+                    return cost.sum(), cost
+
+                grad, cost = torch.func.grad(objective, has_aux=True)(x0)
+                return cost, guidance_step(cost, grad, self.step_config)
+
+            return correction_x0
 
         def correction(x, levels, hist, features):
             def objective(xx):
@@ -169,18 +185,24 @@ class Guidance:
 
         return correction
 
-    def _correction_fused(self, denoiser: Denoiser, x, levels, hist, features):
+    def _correction_fused(self, denoiser: Denoiser, x, levels, hist, features, c0):
+        x0 = denoiser.predict(x, levels, hist, features) if self.gradient == "x0" else None
         try:
             with torch.no_grad():
-                x0, cost, res = self.fused(x, levels, hist, features)
+                if x0 is None:
+                    x0, cost, res = self.fused(x, levels, hist, features)
+                else:
+                    cost, res = self.fused(x0, levels)
         except Exception as e:  # noqa: BLE001 - a guide the compiler cannot take (or one that raises): eager path
             warnings.warn(f"the compiled guided tick failed ({type(e).__name__}: {e}); using the eager path from "
                           "now on", RuntimeWarning, stacklevel=5)
             self.fused = None
             return None
-        denoiser.stats.network_calls += 1
+        if self.gradient == "network":
+            denoiser.stats.network_calls += 1
         self.fused_calls += 1
-        return x0, self._record(cost, res, first=True)
+        delta = self._record(cost, res, first=True)
+        return x0, (delta if delta is None or self.gradient == "network" else c0 * delta)
 
 
 def _takes_levels(fn: Callable) -> bool:

@@ -64,12 +64,16 @@ class QueueSampler(SamplerBase):
             numbers to 1e-5; built at the first ``reset``, a few seconds). Needs ``cache_levels``.
         compile: run the tick's network calls through a compiled copy of the network whose convolutions are
             GEMMs (:func:`radp_core.fast.gemm_network`, :func:`radp_core.fast.compile_tick`; used instead of
-            ``jit``), and the guided tick's correction (a guide with ``gradient="network"``) as one compiled
-            function (:meth:`Guidance.fusable`: the network, the guide's cost, its gradient by
-            ``torch.func.grad`` and the guidance step); the same numbers to 1e-5. The copy is a snapshot of the
+            ``jit``), and the guided tick's correction as one compiled function (:meth:`Guidance.fusable`:
+            with ``gradient="network"`` the network, the guide's cost, its gradient by ``torch.func.grad`` and the
+            guidance step; with ``"x0"`` the guide's cost, its gradient w.r.t. the predicted clean actions and the
+            step, after the compiled network); the same numbers to 1e-5. The copy is a snapshot of the
             weights at the first ``reset``. The first ticks per batch size compile (tens of seconds); a guide
             the compiler cannot take falls back to the compiled network with eager autograd (one warning).
-            Needs ``cache_levels``, a C++ compiler and torch's inductor.
+            Needs ``cache_levels``, a C++ compiler and torch's inductor. ``"auto"``: compiled where it pays, a
+            batch of one queue (a robot's tick: 2.0-2.4x faster than eager with the scene guides) when
+            :func:`radp_core.fast.compile_available`; eager otherwise (at batch 8 and 50 the compiled tick
+            measured no faster, and compiling costs 25-75 s: docs/performance.md).
         substeps: with a stride s > 1, a call makes s guided DDIM steps of one level ``tau`` each (s network calls)
             instead of one step of ``s tau``: the queue's levels and what a call returns are the same, and every
             action is still refined by H guided steps, not H / s (for a fixed delay of s periods, where a call's
@@ -105,9 +109,12 @@ class QueueSampler(SamplerBase):
         if jit and not cache_levels:
             raise ValueError("jit=True needs cache_levels=True (the frozen network takes the level features)")
         self.jit = bool(jit) and (guide is None or gradient == "x0")
+        if compile not in (True, False, "auto"):
+            raise ValueError(f"compile must be True, False or 'auto' (compiled at batch 1), got {compile!r}")
         if compile and not cache_levels:
-            raise ValueError("compile=True needs cache_levels=True (the compiled network takes the level features)")
-        self.compile = bool(compile)
+            raise ValueError("compile needs cache_levels=True (the compiled network takes the level features)")
+        self.compile = compile
+        self._compiled: tuple | None = None  # (network, correction) compiled at the first reset that compiles
         self.substeps = bool(substeps)
         self._substeps: list = []
         self._features: tuple[torch.Tensor, ...] | None = None
@@ -158,14 +165,30 @@ class QueueSampler(SamplerBase):
             from radp_core.fast import frozen_network
 
             self.denoiser.frozen = frozen_network(self.policy.model, queue, self.levels, self.history.value)
-        if self.compile and self.denoiser.compiled is None and self._features is not None:
-            from radp_core.fast import WithFeatures, compile_tick, gemm_network
+        if self._features is not None and self._compiles(B):
+            if self._compiled is None:
+                from radp_core.fast import WithFeatures, compile_tick, gemm_network
 
-            net = gemm_network(self.policy.model)
-            # the network alone: unguided and x0-gradient ticks (inference), iters > 1 and the fallback (autograd)
-            self.denoiser.compiled = compile_tick(WithFeatures(net), B)
-            if self.guidance is not None and self.guidance.gradient == "network":
-                self.guidance.fused = compile_tick(self.guidance.fusable(self.policy, net), B)
+                net = gemm_network(self.policy.model)
+                # the network alone: unguided and x0-gradient ticks (inference), iters > 1 and the fallback
+                # (autograd); the correction: network + guide ("network"), or the guide ("x0")
+                fused = None if self.guidance is None else compile_tick(self.guidance.fusable(self.policy, net), B)
+                self._compiled = (compile_tick(WithFeatures(net), B), fused)
+            self.denoiser.compiled = self._compiled[0]
+            if self.guidance is not None:
+                self.guidance.fused = self._compiled[1]
+        elif self.compile == "auto":  # a batch where compiling does not pay: the eager tick
+            self.denoiser.compiled = None
+            if self.guidance is not None:
+                self.guidance.fused = None
+
+    def _compiles(self, batch: int) -> bool:
+        """Whether this reset's ticks run compiled: ``compile=True``, or ``"auto"`` at one queue where it works."""
+        if self.compile != "auto":
+            return bool(self.compile)
+        from radp_core.fast import compile_available
+
+        return batch == 1 and compile_available()
 
     def step(self, obs: torch.Tensor) -> torch.Tensor:
         """One control tick: obs (B, Do) environment units -> action (B, D) environment units (stride 1)."""

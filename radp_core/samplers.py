@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Literal
 
 from radp_core.baselines import DiffusionPolicySampler
 from radp_core.guidance import GradientMode, Guide, check_gradient_mode
@@ -67,7 +68,9 @@ class SamplerConfig:
             (None: off).
         max_action_accel: its second-order limit, action units per tick^2 (None: off).
         candidates: several RA-DP queues per environment (None: one, the paper's sampler; RA-DP only).
-        compile: run the RA-DP tick through compiled graphs (:class:`QueueSampler`'s ``compile``; RA-DP only).
+        compile: run the RA-DP tick through compiled graphs (:class:`QueueSampler`'s ``compile``; RA-DP only):
+            True, False, or ``"auto"`` (compiled at a batch of one queue where a C++ compiler exists: a robot's
+            tick; eager at the evaluation's batch of 50, where compiling does not pay).
         seed: the noise generator's seed.
     """
 
@@ -76,7 +79,7 @@ class SamplerConfig:
     max_action_change: float | None = None
     max_action_accel: float | None = None
     candidates: CandidatesConfig | None = None
-    compile: bool = False
+    compile: bool | Literal["auto"] = False
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -93,8 +96,6 @@ class SamplerConfig:
                                  f"got {v!r}")
         if self.candidates is not None and not isinstance(self.candidates, CandidatesConfig):
             raise ValueError(f"SamplerConfig.candidates must be a CandidatesConfig or None, got {self.candidates!r}")
-        if not isinstance(self.compile, bool):
-            raise ValueError(f"SamplerConfig.compile must be True or False, got {self.compile!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"SamplerConfig.seed must be an int, got {self.seed!r}")
 

@@ -254,7 +254,9 @@ class Scaled(Term):
         if callable(self.weight):
             if levels is None:
                 raise ValueError(f"{self.name}: this weight is a function of the noise levels; pass levels (B, H)")
-            w = _check_weight(torch.as_tensor(self.weight(levels), dtype=like.dtype), self.name)
+            w = torch.as_tensor(self.weight(levels), dtype=like.dtype)
+            if not torch.compiler.is_compiling():  # traced: a data-dependent check would break the graph
+                w = _check_weight(w, self.name)
         else:
             w = self.weight.to(like)
         try:

@@ -98,7 +98,7 @@ def test_cli_preset_flags_override_and_bad_values_exit_2_before_any_episode(tmp_
     base, rest = cli._eval_defaults(["--task", "franka-reach"])
     assert tyro.cli(EvalConfig, args=rest, default=base).radp == preset("franka").radp
     for argv in (["--preset", "nope"], ["--radp.guide.avoid.repel.margin", "0"], ["--run.batch", "0"],
-                 ["--methods", "dp", "--dp.sampler.compile"],
+                 ["--methods", "dp", "--dp.sampler.compile", "True"],
                  ["--task", "franka-reach", "--preset", "scene-v2"], ["--out", str(tmp_path)]):
         out = subprocess.run([sys.executable, "-m", "radp_bench.cli", "eval", *argv], capture_output=True, text=True,
                              timeout=120)

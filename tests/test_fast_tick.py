@@ -140,20 +140,28 @@ def test_compiled_guided_ticks_equal_the_eager_ticks():
 
 @pytest.mark.parametrize("gradient", [None, "x0"])
 def test_compiled_unguided_and_x0_gradient_ticks_equal_the_eager_ticks(gradient):
+    """The network through its compiled copy, and with an x0-gradient guide the guide's correction through its own
+    compiled function (every tick after the first, which fills the lazy caches eagerly)."""
     p = _policy()
     kw = {} if gradient is None else {"guide": WorkspaceBox([-0.2, -0.2], [0.2, 0.2]), "gradient": gradient}
     fast, ref = (QueueSampler(p, seed=5, compile=c, **kw) for c in (True, False))
     obs = torch.rand(2, 4) * 2 - 1
     for s in (fast, ref):
         s.reset(obs)
-    assert fast.denoiser.compiled is not None and (fast.guidance is None or fast.guidance.fused is None)
+    assert fast.denoiser.compiled is not None and (gradient is None) == (fast.guidance is None)
     calls = []
     compiled = fast.denoiser.compiled
     fast.denoiser.compiled = lambda *a: calls.append(1) or compiled(*a)
-    for t in range(5):
-        o = torch.rand(2, 4, generator=torch.Generator().manual_seed(t)) * 2 - 1
-        torch.testing.assert_close(fast.step(o), ref.step(o), rtol=0, atol=1e-5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no fallback to the eager path
+        for t in range(5):
+            o = torch.rand(2, 4, generator=torch.Generator().manual_seed(t)) * 2 - 1
+            torch.testing.assert_close(fast.step(o), ref.step(o), rtol=0, atol=1e-5)
     assert len(calls) == 5  # every tick's network call went through the compiled copy
+    assert fast.stats.network_calls == ref.stats.network_calls
+    if gradient is not None:
+        assert fast.guidance.fused_calls == 4 and fast.stats.guided == ref.stats.guided > 0
+        torch.testing.assert_close(fast.stats.last_cost, ref.stats.last_cost, rtol=1e-5, atol=1e-6)
 
 
 def test_a_guide_the_compiled_tick_cannot_take_falls_back_to_the_eager_path():
@@ -205,3 +213,65 @@ def test_compiled_ticks_of_two_networks_keep_their_own_graphs():
                 # normalised guidance step they grow to ~1.5e-5 by the third tick on an AVX2 CPU. A graph of another
                 # network would be off by ~1e-1.
                 torch.testing.assert_close(fast.step(obs), ref.step(obs), rtol=0, atol=1e-5 if t == 0 else 1e-4)
+
+
+def test_a_level_weighted_guide_compiles_into_one_graph_and_equals_the_eager_ticks():
+    """A weight that is a function of the noise levels (the scene guides' signal-rate weighting) is checked in the
+    eager path only: its data-dependent check would split the compiled correction into pieces run one by one."""
+    p = _policy()
+
+    def weight(levels):
+        return p.noise.signal_rate(levels)
+
+    guides = [WorkspaceBox([-0.2, -0.2], [0.2, 0.2]) * weight for _ in range(2)]
+    for gradient in ("network", "x0"):
+        fast, ref = (QueueSampler(p, guide=g, seed=5, gradient=gradient, compile=c)
+                     for g, c in zip(guides, (True, False), strict=True))
+        obs = torch.rand(2, 4) * 2 - 1
+        for s in (fast, ref):
+            s.reset(obs)
+        # the cost as dynamo traces it (inside torch.func.grad a break makes the whole correction run eagerly)
+        explained = torch._dynamo.explain(fast.guidance.cost)(fast.queue.clone().requires_grad_(True), fast.levels)
+        assert explained.graph_break_count == 0 and explained.graph_count == 1, explained.break_reasons
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            for t in range(4):
+                o = torch.rand(2, 4, generator=torch.Generator().manual_seed(t)) * 2 - 1
+                torch.testing.assert_close(fast.step(o), ref.step(o), rtol=0, atol=1e-5)
+        assert fast.guidance.fused_calls == 3 and fast.stats.guided == ref.stats.guided > 0
+    with pytest.raises(ValueError, match="weight of .* NaN"):  # the eager path still checks the weight
+        (WorkspaceBox([-0.2, -0.2], [0.2, 0.2]) * (lambda lv: torch.full(lv.shape, float("nan"))))(
+            torch.zeros(1, 8, 2), levels=torch.ones(1, 8, dtype=torch.long))
+
+
+def test_compile_auto_compiles_a_single_queue_where_a_compiler_exists(monkeypatch):
+    import radp_core.fast as fast_mod
+
+    p = _policy()
+    s = QueueSampler(p, guide=WorkspaceBox([-0.2, -0.2], [0.2, 0.2]), seed=5, gradient="x0", compile="auto")
+    s.reset(torch.zeros(2, 4))  # a batch of two queues: eager
+    assert s.denoiser.compiled is None and s.guidance.fused is None
+    s.reset(torch.zeros(1, 4))  # one queue, a robot's tick: compiled (this machine has a C++ compiler)
+    assert fast_mod.compile_available()
+    assert s.denoiser.compiled is not None and s.guidance.fused is not None
+    s.step(torch.zeros(1, 4))
+    s.reset(torch.zeros(3, 4))  # back to a batch: eager again
+    assert s.denoiser.compiled is None and s.guidance.fused is None
+    monkeypatch.setattr(fast_mod, "compile_available", lambda: False)
+    s2 = QueueSampler(p, seed=5, compile="auto")
+    s2.reset(torch.zeros(1, 4))
+    assert s2.denoiser.compiled is None
+    with pytest.raises(ValueError, match="compile must be True, False or 'auto'"):
+        QueueSampler(p, compile="always")
+
+
+def test_compile_available_needs_a_cpp_compiler(monkeypatch, tmp_path):
+    from radp_core.fast import compile_available
+
+    monkeypatch.setenv("PATH", str(tmp_path))
+    monkeypatch.delenv("CXX", raising=False)
+    assert not compile_available()
+    cxx = tmp_path / "c++"
+    cxx.write_text("#!/bin/sh\n")
+    cxx.chmod(0o755)
+    assert compile_available()

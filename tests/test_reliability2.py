@@ -63,7 +63,7 @@ def test_each_reported_case_exits_2_before_any_episode(case, tmp_path, capsys, m
         "read-only": ["--out", str(tmp_path / "ro" / "r.json")],
         "franka-reach-checkpoint": ["--task", "franka-reach", "--methods", "expert", "radp", "--radp.checkpoint",
                                     str(ROOT / "checkpoints/reach-v3-radp"), *out],
-        "dp-candidates": ["--methods", "dp", "--dp.sampler.compile", *out],
+        "dp-candidates": ["--methods", "dp", "--dp.sampler.compile", "True", *out],
         "rtc-without-latency": ["--methods", "guided-dp-rtc", *out],
         "unknown-obstacle": ["--obstacles", "lava", *out],
     }.get(case)
