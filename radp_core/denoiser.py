@@ -10,6 +10,7 @@ Guidance` is given, its correction subtracted.
 
 from __future__ import annotations
 
+import warnings
 from typing import TYPE_CHECKING, NamedTuple
 
 import torch
@@ -38,6 +39,7 @@ class Denoiser:
         self.noise = policy.noise
         self.frozen = None  # a frozen TorchScript network for calls without autograd (radp_core.fast)
         self.compiled = None  # a compiled network (radp_core.fast.compile_tick of its GEMM copy); before frozen
+        self.compile_failed = False  # the compiled network raised once: eager from then on
 
     def predict(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor,
                 features: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
@@ -45,16 +47,35 @@ class Denoiser:
 
         ``features``: the network's ``level_features(levels)``, computed earlier (None: computed now)."""
         self.stats.network_calls += 1
-        network = self.compiled if self.compiled is not None else self.frozen
+        if self.compiled is not None:
+            with torch.inference_mode():
+                out = self._compiled_call(x, levels, hist, features)
+            if out is not None:
+                return out
         with torch.inference_mode():
-            return self.policy.predict_x0(x, levels, hist, features, network)
+            return self.policy.predict_x0(x, levels, hist, features, self.frozen)
 
     def predict_with_graph(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor,
                            features: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
         """Like :meth:`predict` but recording autograd from ``x`` (which must require grad)."""
         self.stats.network_calls += 1
         with torch.enable_grad():
+            if self.compiled is not None:
+                out = self._compiled_call(x, levels, hist, features)
+                if out is not None:
+                    return out
+            return self.policy.predict_x0(x, levels, hist, features)
+
+    def _compiled_call(self, x, levels, hist, features) -> torch.Tensor | None:
+        """The compiled network's x0, or None (and the eager network from now on) if compiling or running it
+        failed: a broken compiler toolchain must not stop a control loop."""
+        try:
             return self.policy.predict_x0(x, levels, hist, features, self.compiled)
+        except Exception as e:  # noqa: BLE001 - any compiler or runtime failure: the eager network
+            warnings.warn(f"the compiled network failed ({type(e).__name__}: {e}); using the eager network from now "
+                          "on", RuntimeWarning, stacklevel=4)
+            self.compiled, self.compile_failed = None, True
+            return None
 
     def step(self, x: torch.Tensor, levels: torch.Tensor, hist: torch.Tensor, c0: torch.Tensor, c1: torch.Tensor,
              guidance: Guidance | None = None, features: tuple[torch.Tensor, ...] | None = None) -> DenoiseOutput:

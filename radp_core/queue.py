@@ -165,7 +165,7 @@ class QueueSampler(SamplerBase):
             from radp_core.fast import frozen_network
 
             self.denoiser.frozen = frozen_network(self.policy.model, queue, self.levels, self.history.value)
-        if self._features is not None and self._compiles(B):
+        if self._features is not None and self._compiles(B) and not self.denoiser.compile_failed:
             if self._compiled is None:
                 from radp_core.fast import WithFeatures, compile_tick, gemm_network
 

@@ -275,3 +275,28 @@ def test_compile_available_needs_a_cpp_compiler(monkeypatch, tmp_path):
     cxx.write_text("#!/bin/sh\n")
     cxx.chmod(0o755)
     assert compile_available()
+
+
+def test_a_compiled_network_that_fails_falls_back_to_the_eager_network_for_good():
+    """A broken compiler toolchain (or any failure of the compiled network) must not stop a control loop: one
+    warning, the eager network's numbers, and no second try at the next reset."""
+    p = _policy()
+    fast, ref = (QueueSampler(p, seed=5, compile=c) for c in ("auto", False))
+    obs = torch.rand(1, 4) * 2 - 1
+    for s in (fast, ref):
+        s.reset(obs)
+    assert fast.denoiser.compiled is not None
+
+    def broken(*_):
+        raise RuntimeError("no compiler today")
+
+    fast.denoiser.compiled = broken
+    with pytest.warns(RuntimeWarning, match="compiled network failed"):
+        torch.testing.assert_close(fast.step(obs), ref.step(obs), rtol=0, atol=1e-6)
+    assert fast.denoiser.compiled is None and fast.denoiser.compile_failed
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for s in (fast, ref):
+            s.reset(obs)
+        assert fast.denoiser.compiled is None
+        torch.testing.assert_close(fast.step(obs), ref.step(obs), rtol=0, atol=1e-6)
