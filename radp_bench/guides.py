@@ -175,15 +175,17 @@ class ShieldGuard:
             step = a - self._last
             norm = np.linalg.norm(step, axis=-1, keepdims=True)
             a = np.where(norm > self.max_change, self._last + step * (self.max_change / np.maximum(norm, 1e-12)), a)
-        f32 = torch.float32
+        f32 = np.float32  # the filter's data as the guide's slots hold them (float32), its arithmetic float64
         ee = np.asarray(self.task.part(obs, "ee"), dtype=np.float64)
         ahead = {}
         if self.momentum > 0:
             prev = ee if self._prev_ee is None or self._prev_ee.shape != ee.shape else self._prev_ee
-            ahead = {"settle": torch.as_tensor(ee + self.momentum * (ee - prev), dtype=f32)}
+            ahead = {"settle": (ee + self.momentum * (ee - prev)).astype(f32)}
             self._prev_ee = ee.copy()
-        self.shield.set(current=torch.as_tensor(ee, dtype=f32), **ahead)
-        out = self.shield(torch.as_tensor(a, dtype=f32)).to(torch.float64).numpy()
+        self.shield.set(current=ee.astype(f32), **ahead)
+        cmd = a.astype(f32)
+        out = self.shield.filter_array(cmd)  # NumPy in and out: no torch call on the control tick
+        out = (cmd if out is None else out).astype(np.float64)
         self._last = out.copy()
         return out
 

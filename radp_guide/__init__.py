@@ -41,6 +41,7 @@ from radp_guide.terms import (  # the terms, by concern: algebra, geometry, obst
     Waypoint,
     WorkspaceBox,
     dls_gains,
+    motion_dof_gains,
     prefix_weights,
 )
 
@@ -56,7 +57,7 @@ def __getattr__(name):  # FK pulls in pytorch-kinematics and MetaWorld's assets:
 __all__ = [
     "ArmConfig", "ArmLinearization", "AvoidConfig", "JointConfig", "RepelConfig", "SceneAvoidance", "ShieldConfig",
     "SightConfig", "SmoothConfig", "SphereScene", "headline_avoidance",
-    "AccelLimit", "ArmRepel", "LinearizedArm", "dls_gains",
+    "AccelLimit", "ArmRepel", "LinearizedArm", "dls_gains", "motion_dof_gains",
     "ForwardKinematics", "GuidanceStepConfig", "JointCollision", "JointLimits", "LinkSpheres", "MatchPrefix", "Repel",
     "RepelPath", "RepelPoints", "RepelBoxes", "RepelCapsules", "IntegrateDeltas",
     "RepelSwept",

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import numbers
 
+import numpy as np
 import torch
 
 __all__ = ["as_data", "as_point", "number", "positive", "nonnegative", "integer", "typed", "check_fields"]
@@ -28,9 +29,31 @@ def as_data(value, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
         t = torch.as_tensor(value, dtype=dtype)
     except (TypeError, ValueError, RuntimeError) as e:
         raise ValueError(f"{name} must be numeric array data, got {type(value).__name__}: {e}") from None
-    if not torch.isfinite(t).all():
+    if not _all_finite(t):
         raise ValueError(f"{name} contains NaN or inf: {t}")
     return t
+
+
+_HOST = (torch.float32, torch.float64)
+
+
+def host_array(t: torch.Tensor):
+    """A NumPy view of a plain CPU float32/float64 tensor, else None (a check on a few numbers costs a few
+    microseconds in NumPy, against two torch dispatches of several each: a control tick makes dozens)."""
+    if t.dtype in _HOST and t.device.type == "cpu" and not t.requires_grad and not torch.compiler.is_compiling():
+        return t.numpy()
+    return None
+
+
+def float64_array(t: torch.Tensor) -> np.ndarray:
+    """A tensor's values as a float64 NumPy array, a copy (a plain CPU tensor without torch dispatches)."""
+    a = host_array(t)
+    return (t.detach().cpu().numpy() if a is None else a).astype(np.float64)
+
+
+def _all_finite(t: torch.Tensor) -> bool:
+    a = host_array(t)
+    return bool(torch.isfinite(t).all()) if a is None else bool(np.isfinite(a).all())
 
 
 def as_point(value, name: str) -> torch.Tensor:

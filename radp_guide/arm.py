@@ -22,11 +22,12 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from radp_guide._checks import as_data, as_point, nonnegative, positive
+from radp_guide._checks import as_data, as_point, float64_array, nonnegative, positive
+from radp_guide._kernels import point_gains
 from radp_guide.algebra import Term
 from radp_guide.geometry import Spheres, check_radii, dist, on_lane, squared_hinge
 
-__all__ = ["ArmRepel", "LinearizedArm", "dls_gains", "controllable"]
+__all__ = ["ArmRepel", "LinearizedArm", "dls_gains", "motion_dof_gains", "controllable"]
 
 _SPHERE_SLOTS = Spheres.SLOTS
 #: B K M pairs from which ArmRepel screens the far ones out instead of charging all (a few scene spheres: dense)
@@ -53,6 +54,25 @@ def dls_gains(point_jacobians: torch.Tensor, tcp_jacobian: torch.Tensor, damping
     eye = torch.eye(J6.shape[-2], dtype=J6.dtype, device=J6.device)
     pinv = J6.transpose(-1, -2) @ torch.linalg.inv(J6 @ J6.transpose(-1, -2) + damping**2 * eye)  # (B, n, 6)
     return point_jacobians @ pinv[..., :3].unsqueeze(1)
+
+
+def motion_dof_gains(offsets: np.ndarray, cdof: np.ndarray, chain: np.ndarray, tcp_jacobian: np.ndarray,
+                     damping: float = 0.01) -> np.ndarray:
+    """:func:`dls_gains` of K arm points from a simulator's motion dofs, in one compiled loop (a control tick's arm
+    refresh: about 10 us where the NumPy expression makes some twenty calls).
+
+    Args (float64 NumPy): offsets (K, 3) each point minus the centre of mass of its body's kinematic root (m);
+    cdof (n, 6) the n arm dofs' motion axes, angular then linear (MuJoCo's ``data.cdof``); chain (K, n) 1 where
+    dof i moves point k, else 0; tcp_jacobian (6, n) the end-effector's Jacobian (position rows, then orientation
+    rows); damping: metres.
+
+    Returns: (K, 3, 3) gains; point k's Jacobian column i is ``chain_ki (cdof_i[3:] + cdof_i[:3] x offset_k)``, as
+    MuJoCo's ``mj_jac`` builds it.
+    """
+    J6 = np.asarray(tcp_jacobian, dtype=np.float64)
+    pinv3 = (J6.T @ np.linalg.inv(J6 @ J6.T + damping**2 * np.eye(J6.shape[0])))[:, :3]
+    return point_gains(np.ascontiguousarray(offsets, dtype=np.float64), np.ascontiguousarray(cdof, dtype=np.float64),
+                       np.ascontiguousarray(chain, dtype=np.float64), np.ascontiguousarray(pinv3))
 
 
 def controllable(points: torch.Tensor, centers: torch.Tensor, gains: torch.Tensor, min_gain: float) -> torch.Tensor:
@@ -126,13 +146,12 @@ class LinearizedArm:
         :class:`~radp_guide.shield.SafetyFilter` needs each tick, without a torch call per term)."""
         x = np.asarray(x, dtype=np.float64)
         B = x.shape[0]
-        base, gains = self.base.double().numpy(), self.gains.double().numpy()
-        tcp, r = self.tcp.double().numpy(), self.arm_radii.double().numpy()
+        base, gains, tcp, r = (float64_array(t) for t in (self.base, self.gains, self.tcp, self.arm_radii))
         if base.ndim == 3 and base.shape[0] not in (1, B):
             raise ValueError(f"LinearizedArm holds data of {base.shape[0]} environments, x has B={B}")
         K = base.shape[-2]
         gains = np.broadcast_to(gains, (B, K, 3, 3))
-        p = base + (gains @ (x - np.broadcast_to(tcp, (B, 3)))[:, None, :, None])[..., 0]
+        p = base + np.einsum("bkij,bj->bki", gains, x - np.broadcast_to(tcp, (B, 3)))
         return p, gains, np.broadcast_to(r, (B, K)).copy()
 
     def __call__(self, traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

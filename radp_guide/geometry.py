@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from radp_guide._checks import as_data, positive
+from radp_guide._checks import as_data, host_array, positive
 
 __all__ = ["EPS", "MAX_RADIUS", "dist", "closest_on_segment", "on_lane", "squared_hinge", "Spheres"]
 
@@ -47,9 +47,11 @@ def squared_hinge(excess: torch.Tensor, scale) -> torch.Tensor:
 def check_radii(r: torch.Tensor, name: str) -> torch.Tensor:
     """``r`` if every radius is in (0, :data:`MAX_RADIUS`] metres; else ``ValueError`` naming ``name`` (a radius
     above 2 m is almost surely millimetres)."""
-    if (r <= 0).any():
+    a = host_array(r)
+    a = r if a is None else a
+    if (a <= 0).any():
         raise ValueError(f"{name} must be > 0 metres, got {r.tolist()}")
-    if (r > MAX_RADIUS).any():
+    if (a > MAX_RADIUS).any():
         raise ValueError(f"{name} {r.tolist()} exceed {MAX_RADIUS} m, larger than any workspace: radii are in "
                          "metres (were millimetres passed?)")
     return r

@@ -37,7 +37,8 @@ import numpy as np
 import quadprog
 import torch
 
-from radp_guide._checks import as_data, integer, nonnegative, positive
+from radp_guide._checks import float64_array, integer, nonnegative, positive
+from radp_guide._kernels import barrier_rows, violated, warm_up
 from radp_guide.geometry import Spheres
 
 __all__ = ["SafetyFilter"]
@@ -45,9 +46,40 @@ __all__ = ["SafetyFilter"]
 _FREE = -1e9  # metres: the bound of a dropped barrier (``0 . d >= _FREE`` always holds)
 
 
-def _norm(x: np.ndarray) -> np.ndarray:
-    """Euclidean norm over the last axis (np.linalg.norm's per-call cost is several times this on small arrays)."""
-    return np.sqrt(np.einsum("...i,...i->...", x, x))
+
+
+def _point(value, name: str) -> np.ndarray:
+    """A point slot (3,) or (B, 3) metres as a finite NumPy copy: float64 tensors and arrays stay float64, anything
+    else is float32 (what :func:`~radp_guide._checks.as_data` makes of it); else ``ValueError`` naming ``name``."""
+    try:
+        if torch.is_tensor(value):
+            a = value.detach().cpu().numpy()
+        else:
+            a = np.asarray(value)
+        a = np.array(a, dtype=np.float64 if a.dtype == np.float64 else np.float32)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name} must be numeric array data of shape (3,) or (B, 3) in metres, got "
+                         f"{type(value).__name__}: {e}") from None
+    if a.ndim not in (1, 2) or a.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (3,) or (B, 3) in metres, got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} contains NaN or inf: {a.tolist()}")
+    return a
+
+
+def _command(command) -> np.ndarray:
+    """A (B, 3) float32 or float64 command (m, a tensor or an array) as a NumPy array (a tensor's memory shared), or
+    ``ValueError``: the wrong shape, or a non-finite row (a non-finite command is never passed through)."""
+    a = command.detach().cpu().numpy() if torch.is_tensor(command) else command
+    if not isinstance(a, np.ndarray) or a.ndim != 2 or a.shape[-1] != 3 or a.dtype not in (np.float32, np.float64):
+        raise ValueError(f"command must be a tensor of shape (B, 3) in metres (float32 or float64), got "
+                         f"{tuple(getattr(a, 'shape', ())) or type(command).__name__}")
+    finite = np.isfinite(a).all(-1)
+    if not finite.all():
+        bad = np.flatnonzero(~finite)[:4].tolist()
+        raise ValueError(f"command (B, 3) m contains NaN or inf in rows {bad}: a non-finite command is never "
+                         "passed through")
+    return a
 
 
 class SafetyFilter:
@@ -116,23 +148,39 @@ class SafetyFilter:
                              f"gain 1), got {min_gain}")
         if self.smoothing >= 1:
             raise ValueError(f"smoothing must be in [0, 1) (the previous displacement's weight), got {smoothing}")
-        self._prev_d: torch.Tensor | None = None  # (B, 3) m, the displacement let through at the last call
-        self.current: torch.Tensor | None = None
-        self.settle: torch.Tensor | None = None
+        # the per-tick state as NumPy arrays (the filter's arithmetic is NumPy: no torch call on the control tick)
+        self._prev_d: np.ndarray | None = None  # (B, 3) m, the displacement let through at the last call
+        self._current: np.ndarray | None = None
+        self._settle_at: np.ndarray | None = None
         if current is not None:
             self.set(current=current)
         self.filtered = self.infeasible = 0
-        self.last_changed = torch.zeros(0, dtype=torch.bool)
+        self._changed = np.zeros(0, dtype=bool)
+        warm_up()  # the compiled kernels loaded now, not on the first control tick
 
     def set(self, current=None, settle=None) -> None:
         """Replace the end-effector position now and the point the barriers act from (``settle``), each (B, 3)
-        or (3,) metres."""
-        for name, value in (("current", current), ("settle", settle)):
-            if value is not None:
-                c = as_data(value, name)
-                if c.ndim not in (1, 2) or c.shape[-1] != 3:
-                    raise ValueError(f"{name} must have shape (3,) or (B, 3) in metres, got {tuple(c.shape)}")
-                setattr(self, name, c)
+        or (3,) metres: tensors or NumPy arrays (float64 tensors stay float64; anything else is float32, as the
+        guide's slots are)."""
+        if current is not None:
+            self._current = _point(current, "current")
+        if settle is not None:
+            self._settle_at = _point(settle, "settle")
+
+    @property
+    def current(self) -> torch.Tensor | None:
+        """The end-effector now, (B, 3) or (3,) metres (slot ``current``; None until set)."""
+        return None if self._current is None else torch.from_numpy(self._current)
+
+    @property
+    def settle(self) -> torch.Tensor | None:
+        """The point the barriers act from, (B, 3) or (3,) metres (slot ``settle``; None: ``current``)."""
+        return None if self._settle_at is None else torch.from_numpy(self._settle_at)
+
+    @property
+    def last_changed(self) -> torch.Tensor:
+        """(B,) bool: which rows the latest call changed."""
+        return torch.from_numpy(self._changed)
 
     def _body_points(self, i: int, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``bodies[i]`` at end-effector positions x (B, H, 3) m, checked: points (B, H, K, 3) m, radii (B, K) m."""
@@ -182,98 +230,96 @@ class SafetyFilter:
 
         Args: command (B, 3) m. Returns: A (B, C, 3), b (B, C) m, d_cmd (B, 3) m (clipped to ``max_step``), float64.
         """
-        return tuple(torch.from_numpy(t) for t in self._barriers(command))
+        a = _command(command).astype(np.float64)
+        return tuple(torch.from_numpy(t) for t in self._barriers(a))
 
-    def _barriers(self, command: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`barriers` as float64 NumPy arrays (the filter's own arithmetic: a few hundred constraints on three
-        variables, where each torch call's overhead would cost more than its work)."""
-        f64 = torch.float64
-        a = command.detach().to(f64).numpy()
+    def _barriers(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`barriers` of commands ``a`` (B, 3) float64 m, as float64 NumPy arrays (the filter's own arithmetic:
+        a few hundred constraints on three variables, where each torch call's overhead would cost more than its
+        work)."""
         B = a.shape[0]
-        x0 = self._now(B, f64).numpy()
+        x0 = self._now(B, np.float64)
         d = a - x0
         if self.max_step is not None:
             d = np.clip(d, -self.max_step, self.max_step)
         # the protected points where the displacement acts from: now, or at the settle slot's point
         p0, jac, r = self._linearized(self._settle(x0))  # (B, K, 3), (B, K, 3 xyz, 3 d), (B, K)
-        c, v = self.spheres.centers.to(f64).numpy(), self.spheres.velocities.to(f64).numpy()
-        R = self.spheres.radii.to(f64).numpy()
+        c, v, R = (float64_array(t) for t in (self.spheres.centers, self.spheres.velocities, self.spheres.radii))
         if c.ndim == 2:
             c, v, R = c[None], v[None], R[None]
         if c.shape[0] not in (1, B):
             raise ValueError(f"SafetyFilter: the spheres hold {c.shape[0]} environments' obstacles (centers "
                              f"{tuple(self.spheres.centers.shape)}), the command has B={B}")
-        c1 = c + v * self.spheres.dt  # (b, M, 3) one step later
-        gap = r[:, :, None] + R[:, None, :] + self.margin  # (B, K, M)
-        h_now = _norm(p0[:, :, None] - c[:, None]) - gap
-        rel = p0[:, :, None] - c1[:, None]  # (B, K, M, 3)
-        dist = np.maximum(_norm(rel), 1e-9)
-        n = rel / dist[..., None]
-        A = n @ jac  # (B, K, M, 3): n_kj^T J_k
-        b = (1 - self.gamma) * h_now + gap - dist
-        if self.min_gain > 0:  # a dropped barrier: A = 0 and a bound no displacement can break
-            weak = _norm(A) < self.min_gain
-            A = np.where(weak[..., None], 0.0, A)
-            b = np.where(weak, _FREE, b)
-        return A.reshape(B, -1, 3), b.reshape(B, -1), d
+        # per pair: n_kj the unit vector from the sphere one step later to the point, A = n_kj^T J_k,
+        # b = (1 - gamma) h_now + gap - ||p_k - c_j - v_j dt|| (one compiled loop: radp_guide._kernels)
+        A, b = barrier_rows(p0, jac, r, c, v, R, float(self.spheres.dt), self.margin, self.gamma, self.min_gain,
+                            _FREE)
+        return A, b, d
 
-    def _now(self, B: int, dtype: torch.dtype) -> torch.Tensor:
-        """The end-effector now as (B, 3) metres in ``dtype``; ``ValueError`` if it was never set."""
-        if self.current is None:
+    def _now(self, B: int, dtype) -> np.ndarray:
+        """The end-effector now as (B, 3) metres in NumPy ``dtype`` (read-only); ``ValueError`` if it was never set."""
+        c = self._current
+        if c is None:
             raise ValueError("SafetyFilter.current (the end-effector now, (B, 3) m) was never set")
-        if self.current.ndim == 2 and self.current.shape[0] not in (1, B):
-            raise ValueError(f"SafetyFilter.current holds {self.current.shape[0]} end-effectors ((B, 3) m), the "
-                             f"command has B={B}")
-        return self.current.to(dtype).expand(B, 3)
+        if c.ndim == 2 and c.shape[0] not in (1, B):
+            raise ValueError(f"SafetyFilter.current holds {c.shape[0]} end-effectors ((B, 3) m), the command has "
+                             f"B={B}")
+        return np.broadcast_to(c.astype(dtype, copy=False), (B, 3))
 
     def _settle(self, x0: np.ndarray) -> np.ndarray:
         """The ``settle`` slot as (B, 3) float64 metres (``x0`` where it was never set or holds other rows)."""
-        s = self.settle
+        s = self._settle_at
         if s is None or (s.ndim == 2 and s.shape[0] not in (1, x0.shape[0])):
             return x0
-        return np.broadcast_to(s.to(torch.float64).numpy(), x0.shape).copy()
+        return np.broadcast_to(s.astype(np.float64), x0.shape).copy()
 
     def reset(self) -> None:
         """Forget the previous displacement (``smoothing``) and the ``settle`` point: the next call starts a new
         episode."""
         self._prev_d = None
-        self.settle = None
+        self._settle_at = None
 
     def __call__(self, command: torch.Tensor) -> torch.Tensor:
         """(B, 3) commanded end-effector targets (m) -> (B, 3) the nearest safe ones (unchanged where safe and
-        ``smoothing`` is 0)."""
-        if not torch.is_tensor(command) or command.ndim != 2 or command.shape[-1] != 3:
-            raise ValueError(f"command must be a tensor of shape (B, 3) in metres, got "
-                             f"{tuple(getattr(command, 'shape', ())) or type(command).__name__}")
-        if not torch.isfinite(command).all():
-            bad = (~torch.isfinite(command)).any(-1).nonzero().flatten()[:4].tolist()
-            raise ValueError(f"command (B, 3) m contains NaN or inf in rows {bad}: a non-finite command is never "
-                             "passed through")
+        ``smoothing`` is 0: then ``command`` itself is returned)."""
+        if not torch.is_tensor(command):
+            raise ValueError(f"command must be a tensor of shape (B, 3) in metres, got {type(command).__name__} "
+                             "(filter_array takes NumPy arrays)")
+        out = self.filter_array(_command(command))
+        return command if out is None else torch.from_numpy(out).to(command.dtype)
+
+    def filter_array(self, command: np.ndarray) -> np.ndarray | None:
+        """:meth:`__call__` on NumPy: (B, 3) commanded targets (m, float32 or float64) -> the filtered ones in the
+        same dtype, or None where every row passed untouched (``smoothing`` 0 only: a smoothed command always
+        changes). The control loop's per-tick call: no torch op."""
+        a = _command(command)
         if self.smoothing == 0:
-            return self._filter(command)
-        x0, prev = self._now(command.shape[0], command.dtype), self._prev_d
-        if prev is not None and prev.shape == command.shape:
-            command = x0 + (1 - self.smoothing) * (command - x0) + self.smoothing * prev.to(command.dtype)
-        out = self._filter(command)
-        self._prev_d = (out - x0).detach()
+            return self._filter(a)
+        x0, prev = self._now(a.shape[0], a.dtype), self._prev_d
+        if prev is not None and prev.shape == a.shape:
+            a = x0 + (1 - self.smoothing) * (a - x0) + self.smoothing * prev.astype(a.dtype)
+            a = a.astype(command.dtype, copy=False)
+        out = self._filter(a)
+        out = a.copy() if out is None else out
+        self._prev_d = out - x0
         return out
 
-    def _filter(self, command: torch.Tensor) -> torch.Tensor:
-        A, b, d_cmd = self._barriers(command)
-        unsafe = ((A @ d_cmd[..., None])[..., 0] < b).any(-1)
-        self.last_changed = torch.from_numpy(unsafe)
+    def _filter(self, command: np.ndarray) -> np.ndarray | None:
+        """The filtered commands (B, 3) m in ``command``'s dtype, or None where none changed."""
+        A, b, d_cmd = self._barriers(command.astype(np.float64))
+        unsafe = violated(A, b, d_cmd)
+        self._changed = unsafe
         if not unsafe.any():
-            return command
+            return None
         A, b, d_cmd = A[unsafe], b[unsafe], d_cmd[unsafe]
         d, solved = self._exact(A, b, d_cmd)
         if not solved.all():  # no displacement meets every barrier: the least-violating compromise
             d[~solved] = self._compromise(A[~solved], b[~solved], d_cmd[~solved])
-        worst = (b - (A @ d[..., None])[..., 0]).max(-1)
+        worst = (b - np.einsum("bci,bi->bc", A, d)).max(-1)
         self.filtered += int(unsafe.sum())
         self.infeasible += int((worst > 1e-3).sum())
-        out = command.clone()
-        x0 = self._now(command.shape[0], torch.float64).numpy()[unsafe]
-        out[self.last_changed] = torch.from_numpy(x0 + d).to(command.dtype)
+        out = command.copy()
+        out[unsafe] = (self._now(command.shape[0], np.float64)[unsafe] + d).astype(command.dtype)
         return out
 
     def _exact(self, A: np.ndarray, b: np.ndarray, d_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

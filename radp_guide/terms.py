@@ -7,7 +7,7 @@ whole-arm repulsion in :mod:`radp_guide.arm`, point sets, boxes and capsules in 
 """
 
 from radp_guide.algebra import Scaled, Sum, Term, Through, Tiled, Weight
-from radp_guide.arm import ArmRepel, LinearizedArm, dls_gains
+from radp_guide.arm import ArmRepel, LinearizedArm, dls_gains, motion_dof_gains
 from radp_guide.geometry import Spheres
 from radp_guide.motion import AccelLimit, IntegrateDeltas, ServoModel, SpeedLimit
 from radp_guide.obstacles import Repel, RepelPath, RepelSwept, SphereCost
@@ -17,6 +17,7 @@ from radp_guide.targets import JointLimits, MatchPrefix, Waypoint, WorkspaceBox,
 __all__ = [
     "Term", "Sum", "Scaled", "Spheres", "SphereCost", "Repel", "RepelPath", "RepelSwept", "Waypoint", "SpeedLimit",
     "AccelLimit", "WorkspaceBox", "Through", "Weight", "ArmRepel", "LinearizedArm", "dls_gains", "Tiled",
-    "JointLimits", "MatchPrefix", "prefix_weights", "ServoModel", "RepelPoints", "RepelBoxes", "RepelCapsules",
+    "motion_dof_gains", "JointLimits", "MatchPrefix", "prefix_weights", "ServoModel", "RepelPoints", "RepelBoxes",
+    "RepelCapsules",
     "IntegrateDeltas",
 ]

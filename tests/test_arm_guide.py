@@ -478,3 +478,19 @@ def test_arm_beyond_goal_reaches_the_arm_term_with_the_goal_every_tick():
     assert all(t.anchor is None for t in plain.term.leaves() if isinstance(t, ArmRepel))
     with pytest.raises(ValueError, match="ArmConfig.beyond_goal must be true or false"):
         ArmConfig(beyond_goal=1)
+
+
+def test_motion_dof_gains_is_dls_gains_of_the_dof_jacobians():
+    """The compiled refresh equals :func:`dls_gains` of the point Jacobians built column by column
+    (``chain (lin + ang x offset)``), on random dofs, chains and a random tcp Jacobian."""
+    from radp_guide import motion_dof_gains
+
+    rng = np.random.default_rng(0)
+    K, n = 9, 7
+    offsets, cdof = rng.normal(0, 0.3, (K, 3)), rng.normal(0, 1, (n, 6))
+    chain = (rng.uniform(size=(K, n)) < 0.7).astype(float)
+    J6 = rng.normal(0, 0.5, (6, n))
+    jac = np.stack([np.stack([chain[k, i] * (cdof[i, 3:] + np.cross(cdof[i, :3], offsets[k])) for i in range(n)], 1)
+                    for k in range(K)])  # (K, 3, n)
+    ref = dls_gains(jac[None], J6[None], 0.01)[0]
+    np.testing.assert_allclose(motion_dof_gains(offsets, cdof, chain, J6, 0.01), ref, atol=1e-12, rtol=0)

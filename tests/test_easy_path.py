@@ -66,9 +66,9 @@ def test_the_defaults_are_the_published_setting_of_each_method():
     assert (r.sampler.step.eta, r.sampler.step.max_norm, r.sampler.max_action_change) == (0.25, 0.3, 0.02)
     assert (g.sampler.step.eta, g.sampler.step.max_norm, g.sampler.max_action_change) == (0.5, 1.0, None)
     assert len(fields(EvalConfig)) <= 15
-    rt = preset("scene-v2-realtime")  # the real-time setting: the headline's with two options changed
+    rt = preset("scene-v2-realtime")  # the real-time setting: the headline's with three options changed
     assert rt.radp.guide == r.guide and rt.dp == g and rt.obstacles == ("scene-v2", "moving-v2")
-    assert rt.radp.sampler == replace(r.sampler, gradient="x0") and rt.radp.realtime.predict_state
+    assert rt.radp.sampler == replace(r.sampler, gradient="x0", compile="auto") and rt.radp.realtime.predict_state
     franka = preset("franka")
     assert franka.task == "franka-reach" and franka.radp.guide.avoid is None and franka.radp.guide.joint.lead == 8
 

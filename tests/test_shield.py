@@ -438,3 +438,66 @@ def test_the_exact_projection_solves_the_recorded_cases_and_leaves_infeasible_on
     assert not solved.any() and np.array_equal(d, dc)
     comp = f._compromise(A, b, dc)
     assert abs(comp[0, 0]) < 1e-6 and abs(comp[0, 1] - 0.001) < 1e-9  # the violations balanced, y kept
+
+
+def _barrier_reference(p0, jac, r, c, v, R, dt, margin, gamma, min_gain):
+    """The CBF rows by their definition, pair by pair (float64 NumPy): A (B, K M, 3), b (B, K M)."""
+    B, K, M = p0.shape[0], p0.shape[1], c.shape[1]
+    A, b = np.zeros((B, K * M, 3)), np.zeros((B, K * M))
+    for e, k, j in itertools.product(range(B), range(K), range(M)):
+        s = e if c.shape[0] > 1 else 0
+        gap = r[e, k] + R[s, j] + margin
+        h_now = np.linalg.norm(p0[e, k] - c[s, j]) - gap
+        rel = p0[e, k] - (c[s, j] + v[s, j] * dt)
+        n = rel / np.linalg.norm(rel)
+        row = n @ jac[e, k]
+        bound = (1 - gamma) * h_now + gap - np.linalg.norm(rel)
+        if min_gain > 0 and np.linalg.norm(row) < min_gain:
+            row, bound = np.zeros(3), -1e9
+        A[e, k * M + j], b[e, k * M + j] = row, bound
+    return A, b
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_the_compiled_barrier_rows_are_the_cbf_definition(shared):
+    from radp_guide._kernels import barrier_rows
+
+    rng = np.random.default_rng(3)
+    B, K, M = 2, 5, 3
+    b_s = 1 if shared else B
+    p0, jac, r = rng.normal(0, 0.2, (B, K, 3)), rng.normal(0, 0.7, (B, K, 3, 3)), rng.uniform(0.01, 0.08, (B, K))
+    c, v, R = rng.normal(0, 0.2, (b_s, M, 3)), rng.normal(0, 0.3, (b_s, M, 3)), rng.uniform(0.02, 0.1, (b_s, M))
+    for min_gain in (0.0, 0.6):
+        A, b = barrier_rows(p0, jac, r, c, v, R, DT, 0.01, 0.3, min_gain, -1e9)
+        A_ref, b_ref = _barrier_reference(p0, jac, r, c, v, R, DT, 0.01, 0.3, min_gain)
+        np.testing.assert_allclose(A, A_ref, atol=1e-12, rtol=0)
+        np.testing.assert_allclose(b, b_ref, atol=1e-12, rtol=0)
+        if min_gain:
+            assert (b == -1e9).any() and (b > -1e9).any()  # some rows dropped, some kept
+
+
+def test_filter_array_is_the_tensor_call_on_numpy_and_keeps_the_dtype():
+    """The control loop's NumPy entry point gives the tensor call's numbers (float32 and float64), None where every
+    command passes, and the same smoothing state; bad commands get the same errors."""
+    sph = Spheres(torch.tensor([[0.0, 0.1, 0.0]]), torch.tensor([0.05]), dt=DT)
+    for dtype, np_dtype in ((torch.float32, np.float32), (D64, np.float64)):
+        for smoothing in (0.0, 0.5):
+            f, g = (SafetyFilter(sph, margin=0.01, gamma=0.3, max_step=0.01, smoothing=smoothing,
+                                 current=torch.tensor([[0.0, 0.035, 0.0]], dtype=dtype)) for _ in range(2))
+            for cmd in ([[0.005, 0.045, 0.0]], [[0.0, 0.0, 0.01]], [[0.002, 0.05, -0.003]]):
+                t = torch.tensor(cmd, dtype=dtype)
+                out_t = f(t)
+                out_a = g.filter_array(np.array(cmd, dtype=np_dtype))
+                if out_a is None:
+                    assert smoothing == 0 and out_t is t
+                else:
+                    assert out_a.dtype == np_dtype
+                    np.testing.assert_array_equal(out_a, out_t.numpy())
+                assert torch.equal(f.last_changed, g.last_changed)
+            assert f.filtered == g.filtered > 0
+    with pytest.raises(ValueError, match=r"command must be a tensor of shape \(B, 3\)"):
+        g.filter_array(np.zeros((1, 2)))
+    with pytest.raises(ValueError, match=r"command \(B, 3\) m contains NaN or inf in rows \[0\]"):
+        g.filter_array(np.full((1, 3), np.nan))
+    with pytest.raises(ValueError, match="current contains NaN"):
+        g.set(current=np.full(3, np.inf))

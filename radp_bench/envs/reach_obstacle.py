@@ -50,7 +50,7 @@ from radp_bench.envs.obstacle_bodies import ObstacleBodies, with_obstacle_slots
 from radp_bench.envs.scenes import SceneConfig, SceneDraw, sample_scene
 from radp_bench.envs.sphere_env import SphereEnv
 from radp_bench.task import ArmGeometry, ArmLinearization, SphereScene, Task, register_task
-from radp_guide.arm import dls_gains
+from radp_guide.arm import motion_dof_gains
 from radp_guide.collision import Clearance
 from radp_guide.kinematics import SAWYER_FRAMES, SAWYER_SEGMENTS
 
@@ -297,21 +297,14 @@ class ReachObstacleEnv(SphereEnv):
         m, d = self._mw.model, self._mw.data
         centres, radii, geoms = self._arm_sphere_model(spheres)
         dofs, chain, roots = self._arm_jacobian_model(spheres, geoms)
-        # every sphere's point Jacobian at once, MuJoCo's mj_jac term by term: for each dof of the sphere's body
-        # chain, cdof_lin + cdof_ang x (point - subtree_com of the root body); the cross product as its three
-        # components (np.cross on (K, 7, 3) costs ~10x more than this whole refresh's arithmetic)
-        cdof = d.cdof[dofs]  # (7, 6): angular, linear
-        w, lin = cdof[:, 0:3].T, cdof[:, 3:6].T  # (3, 7) each
-        o = (centres - d.subtree_com[roots])[:, :, None]  # (K, 3, 1)
-        point_jac = np.stack([w[1] * o[:, 2] - w[2] * o[:, 1], w[2] * o[:, 0] - w[0] * o[:, 2],
-                              w[0] * o[:, 1] - w[1] * o[:, 0]], axis=1)  # (K, 3, 7): ang x offset
-        point_jac += lin
-        point_jac *= chain[:, None, :]
+        # every sphere's point Jacobian, MuJoCo's mj_jac term by term (for each dof of the sphere's body chain,
+        # cdof_lin + cdof_ang x (point - subtree_com of the root body)), times the tcp's damped pseudo-inverse: one
+        # compiled loop (radp_guide.arm.motion_dof_gains; equal to dls_gains of per-sphere mj_jac, to rounding)
         jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         tcp = self.tcp
         mujoco.mj_jac(m, d, jp, jr, tcp, m.body("hand").id)
         tcp_jac = np.concatenate([jp[:, dofs], jr[:, dofs]])  # (6, 7)
-        gains = dls_gains(point_jac[None], tcp_jac[None], damping)[0]
+        gains = motion_dof_gains(centres - d.subtree_com[roots], d.cdof[dofs], chain, tcp_jac, damping)
         return ArmLinearization(centres, radii.copy(), gains, tcp)
 
     def _arm_jacobian_model(self, spheres: str, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -332,7 +325,7 @@ class ReachObstacleEnv(SphereEnv):
 
             bodies = m.geom_bodyid[geoms]
             chain = np.array([[j in dof_chain(int(b)) for j in dofs] for b in bodies])
-            self._arm_jacobians[spheres] = (dofs, chain, m.body_rootid[bodies])
+            self._arm_jacobians[spheres] = (dofs, chain.astype(np.float64), m.body_rootid[bodies])
         return self._arm_jacobians[spheres]
 
     def _arm_sphere_model(self, spheres: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
