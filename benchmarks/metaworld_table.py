@@ -97,6 +97,10 @@ def _train_seconds(run: Path) -> float:
 
 #: the paper's Table I (state observations, 10 demos, %): group means over its 50 tasks
 PAPER_TABLE1 = {"easy": (78.9, 91.0), "medium": (50.6, 50.6), "hard": (68.2, 75.8), "very hard": (55.1, 47.0)}
+#: the point-cloud half of Table I: (DP3, RA-DP) per group
+PAPER_TABLE1_PC = {"easy": (90.9, 93.3), "medium": (61.6, 66.9), "hard": (31.7, 42.7), "very hard": (49.0, 71.4)}
+#: the averages over all 50 tasks, (baseline, RA-DP): from state and from point clouds
+PAPER_AVERAGE = {"state": (63.2, 66.1), "points": (58.3, 68.6)}
 #: the paper's Table III (easy tasks, %): RA-DP success by mix ratio
 PAPER_TABLE3 = {0.0: 21.9, 0.2: 56.6, 0.4: 58.6, 0.6: 66.3, 0.8: 62.6, 1.0: 65.4}
 
@@ -237,10 +241,13 @@ def plot_table1(runs: dict, path: Path) -> None:
 
 def report_all(runs: dict, baseline: str = "DP") -> None:
     """Every task both methods have finished (of all 50), by difficulty group (:func:`group_of`) and on average:
-    the final policy's success pooled over the group's episodes with its 95 % interval, and the best-5 mean."""
+    the final policy's success pooled over the group's episodes with its 95 % interval, and the best-5 mean, beside
+    the paper's row of the same observation (state, or point clouds where ``baseline`` is DP3)."""
     done = sorted(t for (t, tag) in runs if tag == "radp" and (t, "dp") in runs)
+    obs = "points" if baseline == "DP3" else "state"
+    groups = PAPER_TABLE1_PC if obs == "points" else PAPER_TABLE1
     print(f"| group | tasks done | RA-DP final [95 % CI] | {baseline} final [95 % CI] | RA-DP best-5 | "
-          f"{baseline} best-5 | paper RA-DP / DP (state) |")
+          f"{baseline} best-5 | paper RA-DP / {baseline} ({'point cloud' if obs == 'points' else 'state'}) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for g in (*TABLE, "all"):
         ts = [t for t in done if g == "all" or group_of(t) == g]
@@ -248,7 +255,8 @@ def report_all(runs: dict, baseline: str = "DP") -> None:
             continue
         r, d = [runs[(t, "radp")] for t in ts], [runs[(t, "dp")] for t in ts]
         (fr, (rl, rh)), (fd, (dl, dh)) = pooled_final(r), pooled_final(d)
-        paper = f"{PAPER_TABLE1[g][1]} / {PAPER_TABLE1[g][0]} %" if g in PAPER_TABLE1 else "66.1 / 63.2 %"
+        base, ours = groups.get(g, PAPER_AVERAGE[obs])
+        paper = f"{ours} / {base} %"
         print(f"| {g} | {len(ts)} | {100 * fr:.1f} % [{100 * rl:.0f}-{100 * rh:.0f}] | {100 * fd:.1f} % "
               f"[{100 * dl:.0f}-{100 * dh:.0f}] | {100 * np.mean([x['top5_mean'] for x in r]):.1f} % | "
               f"{100 * np.mean([x['top5_mean'] for x in d]):.1f} % | {paper} |")

@@ -200,7 +200,9 @@ def test_compiled_ticks_of_two_networks_keep_their_own_graphs():
         for q in p3.model.parameters():
             q.add_(0.05 * torch.randn_like(q))
     obs = torch.rand(2, 4) * 2 - 1
-    pairs = [tuple(QueueSampler(p, guide=WorkspaceBox([-0.2, -0.2], [0.2, 0.2]), seed=5, compile=c)
+    # the x0 gradient: each sampler's compiled network forward and guide correction (the network-gradient graphs,
+    # forward and backward, cost minutes of C++ compilation each on a cold cache, and are tested above)
+    pairs = [tuple(QueueSampler(p, guide=WorkspaceBox([-0.2, -0.2], [0.2, 0.2]), seed=5, compile=c, gradient="x0")
                    for c in (True, False)) for p in (p1, p2, p3)]
     for pair in pairs:
         for s in pair:
