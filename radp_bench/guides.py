@@ -21,7 +21,7 @@ import torch
 from radp_bench.perception import PerceivedScenes, PerceptionConfig
 from radp_guide import AvoidConfig, JointConfig, SceneAvoidance, Spheres, SphereScene, Term
 from radp_guide._checks import check_fields
-from radp_guide.scene import sphere_slots
+from radp_guide.scene import FAR, sphere_slots
 
 if TYPE_CHECKING:
     from radp_bench.task import Task
@@ -274,6 +274,74 @@ class Offset:
         return x + self.offset.to(x)
 
 
+class OffsetPoints:
+    """Protected points at fixed offsets from the end-effector, for :class:`~radp_guide.shield.SafetyFilter`'s
+    ``bodies``: ``x + offsets_k`` (a translation, so each point's Jacobian is the identity).
+
+    Args: offsets (K, 3) metres from the end-effector (e.g. the fingertips, a held object); radius: metres of each.
+    """
+
+    in_dim = 3
+
+    def __init__(self, offsets, radius: float):
+        self.offsets = np.asarray(offsets, dtype=np.float64).reshape(-1, 3)
+        self.radius = float(radius)
+        if not np.isfinite(self.offsets).all() or not self.radius > 0:
+            raise ValueError(f"OffsetPoints needs finite offsets (K, 3) m and a radius > 0 m, got {offsets}, {radius}")
+
+    def __call__(self, traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """traj (B, H, 3) m -> points (B, H, K, 3) m and radii (K,) m."""
+        off = torch.as_tensor(self.offsets, dtype=traj.dtype)
+        return traj.unsqueeze(2) + off, torch.full((len(self.offsets),), self.radius, dtype=traj.dtype)
+
+    def linearize(self, x) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At end-effector positions x (B, 3) m: points (B, K, 3) m, Jacobians (B, K, 3, 3) (identity), radii (B, K)
+        m."""
+        x = np.asarray(x, dtype=np.float64)
+        B, K = x.shape[0], len(self.offsets)
+        return (x[:, None] + self.offsets, np.broadcast_to(np.eye(3), (B, K, 3, 3)).copy(),
+                np.full((B, K), self.radius))
+
+
+class DeltaShield:
+    """The safety filter of a task whose actions are position deltas (MetaWorld: ``a[:3]`` moves the hand by
+    ``scale * a[:3]`` metres, ``a[3]`` is the gripper): the sampler's ``action_filter`` on (B, 4) actions.
+
+    Each action's delta becomes the hand target ``ee + scale a[:3]``, the :class:`~radp_guide.shield.SafetyFilter`
+    projects that target (its ``max_step`` is ``scale``: one unit of action per axis), and the filtered target goes
+    back into the delta; the gripper command passes untouched. ``set_hand(ee)`` (B, 3) m is called every tick with
+    the measured hand (:meth:`DeltaPointGuide.update`).
+    """
+
+    def __init__(self, shield, scale: float):
+        self.shield, self.scale = shield, float(scale)
+        self._ee: np.ndarray | None = None
+
+    @property
+    def last_changed(self) -> torch.Tensor:
+        return self.shield.last_changed
+
+    def set_hand(self, ee: np.ndarray) -> None:
+        self._ee = np.asarray(ee, dtype=np.float32).astype(np.float64)
+        self.shield.set(current=self._ee.astype(np.float32))
+
+    def reset(self) -> None:
+        self.shield.reset()
+
+    def __call__(self, actions: torch.Tensor) -> torch.Tensor:
+        """(B, D >= 3) actions (delta units, gripper last) -> the same with ``a[:, :3]`` filtered."""
+        if self._ee is None:
+            raise ValueError("DeltaShield: the hand position (B, 3) m was never set (set_hand)")
+        a = actions.detach().to(torch.float64).numpy()
+        target = self._ee + self.scale * a[:, :3]
+        out = self.shield.filter_array(target)
+        if out is None:
+            return actions
+        filtered = actions.clone()
+        filtered[:, :3] = torch.from_numpy((out - self._ee) / self.scale).to(actions.dtype)
+        return filtered
+
+
 class DeltaPointGuide:
     """The guide of a task whose actions are position deltas (MetaWorld: ``a[:3]`` moves the hand by
     ``action_scale * a[:3]``, ``a[3]`` the gripper), fed from depth (``spec.perception`` is required): every tick
@@ -291,7 +359,10 @@ class DeltaPointGuide:
         step; offsets: (K, 3) metres below/around the hand to charge; level_weight: as for :class:`SceneGuide`.
 
     Attributes:
-        term: the DSL expression on (B, H, 4) actions; shield: None (no command filter for delta actions yet).
+        term: the DSL expression on (B, H, 4) actions; shield: a :class:`DeltaShield` on the same perceived points
+        (the hand and every offset point protected) where ``spec.avoid.shield`` is set, else None. It filters
+        inside the sampler, on the state of the policy call (the control loop's per-tick guard,
+        :class:`ShieldGuard`, takes tcp targets, not deltas).
     """
 
     def __init__(self, spec: GuideSpec, task: Task, envs, scale: float, offsets=((0.0, 0.0, 0.0),),
@@ -317,6 +388,17 @@ class DeltaPointGuide:
         weights = spec.level_weights(level_weight)
         self.term = term if weights is None else term * weights
         self.shield = None
+        f = spec.avoid.shield
+        if f is not None:  # the same perceived points, each a sphere, kept clear of the hand and every offset point
+            from radp_guide import SafetyFilter
+
+            r = spec.perception.point_radius
+            self._spheres = Spheres(torch.full((self.B, P, 3), FAR), torch.full((self.B, P), r),
+                                    torch.zeros(self.B, P, 3), dt=dt)
+            offsets = [o for o in offsets if any(o)]
+            filt = SafetyFilter(self._spheres, bodies=(OffsetPoints(offsets, r),) if offsets else (), margin=f.margin,
+                                gamma=f.gamma, max_step=scale, smoothing=f.smoothing, current=torch.zeros(self.B, 3))
+            self.shield = DeltaShield(filt, scale)
         self.lead = 0.0
 
     def update(self, scenes, obs: np.ndarray) -> None:
@@ -332,3 +414,8 @@ class DeltaPointGuide:
         self.repel.update(obstacle_points=torch.as_tensor(pts, dtype=f32), obstacle_valid=torch.as_tensor(valid),
                           obstacle_velocities=torch.as_tensor(vel, dtype=f32))
         self.delta.set_state(torch.as_tensor(self.task.part(obs, "ee"), dtype=f32))
+        if self.shield is not None:  # invalid (padding) points far away
+            c = np.where(valid[..., None], pts, FAR)
+            self._spheres.set(centers=torch.as_tensor(c, dtype=f32), velocities=torch.as_tensor(
+                np.where(valid[..., None], vel, 0.0), dtype=f32))
+            self.shield.set_hand(self.task.part(obs, "ee"))

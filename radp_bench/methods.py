@@ -22,7 +22,7 @@ from radp_bench.rollout import EpisodeResult, ExpertController, SamplerControlle
 from radp_bench.task import Task, TaskEnv, get_task
 from radp_core import Policy, SamplerConfig, SamplerName, make_sampler
 from radp_core.realtime import Chunker, LatencyController, delay_steps
-from radp_guide import MatchPrefix
+from radp_guide import MatchPrefix, SafetyFilter
 from radp_guide._checks import check_fields
 
 __all__ = ["Method", "MethodConfig", "RealtimeConfig", "RunConfig", "run_episodes", "run_method", "reference_motion",
@@ -383,7 +383,7 @@ def _build(task: Task, method: Method, policy: Policy, envs: list[TaskEnv], sett
         prefix = MatchPrefix(torch.zeros(len(envs), H, D), torch.zeros(H))
         term = run.rtc_weight * prefix if term is None else term + run.rtc_weight * prefix
     filt = getattr(guide, "shield", None) if shield else None
-    in_loop = filt is not None and run.latency is not None
+    in_loop = isinstance(filt, SafetyFilter) and run.latency is not None  # a DeltaShield stays in the sampler
     config = setting.sampler if guided or rtc else replace(setting.sampler, candidates=None)
     sampler = make_sampler(method.sampler(guided or rtc), policy, guide=term, config=config,
                            action_filter=None if in_loop else filt)

@@ -15,8 +15,8 @@ from radp_bench.perception import PerceptionConfig
 from radp_core import SamplerConfig
 from radp_guide import GuidanceStepConfig, JointConfig, headline_avoidance
 
-__all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "perceived", "radp_franka", "guided_dp_franka",
-           "PRESETS"]
+__all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "radp_pick", "guided_dp_pick", "perceived",
+           "radp_franka", "guided_dp_franka", "PRESETS"]
 
 
 def radp_scene() -> MethodConfig:
@@ -53,6 +53,26 @@ def guided_dp_scene() -> MethodConfig:
                         sampler=SamplerConfig(step=GuidanceStepConfig(eta=0.5)))
 
 
+def radp_pick() -> MethodConfig:
+    """RA-DP on the grasp-and-lift (``mw-pick-place-obstacles``, issue #30): :func:`radp_scene`'s avoidance (the
+    task perceives the obstacles from depth) without its slew limit. MetaWorld's actions are position deltas and a
+    gripper command in [-1, 1], not tcp targets in metres. A limit of 0.02 per tick on that action vector stops the
+    gripper from closing in time: obstacle-free validation gave 14 % with it and 94 % without (docs/results.md).
+    Chosen on validation (``mixed``, seeds 0-49): a Polyak step of eta 1 capped at 1 (strict 40 % against 28 % at
+    0.25 / 0.3 and 20 % at 3 / 3), and the safety filter without smoothing (its low-pass of 0.92 held the hand back
+    from the grasp: 6 %; without it 40 %)."""
+    base = radp_scene()
+    avoid = replace(base.guide.avoid, shield=replace(base.guide.avoid.shield, smoothing=0.0))
+    return replace(base, guide=replace(base.guide, avoid=avoid),
+                   sampler=replace(base.sampler, max_action_change=None,
+                                   step=replace(base.sampler.step, eta=1.0, max_norm=1.0)))
+
+
+def guided_dp_pick() -> MethodConfig:
+    """Guided-DP on the grasp-and-lift: :func:`guided_dp_scene` (which has no slew limit)."""
+    return guided_dp_scene()
+
+
 def perceived(setting: MethodConfig, perception: PerceptionConfig | None = None) -> MethodConfig:
     """``setting`` with its obstacles perceived from depth (:class:`~radp_bench.perception.PerceptionConfig`, its
     defaults unless given) instead of read from the environment: the guide and the safety filter take the seen
@@ -84,6 +104,7 @@ PRESETS = {
     "presets-v2": ("reach-v3", ("none", "static-v2", "dynamic-v2", "oncoming-v2"),
                    {"radp": radp_scene, "dp": guided_dp_scene}),
     "scene-v2-realtime": ("reach-v3", ("scene-v2", "moving-v2"), {"radp": radp_scene_realtime, "dp": guided_dp_scene}),
+    "pick-place": ("mw-pick-place-obstacles", ("none", "mixed"), {"radp": radp_pick, "dp": guided_dp_pick}),
     "reach-wall": ("reach-wall-v3", ("wall",), {"radp": lambda: perceived(radp_scene()),
                                                 "dp": lambda: perceived(guided_dp_scene())}),
     "reach-wall-realtime": ("reach-wall-v3", ("wall",), {"radp": lambda: perceived(radp_scene_realtime()),

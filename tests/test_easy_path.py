@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from radp_bench.evaluate import EvalConfig, config_json, load_config, preset
+from radp_bench.evaluate import EvalConfig, config_json, load_config, preset, task_default
 from radp_bench.methods import RunConfig, run_episodes, shipped_checkpoint
 from radp_bench.presets import PRESETS, guided_dp_scene, radp_scene
 from radp_bench.tuning import TuneConfig, tuning_grid
@@ -247,3 +247,14 @@ def test_record_writes_every_episodes_trajectory_next_to_the_json(tmp_path):
     run_eval(EvalConfig(methods=("expert",), obstacles=("none",), episodes=1, seed=5, out=out2,
                         run=RunConfig(batch=1, reference=False)), progress=False)
     assert not trajectories_path(out2).exists()
+
+
+def test_the_grasp_and_lift_defaults_have_no_slew_limit_on_metaworld_deltas():
+    """``radp eval --task mw-pick-place-obstacles`` runs the pick preset: the scene's avoidance, but no 2 cm slew
+    limit, which on MetaWorld's delta-and-gripper actions kept the gripper from closing (14 % against 94 %)."""
+    cfg = task_default("mw-pick-place-obstacles")
+    assert cfg == preset("pick-place") and cfg.obstacles == ("none", "mixed")
+    assert cfg.radp.sampler.max_action_change is None and cfg.dp.sampler.max_action_change is None
+    assert cfg.radp.guide.avoid.repel == radp_scene().guide.avoid.repel
+    assert radp_scene().sampler.max_action_change == 0.02
+    assert cfg.radp.guide.avoid.shield.smoothing == 0.0 and cfg.radp.sampler.step.eta == 1.0

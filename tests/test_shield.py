@@ -501,3 +501,29 @@ def test_filter_array_is_the_tensor_call_on_numpy_and_keeps_the_dtype():
         g.filter_array(np.full((1, 3), np.nan))
     with pytest.raises(ValueError, match="current contains NaN"):
         g.set(current=np.full(3, np.inf))
+
+
+def test_delta_shield_filters_the_hand_target_of_a_delta_action_and_keeps_the_gripper():
+    """A MetaWorld-style action (delta x, y, z in units of ``scale`` metres, gripper last): the delta towards a sphere
+    is cut to what the barrier allows, the fingertip offset point is protected too, the gripper passes untouched, and
+    a safe action is returned as it came."""
+    from radp_bench.guides import DeltaShield, OffsetPoints
+
+    sph = Spheres(torch.tensor([[[0.05, 0.0, 0.0]]]), torch.tensor([[0.02]]), torch.zeros(1, 1, 3), dt=DT)
+    tips = OffsetPoints([(0.0, 0.0, -0.045)], 0.01)
+    p, jac, r = tips.linearize(np.zeros((2, 3)))
+    assert p.shape == (2, 1, 3) and np.array_equal(jac[0, 0], np.eye(3)) and r.shape == (2, 1)
+    pts, radii = tips(torch.zeros(1, 4, 3))
+    assert pts.shape == (1, 4, 1, 3) and float(pts[0, 0, 0, 2]) == pytest.approx(-0.045)
+    f = SafetyFilter(sph, bodies=(tips,), margin=0.01, gamma=0.3, max_step=0.01, current=torch.zeros(1, 3))
+    shield = DeltaShield(f, scale=0.01)
+    with pytest.raises(ValueError, match="set_hand"):
+        shield(torch.zeros(1, 4))
+    shield.set_hand(np.array([[0.012, 0.0, 0.0]]))  # 1.8 cm from the sphere's surface, 0.8 cm beyond the margin
+    a = torch.tensor([[1.0, 0.5, 0.0, -0.7]])
+    out = shield(a)
+    # the gap 0.008 may shrink to 0.7 * 0.008: x advances at most 0.0024 m = 0.24 action units; y, gripper kept
+    assert float(out[0, 0]) == pytest.approx(0.24, abs=1e-4) and float(out[0, 1]) == pytest.approx(0.5, abs=1e-5)
+    assert out[0, 3] == a[0, 3] and bool(shield.last_changed[0])
+    safe = torch.tensor([[-1.0, 0.0, 0.0, 1.0]])
+    assert shield(safe) is safe
