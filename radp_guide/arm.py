@@ -34,6 +34,12 @@ _SPHERE_SLOTS = Spheres.SLOTS
 _SCREEN_PAIRS = 2048
 
 
+def _dls_pinv(J6: np.ndarray, damping: float) -> np.ndarray:
+    """The damped pseudo-inverse ``J6^T (J6 J6^T + damping^2 I)^-1`` of (..., 6, n) Jacobians: (..., n, 6)."""
+    J6t = np.swapaxes(J6, -1, -2)
+    return J6t @ np.linalg.inv(J6 @ J6t + damping**2 * np.eye(J6.shape[-2]))
+
+
 def dls_gains(point_jacobians: torch.Tensor, tcp_jacobian: torch.Tensor, damping: float = 0.01) -> torch.Tensor:
     """Gains ``G_k = J_k J6^T (J6 J6^T + damping^2 I)^-1 [:, :3]`` (B, K, 3, 3).
 
@@ -46,8 +52,7 @@ def dls_gains(point_jacobians: torch.Tensor, tcp_jacobian: torch.Tensor, damping
     """
     J6 = tcp_jacobian
     if isinstance(J6, np.ndarray):  # NumPy in, NumPy out (a control loop's per-tick refresh: no torch call)
-        J6t = np.swapaxes(J6, -1, -2)
-        pinv = J6t @ np.linalg.inv(J6 @ J6t + damping**2 * np.eye(J6.shape[-2]))  # (B, n, 6)
+        pinv = _dls_pinv(J6, damping)  # (B, n, 6)
         pj = np.asarray(point_jacobians)
         B, K, _, n = pj.shape  # one (3K, n) @ (n, 3) product per arm: NumPy's batched 3 x n products are slow
         return (pj.reshape(B, K * 3, n) @ pinv[..., :3]).reshape(B, K, 3, 3)
@@ -69,8 +74,7 @@ def motion_dof_gains(offsets: np.ndarray, cdof: np.ndarray, chain: np.ndarray, t
     Returns: (K, 3, 3) gains; point k's Jacobian column i is ``chain_ki (cdof_i[3:] + cdof_i[:3] x offset_k)``, as
     MuJoCo's ``mj_jac`` builds it.
     """
-    J6 = np.asarray(tcp_jacobian, dtype=np.float64)
-    pinv3 = (J6.T @ np.linalg.inv(J6 @ J6.T + damping**2 * np.eye(J6.shape[0])))[:, :3]
+    pinv3 = _dls_pinv(np.asarray(tcp_jacobian, dtype=np.float64), damping)[:, :3]
     return point_gains(np.ascontiguousarray(offsets, dtype=np.float64), np.ascontiguousarray(cdof, dtype=np.float64),
                        np.ascontiguousarray(chain, dtype=np.float64), np.ascontiguousarray(pinv3))
 
