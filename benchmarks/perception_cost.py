@@ -1,8 +1,9 @@
 """Cost per tick of perceiving obstacles from depth (issue #30): sensing, segmentation, downsampling, guide update.
 
 On MetaWorld's ``reach-wall-v3`` (its own wall, two of its cameras), for each backend (``raycast``:
-``mujoco.mj_multiRay``, also with geom group 1, the robot's meshes and the table, see-through; ``render``: osmesa
-depth + segmentation) and resolution, one tick is: the depth images of
+``mujoco.mj_multiRay``, also with geom group 1, the robot's meshes and the table, see-through, and then with the rays
+culled to the wall's bounding sphere, ``DepthConfig.cull``; ``render``: osmesa depth + segmentation) and resolution,
+one tick is: the depth images of
 both cameras, the segmentation by geom id, the robot's and the table's points removed, the voxel grid and
 farthest-point sampling to the budget, and the update of a ``RepelPoints`` term with one guided cost and gradient
 on a (1, 16, 3) plan (what the guide does with the cloud each tick). Median and p99 over ``--ticks`` ticks, each
@@ -47,7 +48,7 @@ def scene_guide(a: argparse.Namespace) -> None:
     task = get_task("reach-v3")
     policy = Policy.from_pretrained("checkpoints/reach-v3-radp")
     config = PerceptionConfig()
-    config = replace(config, depth=replace(config.depth, coarse=a.coarse))
+    config = replace(config, depth=replace(config.depth, coarse=a.coarse, cull=not a.no_cull))
     spec = replace(radp_scene().guide, perception=config)
     sense, update, total, counts, rays, lost = [], [], [], [], [], []
     for seed in range(a.seeds):
@@ -78,7 +79,7 @@ def scene_guide(a: argparse.Namespace) -> None:
            "perception": {"cameras": list(config.depth.cameras), "size": f"{config.depth.width}x{config.depth.height}",
                           "budget": config.depth.budget, "voxel": config.depth.voxel,
                           "skip_groups": list(config.depth.skip_groups), "point_radius": config.point_radius,
-                          "coarse": config.depth.coarse},
+                          "coarse": config.depth.coarse, "cull": config.depth.cull},
            "sense_ms_median": float(np.median(sense)), "sense_ms_p99": float(np.percentile(sense, 99)),
            "update_ms_median": float(np.median(update)), "update_ms_p99": float(np.percentile(update, 99)),
            "tick_ms_median": float(np.median(total)), "tick_ms_p99": float(np.percentile(total, 99)),
@@ -103,6 +104,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=10, help="with --scene: scenes the ticks are spread over")
     ap.add_argument("--coarse", type=int, default=1,
                     help="with --scene: DepthConfig.coarse (pixels per block side; 1: every pixel's ray)")
+    ap.add_argument("--no-cull", action="store_true",
+                    help="with --scene: DepthConfig.cull off (every ray cast, as before the culling)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -111,16 +114,17 @@ def main() -> None:
         return
     env = get_task("mw-reach-wall-v3").make_env("none")
     out = {"task": "mw-reach-wall-v3", "threads": a.threads, "ticks": a.ticks, "runs": []}
-    for backend, skip in (("raycast", ()), ("raycast", (1,)), ("render", ())):
+    for backend, skip, cull in (("raycast", (), False), ("raycast", (1,), False), ("raycast", (1,), True),
+                                ("render", (), False)):
         for size in a.sizes:
             w, h = (int(v) for v in size.split("x"))
             obs, _ = env.reset(seed=0)
             m, d = env._mw.model, env._mw.data
-            cfg = DepthConfig(backend=backend, width=w, height=h, skip_groups=skip)
+            cfg = DepthConfig(backend=backend, width=w, height=h, skip_groups=skip, cull=cull)
             sensor = DepthSensor(m, d, cfg)
             term = RepelPoints(torch.zeros(1, cfg.budget, 3), torch.zeros(1, cfg.budget, dtype=torch.bool))
             plan = torch.tensor(obs[:3], dtype=torch.float32).expand(1, 16, 3).clone().requires_grad_(True)
-            sense, total, counts = [], [], []
+            sense, total, counts, rays = [], [], [], []
             for t in range(a.ticks + 5):
                 obs, *_ = env.step(np.array([0.0, 0.3, 0.0, 0.0]) if t % 40 < 20 else np.array([0.0, -0.3, 0, 0]))
                 t0 = time.perf_counter()
@@ -135,13 +139,15 @@ def main() -> None:
                     sense.append((t1 - t0) * 1e3)
                     total.append((t2 - t0) * 1e3)
                     counts.append(len(cloud.points))
+                    rays.append(sensor.last_rays if backend == "raycast" else 2 * w * h)
             sensor.close()
-            row = {"backend": backend, "skip_groups": list(skip), "size": size, "rays_per_tick": 2 * w * h,
+            row = {"backend": backend, "skip_groups": list(skip), "cull": cull, "size": size,
+                   "rays_per_tick_median": float(np.median(rays)),
                    "sense_ms_median": float(np.median(sense)), "sense_ms_p99": float(np.percentile(sense, 99)),
                    "tick_ms_median": float(np.median(total)), "tick_ms_p99": float(np.percentile(total, 99)),
                    "points_median": float(np.median(counts))}
             out["runs"].append(row)
-            print(f"{backend:8s} skip {str(skip):5s} {size:6s} "
+            print(f"{backend:8s} skip {str(skip):5s} cull {cull:d} {size:6s} "
                   f"sense {row['sense_ms_median']:6.2f} ms (p99 {row['sense_ms_p99']:6.2f})  "
                   f"tick {row['tick_ms_median']:6.2f} ms (p99 {row['tick_ms_p99']:6.2f})  "
                   f"{row['points_median']:.0f} points", flush=True)

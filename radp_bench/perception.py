@@ -61,6 +61,12 @@ class DepthConfig:
             middle pixel (an obstacle narrower than ``coarse`` pixels can be missed: the perceived scene guide's
             validation drops from 94 % to 84 % strict with 2, docs/performance.md). Only :meth:`DepthSensor.read`
             uses it; :meth:`DepthSensor.raw` casts every pixel.
+        cull: ``"raycast"`` only: :meth:`DepthSensor.read` casts only the rays that pass within a kept geom's
+            bounding sphere (MuJoCo's ``geom_rbound`` about the geom's position now), the test a renderer's
+            culling makes. No other ray can hit a kept geom, so the obstacle points are exactly those of every
+            pixel cast (``tests/test_perception.py``), and the cost follows how much of the image the obstacles
+            fill instead of the image's size. Kept planes and height fields (no bounding sphere) turn it off for
+            that read. False: every ray is cast (the cost measured without it, docs/performance.md).
     """
 
     cameras: tuple[str, ...] = ("corner", "corner2")
@@ -76,6 +82,7 @@ class DepthConfig:
     frame: str = "world"
     skip_groups: tuple[int, ...] = ()
     coarse: int = 1
+    cull: bool = True
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -272,7 +279,12 @@ class DepthSensor:
             f = (H / 2) / np.tan(np.deg2rad(model.cam_fovy[cid]) / 2)
             uu, vv = np.meshgrid(u, v)  # (H, W): row 0 is the top of the image
             self._rays[cid] = np.stack([uu / f, -vv / f, -np.ones_like(uu)], -1).reshape(-1, 3)
+        self._unit = {cid: r / np.linalg.norm(r, axis=1, keepdims=True) for cid, r in self._rays.items()}
         self._blocks = _Blocks(W, H, c.coarse) if c.coarse > 1 else None
+        kept = np.nonzero(self.obstacle_geom)[0]
+        unbounded = np.isin(model.geom_type[kept], (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD))
+        #: the kept geoms whose bounding spheres cull the rays (None: cast every ray)
+        self._cull = kept if c.cull and c.backend == "raycast" and not unbounded.any() else None
         self._groups = np.ones(6, dtype=np.uint8)
         self._groups[list(c.skip_groups)] = 0
         self._renderer = None
@@ -280,9 +292,31 @@ class DepthSensor:
         self.last_rays = 0  # rays cast by the last read (every pixel of every camera, or fewer with ``coarse``)
 
     # ------------------------------------------------------------------ depth per backend
-    def _raycast(self, cid: int) -> tuple[np.ndarray, np.ndarray]:
-        """Every ray of camera ``cid`` -> its hits: world points (N, 3) m and geom ids (N,)."""
-        pts, geoms = self._raycast_hits(cid, np.arange(len(self._rays[cid])))
+    def _candidates(self, cid: int) -> np.ndarray | None:
+        """Camera ``cid``'s pixels (flat indices, ascending) whose rays pass within a kept geom's bounding sphere
+        (:class:`DepthConfig`'s ``cull``), or None: every pixel. A ray of unit direction u from the camera meets a
+        sphere of centre c (camera frame) and radius r only if u . c >= sqrt(|c|^2 - r^2); a camera inside a
+        sphere sees it everywhere."""
+        if self._cull is None:
+            return None
+        rot = self.data.cam_xmat[cid].reshape(3, 3)
+        c = (self.data.geom_xpos[self._cull] - self.data.cam_xpos[cid]) @ rot  # (K, 3) centres, camera frame
+        r = self.model.geom_rbound[self._cull] * (1 + 1e-6) + 1e-9
+        dist2 = (c * c).sum(1)
+        near = dist2 - r * r
+        if (near <= 0).any():
+            return None
+        ahead = np.sqrt(dist2) - r <= self.config.max_range
+        if not ahead.any():
+            return np.zeros(0, dtype=np.int64)
+        seen = self._unit[cid] @ c[ahead].T >= np.sqrt(near[ahead])  # (pixels, K)
+        return np.nonzero(seen.any(1))[0]
+
+    def _raycast(self, cid: int, cull: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Camera ``cid``'s rays (every one, or with ``cull`` those :meth:`_candidates` leaves) -> their hits:
+        world points (N, 3) m and geom ids (N,)."""
+        pixels = self._candidates(cid) if cull else None
+        pts, geoms = self._raycast_hits(cid, np.arange(len(self._rays[cid])) if pixels is None else pixels)
         ok = geoms >= 0
         self.last_rays += len(geoms)
         return pts[ok], geoms[ok]
@@ -314,14 +348,19 @@ class DepthSensor:
         """Camera ``cid``'s hits with ``coarse`` blocks (:class:`DepthConfig`): each block's middle ray, then the
         other rays of the blocks next to a kept hit."""
         b = self._blocks
-        pts, geoms = self._raycast_hits(cid, b.middles)  # in block order
-        hit = geoms >= 0
-        hit[hit] = self.obstacle_geom[geoms[hit]]  # each block's middle ray on a kept geom
+        cand = self._candidates(cid)
+        middles = b.middles if cand is None else b.middles[np.isin(b.middles, cand)]
+        pts, geoms = self._raycast_hits(cid, middles)
+        hit = np.zeros(b.count, dtype=bool)  # each block's middle ray on a kept geom, in block order
+        hit[np.searchsorted(b.middles, middles)] = geoms >= 0
+        hit[hit] = self.obstacle_geom[geoms[geoms >= 0]]
         rest = b.rest(hit)
+        if cand is not None:
+            rest = rest[np.isin(rest, cand)]
         pts2, geoms2 = self._raycast_hits(cid, rest)
-        self.last_rays += len(b.middles) + len(rest)
+        self.last_rays += len(middles) + len(rest)
         pts, geoms = np.concatenate([pts, pts2]), np.concatenate([geoms, geoms2])
-        order = np.argsort(np.concatenate([b.middles, rest]), kind="stable")  # pixel order, as the full image's
+        order = np.argsort(np.concatenate([middles, rest]), kind="stable")  # pixel order, as the full image's
         order = order[geoms[order] >= 0]
         return pts[order], geoms[order]
 
@@ -352,11 +391,12 @@ class DepthSensor:
 
     def read(self) -> PointCloud:
         """The obstacles' points now: segmented (robot and ``ignore`` removed), downsampled, in ``frame``."""
-        if self._blocks is None:
+        self.last_rays = 0
+        if self.config.backend == "render":
             cloud = self.raw()
         else:
-            self.last_rays = 0
-            parts = [self._raycast_coarse(cid) for cid in self.cams]
+            cast = self._raycast_coarse if self._blocks is not None else lambda cid: self._raycast(cid, cull=True)
+            parts = [cast(cid) for cid in self.cams]
             cloud = PointCloud(np.concatenate([p for p, _ in parts]), np.concatenate([g for _, g in parts]))
         self.last_raw = len(cloud.points)
         mask = self.obstacle_geom[cloud.geoms]

@@ -28,7 +28,7 @@ def _wall_sdf(points, box):
 @pytest.mark.parametrize("backend", ["raycast", "render"])
 def test_the_wall_is_seen_where_it_is(wall_scene, backend):
     m, d, box = wall_scene
-    s = DepthSensor(m, d, DepthConfig(backend=backend, keep=("wall",)))
+    s = DepthSensor(m, d, DepthConfig(backend=backend, keep=("wall",), cull=False))
     cloud = s.read()
     s.close()
     assert len(cloud.points) >= 15 and s.last_raw > 1000
@@ -111,8 +111,8 @@ def test_voxels_fps_and_padding():
 @pytest.mark.parametrize("coarse", [2, 3])
 def test_coarse_blocks_cast_fewer_rays_and_see_the_wall(wall_scene, coarse):
     m, d, _ = wall_scene
-    full = DepthSensor(m, d, DepthConfig(keep=("wall",), voxel=0.0, budget=10**6))
-    part = DepthSensor(m, d, DepthConfig(keep=("wall",), voxel=0.0, budget=10**6, coarse=coarse))
+    full = DepthSensor(m, d, DepthConfig(keep=("wall",), voxel=0.0, budget=10**6, cull=False))
+    part = DepthSensor(m, d, DepthConfig(keep=("wall",), voxel=0.0, budget=10**6, coarse=coarse, cull=False))
     a, b = full.read(), part.read()
     assert part.last_rays < 0.6 * full.last_rays == 0.6 * 2 * 64 * 48
     assert len(a.points) > 25 and len(b.points) > 0.5 * len(a.points)
@@ -122,6 +122,65 @@ def test_coarse_blocks_cast_fewer_rays_and_see_the_wall(wall_scene, coarse):
     if coarse == 2:  # ... and with 2 x 2 blocks the wall's band spans enough blocks that none of its pixels is missed
         assert np.array_equal(a.geoms, b.geoms)
         np.testing.assert_allclose(b.points, a.points, atol=1e-12)
+
+
+def _same_clouds(a, b):
+    return np.array_equal(a.points, b.points) and np.array_equal(a.geoms, b.geoms)
+
+
+@pytest.mark.parametrize("coarse", [1, 2])
+def test_culled_rays_give_exactly_every_pixels_points(wall_scene, coarse):
+    m, d, _ = wall_scene
+    for keep in (("wall",), None):  # the wall alone; every body but the robot's and the ignored ones
+        cfg = DepthConfig(keep=keep, voxel=0.0, budget=10**6, coarse=coarse)
+        culled, full = DepthSensor(m, d, cfg), DepthSensor(m, d, DepthConfig(**{**cfg.__dict__, "cull": False}))
+        a, b = culled.read(), full.read()
+        assert len(b.points) > 25 and _same_clouds(a, b)
+        assert culled.last_rays < 0.1 * full.last_rays  # the wall fills a small part of either image
+
+
+def test_culling_follows_moving_obstacles_and_stays_exact_in_the_scene_distribution():
+    """The reach scenes' spheres and the grasp-and-lift's boxes, capsules and cylinders, over 40 expert ticks each:
+    the culled read equals every pixel's, tick by tick, with the defaults of the perceived guides."""
+    from dataclasses import replace
+
+    from radp_bench.perception import PerceptionConfig
+
+    for name, kind in (("reach-v3", "scene-v2"), ("mw-pick-place-obstacles", "mixed")):
+        task = get_task(name)
+        env = task.make_env(kind, terminate_on_success=False)
+        obs, _ = env.reset(seed=1)
+        mw = env.mujoco_env
+        cfg = replace(PerceptionConfig().depth, keep=tuple(env.obstacle_bodies.body_names))
+        culled, full = DepthSensor(mw.model, mw.data, cfg), DepthSensor(mw.model, mw.data, replace(cfg, cull=False))
+        seen = 0
+        for _ in range(40):
+            obs, *_ = env.step(task.expert(obs[None])[0])
+            a, b = culled.read(), full.read()
+            assert _same_clouds(a, b)
+            seen += len(b.points) > 0
+            assert culled.last_rays < full.last_rays
+        assert seen > 0
+
+
+def test_a_kept_plane_or_a_camera_inside_a_bound_casts_every_ray():
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_string(_MOVING)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    rays = 2 * 16 * 12
+    s = DepthSensor(m, d, DepthConfig(cameras=("top", "side"), width=16, height=12, robot_root="robot", ignore=()))
+    s.read()
+    assert s.last_rays == rays  # the floor is kept: a plane has no bounding sphere
+    s = DepthSensor(m, d, DepthConfig(cameras=("top", "side"), width=16, height=12, robot_root="robot",
+                                      ignore=("world",)))
+    s.read()
+    assert 0 < s.last_rays < rays
+    d.mocap_pos[0] = d.cam_xpos[0]  # the crate around the top camera: every ray of that camera is a candidate
+    mujoco.mj_forward(m, d)
+    s.read()
+    assert s.last_rays >= rays / 2
 
 
 def test_coarse_blocks_refine_only_next_to_a_kept_hit():
