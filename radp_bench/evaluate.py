@@ -343,8 +343,7 @@ def _run_eval(cfg: EvalConfig, progress: bool) -> dict:
 
     def keep(batch):
         episodes.extend(_episode_json(r) for r in batch)
-        tracks.update({f"{r.method}/{r.obstacle}/{r.seed}": np.asarray(r.trajectory, dtype=np.float64)
-                       for r in batch if r.trajectory})
+        tracks.update({f"{r.method}/{r.obstacle}/{r.seed}": _track(r.trajectory) for r in batch if r.trajectory})
         count(batch)
         fault("eval:batch")  # tests: a Ctrl-C (RADP_FAULT_SIGNAL=INT) after an exact number of batches
 
@@ -376,6 +375,15 @@ def _run_eval(cfg: EvalConfig, progress: bool) -> dict:
     return summary
 
 
+def _track(rows: list) -> np.ndarray:
+    """One recorded episode's rows (end-effector, then the spheres present at that step) as (T, 3 + 3 M), M the
+    most spheres present at any step, NaN where fewer were (an obstacle put in or taken away mid-episode)."""
+    out = np.full((len(rows), max(len(r) for r in rows)), np.nan)
+    for t, r in enumerate(rows):
+        out[t, : len(r)] = r
+    return out
+
+
 def trajectories_path(out: Path) -> Path:
     """Where ``radp eval --run.record`` writes the episodes' trajectories: ``<out stem>_trajectories.npz``."""
     return out.with_name(f"{out.stem}_trajectories.npz")
@@ -384,8 +392,8 @@ def trajectories_path(out: Path) -> Path:
 def _write_trajectories(cfg: EvalConfig, tracks: dict[str, np.ndarray]) -> None:
     """The recorded episodes (``RunConfig.record``) as one compressed NumPy archive next to ``cfg.out``: one array
     per episode, named ``method/obstacle/seed``, of shape (T, 3 + 3 M) metres: per step the end-effector, then
-    the M sphere centres (``np.load(path)[name]``). Episodes continued from an interrupted run (``--resume``) were
-    not recorded and are not in it."""
+    the M sphere centres, NaN for the spheres not present at that step (``np.load(path)[name]``). Episodes
+    continued from an interrupted run (``--resume``) were not recorded and are not in it."""
     import io
 
     buf = io.BytesIO()

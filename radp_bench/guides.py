@@ -26,7 +26,8 @@ from radp_guide.scene import FAR, sphere_slots
 if TYPE_CHECKING:
     from radp_bench.task import Task
 
-__all__ = ["LevelWeight", "GuideSpec", "SceneGuide", "JointSceneGuide", "ShieldGuard", "DeltaPointGuide", "Offset"]
+__all__ = ["LevelWeight", "GraspConfig", "GuideSpec", "SceneGuide", "JointSceneGuide", "ShieldGuard", "DeltaPointGuide",
+           "Offset"]
 
 
 class LevelWeight(StrEnum):
@@ -34,6 +35,33 @@ class LevelWeight(StrEnum):
 
     SIGNAL = "signal"
     NONE = "none"
+
+
+@dataclass(frozen=True)
+class GraspConfig:
+    """How the guide treats an object the policy grasps (a task with ``guide_anchor`` and ``in_grasp_zone``: the
+    grasp-and-lift, issue #30). Only the delta-action guide (:class:`DeltaPointGuide`) takes it.
+
+    The policy learned its grasp from obstacle-free demonstrations, and a guide that pushes the hand a few
+    centimetres aside while it descends onto the object makes it close its gripper on nothing: the grasp-and-lift's
+    validation missed the goal in 70-80 % of the episodes with obstacles moving past, against 24 % with ``zone``.
+
+    Attributes:
+        zone: metres, or None: while the tcp is within this horizontal distance of the object and the object has
+            not been lifted, the repulsion charges nothing there: the grasp is the policy's. The safety filter still
+            keeps every protected point at its margin.
+        anchor: the repulsion charges each body point only what it costs beyond its cost with the tcp where the
+            task's ``guide_anchor`` says (the grasp of the object until it is lifted, then the goal with the object
+            held): :class:`~radp_guide.shapes.RepelPoints`' ``obstacle_anchor``.
+    """
+
+    zone: float | None = 0.08
+    anchor: bool = True
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        if self.zone is not None and not 0 < self.zone <= 0.5:
+            raise ValueError(f"GraspConfig.zone must be None or in (0, 0.5] metres, got {self.zone}")
 
 
 @dataclass(frozen=True)
@@ -48,12 +76,14 @@ class GuideSpec:
         perception: the obstacles from depth cameras, as point spheres (:class:`~radp_bench.perception.
             PerceptionConfig`), for the terms and the safety filter alike; None: the environment's scene itself
             (the oracle: exact centres, radii and velocities).
+        grasp: an object the policy grasps (:class:`GraspConfig`); None: off. Delta-action tasks only.
     """
 
     avoid: AvoidConfig | None = AvoidConfig()
     joint: JointConfig | None = None
     level_weight: LevelWeight = LevelWeight.SIGNAL
     perception: PerceptionConfig | None = None
+    grasp: GraspConfig | None = None
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -112,6 +142,9 @@ class SceneGuide:
         if spec.avoid is None:
             raise ValueError(f"task {task.name!r} is Cartesian: its guide needs GuideSpec.avoid (an AvoidConfig), "
                              "not GuideSpec.joint")
+        if spec.grasp is not None:
+            raise ValueError(f"GuideSpec.grasp is for tasks that grasp an object (DeltaPointGuide: "
+                             f"mw-pick-place-obstacles); task {task.name!r} has none: leave it None")
         self.spec, self.task = spec, task
         self.arms = arms if spec.avoid.arm is not None else None
         self.perceive = perceive
@@ -348,10 +381,11 @@ class DeltaPointGuide:
     the B environments' clouds (:class:`~radp_bench.perception.PerceivedScenes`) go into one
     :class:`~radp_guide.shapes.RepelPoints` (each point a sphere of ``perception.point_radius``, moving at its
     segment's estimated velocity), which charges the positions a plan reaches from the measured hand
-    (:class:`~radp_guide.motion.IntegrateDeltas`), moved by each of ``offsets`` (the hand, the fingertips, a held
-    object), with ``spec.avoid.repel.margin``. One line of the DSL::
+    (:class:`~radp_guide.motion.IntegrateDeltas`), moved by each of ``offsets`` (the body points: the fingers, the
+    hand, a held object), with ``spec.avoid.repel.margin``; with ``spec.grasp`` (:class:`GraspConfig`) it leaves
+    the grasp to the policy and charges only beyond the grasp's and the goal's own costs. One line of the DSL::
 
-        sum(RepelPoints(cloud).through(Offset(o)).through(IntegrateDeltas(scale)) for o in offsets) * level_weight
+        RepelPoints(cloud, body=offsets, anchor=grasp_or_goal).through(IntegrateDeltas(scale)) * level_weight
 
     Args:
         spec: :class:`GuideSpec` with ``perception``; task: its observation part ``"ee"`` (the hand, metres);
@@ -379,12 +413,12 @@ class DeltaPointGuide:
         self.delta = IntegrateDeltas(scale, in_dim=4, current=torch.zeros(self.B, 3))
         self.repel = RepelPoints(torch.zeros(self.B, P, 3), torch.zeros(self.B, P, dtype=torch.bool),
                                  radius=spec.perception.point_radius, margin=spec.avoid.repel.margin,
-                                 velocities=torch.zeros(self.B, P, 3), dt=dt)
-        term: Term | None = None
-        for o in offsets:
-            t = self.repel.through(Offset(o)) if any(o) else self.repel
-            term = t if term is None else term + t
-        term = term.through(self.delta)
+                                 velocities=torch.zeros(self.B, P, 3), dt=dt, body=offsets)
+        self.grasp = spec.grasp
+        if self.grasp is not None and not (hasattr(task, "guide_anchor") and hasattr(task, "in_grasp_zone")):
+            raise ValueError(f"GuideSpec.grasp needs a task with an object to grasp (guide_anchor, in_grasp_zone); "
+                             f"task {task.name!r} has none: leave it None")
+        term = self.repel.through(self.delta)
         weights = spec.level_weights(level_weight)
         self.term = term if weights is None else term * weights
         self.shield = None
@@ -411,8 +445,13 @@ class DeltaPointGuide:
         pts, valid = padded([s.centers for s in perceived], P)
         vel, _ = padded([s.velocities for s in perceived], P)
         f32 = torch.float32
-        self.repel.update(obstacle_points=torch.as_tensor(pts, dtype=f32), obstacle_valid=torch.as_tensor(valid),
-                          obstacle_velocities=torch.as_tensor(vel, dtype=f32))
+        g, extra, charged = self.grasp, {}, valid
+        if g is not None and g.zone is not None:  # the grasp is the policy's: no repulsion there (the filter stays)
+            charged = valid & ~self.task.in_grasp_zone(obs, g.zone)[:, None]
+        if g is not None and g.anchor:
+            extra["obstacle_anchor"] = torch.as_tensor(self.task.guide_anchor(obs), dtype=f32)
+        self.repel.update(obstacle_points=torch.as_tensor(pts, dtype=f32), obstacle_valid=torch.as_tensor(charged),
+                          obstacle_velocities=torch.as_tensor(vel, dtype=f32), **extra)
         self.delta.set_state(torch.as_tensor(self.task.part(obs, "ee"), dtype=f32))
         if self.shield is not None:  # invalid (padding) points far away
             c = np.where(valid[..., None], pts, FAR)

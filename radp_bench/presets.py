@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from radp_bench.guides import GuideSpec
+from radp_bench.guides import GraspConfig, GuideSpec
 from radp_bench.methods import MethodConfig, RealtimeConfig
 from radp_bench.perception import PerceptionConfig
 from radp_core import SamplerConfig
@@ -62,15 +62,18 @@ def radp_pick() -> MethodConfig:
     0.25 / 0.3 and 20 % at 3 / 3), and the safety filter without smoothing (its low-pass of 0.92 held the hand back
     from the grasp: 6 %; without it 40 %)."""
     base = radp_scene()
-    avoid = replace(base.guide.avoid, shield=replace(base.guide.avoid.shield, smoothing=0.0))
-    return replace(base, guide=replace(base.guide, avoid=avoid),
+    avoid = replace(base.guide.avoid, repel=replace(base.guide.avoid.repel, margin=0.025),
+                    shield=replace(base.guide.avoid.shield, smoothing=0.0))
+    return replace(base, guide=replace(base.guide, avoid=avoid, grasp=GraspConfig()),
                    sampler=replace(base.sampler, max_action_change=None,
                                    step=replace(base.sampler.step, eta=1.0, max_norm=1.0)))
 
 
 def guided_dp_pick() -> MethodConfig:
-    """Guided-DP on the grasp-and-lift: :func:`guided_dp_scene` (which has no slew limit)."""
-    return guided_dp_scene()
+    """Guided-DP on the grasp-and-lift: :func:`guided_dp_scene` (which has no slew limit) with the same grasp
+    handling as RA-DP's (:class:`~radp_bench.guides.GraspConfig`), so both methods get the same guide."""
+    base = guided_dp_scene()
+    return replace(base, guide=replace(base.guide, grasp=GraspConfig()))
 
 
 def perceived(setting: MethodConfig, perception: PerceptionConfig | None = None) -> MethodConfig:

@@ -110,24 +110,44 @@ class RepelPoints(_ShapeTerm):
             dt: seconds per step (needed with velocities).
         radius: metres, each point's sphere (the paper models a point as a small sphere); margin: metres;
         omega: weight; softness: metres, the smooth minimum's temperature (smaller: closer to the true nearest).
+        body: optional (K, 3) metres, points carried rigidly with each trajectory point (a gripper's fingers and
+            hand around its tcp): each is charged, and the costs add up. The same as the sum over k of
+            ``RepelPoints(...).through(Offset(body[k]))``, in one batched evaluation.
+        anchor: optional (3,) or (B, 3) metres (slot ``obstacle_anchor``): a trajectory point whose own cost is
+            free. Each body point at step h is charged only what it costs beyond its cost with the trajectory
+            point at the anchor, ``relu(cost_hk(x_h) - cost_hk(anchor))``, against the same (moved-on) points. An
+            anchor at the object to grasp lets the hand come as close to the obstacles as the grasp itself
+            needs; at the goal, as close as the goal needs (:class:`~radp_guide.obstacles.RepelSwept`'s
+            ``beyond_anchor`` for one sphere). Non-finite entries (an environment with no anchor now): no anchor
+            there.
     """
 
-    slots = ("obstacle_points", "obstacle_valid", "obstacle_velocities")
+    slots = ("obstacle_points", "obstacle_valid", "obstacle_velocities", "obstacle_anchor")
 
     def __init__(self, points, valid=None, radius: float = 0.01, margin: float = 0.05, omega: float = 1.0,
-                 softness: float = 0.005, name: str | None = None, velocities=None, dt: float | None = None):
+                 softness: float = 0.005, name: str | None = None, velocities=None, dt: float | None = None,
+                 body=None, anchor=None):
         super().__init__(margin, omega, name)
+        self.body = None
+        if body is not None:
+            b = torch.as_tensor(body, dtype=torch.float64).reshape(-1, 3)
+            if len(b) == 0 or not torch.isfinite(b).all() or b.abs().max() > 1.0:
+                raise ValueError(f"body must be finite (K, 3) offsets in metres (|offset| <= 1 m), got "
+                                 f"{tuple(torch.as_tensor(body).shape)}")
+            self.body = b
         self.dt = None if dt is None else positive(dt, "dt", "seconds per step")
         self.radius = positive(radius, "radius", "metres")
         if self.radius > MAX_RADIUS:
             raise ValueError(f"radius {self.radius} exceeds {MAX_RADIUS} m: radii are in metres")
         self.softness = positive(softness, "softness", "metres")
-        self.obstacle_points = self.obstacle_valid = self.obstacle_velocities = None
+        self.obstacle_points = self.obstacle_valid = self.obstacle_velocities = self.obstacle_anchor = None
         self._set("obstacle_points", points)
         if valid is not None:
             self._set("obstacle_valid", valid)
         if velocities is not None:
             self._set("obstacle_velocities", velocities)
+        if anchor is not None:
+            self._set("obstacle_anchor", anchor)
 
     def _set_many(self, values):
         for key in self.slots:  # points first: the mask and the velocities are checked against them
@@ -135,6 +155,17 @@ class RepelPoints(_ShapeTerm):
                 self._set(key, values[key])
 
     def _set(self, key, value):
+        if key == "obstacle_anchor":
+            if value is None:
+                self.obstacle_anchor = None
+                return
+            a = torch.as_tensor(value, dtype=torch.get_default_dtype() if not torch.is_tensor(value) else None)
+            a = a.unsqueeze(0) if a.ndim == 1 else a
+            if a.ndim != 2 or a.shape[1] != 3 or torch.isinf(a).any():
+                raise ValueError(f"obstacle_anchor must be a (3,) or (B, 3) point in metres (NaN rows: no anchor), "
+                                 f"got {tuple(torch.as_tensor(value).shape)}")
+            self.obstacle_anchor = a
+            return
         if key == "obstacle_velocities":
             if value is None:
                 self.obstacle_velocities = None
@@ -162,7 +193,7 @@ class RepelPoints(_ShapeTerm):
         self.obstacle_points = p
 
     def _cost(self, traj):
-        self._fit(traj, self.obstacle_points, self.obstacle_valid, self.obstacle_velocities)
+        self._fit(traj, self.obstacle_points, self.obstacle_valid, self.obstacle_velocities, self.obstacle_anchor)
         if self.obstacle_points.shape[1] == 0:
             return traj.new_zeros(traj.shape[:2])
         pts = self._expand(traj, self.obstacle_points)
@@ -170,7 +201,26 @@ class RepelPoints(_ShapeTerm):
             steps = torch.arange(1, traj.shape[1] + 1, dtype=traj.dtype, device=traj.device) * self.dt
             pts = pts.unsqueeze(1) + self._expand(traj, self.obstacle_velocities).unsqueeze(1) * steps[:, None, None]
         valid = None if self.obstacle_valid is None else self.obstacle_valid.to(traj.device).expand(pts.shape[0], -1)
-        return self._hinge(points_sdf(traj, pts, self.radius, self.softness, valid))
+        if self.body is None and self.obstacle_anchor is None:
+            return self._hinge(points_sdf(traj, pts, self.radius, self.softness, valid))
+        body = traj.new_zeros(1, 3) if self.body is None else self.body.to(traj)
+        cost = self._hinge(self._body_sdf(traj, body, pts, valid))  # (B, H, K)
+        if self.obstacle_anchor is not None:
+            a = self._expand(traj, self.obstacle_anchor)  # (B, 3), NaN rows: no anchor
+            has = torch.isfinite(a).all(-1)
+            a = torch.where(has.unsqueeze(-1), a, torch.zeros_like(a))
+            free = self._hinge(self._body_sdf(a.unsqueeze(1).expand_as(traj), body, pts, valid))
+            cost = torch.where(has[:, None, None], torch.relu(cost - free), cost)
+        return cost.sum(-1)
+
+    def _body_sdf(self, x, body, pts, valid):
+        """Smooth distance of each body point of x (B, H, 3) to the points -> (B, H, K) metres."""
+        xb = x.unsqueeze(2) + body  # (B, H, K, 3)
+        p = pts.unsqueeze(1).unsqueeze(1) if pts.ndim == 3 else pts.unsqueeze(2)  # (B, 1|H, 1, P, 3)
+        d = dist(xb.unsqueeze(3), p) - self.radius  # (B, H, K, P)
+        if valid is not None:
+            d = torch.where(valid[:, None, None, :], d, torch.full_like(d, _FAR))
+        return -self.softness * torch.logsumexp(-d / self.softness, dim=-1)
 
 
 class RepelBoxes(_ShapeTerm):

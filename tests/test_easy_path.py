@@ -249,6 +249,15 @@ def test_record_writes_every_episodes_trajectory_next_to_the_json(tmp_path):
     assert not trajectories_path(out2).exists()
 
 
+def test_a_recorded_episode_whose_obstacles_come_and_go_is_padded_with_nan():
+    """An obstacle taken away mid-episode (the grasp-and-lift's ``vanish``) shortens the rows: the archive pads them
+    (before, ``np.asarray`` of the ragged rows raised and ``radp eval --run.record`` lost the run)."""
+    from radp_bench.evaluate import _track
+
+    t = _track([[0.0, 0.1, 0.2, 1.0, 1.0, 1.0], [0.0, 0.1, 0.3]])
+    assert t.shape == (2, 6) and np.isnan(t[1, 3:]).all() and not np.isnan(t[0]).any() and t[1, 2] == 0.3
+
+
 def test_the_grasp_and_lift_defaults_have_no_slew_limit_on_metaworld_deltas():
     """``radp eval --task mw-pick-place-obstacles`` runs the pick preset: the scene's avoidance, but no 2 cm slew
     limit, which on MetaWorld's delta-and-gripper actions kept the gripper from closing (14 % against 94 %)."""

@@ -110,9 +110,85 @@ def test_the_guide_charges_planned_deltas_that_carry_the_hand_into_a_perceived_o
     toward[..., 1] = 0.9  # +y at nearly full speed: 14 cm in 16 steps, through the obstacle
     away = -toward
     c_toward, c_away = guide.term(toward), guide.term(away)
-    assert (c_toward > 10 * c_away.clamp_min(1e-9)).all()  # away starts near it, then leaves the margin
+    # away starts near it (the +y finger 3.5 cm from it), then leaves the margin
+    assert (c_toward > 5 * c_away.clamp_min(1e-9)).all()
     x = (0.4 * toward).requires_grad_(True)  # 6 cm on: up to the seen surface, not through it
     (g,) = torch.autograd.grad(guide.term(x).sum(), x)
     # descending the cost pulls the plan back in -y: its first actions, and the plan as a whole
     assert torch.isfinite(g).all() and (g[:, :4, 1] > 0).all() and (g[..., 1].sum(1) > 0).all()
     assert g[..., 3].abs().max() == 0  # the gripper command is not charged
+
+
+def _surface(m, d, g):
+    """Points on geom g's surface (world, metres): a mesh's vertices, a box's corners, a cylinder's rims."""
+    R, c, t, s = d.geom_xmat[g].reshape(3, 3), d.geom_xpos[g], m.geom_type[g], m.geom_size[g]
+    if t == 7:  # mesh
+        a, n = m.mesh_vertadr[m.geom_dataid[g]], m.mesh_vertnum[m.geom_dataid[g]]
+        return m.mesh_vert[a : a + n] @ R.T + c
+    if t == 6:  # box
+        return np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)]) * s @ R.T + c
+    ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)  # cylinder
+    ring = np.stack([s[0] * np.cos(ang), s[0] * np.sin(ang), np.zeros(16)], 1)
+    return np.concatenate([ring + [0, 0, s[1]], ring - [0, 0, s[1]]]) @ R.T + c
+
+
+def test_the_guided_body_points_cover_the_gripper_and_a_held_puck():
+    """Every surface point of the fingers, pads, rail and held puck lies within 3.7 cm of a body point, the hand's
+    within 5.5 cm, open (reaching) and closed on the puck (carrying), as the expert moves."""
+    task = get_task("mw-pick-place-obstacles")
+    body = np.array(task.GUIDED_OFFSETS)
+    env = task.make_env("none", terminate_on_success=False)
+    obs, _ = env.reset(seed=0)
+    m, d = env.mujoco_env.model, env.mujoco_env.data
+    worst = {}
+    for _ in range(90):
+        obs, *_ = env.step(task.expert(obs[None])[0])
+        held = obs[6] > 0.03
+        for g in range(m.ngeom):
+            name = m.body(m.geom_bodyid[g]).name
+            part = {"hand": "gripper", "rightclaw": "gripper", "leftclaw": "gripper", "rightpad": "gripper",
+                    "leftpad": "gripper", "obj": "gripper" if held else None, "right_hand": "hand"}.get(name)
+            if part is None:
+                continue
+            p = _surface(m, d, g) - obs[:3]
+            gap = np.sqrt(((p[:, None] - body[None]) ** 2).sum(-1)).min(1).max()
+            worst[part] = max(worst.get(part, 0.0), float(gap))
+    assert held  # the expert carries the puck by now: its surface was checked
+    assert worst["gripper"] < 0.037 and worst["hand"] < 0.055, worst
+
+
+def test_the_grasp_is_left_to_the_policy_and_costs_only_beyond_the_grasp_and_the_goal():
+    import torch
+
+    from radp_bench.guides import GraspConfig, GuideSpec, SceneGuide
+
+    task = get_task("mw-pick-place-obstacles")
+    obs = np.zeros((3, 39))
+    obs[:, 4:7] = [0.0, 0.7, 0.02]  # the puck resting
+    obs[:, -3:] = [0.1, 0.85, 0.2]  # the goal
+    obs[0, 0:3] = [0.03, 0.72, 0.1]  # 3.6 cm beside the puck: in a zone of 8 cm
+    obs[1, 0:3] = [0.12, 0.7, 0.1]  # 12 cm away: outside
+    obs[2, 0:3], obs[2, 4:7] = [0.0, 0.7, 0.1], [0.0, 0.7, 0.06]  # the puck lifted: never in the zone
+    assert task.in_grasp_zone(obs, 0.08).tolist() == [True, False, False]
+    anchor = task.guide_anchor(obs)
+    np.testing.assert_allclose(anchor[0], [0.0, 0.7, 0.055])  # the tcp at its grasp of the resting puck ...
+    np.testing.assert_allclose(anchor[2], [0.1, 0.85, 0.235])  # ... and at the goal, the puck held
+
+    envs = [task.make_env("static") for _ in range(2)]
+    real = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, (0, 2), strict=True)])
+    for env in envs:  # an obstacle 8 cm beside the hand, where the cameras see it
+        env._obstacles[0]["center"] = env.mujoco_env.data.body("hand").xpos + np.array([0.0, 0.08, 0.0])
+        env._place()
+    real[0, 4:7] = [*real[0, 0:2], 0.02]  # env 0: as if the hand were over the resting puck (in the zone) ...
+    real[1, 4:7] = [real[1, 0] + 0.2, real[1, 1], 0.02]  # ... env 1: 20 cm from it
+    guide = task.guide(GuideSpec(level_weight="none", grasp=GraspConfig(zone=0.08, anchor=False)), envs, None)
+    guide.update(None, real)
+    toward = torch.zeros(2, 16, 4)
+    toward[..., 1] = 0.9
+    cost = guide.term(toward)
+    assert cost[0] == 0 and cost[1] > 0  # the zone charges nothing; elsewhere the obstacle does
+    assert guide.shield is None or guide._spheres.centers[0].abs().max() < 10  # the filter still has the points
+    with pytest.raises(ValueError, match="GraspConfig.zone must be None or in"):
+        GraspConfig(zone=0.0)
+    with pytest.raises(ValueError, match="GuideSpec.grasp is for tasks that grasp an object"):
+        SceneGuide(GuideSpec(grasp=GraspConfig()), get_task("reach-v3"), [], 0.0125, 1.0)

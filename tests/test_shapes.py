@@ -34,6 +34,11 @@ def _terms():
     valid[1, 4:] = False
     return {
         "points": RepelPoints(pts, valid, radius=0.01, margin=0.1, softness=0.01),
+        # a gripper's body points around each trajectory point, moving points, an anchor in one environment
+        "points_body": RepelPoints(pts, valid, radius=0.01, margin=0.1, softness=0.01,
+                                   velocities=torch.randn(2, 7, 3, generator=g, dtype=D64) * 0.2, dt=0.05,
+                                   body=[[0.0, 0.0, 0.0], [0.0, 0.03, -0.02], [0.02, -0.03, 0.04]],
+                                   anchor=torch.tensor([[0.1, 0.1, 0.1], [float("nan")] * 3], dtype=D64)),
         "boxes": RepelBoxes(torch.tensor([[0.0, 0.05, 0.0], [0.1, -0.1, 0.05]], dtype=D64),
                             torch.tensor([[0.05, 0.02, 0.08], [0.03, 0.03, 0.03]], dtype=D64),
                             torch.stack([_rot([0, 0, 1], 0.4), _rot([1, 1, 0], 1.1)]), margin=0.1),
@@ -43,7 +48,7 @@ def _terms():
     }
 
 
-@pytest.mark.parametrize("name", ["points", "boxes", "capsules"])
+@pytest.mark.parametrize("name", ["points", "points_body", "boxes", "capsules"])
 def test_gradcheck_float64(name):
     term = _terms()[name]
     x = _traj()
@@ -185,6 +190,55 @@ def test_a_step_down_the_gradient_leaves_the_box():
         x = (x - 0.002 * g / (g.norm() + 1e-12)).detach().requires_grad_(True)
     assert float(box_sdf(x.detach(), torch.zeros(1, 1, 3), torch.full((1, 1, 3), 0.1), None)) > 0.0
     assert x[0, 0, 0] > 0.1  # out through the nearest face
+
+
+def test_body_points_and_an_anchor_match_sympy():
+    """cost = sum over steps i and body points k of relu(h(s(x_i + b_k)) - h(s(anchor + b_k))), h the metric hinge,
+    s the smooth distance to the points: here every pair costs more than at the anchor (checked below)."""
+    P = [[0.02, 0.0, 0.01], [-0.03, 0.04, 0.0], [0.0, -0.05, 0.03]]
+    body = [[0.0, 0.0, 0.0], [0.0, 0.03, -0.02], [0.02, -0.03, 0.04]]
+    anchor = [0.12, 0.05, 0.08]
+    rad, m, soft = 0.01, 0.2, 0.02
+    term = RepelPoints(torch.tensor(P, dtype=D64), radius=rad, margin=m, softness=soft, body=body,
+                       anchor=torch.tensor(anchor, dtype=D64))
+
+    def hinge(q):
+        d = [_norm([q[j] - p[j] for j in range(3)]) - rad for p in P]
+        s_ = -soft * sp.log(sum(sp.exp(-dk / soft) for dk in d))
+        return (m - s_) ** 2 / m**2
+
+    free = [float(hinge([anchor[j] + b[j] for j in range(3)])) for b in body]
+
+    def expr(X):
+        pairs = list(zip(body, free, strict=True))
+        return sum(hinge([X[i, j] + b[j] for j in range(3)]) - f for i in range(X.rows) for b, f in pairs)
+
+    x = _traj(B=1, H=4, seed=4, scale=0.02)
+    plain = RepelPoints(torch.tensor(P, dtype=D64), radius=rad, margin=m, softness=soft, body=body)
+    per_pair = plain._hinge(plain._body_sdf(x, plain.body, plain.obstacle_points, None))
+    assert (per_pair > torch.tensor(free, dtype=D64)).all()  # no pair clipped by the relu
+    _sympy_check(term, expr, x)
+
+
+def test_body_points_are_the_sum_of_offset_terms_and_a_nan_anchor_is_none():
+    from radp_bench.guides import Offset
+
+    term = _terms()["points_body"]
+    x = _traj()
+    body = term.body.tolist()
+    pts, valid, vel = term.obstacle_points, term.obstacle_valid, term.obstacle_velocities
+    parts = [RepelPoints(pts, valid, radius=0.01, margin=0.1, softness=0.01, velocities=vel, dt=0.05)
+             .through(Offset(o)) for o in body]
+    summed = sum(parts[1:], parts[0])(x)
+    cost = term(x)
+    torch.testing.assert_close(cost[1], summed[1], rtol=1e-6, atol=1e-9)  # environment 1: NaN anchor = none
+    assert cost[0] < summed[0]  # environment 0: what the anchor itself costs is free
+    term.update(obstacle_anchor=None)
+    torch.testing.assert_close(term(x), summed, rtol=1e-6, atol=1e-9)
+    with pytest.raises(ValueError, match=r"obstacle_anchor must be a \(3,\) or \(B, 3\) point"):
+        term.update(obstacle_anchor=torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="body must be finite"):
+        RepelPoints(pts, body=[[0.0, 0.0, 5.0]])
 
 
 def test_slots_carry_their_terms_prefix():

@@ -49,6 +49,9 @@ SLOTS = 3
 _SALT = 0x9C4  # the obstacles' random stream
 _GRIPPER = "hand"  # the gripper: this body's subtree (hand, claws, pads), counted with the puck
 _NEAR = 0.2  # m: mj_geomDistance's search range (a clearance beyond it reads as this)
+_PUCK_REST_Z = 0.02  # m: the puck's centre resting on the table
+_LIFTED = 0.01  # m above its resting height: the puck counts as lifted
+_GRASP_TCP = np.array([0.0, 0.0, 0.035])  # m: the tcp from the centre of a grasped puck (measured on the model)
 #: the guide's cameras: MetaWorld's close corner4 view and the corner view, 96 x 72 rays each, robot and table
 #: see-through, 1.5 cm voxels, at most 64 points (the obstacles are 2.5-4.5 cm: 10-40 points each tick)
 PICK_PERCEPTION = PerceptionConfig(depth=DepthConfig(cameras=("corner4", "corner"), width=96, height=72,
@@ -284,9 +287,29 @@ class PickObstaclesTask(MetaWorldTask):
     mw_name = "pick-place-v3"
     obstacle_kinds = PICK_KINDS
 
-    #: metres from the hand (``obs[0:3]``) to the points the guide keeps clear: the hand, the fingertips (the tcp,
-    #: 4.5 cm below) and the bottom of a held puck (4 cm tall, below the tcp)
-    GUIDED_OFFSETS = ((0.0, 0.0, 0.0), (0.0, 0.0, -0.045), (0.0, 0.0, -0.085))
+    #: metres from the tcp (``obs[0:3]``, between the finger pads) to the points the guide and its safety filter keep
+    #: clear (MetaWorld keeps the hand's orientation fixed): the tcp, the held puck (2-6 cm below it), each finger
+    #: (4.5 cm to either side, 4.5 cm up and down), the hand above the fingers (its rail 5.5 cm to either side) and
+    #: the wrist. Every surface of the fingers, the pads, the rail and a held puck lies within 3.7 cm of one of
+    #: them, the hand's body within 5.5 cm (``tests/test_pick_obstacles.py``, on the model); the wrist's link
+    #: above is covered only along its middle
+    GUIDED_OFFSETS = ((0.0, 0.0, 0.0), (0.0, 0.0, -0.04),
+                      (0.0, 0.045, -0.025), (0.0, -0.045, -0.025), (0.0, 0.045, 0.025), (0.0, -0.045, 0.025),
+                      (0.0, 0.035, 0.065), (0.0, -0.035, 0.065), (0.0, 0.0, 0.105), (-0.015, 0.0, 0.15))
+
+    def guide_anchor(self, obs: np.ndarray) -> np.ndarray:
+        """Where the guide's repulsion is free (``RepelPoints``' ``obstacle_anchor``): the tcp at its grasp of the
+        puck until the puck is lifted, then at the goal with the puck held. obs (B, 39) -> (B, 3) metres."""
+        obs = np.asarray(obs, dtype=np.float64)
+        puck, goal = obs[:, 4:7], obs[:, -3:]
+        held = (puck[:, 2] > _PUCK_REST_Z + _LIFTED)[:, None]
+        return np.where(held, goal, puck) + _GRASP_TCP
+
+    def in_grasp_zone(self, obs: np.ndarray, zone: float) -> np.ndarray:
+        """(B,) bool: the tcp within ``zone`` metres (horizontally) of the puck, the puck not lifted yet (the
+        guide leaves the grasp to the policy there, :class:`~radp_bench.guides.GraspConfig`). obs (B, 39)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        return (np.linalg.norm(obs[:, 0:2] - obs[:, 4:6], axis=1) < zone) & (obs[:, 6] < _PUCK_REST_Z + _LIFTED)
 
     def make_env(self, obstacle: str = "static", obstacle_speed: float = 0.0, **kwargs) -> PickObstacleEnv:
         return PickObstacleEnv(self.check_obstacle(obstacle), **kwargs)
