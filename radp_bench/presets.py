@@ -60,20 +60,23 @@ def radp_pick() -> MethodConfig:
     gripper from closing in time: obstacle-free validation gave 14 % with it and 94 % without (docs/results.md).
     Chosen on validation (``mixed``, seeds 0-49): a Polyak step of eta 1 capped at 1 (strict 40 % against 28 % at
     0.25 / 0.3 and 20 % at 3 / 3), and the safety filter without smoothing (its low-pass of 0.92 held the hand back
-    from the grasp: 6 %; without it 40 %)."""
+    from the grasp: 6 %; without it 40 %). Then, on validation by kind (static, moving, appear, vanish; seeds 0-49
+    each; docs/notebook.md "The grasp is the policy's"): the gripper's body points (the task's), the grasp left
+    to the policy (:class:`~radp_bench.guides.GraspConfig`), a repulsion margin of 2.5 cm and a filter margin of
+    0: mean strict 38.5 % -> 80.5 %."""
     base = radp_scene()
     avoid = replace(base.guide.avoid, repel=replace(base.guide.avoid.repel, margin=0.025),
-                    shield=replace(base.guide.avoid.shield, smoothing=0.0))
+                    shield=replace(base.guide.avoid.shield, smoothing=0.0, margin=0.0))
     return replace(base, guide=replace(base.guide, avoid=avoid, grasp=GraspConfig()),
                    sampler=replace(base.sampler, max_action_change=None,
                                    step=replace(base.sampler.step, eta=1.0, max_norm=1.0)))
 
 
 def guided_dp_pick() -> MethodConfig:
-    """Guided-DP on the grasp-and-lift: :func:`guided_dp_scene` (which has no slew limit) with the same grasp
-    handling as RA-DP's (:class:`~radp_bench.guides.GraspConfig`), so both methods get the same guide."""
-    base = guided_dp_scene()
-    return replace(base, guide=replace(base.guide, grasp=GraspConfig()))
+    """Guided-DP on the grasp-and-lift: RA-DP's guide (:func:`radp_pick`: body points, repulsion margin, safety
+    filter, grasp handling), so both methods get the same guidance, with Guided-DP's own step from the scenes
+    (:func:`guided_dp_scene`: eta 0.5, no slew limit)."""
+    return replace(guided_dp_scene(), guide=radp_pick().guide)
 
 
 def perceived(setting: MethodConfig, perception: PerceptionConfig | None = None) -> MethodConfig:
