@@ -264,6 +264,10 @@ def test_the_grasp_and_lift_defaults_have_no_slew_limit_on_metaworld_deltas():
     cfg = task_default("mw-pick-place-obstacles")
     assert cfg == preset("pick-place") and cfg.obstacles == ("none", "mixed")
     assert cfg.radp.sampler.max_action_change is None and cfg.dp.sampler.max_action_change is None
-    assert cfg.radp.guide.avoid.repel == radp_scene().guide.avoid.repel
+    assert cfg.radp.guide.avoid.repel.form == radp_scene().guide.avoid.repel.form
+    assert cfg.radp.guide.avoid.repel.margin == 0.025 and cfg.radp.guide.avoid.shield.margin == 0.0
     assert radp_scene().sampler.max_action_change == 0.02
     assert cfg.radp.guide.avoid.shield.smoothing == 0.0 and cfg.radp.sampler.step.eta == 1.0
+    # the grasp is the policy's, for both methods: the same guide, each its own step
+    assert cfg.radp.guide.grasp is not None and cfg.dp.guide == cfg.radp.guide
+    assert cfg.dp.sampler.step.eta == 0.5
