@@ -15,11 +15,15 @@ see-through, 2 cm voxels, 96 points, each a 2 cm sphere, velocities from the clo
 plus the published RA-DP guide's update (every slot of the repulsion, line of sight, arm term and safety filter,
 :meth:`radp_bench.guides.SceneGuide.update`), at batch 1.
 
+With ``--pick`` it times the grasp-and-lift guide (``mw-pick-place-obstacles``, the ``pick-place`` preset): its
+cloud read and its slot update, batch 1, while the expert carries the puck past a static obstacle.
+
 Usage::
 
     MUJOCO_GL=osmesa python benchmarks/perception_cost.py --ticks 100 --json docs/data/perception30/cost.json
     MUJOCO_GL=osmesa python benchmarks/perception_cost.py --scene --json docs/data/perception30/scene_cost.json
     MUJOCO_GL=osmesa python benchmarks/perception_cost.py --scene --coarse 2   # DepthConfig.coarse, and what it misses
+    MUJOCO_GL=osmesa python benchmarks/perception_cost.py --pick --ticks 400 --seeds 4 --json pick_cost.json
 """
 
 from __future__ import annotations
@@ -95,12 +99,66 @@ def scene_guide(a: argparse.Namespace) -> None:
     report(out, a.json)
 
 
+class _Timed:
+    """A guide's cloud read, timed: each call's seconds in ``spent``."""
+
+    def __init__(self, inner):
+        self.inner, self.M, self.spent = inner, inner.M, 0.0
+
+    def __call__(self):
+        t = time.perf_counter()
+        out = self.inner()
+        self.spent = time.perf_counter() - t
+        return out
+
+
+def pick_guide(a: argparse.Namespace) -> None:
+    """The grasp-and-lift guide's tick at batch 1: its cloud read (two cameras, 96 x 72 rays culled to the
+    obstacles, 1.5 cm voxels, 64 points, velocities) and its slot update (``DeltaPointGuide.update``: the 10 body
+    points' repulsion, the grasp zone and anchor, the safety filter's spheres), while the expert moves."""
+    from radp_bench.presets import radp_pick
+    from radp_core import Policy
+
+    task = get_task("mw-pick-place-obstacles")
+    policy = Policy.from_pretrained("checkpoints/mw-pick-place-obstacles-radp")
+    spec = radp_pick().guide
+    sense, total, counts, rays = [], [], [], []
+    for seed in range(a.seeds):
+        env = task.make_env("static", terminate_on_success=False)
+        obs, _ = env.reset(seed=seed)
+        guide = task.guide(spec, [env], policy.noise.signal_rate)
+        read = guide.perceive
+        guide.perceive = timed = _Timed(read)
+        for t in range(a.ticks // a.seeds + 5):
+            obs, *_ = env.step(task.expert(obs[None])[0])
+            t0 = time.perf_counter()
+            guide.update(None, obs[None])
+            t1 = time.perf_counter()
+            if t >= 5:
+                sense.append(timed.spent * 1e3)
+                total.append((t1 - t0) * 1e3)
+                counts.append(int(guide.repel.obstacle_valid.sum()))
+                rays.append(read.sensors[0].last_rays)
+        read.close()
+    update = np.asarray(total) - np.asarray(sense)
+    out = {"task": "mw-pick-place-obstacles", "obstacle": "static", "threads": a.threads, "ticks": len(total),
+           "sense_ms_median": float(np.median(sense)), "sense_ms_p99": float(np.percentile(sense, 99)),
+           "update_ms_median": float(np.median(update)), "update_ms_p99": float(np.percentile(update, 99)),
+           "tick_ms_median": float(np.median(total)), "tick_ms_p99": float(np.percentile(total, 99)),
+           "points_charged_median": float(np.median(counts)), "rays_median": float(np.median(rays))}
+    print(f"grasp-and-lift guide, batch 1: read {out['sense_ms_median']:.2f} ms (p99 {out['sense_ms_p99']:.2f}), "
+          f"slot update {out['update_ms_median']:.2f} ms (p99 {out['update_ms_p99']:.2f}), tick "
+          f"{out['tick_ms_median']:.2f} ms (p99 {out['tick_ms_p99']:.2f}), {out['rays_median']:.0f} rays")
+    report(out, a.json)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=100)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--sizes", nargs="+", default=["32x24", "64x48", "96x72"])
     ap.add_argument("--scene", action="store_true", help="time the perceived reach-scene guide (module docstring)")
+    ap.add_argument("--pick", action="store_true", help="time the grasp-and-lift guide (module docstring)")
     ap.add_argument("--seeds", type=int, default=10, help="with --scene: scenes the ticks are spread over")
     ap.add_argument("--coarse", type=int, default=1,
                     help="with --scene: DepthConfig.coarse (pixels per block side; 1: every pixel's ray)")
@@ -111,6 +169,9 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     if a.scene:
         scene_guide(a)
+        return
+    if a.pick:
+        pick_guide(a)
         return
     env = get_task("mw-reach-wall-v3").make_env("none")
     out = {"task": "mw-reach-wall-v3", "threads": a.threads, "ticks": a.ticks, "runs": []}
