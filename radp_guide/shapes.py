@@ -118,8 +118,8 @@ class RepelPoints(_ShapeTerm):
             point at the anchor, ``relu(cost_hk(x_h) - cost_hk(anchor))``, against the same (moved-on) points. An
             anchor at the object to grasp lets the hand come as close to the obstacles as the grasp itself
             needs; at the goal, as close as the goal needs (:class:`~radp_guide.obstacles.RepelSwept`'s
-            ``beyond_anchor`` for one sphere). Non-finite entries (an environment with no anchor now): no anchor
-            there.
+            ``beyond_anchor`` for one sphere). A NaN row (an environment with no anchor now): no anchor there;
+            an infinite entry is an error.
     """
 
     slots = ("obstacle_points", "obstacle_valid", "obstacle_velocities", "obstacle_anchor")
