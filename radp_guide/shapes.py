@@ -214,13 +214,12 @@ class RepelPoints(_ShapeTerm):
         return cost.sum(-1)
 
     def _body_sdf(self, x, body, pts, valid):
-        """Smooth distance of each body point of x (B, H, 3) to the points -> (B, H, K) metres."""
-        xb = x.unsqueeze(2) + body  # (B, H, K, 3)
-        p = pts.unsqueeze(1).unsqueeze(1) if pts.ndim == 3 else pts.unsqueeze(2)  # (B, 1|H, 1, P, 3)
-        d = dist(xb.unsqueeze(3), p) - self.radius  # (B, H, K, P)
-        if valid is not None:
-            d = torch.where(valid[:, None, None, :], d, torch.full_like(d, _FAR))
-        return -self.softness * torch.logsumexp(-d / self.softness, dim=-1)
+        """Smooth distance of each body point of x (B, H, 3) to the points -> (B, H, K) metres: :func:`points_sdf`
+        on the (B, H K) body points, moving points repeated for each body point of their step."""
+        B, H, K = x.shape[0], x.shape[1], body.shape[0]
+        xb = (x.unsqueeze(2) + body).reshape(B, H * K, 3)
+        p = pts if pts.ndim == 3 else pts.repeat_interleave(K, dim=1)  # (B, P, 3) or (B, H K, P, 3)
+        return points_sdf(xb, p, self.radius, self.softness, valid).reshape(B, H, K)
 
 
 class RepelBoxes(_ShapeTerm):
