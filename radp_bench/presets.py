@@ -12,7 +12,7 @@ from dataclasses import replace
 from radp_bench.guides import GraspConfig, GuideSpec
 from radp_bench.methods import MethodConfig, RealtimeConfig
 from radp_bench.perception import PerceptionConfig
-from radp_core import SamplerConfig
+from radp_core import SamplerConfig, StallConfig
 from radp_guide import GuidanceStepConfig, JointConfig, headline_avoidance
 
 __all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "radp_pick", "guided_dp_pick", "perceived",
@@ -23,11 +23,14 @@ def radp_scene() -> MethodConfig:
     """RA-DP on the Sawyer's scenes (``reach-v3``; the seventh test run, scene-v2 94.5 % strict): the headline
     avoidance with lanes of 0.3 s, a Polyak step of eta 0.25 capped at 0.3, and a slew limit of 2 cm per tick.
     Since issue #30's static-clutter work the arm term charges only beyond what the arm costs at the goal
-    (``ArmConfig(beyond_goal=True)``: static-v2 validation 92.0 % against 87.3 % on 150 seeds, docs/results.md)."""
+    (``ArmConfig(beyond_goal=True)``: static-v2 validation 92.0 % against 87.3 % on 150 seeds, docs/results.md),
+    and an environment whose commands stalled while its guide charges gets a step cap of 2 instead of 0.3
+    (:class:`~radp_core.queue.StallConfig`: static-v2 validation 97.3 % against 92.0 %, same 150 seeds)."""
     avoid = headline_avoidance(lane=0.3)
     avoid = replace(avoid, arm=replace(avoid.arm, beyond_goal=True))
     return MethodConfig(guide=GuideSpec(avoid=avoid),
-                        sampler=SamplerConfig(step=GuidanceStepConfig(eta=0.25, max_norm=0.3), max_action_change=0.02))
+                        sampler=SamplerConfig(step=GuidanceStepConfig(eta=0.25, max_norm=0.3), max_action_change=0.02,
+                                              stall=StallConfig()))
 
 
 def radp_scene_realtime() -> MethodConfig:
@@ -40,9 +43,10 @@ def radp_scene_realtime() -> MethodConfig:
     tcp, which the safety filter held in front of a sphere, and stalled there in 5 % of validation episodes).
     ``compile="auto"``: a robot's batch-1 tick (and ``--run.latency measured``'s batch-1 calibration) runs
     compiled where a C++ compiler exists, 2.4x faster than eager; the evaluation's batch of 50 stays eager, where
-    compiling does not pay, so its episodes are unchanged."""
+    compiling does not pay, so its episodes are unchanged. No stall cap (``stall=None``): the x0 step stays below
+    the cap, so the 150 static-v2 validation episodes at d = 2 came out the same with it."""
     base = radp_scene()
-    return replace(base, sampler=replace(base.sampler, gradient="x0", compile="auto"),
+    return replace(base, sampler=replace(base.sampler, gradient="x0", compile="auto", stall=None),
                    realtime=RealtimeConfig(predict_state=True, min_delay=2))
 
 
@@ -63,12 +67,13 @@ def radp_pick() -> MethodConfig:
     from the grasp: 6 %; without it 40 %). Then, on validation by kind (static, moving, appear, vanish; seeds 0-49
     each; docs/notebook.md "The grasp is the policy's"): the gripper's body points (the task's), the grasp left
     to the policy (:class:`~radp_bench.guides.GraspConfig`), a repulsion margin of 2.5 cm and a filter margin of
-    0: mean strict 38.5 % -> 80.5 %."""
+    0: mean strict 38.5 % -> 80.5 %. No stall cap: MetaWorld's delta actions do not measure motion as tcp targets
+    do (:class:`~radp_core.queue.StallConfig`)."""
     base = radp_scene()
     avoid = replace(base.guide.avoid, repel=replace(base.guide.avoid.repel, margin=0.025),
                     shield=replace(base.guide.avoid.shield, smoothing=0.0, margin=0.0))
     return replace(base, guide=replace(base.guide, avoid=avoid, grasp=GraspConfig()),
-                   sampler=replace(base.sampler, max_action_change=None,
+                   sampler=replace(base.sampler, max_action_change=None, stall=None,
                                    step=replace(base.sampler.step, eta=1.0, max_norm=1.0)))
 
 

@@ -5,7 +5,7 @@ from radp_core.encoder import PointCloudConfig, PointCloudEncoder
 from radp_core.network import ConditionalUnet1D, UNetConfig
 from radp_core.normalizer import MinMaxNormalizer
 from radp_core.policy import Policy, PolicyConfig
-from radp_core.queue import QueueSampler
+from radp_core.queue import QueueSampler, StallConfig
 from radp_core.samplers import (
     SAMPLERS,
     CandidatesConfig,
@@ -21,5 +21,5 @@ __all__ = [
     "ConditionalUnet1D", "DiffusionPolicySampler", "MinMaxNormalizer", "NoiseSchedule", "Policy",
     "PolicyConfig", "QueueSampler", "SAMPLERS", "ScheduleConfig", "SequenceDataset", "TrainConfig",
     "UNetConfig", "make_sampler", "SamplerConfig", "CandidatesConfig", "train", "Sampler", "SamplerBase",
-    "SamplerName", "SamplerStats", "PointCloudConfig", "PointCloudEncoder",
+    "SamplerName", "SamplerStats", "PointCloudConfig", "PointCloudEncoder", "StallConfig",
 ]

@@ -59,6 +59,9 @@ class Guidance:
         self.guide, self.gradient, self.actions, self.stats = guide, check_gradient_mode(gradient), actions, stats
         self.offset = offset
         self.step_config = step or GuidanceStepConfig()
+        # (B,) caps per row for the next calls, queue units, instead of step_config.max_norm (None: the config's);
+        # set by the queue sampler for stalled rows (radp_core.queue.StallConfig); such calls take the eager path
+        self.max_norm: torch.Tensor | None = None
         self._takes_levels = _takes_levels(guide)
         # the compiled correction (fusable()): f(x, levels, hist, features) -> (x0, cost, StepResult) for
         # gradient="network", f(x0, levels) -> (cost, StepResult) for "x0"
@@ -95,7 +98,8 @@ class Guidance:
         sequence, one more forward and backward pass per step), and the steps are summed. ``stats`` count the
         first step; ``stats.last_cost`` is the cost of the unguided prediction.
         """
-        if self.fused is not None and features is not None and self.step_config.iters == 1 and self._fused_warm:
+        if (self.fused is not None and features is not None and self.step_config.iters == 1 and self._fused_warm
+                and self.max_norm is None):
             out = self._correction_fused(denoiser, x, levels, hist, features, c0)
             if out is not None:
                 return out
@@ -134,7 +138,7 @@ class Guidance:
                 self._skip_all(f"guide raised {type(e).__name__}: {e}", x0.shape[0])
                 return None
         cost = cost.detach()
-        return self._record(cost, guidance_step(cost, grad, self.step_config), first)
+        return self._record(cost, guidance_step(cost, grad, self.step_config, self.max_norm), first)
 
     def _skip_all(self, reason: str, n: int) -> None:
         if not self.stats.skipped[reason]:

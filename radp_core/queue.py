@@ -23,6 +23,7 @@ covers the blocked ones.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -30,9 +31,51 @@ from radp_core.guidance import GradientMode, Guide, _takes_levels
 from radp_core.history import ObservationLimits
 from radp_core.policy import Policy
 from radp_core.sampling import SamplerBase
+from radp_guide._checks import check_fields, integer, positive
 from radp_guide.step import GuidanceStepConfig
 
-__all__ = ["QueueSampler", "check_candidates"]
+__all__ = ["QueueSampler", "StallConfig", "check_candidates"]
+
+
+@dataclass(frozen=True)
+class StallConfig:
+    """A larger guidance step for an environment whose commands have stopped while its guide still charges.
+
+    RA-DP's network, trained without obstacles, re-plans the straight line to the goal at every tick; in front of
+    a still obstacle the capped guidance step pushes the plan out by a fraction of the penetration and the next
+    call's denoising pulls it back, so the commands stall beside the obstacle (docs/notebook.md, "A stall gets a
+    larger step"). A stall is: the commands the sampler emitted moved less than ``min_motion`` over the last
+    ``window`` ticks while the guide's cost of the latest call exceeded ``min_cost``. That environment's guidance
+    step is then capped at ``max_norm`` instead of the step config's ``max_norm`` for ``hold`` ticks (renewed
+    while the stall lasts); the others are unchanged, so an episode that never stalls is the same.
+
+    The cap matters only where the step reaches it: with ``gradient="network"`` (the paper's) the Polyak step of
+    a stalled plan does; with ``"x0"`` it stays below the cap, so this changes nothing there (measured).
+
+    Attributes:
+        window: ticks over which the commands' motion is measured (>= 2).
+        min_motion: action units (m for tcp targets): the distance between the emitted command ``window`` ticks
+            ago and the latest one below which the commands count as stalled. Meant for position-target actions;
+            position deltas (MetaWorld's own action space) do not measure motion this way.
+        min_cost: guide cost units: a stall counts only while the latest call's cost is above this.
+        max_norm: the guidance step's cap for a stalled environment, queue (normalised) units per executed action
+            (scaled with the stride as the step config's is, :mod:`radp_core.realtime`).
+        hold: ticks the larger cap is kept after a stall was last seen (>= 1).
+    """
+
+    window: int = 40
+    min_motion: float = 0.02
+    min_cost: float = 1.0
+    max_norm: float = 2.0
+    hold: int = 40
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        integer(self.window, "StallConfig.window (control ticks)", low=2)
+        integer(self.hold, "StallConfig.hold (control ticks)")
+        positive(self.min_motion, "StallConfig.min_motion", "action units, m for tcp targets")
+        positive(self.min_cost, "StallConfig.min_cost", "guide cost units")
+        positive(self.max_norm, "StallConfig.max_norm", "queue units per executed action")
 
 
 class QueueSampler(SamplerBase):
@@ -82,6 +125,8 @@ class QueueSampler(SamplerBase):
     Attributes:
         queue: (B, H, D) noisy normalised actions after the latest ``reset``/``step``.
         levels: (B, H) the queue's levels ``tau * (1..H)`` (stride 1), ``(h // s + 1) s tau`` (stride s).
+        stalled: (B,) bool, the environments whose next call takes :class:`StallConfig`'s cap (None: no stall
+            config or before the first call); ``stats.stalled`` counts their calls.
     """
 
     def __init__(self, policy: Policy, guide: Guide | None = None, step: GuidanceStepConfig | None = None,
@@ -89,7 +134,8 @@ class QueueSampler(SamplerBase):
                  max_action_change: float | None = None, max_action_accel: float | None = None,
                  candidates: int = 1, stride: int = 1,
                  cache_levels: bool = True, jit: bool = False, switch_margin: float = 0.0,
-                 resample: float | None = None, action_filter=None, compile: bool = False, substeps: bool = False):
+                 resample: float | None = None, action_filter=None, compile: bool = False, substeps: bool = False,
+                 stall: StallConfig | None = None):
         if not getattr(policy, "supports_queue", True):
             raise ValueError(f"{type(policy).__name__} takes one noise level per sequence; RA-DP's queue holds one "
                              "level per action and needs a network trained for that: use the dp or guided-dp sampler")
@@ -119,6 +165,13 @@ class QueueSampler(SamplerBase):
         self._substeps: list = []
         self._features: tuple[torch.Tensor, ...] | None = None
         self.chosen: torch.Tensor | None = None  # (B,) the candidate executed at the latest tick
+        if stall is not None and not isinstance(stall, StallConfig):
+            raise ValueError(f"stall must be a StallConfig or None, got {stall!r}")
+        self.stall = stall
+        self._max_norm0 = self.guidance.step_config.max_norm if self.guidance is not None else math.inf
+        self.stalled: torch.Tensor | None = None
+        self._trail: list[torch.Tensor] = []  # the latest window + 1 emitted commands, (B, D) each
+        self._hold: torch.Tensor | None = None  # (B,) ticks left of the larger cap
         self.queue: torch.Tensor | None = None
         self.levels: torch.Tensor | None = None
 
@@ -138,6 +191,7 @@ class QueueSampler(SamplerBase):
             obs = obs.repeat_interleave(self.candidates, dim=0)
         obs = self._start(obs)
         self.chosen = None
+        self.stalled, self._trail, self._hold = None, [], None
         B, H, D, s = obs.shape[0], self.H, self.D, self.stride
         gap = s * self.tau  # the level step of one call
         noise = self.policy.noise
@@ -216,6 +270,22 @@ class QueueSampler(SamplerBase):
             self.history.push(obs.repeat_interleave(n, dim=0) if n > 1 else obs)
         if n > 1:
             self.stats.last_cost = None  # so a guide that raised this tick cannot select by a stale cost
+        g = self.guidance
+        if g is not None and self.stalled is not None and bool(self.stalled.any()):
+            # the stall's cap, scaled as the realtime controller scales the step config's (stride, substeps)
+            base = g.step_config.max_norm
+            scale = base / self._max_norm0 if math.isfinite(base) and math.isfinite(self._max_norm0) else 1.0
+            rows = self.stalled.repeat_interleave(n) if n > 1 else self.stalled
+            g.max_norm = torch.where(rows, torch.tensor(self.stall.max_norm * scale), torch.tensor(base))
+            self.stats.stalled += int(self.stalled.sum())
+        try:
+            return self._advance(n, s, offset)
+        finally:
+            if g is not None:
+                g.max_norm = None
+
+    def _advance(self, n: int, s: int, offset: int) -> torch.Tensor:
+        """step_chunk after the observation: the DDIM step, the queue's shift, the emitted actions (B, L, D)."""
         if self._substeps:  # s guided steps of one level each: every action keeps its H refinements
             if offset or self.resample is not None:
                 raise ValueError("substeps execute the clean slots only: offset 0, no resampling")
@@ -248,7 +318,26 @@ class QueueSampler(SamplerBase):
                 queue = self._resample(queue, implied, cost.view(B, n), pick)
         actions = torch.stack([self.output.emit(head[:, i]) for i in range(hi - offset)], dim=1)
         self.queue = queue
+        if self.stall is not None and self.guidance is not None:
+            self._watch(actions, n)
         return actions
+
+    def _watch(self, actions: torch.Tensor, n: int) -> None:
+        """Update :attr:`stalled` from this call's emitted actions (B, L, D) and the guide's latest cost."""
+        c = self.stall
+        B, L = actions.shape[:2]
+        self._trail = (self._trail + list(actions.unbind(1)))[-(c.window + 1):]
+        hold = torch.zeros(B, dtype=torch.long) if self._hold is None else (self._hold - L).clamp_min(0)
+        if len(self._trail) == c.window + 1:
+            still = (self._trail[-1] - self._trail[0]).norm(dim=-1) < c.min_motion
+            cost = self.stats.last_cost
+            if cost is not None and cost.shape == (B * n,):
+                charged = cost.view(B, n).min(dim=1).values > c.min_cost
+            else:  # no cost this call (the guide raised): no stall is counted
+                charged = torch.zeros(B, dtype=torch.bool)
+            hold = torch.where(still & charged, torch.full_like(hold, c.hold), hold)
+        self._hold = hold
+        self.stalled = hold > 0
 
     def _select(self, cost: torch.Tensor) -> torch.Tensor:
         """(B, n) candidate costs -> (B,) the candidate to execute (cheapest, with the commitment margin)."""

@@ -11,12 +11,12 @@ from radp_core.baselines import DiffusionPolicySampler
 from radp_core.guidance import GradientMode, Guide, check_gradient_mode
 from radp_core.history import ObservationLimits
 from radp_core.policy import Policy
-from radp_core.queue import QueueSampler, check_candidates
+from radp_core.queue import QueueSampler, StallConfig, check_candidates
 from radp_core.sampling import SamplerBase
 from radp_guide._checks import check_fields
 from radp_guide.step import GuidanceStepConfig
 
-__all__ = ["SamplerName", "SAMPLERS", "SamplerConfig", "CandidatesConfig", "make_sampler"]
+__all__ = ["SamplerName", "SAMPLERS", "SamplerConfig", "CandidatesConfig", "StallConfig", "make_sampler"]
 
 
 class SamplerName(StrEnum):
@@ -68,6 +68,8 @@ class SamplerConfig:
             (None: off).
         max_action_accel: its second-order limit, action units per tick^2 (None: off).
         candidates: several RA-DP queues per environment (None: one, the paper's sampler; RA-DP only).
+        stall: a larger guidance step where an environment's commands have stalled while its guide still charges
+            (:class:`~radp_core.queue.StallConfig`; None: off; RA-DP only).
         compile: run the RA-DP tick through compiled graphs (:class:`QueueSampler`'s ``compile``; RA-DP only):
             True, False, or ``"auto"`` (compiled at a batch of one queue where a C++ compiler exists: a robot's
             tick; eager at the evaluation's batch of 50, where compiling does not pay).
@@ -79,6 +81,7 @@ class SamplerConfig:
     max_action_change: float | None = None
     max_action_accel: float | None = None
     candidates: CandidatesConfig | None = None
+    stall: StallConfig | None = None
     compile: bool | Literal["auto"] = False
     seed: int = 0
 
@@ -96,6 +99,8 @@ class SamplerConfig:
                                  f"got {v!r}")
         if self.candidates is not None and not isinstance(self.candidates, CandidatesConfig):
             raise ValueError(f"SamplerConfig.candidates must be a CandidatesConfig or None, got {self.candidates!r}")
+        if self.stall is not None and not isinstance(self.stall, StallConfig):
+            raise ValueError(f"SamplerConfig.stall must be a StallConfig or None, got {self.stall!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"SamplerConfig.seed must be an int, got {self.seed!r}")
 
@@ -105,9 +110,9 @@ def make_sampler(name: SamplerName | str, policy: Policy, guide: Guide | None = 
                  obs_limits: ObservationLimits | None = None, action_horizon: int = 8) -> SamplerBase:
     """Build a sampler by name: ``"radp"`` (queue, guided when ``guide`` is given), ``"dp"`` (unguided
     baseline, ``guide`` ignored) or ``"guided-dp"`` (DP with guidance at every DDIM step), acting as ``config``
-    says (a :class:`SamplerConfig`; None: the defaults). ``config.candidates`` and ``config.compile`` are options of
-    the RA-DP sampler only. ``action_filter``: applied to every executed action (all three samplers);
-    ``action_horizon``: actions per DP plan."""
+    says (a :class:`SamplerConfig`; None: the defaults). ``config.candidates``, ``config.stall`` and
+    ``config.compile`` are options of the RA-DP sampler only. ``action_filter``: applied to every executed
+    action (all three samplers); ``action_horizon``: actions per DP plan."""
     try:
         name = SamplerName(name)
     except ValueError:
@@ -115,16 +120,16 @@ def make_sampler(name: SamplerName | str, policy: Policy, guide: Guide | None = 
     c = SamplerConfig() if config is None else config
     if not isinstance(c, SamplerConfig):
         raise ValueError(f"config must be a SamplerConfig, got {type(c).__name__}")
-    if name is not SamplerName.RADP and (c.candidates is not None or c.compile):
-        raise ValueError(f"SamplerConfig.candidates and compile are options of the RA-DP queue sampler, not of "
-                         f"{name.value!r}")
+    if name is not SamplerName.RADP and (c.candidates is not None or c.stall is not None or c.compile):
+        raise ValueError(f"SamplerConfig.candidates, stall and compile are options of the RA-DP queue sampler, not "
+                         f"of {name.value!r}")
     common = dict(seed=c.seed, obs_limits=obs_limits, max_action_change=c.max_action_change,
                   max_action_accel=c.max_action_accel, action_filter=action_filter)
     if name is SamplerName.RADP:
         k = c.candidates
         n, margin, resample = (1, 0.0, None) if k is None else (k.n, k.switch_margin, k.resample)
         return QueueSampler(policy, guide=guide, step=c.step, gradient=c.gradient, candidates=n, switch_margin=margin,
-                            resample=resample, compile=c.compile, **common)
+                            resample=resample, compile=c.compile, stall=c.stall, **common)
     if name is SamplerName.DP:
         return DiffusionPolicySampler(policy, guide=None, action_horizon=action_horizon, **common)
     if guide is None:

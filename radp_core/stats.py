@@ -23,6 +23,7 @@ class SamplerStats:
         obs_out_of_range: observation entries beyond the warning limit of the training range
             (:class:`~radp_core.history.ObservationLimits`).
         last_cost: (B,) guidance cost of the latest guided network call, or None.
+        stalled: calls of an environment made with :class:`~radp_core.queue.StallConfig`'s larger step cap.
     """
 
     ticks: int = 0
@@ -33,3 +34,4 @@ class SamplerStats:
     obs_out_of_range: int = 0
     limited_actions: int = 0
     last_cost: torch.Tensor | None = None
+    stalled: int = 0

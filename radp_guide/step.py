@@ -80,13 +80,16 @@ class StepResult(NamedTuple):
     reason: torch.Tensor
 
 
-def guidance_step(cost: torch.Tensor, grad: torch.Tensor, config: GuidanceStepConfig) -> StepResult:
+def guidance_step(cost: torch.Tensor, grad: torch.Tensor, config: GuidanceStepConfig,
+                  max_norm: torch.Tensor | None = None) -> StepResult:
     """Turn per-element costs and gradients into a correction.
 
     Args:
         cost: (B,) guidance cost per batch element.
         grad: (B, ...) gradient of ``cost[b]`` with respect to element b of the queue.
         config: :class:`GuidanceStepConfig`.
+        max_norm: (B,) a cap per batch element in queue units, used instead of ``config.max_norm`` (None: the
+            config's for every element; e.g. :class:`radp_core.queue.StallConfig`'s larger cap for a stalled one).
 
     Returns:
         :class:`StepResult`; ``delta`` is zero (and finite) wherever no step is made.
@@ -105,7 +108,13 @@ def guidance_step(cost: torch.Tensor, grad: torch.Tensor, config: GuidanceStepCo
     has_cost = cost > config.min_cost
     applied = finite & has_cost & (gnorm > config.min_grad_norm)
     size = (config.eta * cost / gnorm) if config.rule == "polyak" else (config.eta / gnorm)
-    size = size.clamp(max=config.max_norm)
+    if max_norm is None:
+        size = size.clamp(max=config.max_norm)
+    else:
+        if max_norm.shape != (B,) or not bool((max_norm > 0).all()):
+            raise ValueError(f"max_norm must be None or (B,)={(B,)} caps > 0 in queue units, got "
+                             f"{tuple(max_norm.shape)}")
+        size = torch.minimum(size, max_norm.to(size))
     delta = torch.where(applied.unsqueeze(1), gs * (size / gs_norm).unsqueeze(1), torch.zeros_like(g))
     delta = delta.reshape(grad.shape)
     reason = torch.where(~finite, 2, torch.where(~has_cost, 1, torch.where(applied, 0, 3)))

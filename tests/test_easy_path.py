@@ -18,7 +18,7 @@ from radp_bench.evaluate import EvalConfig, config_json, load_config, preset, ta
 from radp_bench.methods import RunConfig, run_episodes, shipped_checkpoint
 from radp_bench.presets import PRESETS, guided_dp_scene, radp_scene
 from radp_bench.tuning import TuneConfig, tuning_grid
-from radp_core import CandidatesConfig, Policy
+from radp_core import CandidatesConfig, Policy, StallConfig
 from radp_guide import ArmConfig, AvoidConfig, RepelConfig, SceneAvoidance, ShieldConfig, SphereScene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,11 +64,13 @@ def test_the_defaults_are_the_published_setting_of_each_method():
     r, g = cfg.radp, cfg.dp
     assert (r.guide.avoid.repel.lane, g.guide.avoid.repel.lane) == (0.3, 0.6)  # each method's own lane and step
     assert (r.sampler.step.eta, r.sampler.step.max_norm, r.sampler.max_action_change) == (0.25, 0.3, 0.02)
+    assert r.sampler.stall == StallConfig() and g.sampler.stall is None
     assert (g.sampler.step.eta, g.sampler.step.max_norm, g.sampler.max_action_change) == (0.5, 1.0, None)
     assert len(fields(EvalConfig)) <= 15
-    rt = preset("scene-v2-realtime")  # the real-time setting: the headline's with three options changed
+    rt = preset("scene-v2-realtime")  # the real-time setting: the headline's with four options changed
     assert rt.radp.guide == r.guide and rt.dp == g and rt.obstacles == ("scene-v2", "moving-v2")
-    assert rt.radp.sampler == replace(r.sampler, gradient="x0", compile="auto") and rt.radp.realtime.predict_state
+    assert rt.radp.sampler == replace(r.sampler, gradient="x0", compile="auto", stall=None)
+    assert rt.radp.realtime.predict_state
     franka = preset("franka")
     assert franka.task == "franka-reach" and franka.radp.guide.avoid is None and franka.radp.guide.joint.lead == 8
 
