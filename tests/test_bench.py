@@ -211,7 +211,7 @@ def test_eval_config_validates_before_any_work(tmp_path):
     assert CandidatesConfig(n=4, switch_margin=0.3, resample=2.0).resample == 2.0
     with pytest.raises(ValueError, match="iters must be an int >= 1"):
         SamplerConfig(step=GuidanceStepConfig(iters=0))
-    with pytest.raises(ValueError, match="candidates and compile are options of the RA-DP"):
+    with pytest.raises(ValueError, match="candidates, stall and compile are options of the RA-DP"):
         from radp_core import make_sampler
 
         make_sampler("dp", tiny_policy(), config=SamplerConfig(candidates=CandidatesConfig(n=3)))
