@@ -23,6 +23,7 @@ covers the blocked ones.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import torch
@@ -170,7 +171,7 @@ class QueueSampler(SamplerBase):
         self.stall = stall
         self._max_norm0 = self.guidance.step_config.max_norm if self.guidance is not None else math.inf
         self.stalled: torch.Tensor | None = None
-        self._trail: list[torch.Tensor] = []  # the latest window + 1 emitted commands, (B, D) each
+        self._trail: deque[torch.Tensor] = deque(maxlen=stall.window + 1 if stall else 1)  # emitted (B, D) commands
         self._hold: torch.Tensor | None = None  # (B,) ticks left of the larger cap
         self.queue: torch.Tensor | None = None
         self.levels: torch.Tensor | None = None
@@ -191,7 +192,8 @@ class QueueSampler(SamplerBase):
             obs = obs.repeat_interleave(self.candidates, dim=0)
         obs = self._start(obs)
         self.chosen = None
-        self.stalled, self._trail, self._hold = None, [], None
+        self.stalled, self._hold = None, None
+        self._trail.clear()
         B, H, D, s = obs.shape[0], self.H, self.D, self.stride
         gap = s * self.tau  # the level step of one call
         noise = self.policy.noise
@@ -326,7 +328,7 @@ class QueueSampler(SamplerBase):
         """Update :attr:`stalled` from this call's emitted actions (B, L, D) and the guide's latest cost."""
         c = self.stall
         B, L = actions.shape[:2]
-        self._trail = (self._trail + list(actions.unbind(1)))[-(c.window + 1):]
+        self._trail.extend(actions.unbind(1))
         hold = torch.zeros(B, dtype=torch.long) if self._hold is None else (self._hold - L).clamp_min(0)
         if len(self._trail) == c.window + 1:
             still = (self._trail[-1] - self._trail[0]).norm(dim=-1) < c.min_motion
