@@ -7,8 +7,10 @@ batches them, since an episode's noise depends on its batch) through the very co
 the preset's setting, and records per control tick:
 
 - the end-effector (m) and its clearance to the nearest sphere's surface (m);
-- every leaf term of the guide (by name): its cost on the plan the guide last saw, and the norm and sum over the
-  horizon of its gradient w.r.t. that plan (m^-1): which term the normalised guidance step follows;
+- every leaf term of the guide (by name): its cost on the plan the guide last saw (and per slot, before the level
+  weight), and the norm and sum over the horizon of its gradient w.r.t. that plan (m^-1): which term the
+  normalised guidance step follows;
+- the plan the guide last saw (H, 3) m (in ``--json`` only);
 - the safety filter's displacement asked for and let through (m) and its binding rows (0: the end-effector,
   k >= 1: arm sphere k of the guide's arm map).
 
@@ -41,6 +43,7 @@ class _Tracer:
         self.i = i
         self.ticks: list[dict] = []
         self._plan: dict = {}
+        self._plan_m: list = []
         self._sum, self._filter = Sum.per_step, SafetyFilter._filter
 
     def install(self) -> None:
@@ -50,19 +53,21 @@ class _Tracer:
             out = tracer._sum(term, traj, levels)
             if len(term.terms) > 1 and traj.shape[0] > tracer.i:
                 tracer._plan = tracer._terms(term, traj, levels, tracer.i)
+                tracer._plan_m = traj[tracer.i].detach().double().tolist()
             return out
 
         def _filter(shield, command):
-            A, b, d_cmd = shield._barriers(command)
-            out = tracer._filter(shield, command)
-            x0 = shield._now(command.shape[0], torch.float64).numpy()
-            d = out.detach().double().numpy() - x0
+            command64 = np.asarray(command, dtype=np.float64)
+            A, b, d_cmd = shield._barriers(command64)
+            out = tracer._filter(shield, command)  # None where no command changed
+            x0 = shield._now(command64.shape[0], np.float64)
+            d = (command64 if out is None else np.asarray(out, dtype=np.float64)) - x0
             slack = (A @ d[..., None])[..., 0] - b
             M = shield.spheres.centers.shape[-2]
             i = tracer.i
             rows = sorted({int(k // M) for k in np.flatnonzero(slack[i] < 1e-6)})
             tracer.ticks.append({"asked_m": d_cmd[i].tolist(), "let_through_m": d[i].tolist(), "binding": rows,
-                                 "terms": tracer._plan})
+                                 "terms": tracer._plan, "plan_m": tracer._plan_m})
             return out
 
         Sum.per_step, SafetyFilter._filter = per_step, _filter
@@ -76,11 +81,12 @@ class _Tracer:
         with torch.enable_grad():
             for i, leaf in enumerate(term.terms):
                 x = traj.detach().clone().requires_grad_(True)
-                cost = leaf.per_step(x, levels)[b].sum()
+                per_slot = leaf.per_step(x, levels)[b]
+                cost = per_slot.sum()
                 (g,) = torch.autograd.grad(cost, x, allow_unused=True)
                 g = torch.zeros_like(x) if g is None else g
                 rows[f"{i}:{leaf.name}"] = {"cost": float(cost.detach()), "grad_norm": float(g[b].norm()),
-                                            "grad_sum": g[b].sum(0).tolist()}
+                                            "grad_sum": g[b].sum(0).tolist(), "per_slot": per_slot.tolist()}
         return rows
 
 

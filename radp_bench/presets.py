@@ -109,13 +109,15 @@ def guided_dp_franka() -> MethodConfig:
 
 
 #: name -> (task, obstacle kinds, {checkpoint kind: the method setting}) of each published headline; the
-#: ``reach-wall`` ones are the scene settings unchanged, their obstacles perceived (MetaWorld's wall, issue #30)
+#: ``reach-wall`` ones are the scene settings unchanged, their obstacles perceived (MetaWorld's wall, issue #30);
+#: ``pick-place-wall`` is the grasp-and-lift's setting unchanged, on MetaWorld's pick-place wall
 PRESETS = {
     "scene-v2": ("reach-v3", ("scene-v2",), {"radp": radp_scene, "dp": guided_dp_scene}),
     "presets-v2": ("reach-v3", ("none", "static-v2", "dynamic-v2", "oncoming-v2"),
                    {"radp": radp_scene, "dp": guided_dp_scene}),
     "scene-v2-realtime": ("reach-v3", ("scene-v2", "moving-v2"), {"radp": radp_scene_realtime, "dp": guided_dp_scene}),
     "pick-place": ("mw-pick-place-obstacles", ("none", "mixed"), {"radp": radp_pick, "dp": guided_dp_pick}),
+    "pick-place-wall": ("pick-place-wall-v3", ("wall",), {"radp": radp_pick, "dp": guided_dp_pick}),
     "reach-wall": ("reach-wall-v3", ("wall",), {"radp": lambda: perceived(radp_scene()),
                                                 "dp": lambda: perceived(guided_dp_scene())}),
     "reach-wall-realtime": ("reach-wall-v3", ("wall",), {"radp": lambda: perceived(radp_scene_realtime()),

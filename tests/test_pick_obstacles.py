@@ -192,3 +192,38 @@ def test_the_grasp_is_left_to_the_policy_and_costs_only_beyond_the_grasp_and_the
         GraspConfig(zone=0.0)
     with pytest.raises(ValueError, match="GuideSpec.grasp is for tasks that grasp an object"):
         SceneGuide(GuideSpec(grasp=GraspConfig()), get_task("reach-v3"), [], 0.0125, 1.0)
+
+
+def test_pick_place_wall_is_metaworlds_wall_in_the_grasp_and_lifts_spaces():
+    task = get_task("pick-place-wall-v3")
+    assert task.checkpoint_task == "mw-pick-place-obstacles"  # evaluated with the wall-free task's policies
+    assert task.obstacle_kinds == ("wall",)
+    with pytest.raises(ValueError, match="obstacle"):
+        task.make_env("static")
+    env = task.make_env("wall")
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (39,) and not info["collision"]
+    # puck and goal inside pick-place-v3's ranges (the policy's training range)
+    assert -0.1 <= obs[4] <= 0.1 and 0.6 <= obs[5] <= 0.7 and -0.1 <= obs[36] <= 0.1 and 0.8 <= obs[37] <= 0.9
+    ok, contact, _ = _run_expert(env, task, 3)  # MetaWorld's wall expert lifts the puck over it
+    assert ok and contact == 0
+    # cameras see the wall: its points lie on its box (24 x 2 x 12 cm at (0.10, 0.75, 0.06))
+    pts = DepthSensor(env.mujoco_env.model, env.mujoco_env.data,
+                      DepthConfig(keep=env.obstacle_bodies.body_names, width=96, height=72, voxel=0.0,
+                                  budget=10_000, skip_groups=(1,))).read().points
+    assert len(pts) > 10
+    assert np.all(np.abs(pts - [0.10, 0.75, 0.06]) <= np.array([0.12, 0.01, 0.06]) + 1e-3)
+
+
+def test_the_wall_collides_and_every_touch_is_counted():
+    task = get_task("pick-place-wall-v3")
+    env = task.make_env("wall")
+    obs, _ = env.reset(seed=0)
+    touches, y = 0, []
+    for t in range(120):  # down to 8 cm, then straight on through the wall (y = 0.74-0.76, top 0.12 m)
+        target = np.array([0.05, obs[1], 0.08]) if t < 40 else np.array([0.05, 0.9, 0.08])
+        obs, _, _, _, info = env.step(np.r_[np.clip(10 * (target - obs[:3]), -1, 1), -1.0])
+        touches += bool(info["collision"] or info["arm_collision"])
+        y.append(obs[1])
+    assert touches > 10  # pressed against it, step after step
+    assert max(y) < 0.76  # and it held: the hand did not pass through

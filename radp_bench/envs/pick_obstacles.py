@@ -40,7 +40,8 @@ from radp_bench.perception import DepthConfig, PerceptionConfig
 from radp_bench.task import SphereScene, register_task
 from radp_guide.collision import Clearance
 
-__all__ = ["PickObstacleEnv", "PickObstaclesTask", "PICK_KINDS", "PICK_PERCEPTION", "SLOTS"]
+__all__ = ["PickObstacleEnv", "PickObstaclesTask", "PickPlaceWallEnv", "PickPlaceWallTask", "PICK_KINDS",
+           "PICK_PERCEPTION", "SLOTS"]
 
 #: obstacle kinds (the paper's C1-C4, and one of them per episode)
 PICK_KINDS = ("none", "static", "moving", "appear", "vanish", "mixed")
@@ -58,14 +59,16 @@ PICK_PERCEPTION = PerceptionConfig(depth=DepthConfig(cameras=("corner4", "corner
                                                      voxel=0.015, budget=64, skip_groups=(1,)))
 
 
-def _pick_class():
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
-
-    return with_obstacle_slots(ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE["pick-place-v3-goal-observable"],
-                               {k: SLOTS for k in KINDS})
+_CLASSES: dict[str, type] = {}  # MetaWorld name -> its goal-observable class with the obstacle slots
 
 
-_CLS = None
+def _slotted_class(name: str) -> type:
+    if name not in _CLASSES:
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+        _CLASSES[name] = with_obstacle_slots(ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{name}-goal-observable"],
+                                             {k: SLOTS for k in KINDS})
+    return _CLASSES[name]
 
 
 class PickObstacleEnv(gym.Env):
@@ -78,25 +81,32 @@ class PickObstacleEnv(gym.Env):
 
     metadata = {"render_modes": []}
     arm_info = True
+    metaworld_name = "pick-place-v3"  #: the MetaWorld task it runs
+    obstacle_kinds = PICK_KINDS
+    fixed_obstacles: tuple[str, ...] = ()  #: the MetaWorld model's own obstacle bodies (cameras see them)
 
     def __init__(self, obstacle: str = "static", terminate_on_success: bool = True,
                  max_episode_steps: int = MAX_EPISODE_STEPS):
-        global _CLS
-        if obstacle not in PICK_KINDS:
-            raise ValueError(f"obstacle must be one of {PICK_KINDS}, got {obstacle!r}")
+        if obstacle not in self.obstacle_kinds:
+            raise ValueError(f"obstacle must be one of {self.obstacle_kinds}, got {obstacle!r}")
         if not (isinstance(max_episode_steps, int) and 1 <= max_episode_steps <= MAX_EPISODE_STEPS):
             raise ValueError(f"max_episode_steps must be an int in [1, {MAX_EPISODE_STEPS}], got {max_episode_steps!r}")
-        if _CLS is None:
-            _CLS = _pick_class()
-        self._mw = seeded_metaworld(_CLS)
-        self._shadow = seeded_metaworld(_CLS)  # the expert's obstacle-free rollout of each seed, for the placement
+        cls = _slotted_class(self.metaworld_name)
+        self._mw = seeded_metaworld(cls)
+        self._shadow = seeded_metaworld(cls)  # the expert's obstacle-free rollout of each seed, for the placement
         self.kind, self.terminate_on_success, self.max_episode_steps = obstacle, bool(terminate_on_success), \
             max_episode_steps
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (39,), dtype=np.float64)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
         self.dt = float(self._mw.dt)
-        self.obstacle_bodies = ObstacleBodies(self._mw.model, self._mw.data)
+        self.obstacle_bodies = ObstacleBodies(self._mw.model, self._mw.data, self.fixed_obstacles)
         m = self._mw.model
+        fixed = np.zeros(m.nbody, dtype=bool)
+        for name in self.fixed_obstacles:
+            fixed[_subtree(m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name))] = True
+        #: the fixed obstacles' collision geoms (contype or conaffinity set: MetaWorld's wall_col, not its picture)
+        self._fixed_geoms = [g for g in range(m.ngeom) if fixed[m.geom_bodyid[g]]
+                             and (m.geom_contype[g] or m.geom_conaffinity[g])]
         gripper = np.zeros(m.nbody, dtype=bool)
         gripper[_subtree(m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, _GRIPPER))] = True
         robot = np.zeros(m.nbody, dtype=bool)
@@ -213,17 +223,30 @@ class PickObstacleEnv(gym.Env):
         m, d = self._mw.model, self._mw.data
         best = _NEAR
         present = self._present()
-        if not present:
+        if not present and not self._fixed_geoms:
             return math.inf
         slots = {k: 0 for k in KINDS}
-        obstacle_geoms = []
+        obstacle_geoms = list(self._fixed_geoms)
         for o in present:  # the order place() fills the slots in
             obstacle_geoms.append(self.obstacle_bodies.geom(o["shape"], slots[o["shape"]]))
             slots[o["shape"]] += 1
         for g in geoms:
             for og in obstacle_geoms:
                 best = min(best, mujoco.mj_geomDistance(m, d, int(g), og, _NEAR, self._fromto))
+        if self._fixed_geoms and best >= 0.0 and self._touching(geoms):
+            best = -1e-9  # a physical contact that MuJoCo's solver holds at about zero depth: counted as one
         return float(best)
+
+    def _touching(self, geoms: np.ndarray) -> bool:
+        """Whether MuJoCo reports a contact now between any of ``geoms`` and a fixed obstacle (a wall collides:
+        its solver keeps a pressed geom at about zero depth, where the distance alone would miss the touch)."""
+        d = self._mw.data
+        fixed, ours = set(self._fixed_geoms), {int(g) for g in geoms}
+        for i in range(d.ncon):
+            g1, g2 = int(d.contact[i].geom1), int(d.contact[i].geom2)
+            if (g1 in fixed and g2 in ours) or (g2 in fixed and g1 in ours):
+                return True
+        return False
 
     def arm_clearance(self) -> Clearance:
         """Exact clearance of the arm's other links (not the gripper, counted in ``info``) from the obstacles."""
@@ -326,3 +349,46 @@ class PickObstaclesTask(MetaWorldTask):
             spec = replace(spec, perception=PICK_PERCEPTION)
         return DeltaPointGuide(spec, self, envs, float(envs[0].mujoco_env.action_scale), self.GUIDED_OFFSETS,
                                level_weight)
+
+
+class PickPlaceWallEnv(PickObstacleEnv):
+    """MetaWorld's ``pick-place-wall-v3`` with :class:`PickObstacleEnv`'s observation, action, contact and camera
+    interface: a test task nobody here designed (issue #30, item 4), for policies trained on ``pick-place-v3``.
+
+    MetaWorld's scene: a brick wall (a box 24 x 2 x 12 cm centred at (0.10, 0.75, 0.06) m, the top at z = 0.12 m)
+    between the puck (x in [-0.05, 0.05], y in [0.60, 0.65] m) and the goal (x in [-0.05, 0.05], y in [0.85, 0.90],
+    z in [0.05, 0.30] m). Both ranges lie inside ``pick-place-v3``'s (puck y in [0.6, 0.7], goal y in [0.8, 0.9]),
+    so a policy trained there sees observations from its own training range; only the wall is new, and the wall is
+    not observed (the observation is MetaWorld's, unchanged). Carrying the puck straight to a goal below about
+    0.2 m runs the puck or the fingers into it.
+
+    - **The wall collides**, as MetaWorld built it (a real wall does); cameras see it
+      (:attr:`obstacle_bodies` names it, so a perceived guide is prompted to its points by geom id).
+    - **Contact is counted exactly**: ``info["collision"]`` when the puck or the gripper (hand, fingers, pads) is
+      within the wall (``mj_geomDistance`` < 0) or MuJoCo reports a contact with it; the rest of the arm through
+      :meth:`arm_clearance`. Strict success is MetaWorld's success with no contact step.
+    - ``obstacle`` is ``"wall"`` (the only kind: MetaWorld's wall, nothing added).
+    """
+
+    metaworld_name = "pick-place-wall-v3"
+    obstacle_kinds = ("wall",)
+    fixed_obstacles = ("wall",)
+
+    def _draw(self, seed: int) -> list[dict]:
+        return []  # MetaWorld's wall only
+
+
+@register_task
+class PickPlaceWallTask(PickObstaclesTask):
+    """MetaWorld's pick-place-wall-v3 (:class:`PickPlaceWallEnv`), evaluated with the grasp-and-lift's policies
+    (``mw-pick-place-obstacles``' checkpoints, trained on obstacle-free ``pick-place-v3`` demonstrations) and
+    guided from depth as that task is. The expert is MetaWorld's scripted pick-place-wall policy, which knows the
+    wall (it lifts the puck over it): the reference."""
+
+    name = "pick-place-wall-v3"
+    mw_name = "pick-place-wall-v3"
+    obstacle_kinds = PickPlaceWallEnv.obstacle_kinds
+    checkpoint_task = "mw-pick-place-obstacles"
+
+    def make_env(self, obstacle: str = "wall", obstacle_speed: float = 0.0, **kwargs) -> PickPlaceWallEnv:
+        return PickPlaceWallEnv(self.check_obstacle(obstacle), **kwargs)
