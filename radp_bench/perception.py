@@ -48,7 +48,7 @@ class DepthConfig:
         budget: at most this many points after downsampling (farthest-point sampling).
         robot_root: the body whose subtree is the robot: its points are removed.
         ignore: bodies whose points are removed too (the table, the floor and MetaWorld's low table rim).
-        keep: if given, only these bodies' points are kept (the segmentation prompt).
+        keep: if given, only the points of these bodies and their subtrees are kept (the segmentation prompt).
         frame: ``"world"`` or a body name: the points' frame.
         skip_groups: MuJoCo geom groups (0-5) the rays pass through, as if those geoms were not there (MetaWorld's
             robot meshes and table are group 1: skipping it makes ray casting ~9x faster, at the price of seeing
@@ -264,8 +264,8 @@ class DepthSensor:
         for name in c.ignore:
             drop[body(name, "ignore")] = True
         keep = np.ones(model.nbody, dtype=bool) if c.keep is None else np.zeros(model.nbody, dtype=bool)
-        for name in c.keep or ():
-            keep[body(name, "keep")] = True
+        for name in c.keep or ():  # a body and its subtree (MetaWorld nests some walls' geoms in an unnamed child)
+            keep[_subtree(model, body(name, "keep"))] = True
         #: per geom: True if its points are obstacle points
         self.obstacle_geom = keep[model.geom_bodyid] & ~drop[model.geom_bodyid]
         self.robot_geom = robot[model.geom_bodyid]

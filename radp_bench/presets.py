@@ -15,8 +15,8 @@ from radp_bench.perception import PerceptionConfig
 from radp_core import SamplerConfig, StallConfig
 from radp_guide import GuidanceStepConfig, JointConfig, headline_avoidance
 
-__all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "radp_pick", "guided_dp_pick", "perceived",
-           "radp_franka", "guided_dp_franka", "PRESETS"]
+__all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "radp_pick", "guided_dp_pick", "radp_press",
+           "guided_dp_press", "perceived", "radp_franka", "guided_dp_franka", "PRESETS"]
 
 
 def radp_scene() -> MethodConfig:
@@ -84,6 +84,18 @@ def guided_dp_pick() -> MethodConfig:
     return replace(guided_dp_scene(), guide=radp_pick().guide)
 
 
+def radp_press() -> MethodConfig:
+    """RA-DP on a MetaWorld press task with a wall (``button-press-wall-v3``, issue #30): :func:`radp_pick`'s setting
+    without its grasp handling (nothing is grasped), not tuned for the task."""
+    base = radp_pick()
+    return replace(base, guide=replace(base.guide, grasp=None))
+
+
+def guided_dp_press() -> MethodConfig:
+    """Guided-DP on the press task: :func:`radp_press`'s guide with Guided-DP's own step (:func:`guided_dp_pick`)."""
+    return replace(guided_dp_pick(), guide=radp_press().guide)
+
+
 def perceived(setting: MethodConfig, perception: PerceptionConfig | None = None) -> MethodConfig:
     """``setting`` with its obstacles perceived from depth (:class:`~radp_bench.perception.PerceptionConfig`, its
     defaults unless given) instead of read from the environment: the guide and the safety filter take the seen
@@ -110,7 +122,7 @@ def guided_dp_franka() -> MethodConfig:
 
 #: name -> (task, obstacle kinds, {checkpoint kind: the method setting}) of each published headline; the
 #: ``reach-wall`` ones are the scene settings unchanged, their obstacles perceived (MetaWorld's wall, issue #30);
-#: ``pick-place-wall`` is the grasp-and-lift's setting unchanged, on MetaWorld's pick-place wall
+#: ``pick-place-wall`` / ``button-press-wall`` are the grasp-and-lift's setting on MetaWorld's walls (untuned)
 PRESETS = {
     "scene-v2": ("reach-v3", ("scene-v2",), {"radp": radp_scene, "dp": guided_dp_scene}),
     "presets-v2": ("reach-v3", ("none", "static-v2", "dynamic-v2", "oncoming-v2"),
@@ -118,6 +130,7 @@ PRESETS = {
     "scene-v2-realtime": ("reach-v3", ("scene-v2", "moving-v2"), {"radp": radp_scene_realtime, "dp": guided_dp_scene}),
     "pick-place": ("mw-pick-place-obstacles", ("none", "mixed"), {"radp": radp_pick, "dp": guided_dp_pick}),
     "pick-place-wall": ("pick-place-wall-v3", ("wall",), {"radp": radp_pick, "dp": guided_dp_pick}),
+    "button-press-wall": ("button-press-wall-v3", ("wall",), {"radp": radp_press, "dp": guided_dp_press}),
     "reach-wall": ("reach-wall-v3", ("wall",), {"radp": lambda: perceived(radp_scene()),
                                                 "dp": lambda: perceived(guided_dp_scene())}),
     "reach-wall-realtime": ("reach-wall-v3", ("wall",), {"radp": lambda: perceived(radp_scene_realtime()),

@@ -273,3 +273,14 @@ def test_the_grasp_and_lift_defaults_have_no_slew_limit_on_metaworld_deltas():
     # the grasp is the policy's, for both methods: the same guide, each its own step
     assert cfg.radp.guide.grasp is not None and cfg.dp.guide == cfg.radp.guide
     assert cfg.dp.sampler.step.eta == 0.5
+
+
+def test_metaworlds_wall_tasks_run_the_grasp_and_lifts_setting_by_default():
+    """``radp eval --task pick-place-wall-v3`` / ``button-press-wall-v3`` run the grasp-and-lift's setting, untuned;
+    the press task's guide has no grasp handling (nothing is grasped) and is otherwise the same."""
+    pick, press = task_default("pick-place-wall-v3"), task_default("button-press-wall-v3")
+    assert pick == preset("pick-place-wall") and pick.obstacles == ("wall",)
+    assert pick.radp == preset("pick-place").radp and pick.dp == preset("pick-place").dp
+    assert press == preset("button-press-wall") and press.radp.guide.grasp is None and press.dp.guide.grasp is None
+    assert replace(press.radp.guide, grasp=pick.radp.guide.grasp) == pick.radp.guide
+    assert press.radp.sampler == pick.radp.sampler and press.dp.sampler == pick.dp.sampler

@@ -97,7 +97,8 @@ def test_push_to_hub_uploads_the_saved_folder(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("name", ["reach-v3-radp", "reach-v3-dp", "reach-v3-radp-x0", "franka-reach-radp",
-                                  "franka-reach-dp", "mw-pick-place-obstacles-radp", "mw-pick-place-obstacles-dp"])
+                                  "franka-reach-dp", "mw-pick-place-obstacles-radp", "mw-pick-place-obstacles-dp",
+                                  "mw-button-press-v3-radp", "mw-button-press-v3-dp"])
 def test_shipped_checkpoints_carry_a_model_card(name):
     from radp_bench.methods import CHECKPOINTS
 

@@ -227,3 +227,23 @@ def test_the_wall_collides_and_every_touch_is_counted():
         y.append(obs[1])
     assert touches > 10  # pressed against it, step after step
     assert max(y) < 0.76  # and it held: the hand did not pass through
+
+
+def test_button_press_wall_blocks_the_wall_free_expert_and_the_cameras_see_its_nested_geoms():
+    task, free = get_task("button-press-wall-v3"), get_task("mw-button-press-v3")
+    assert task.checkpoint_task == "mw-button-press-v3"
+    env = task.make_env("wall")
+    env.reset(seed=1)  # a button at x = 0.045, behind the wall (x 0-0.2 m)
+    box = env.mujoco_env.obj_init_pos
+    assert 0.0 < box[0] <= 0.05 and 0.85 <= box[1] <= 0.9  # inside button-press-v3's button range
+    assert _run_expert(env, free, 1)[1] > 0  # the wall-free expert lowers the hand, then drives into the wall
+    # the wall's geoms sit in an unnamed child of the body "wall": kept through the subtree
+    pts = DepthSensor(env.mujoco_env.model, env.mujoco_env.data,
+                      DepthConfig(keep=env.obstacle_bodies.body_names, cameras=("corner4", "corner"), width=96,
+                                  height=72, voxel=0.0, budget=10_000, skip_groups=(1,))).read().points
+    assert len(pts) > 10
+    assert np.all(np.abs(pts - [0.10, 0.60, 0.075]) <= np.array([0.10, 0.01, 0.075]) + 1e-3)
+    with pytest.raises(ValueError, match="grasp"):  # nothing to grasp: GuideSpec.grasp must be None
+        from radp_bench.evaluate import preset
+
+        task.guide(preset("pick-place").radp.guide, [env], None)

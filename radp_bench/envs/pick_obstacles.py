@@ -40,8 +40,8 @@ from radp_bench.perception import DepthConfig, PerceptionConfig
 from radp_bench.task import SphereScene, register_task
 from radp_guide.collision import Clearance
 
-__all__ = ["PickObstacleEnv", "PickObstaclesTask", "PickPlaceWallEnv", "PickPlaceWallTask", "PICK_KINDS",
-           "PICK_PERCEPTION", "SLOTS"]
+__all__ = ["PickObstacleEnv", "DeltaGuidedTask", "PickObstaclesTask", "MetaWorldWallEnv", "PickPlaceWallEnv",
+           "PickPlaceWallTask", "ButtonPressWallEnv", "ButtonPressWallTask", "PICK_KINDS", "PICK_PERCEPTION", "SLOTS"]
 
 #: obstacle kinds (the paper's C1-C4, and one of them per episode)
 PICK_KINDS = ("none", "static", "moving", "appear", "vanish", "mixed")
@@ -301,14 +301,10 @@ def _bounding_radius(shape: str, size: np.ndarray) -> float:
     return float(size[0] + size[1]) if shape == "capsule" else float(np.hypot(size[0], size[1]))
 
 
-@register_task
-class PickObstaclesTask(MetaWorldTask):
-    """Grasp-and-lift among unseen obstacles: :class:`PickObstacleEnv` and MetaWorld's pick-place expert (which does
-    not see them). Train on ``mw-pick-place-v3``'s demonstrations (the same observation and action)."""
-
-    name = "mw-pick-place-obstacles"
-    mw_name = "pick-place-v3"
-    obstacle_kinds = PICK_KINDS
+class DeltaGuidedTask(MetaWorldTask):
+    """A MetaWorld task guided from depth at the Sawyer gripper's body points along the positions its planned deltas
+    reach (:class:`~radp_bench.guides.DeltaPointGuide`): the grasp-and-lift's guide, shared by MetaWorld's wall
+    tasks."""
 
     #: metres from the tcp (``obs[0:3]``, between the finger pads) to the points the guide and its safety filter keep
     #: clear (MetaWorld keeps the hand's orientation fixed): the tcp, the held puck (2-6 cm below it), each finger
@@ -319,6 +315,29 @@ class PickObstaclesTask(MetaWorldTask):
     GUIDED_OFFSETS = ((0.0, 0.0, 0.0), (0.0, 0.0, -0.04),
                       (0.0, 0.045, -0.025), (0.0, -0.045, -0.025), (0.0, 0.045, 0.025), (0.0, -0.045, 0.025),
                       (0.0, 0.035, 0.065), (0.0, -0.035, 0.065), (0.0, 0.0, 0.105), (-0.015, 0.0, 0.15))
+
+    def guide(self, spec, envs, level_weight):
+        """The obstacles from depth (``spec.perception``; :data:`PICK_PERCEPTION` when None: these tasks have no
+        oracle guide), charged at :attr:`GUIDED_OFFSETS` (the hand, the fingers, a held puck) along the positions
+        the planned deltas reach (:class:`~radp_bench.guides.DeltaPointGuide`)."""
+        from dataclasses import replace
+
+        from radp_bench.guides import DeltaPointGuide
+
+        if spec.perception is None:
+            spec = replace(spec, perception=PICK_PERCEPTION)
+        return DeltaPointGuide(spec, self, envs, float(envs[0].mujoco_env.action_scale), self.GUIDED_OFFSETS,
+                               level_weight)
+
+
+@register_task
+class PickObstaclesTask(DeltaGuidedTask):
+    """Grasp-and-lift among unseen obstacles: :class:`PickObstacleEnv` and MetaWorld's pick-place expert (which does
+    not see them). Train on ``mw-pick-place-v3``'s demonstrations (the same observation and action)."""
+
+    name = "mw-pick-place-obstacles"
+    mw_name = "pick-place-v3"
+    obstacle_kinds = PICK_KINDS
 
     def guide_anchor(self, obs: np.ndarray) -> np.ndarray:
         """Where the guide's repulsion is free (``RepelPoints``' ``obstacle_anchor``): the tcp at its grasp of the
@@ -337,40 +356,21 @@ class PickObstaclesTask(MetaWorldTask):
     def make_env(self, obstacle: str = "static", obstacle_speed: float = 0.0, **kwargs) -> PickObstacleEnv:
         return PickObstacleEnv(self.check_obstacle(obstacle), **kwargs)
 
-    def guide(self, spec, envs, level_weight):
-        """The obstacles from depth (``spec.perception``; :data:`PICK_PERCEPTION` when None: this task has no oracle
-        guide), charged at the hand, the fingertips and the held puck along the
-        positions the planned deltas reach (:class:`~radp_bench.guides.DeltaPointGuide`)."""
-        from dataclasses import replace
 
-        from radp_bench.guides import DeltaPointGuide
+class MetaWorldWallEnv(PickObstacleEnv):
+    """A MetaWorld task with its own brick wall (``metaworld_name``, set by each subclass), with
+    :class:`PickObstacleEnv`'s observation (39,), action (4,), contact and camera interface: a test task nobody here
+    designed (issue #30, item 4), for policies trained on the wall-free task. The wall is not observed (the
+    observation is MetaWorld's, unchanged).
 
-        if spec.perception is None:
-            spec = replace(spec, perception=PICK_PERCEPTION)
-        return DeltaPointGuide(spec, self, envs, float(envs[0].mujoco_env.action_scale), self.GUIDED_OFFSETS,
-                               level_weight)
-
-
-class PickPlaceWallEnv(PickObstacleEnv):
-    """MetaWorld's ``pick-place-wall-v3`` with :class:`PickObstacleEnv`'s observation, action, contact and camera
-    interface: a test task nobody here designed (issue #30, item 4), for policies trained on ``pick-place-v3``.
-
-    MetaWorld's scene: a brick wall (a box 24 x 2 x 12 cm centred at (0.10, 0.75, 0.06) m, the top at z = 0.12 m)
-    between the puck (x in [-0.05, 0.05], y in [0.60, 0.65] m) and the goal (x in [-0.05, 0.05], y in [0.85, 0.90],
-    z in [0.05, 0.30] m). Both ranges lie inside ``pick-place-v3``'s (puck y in [0.6, 0.7], goal y in [0.8, 0.9]),
-    so a policy trained there sees observations from its own training range; only the wall is new, and the wall is
-    not observed (the observation is MetaWorld's, unchanged). Carrying the puck straight to a goal below about
-    0.2 m runs the puck or the fingers into it.
-
-    - **The wall collides**, as MetaWorld built it (a real wall does); cameras see it
-      (:attr:`obstacle_bodies` names it, so a perceived guide is prompted to its points by geom id).
-    - **Contact is counted exactly**: ``info["collision"]`` when the puck or the gripper (hand, fingers, pads) is
+    - **The wall collides**, as MetaWorld built it (a real wall does); cameras see it (:attr:`obstacle_bodies`
+      names it, so a perceived guide is prompted to its points by geom id).
+    - **Contact is counted exactly**: ``info["collision"]`` when the object or the gripper (hand, fingers, pads) is
       within the wall (``mj_geomDistance`` < 0) or MuJoCo reports a contact with it; the rest of the arm through
       :meth:`arm_clearance`. Strict success is MetaWorld's success with no contact step.
     - ``obstacle`` is ``"wall"`` (the only kind: MetaWorld's wall, nothing added).
     """
 
-    metaworld_name = "pick-place-wall-v3"
     obstacle_kinds = ("wall",)
     fixed_obstacles = ("wall",)
 
@@ -378,17 +378,55 @@ class PickPlaceWallEnv(PickObstacleEnv):
         return []  # MetaWorld's wall only
 
 
+class PickPlaceWallEnv(MetaWorldWallEnv):
+    """MetaWorld's ``pick-place-wall-v3``: a wall (a box 24 x 2 x 12 cm centred at (0.10, 0.75, 0.06) m, the top at
+    z = 0.12 m) between the puck (x in [-0.05, 0.05], y in [0.60, 0.65] m) and the goal (x in [-0.05, 0.05], y in
+    [0.85, 0.90], z in [0.05, 0.30] m). Both ranges lie inside ``pick-place-v3``'s (puck y in [0.6, 0.7], goal y in
+    [0.8, 0.9]), so its policies see observations from their training range; only the wall is new. Carrying the
+    puck straight to a goal below about 0.2 m runs the puck or the fingers into it."""
+
+    metaworld_name = "pick-place-wall-v3"
+
+
+class ButtonPressWallEnv(MetaWorldWallEnv):
+    """MetaWorld's ``button-press-wall-v3``: a wall (a box 20 x 2 x 15 cm centred at (0.10, 0.60, 0.075) m, the top
+    at z = 0.15 m) between the hand's start (0, 0.4, 0.2) and the button (x in [-0.05, 0.05], y in [0.85, 0.90],
+    z 0.115 m), pressed along +y. The button's range lies inside ``button-press-v3``'s (x in [-0.1, 0.1], the same
+    y and z) and the hand starts where it does there; only the wall is new. ``button-press-v3``'s expert lowers the
+    hand to the button's height before it moves forward, into the wall."""
+
+    metaworld_name = "button-press-wall-v3"
+
+
+class _WallTask:
+    """A MetaWorld wall task's environment (``env_cls``, a :class:`MetaWorldWallEnv`) and its one kind."""
+
+    env_cls: type
+    obstacle_kinds = MetaWorldWallEnv.obstacle_kinds
+
+    def make_env(self, obstacle: str = "wall", obstacle_speed: float = 0.0, **kwargs) -> MetaWorldWallEnv:
+        return self.env_cls(self.check_obstacle(obstacle), **kwargs)
+
+
 @register_task
-class PickPlaceWallTask(PickObstaclesTask):
+class PickPlaceWallTask(_WallTask, PickObstaclesTask):
     """MetaWorld's pick-place-wall-v3 (:class:`PickPlaceWallEnv`), evaluated with the grasp-and-lift's policies
     (``mw-pick-place-obstacles``' checkpoints, trained on obstacle-free ``pick-place-v3`` demonstrations) and
     guided from depth as that task is. The expert is MetaWorld's scripted pick-place-wall policy, which knows the
     wall (it lifts the puck over it): the reference."""
 
-    name = "pick-place-wall-v3"
-    mw_name = "pick-place-wall-v3"
-    obstacle_kinds = PickPlaceWallEnv.obstacle_kinds
+    name = mw_name = "pick-place-wall-v3"
+    env_cls = PickPlaceWallEnv
     checkpoint_task = "mw-pick-place-obstacles"
 
-    def make_env(self, obstacle: str = "wall", obstacle_speed: float = 0.0, **kwargs) -> PickPlaceWallEnv:
-        return PickPlaceWallEnv(self.check_obstacle(obstacle), **kwargs)
+
+@register_task
+class ButtonPressWallTask(_WallTask, DeltaGuidedTask):
+    """MetaWorld's button-press-wall-v3 (:class:`ButtonPressWallEnv`), evaluated with ``mw-button-press-v3``'s
+    shipped policies (trained on its obstacle-free demonstrations) and guided from depth as the grasp-and-lift is
+    (:class:`DeltaGuidedTask`: the same gripper points). Nothing is grasped (``GuideSpec.grasp`` must be None). The
+    expert is MetaWorld's scripted button-press-wall policy, which knows the wall (it goes over it at 0.3 m)."""
+
+    name = mw_name = "button-press-wall-v3"
+    env_cls = ButtonPressWallEnv
+    checkpoint_task = "mw-button-press-v3"
