@@ -247,3 +247,14 @@ def test_button_press_wall_blocks_the_wall_free_expert_and_the_cameras_see_its_n
         from radp_bench.evaluate import preset
 
         task.guide(preset("pick-place").radp.guide, [env], None)
+
+
+def test_the_wall_example_carries_the_puck_over_the_wall_from_the_cameras_alone():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    import wall_pick
+
+    ok, steps, contact = wall_pick.main(seed=10000)  # the episode of docs/img/wall_pick.gif
+    assert ok and contact == 0 and 20 < steps < 500
