@@ -26,8 +26,8 @@ from radp_guide.scene import FAR, sphere_slots
 if TYPE_CHECKING:
     from radp_bench.task import Task
 
-__all__ = ["LevelWeight", "GraspConfig", "GuideSpec", "SceneGuide", "JointSceneGuide", "ShieldGuard", "DeltaPointGuide",
-           "Offset"]
+__all__ = ["LevelWeight", "GraspConfig", "GuideSpec", "SceneGuide", "JointSceneGuide", "ShieldGuard", "DeltaGuard",
+           "DeltaPointGuide", "Offset"]
 
 
 class LevelWeight(StrEnum):
@@ -375,6 +375,30 @@ class DeltaShield:
         return filtered
 
 
+class DeltaGuard:
+    """A :class:`DeltaShield` as the control loop's per-tick guard (:data:`radp_core.realtime.Guard`), the
+    delta-action counterpart of :class:`ShieldGuard`: at every tick the action about to execute is filtered from
+    that tick's measured hand (``task.part(obs, "ee")``, m), whatever the policy's latency, instead of inside the
+    policy call from the hand the call started from (which a delayed chunk has long left).
+
+    Args:
+        shield: the :class:`DeltaShield` (its points refreshed by whoever refreshes the guide, e.g. the rollout's
+            ``guide.update`` before each tick); task: gives the observation part ``"ee"``.
+    """
+
+    def __init__(self, shield: DeltaShield, task: Task):
+        self.shield, self.task = shield, task
+
+    def reset(self) -> None:
+        self.shield.reset()
+
+    def __call__(self, action: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """action (B, D >= 3) delta units (gripper last), obs (B, Do) of this tick -> the filtered action."""
+        self.shield.set_hand(np.asarray(self.task.part(obs, "ee"), dtype=np.float64))
+        a = torch.as_tensor(np.asarray(action, dtype=np.float64))
+        return self.shield(a).numpy()
+
+
 class DeltaPointGuide:
     """The guide of a task whose actions are position deltas (MetaWorld: ``a[:3]`` moves the hand by
     ``action_scale * a[:3]``, ``a[3]`` the gripper), fed from depth (``spec.perception`` is required): every tick
@@ -395,8 +419,8 @@ class DeltaPointGuide:
     Attributes:
         term: the DSL expression on (B, H, 4) actions; shield: a :class:`DeltaShield` on the same perceived points
         (the hand and every offset point protected) where ``spec.avoid.shield`` is set, else None. It filters
-        inside the sampler, on the state of the policy call (the control loop's per-tick guard,
-        :class:`ShieldGuard`, takes tcp targets, not deltas).
+        inside the sampler with the simulator waiting; under a latency, at every tick in the control loop
+        (:class:`DeltaGuard`).
     """
 
     def __init__(self, spec: GuideSpec, task: Task, envs, scale: float, offsets=((0.0, 0.0, 0.0),),

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from radp_bench.guides import GuideSpec, ShieldGuard
+from radp_bench.guides import DeltaGuard, DeltaShield, GuideSpec, ShieldGuard
 from radp_bench.rollout import EpisodeResult, ExpertController, SamplerController, rollout
 from radp_bench.task import Task, TaskEnv, get_task
 from radp_core import Policy, SamplerConfig, SamplerName, make_sampler
@@ -383,14 +383,19 @@ def _build(task: Task, method: Method, policy: Policy, envs: list[TaskEnv], sett
         prefix = MatchPrefix(torch.zeros(len(envs), H, D), torch.zeros(H))
         term = run.rtc_weight * prefix if term is None else term + run.rtc_weight * prefix
     filt = getattr(guide, "shield", None) if shield else None
-    in_loop = isinstance(filt, SafetyFilter) and run.latency is not None  # a DeltaShield stays in the sampler
+    # under a latency the Cartesian and the delta-action filters act at every tick, in the control loop
+    in_loop = isinstance(filt, (SafetyFilter, DeltaShield)) and run.latency is not None
     config = setting.sampler if guided or rtc else replace(setting.sampler, candidates=None)
     sampler = make_sampler(method.sampler(guided or rtc), policy, guide=term, config=config,
                            action_filter=None if in_loop else filt)
     rt = setting.realtime
     shield_cfg = getattr(getattr(setting.guide, "avoid", None), "shield", None)
-    guard = ShieldGuard(filt, task, max_change=config.max_action_change if rt.loop_slew else None,
-                        momentum=getattr(shield_cfg, "momentum", 0.0)) if in_loop else None
+    guard = None
+    if in_loop and isinstance(filt, DeltaShield):
+        guard = DeltaGuard(filt, task)
+    elif in_loop:
+        guard = ShieldGuard(filt, task, max_change=config.max_action_change if rt.loop_slew else None,
+                            momentum=getattr(shield_cfg, "momentum", 0.0))
     if guide is not None and rt.scene_lead and isinstance(run.latency, int) and hasattr(guide, "lead"):
         guide.lead = max(run.latency, rt.min_delay) * envs[0].dt
     predict = task.predict_obs if rt.predict_state and run.latency is not None and method.checkpoint == "radp" \

@@ -527,3 +527,39 @@ def test_delta_shield_filters_the_hand_target_of_a_delta_action_and_keeps_the_gr
     assert out[0, 3] == a[0, 3] and bool(shield.last_changed[0])
     safe = torch.tensor([[-1.0, 0.0, 0.0, 1.0]])
     assert shield(safe) is safe
+
+
+def test_delta_guard_filters_each_tick_from_that_ticks_measured_hand():
+    """Under a latency the delta-action filter is the control loop's guard (``DeltaGuard``): it takes the hand from
+    the tick's observation, not from whenever the policy call started, and ``radp eval --run.latency`` builds it."""
+    from radp_bench.guides import DeltaGuard, DeltaShield
+
+    class _Task:
+        def part(self, obs, name):
+            assert name == "ee"
+            return np.asarray(obs)[:, :3]
+
+    sph = Spheres(torch.tensor([[[0.05, 0.0, 0.0]]]), torch.tensor([[0.02]]), torch.zeros(1, 1, 3), dt=DT)
+    f = SafetyFilter(sph, margin=0.01, gamma=0.3, max_step=0.01, current=torch.zeros(1, 3))
+    guard = DeltaGuard(DeltaShield(f, scale=0.01), _Task())
+    a = np.array([[1.0, 0.0, 0.0, -0.7]])
+    far = guard(a, np.array([[-0.2, 0.0, 0.0, 9.0]]))  # 23 cm from the surface: the action passes
+    np.testing.assert_allclose(far, a)
+    near = guard(a, np.array([[0.012, 0.0, 0.0, 9.0]]))  # the same action at this tick's hand is cut
+    assert near[0, 0] == pytest.approx(0.24, abs=1e-4) and near[0, 3] == a[0, 3]
+    guard.reset()
+
+    from radp_bench.methods import Method, RunConfig, _build
+    from radp_bench.presets import radp_pick
+    from radp_bench.task import get_task
+
+    task = get_task("pick-place-wall-v3")
+    envs = [task.make_env("wall")]
+    envs[0].reset(seed=0)
+    from tests.conftest import tiny_policy
+
+    pol = tiny_policy(obs_dim=39, action_dim=4)
+    _, ctrl = _build(task, Method.RADP, pol, envs, radp_pick(), RunConfig(latency=2), guided=True)
+    assert isinstance(ctrl.guard, DeltaGuard)  # in the loop, not inside the policy call
+    _, sync = _build(task, Method.RADP, pol, envs, radp_pick(), RunConfig(latency=None), guided=True)
+    assert getattr(sync, "guard", None) is None
