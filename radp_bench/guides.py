@@ -381,13 +381,18 @@ class DeltaGuard:
     that tick's measured hand (``task.part(obs, "ee")``, m), whatever the policy's latency, instead of inside the
     policy call from the hand the call started from (which a delayed chunk has long left).
 
+    The filtered deltas are clipped to ``[-limit, limit]`` per axis, the action box (MetaWorld's [-1, 1]): the
+    filter's projection can push a target away by more than one step, and the loop bypasses a guard whose action
+    leaves the box (with the simulator waiting the environment clips the same deltas).
+
     Args:
         shield: the :class:`DeltaShield` (its points refreshed by whoever refreshes the guide, e.g. the rollout's
-            ``guide.update`` before each tick); task: gives the observation part ``"ee"``.
+            ``guide.update`` before each tick); task: gives the observation part ``"ee"``; limit: the action box's
+            half-width per delta axis (action units).
     """
 
-    def __init__(self, shield: DeltaShield, task: Task):
-        self.shield, self.task = shield, task
+    def __init__(self, shield: DeltaShield, task: Task, limit: float = 1.0):
+        self.shield, self.task, self.limit = shield, task, float(limit)
 
     def reset(self) -> None:
         self.shield.reset()
@@ -396,7 +401,9 @@ class DeltaGuard:
         """action (B, D >= 3) delta units (gripper last), obs (B, Do) of this tick -> the filtered action."""
         self.shield.set_hand(np.asarray(self.task.part(obs, "ee"), dtype=np.float64))
         a = torch.as_tensor(np.asarray(action, dtype=np.float64))
-        return self.shield(a).numpy()
+        out = self.shield(a).numpy().copy()
+        out[:, :3] = np.clip(out[:, :3], -self.limit, self.limit)
+        return out
 
 
 class DeltaPointGuide:

@@ -392,7 +392,7 @@ def _build(task: Task, method: Method, policy: Policy, envs: list[TaskEnv], sett
     shield_cfg = getattr(getattr(setting.guide, "avoid", None), "shield", None)
     guard = None
     if in_loop and isinstance(filt, DeltaShield):
-        guard = DeltaGuard(filt, task)
+        guard = DeltaGuard(filt, task, limit=float(policy.action_bounds()[1][:3].min()))
     elif in_loop:
         guard = ShieldGuard(filt, task, max_change=config.max_action_change if rt.loop_slew else None,
                             momentum=getattr(shield_cfg, "momentum", 0.0))

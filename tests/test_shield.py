@@ -547,7 +547,12 @@ def test_delta_guard_filters_each_tick_from_that_ticks_measured_hand():
     np.testing.assert_allclose(far, a)
     near = guard(a, np.array([[0.012, 0.0, 0.0, 9.0]]))  # the same action at this tick's hand is cut
     assert near[0, 0] == pytest.approx(0.24, abs=1e-4) and near[0, 3] == a[0, 3]
-    guard.reset()
+    # whatever the projection asks, the guard's deltas stay in the action box: the control loop bypasses a guard
+    # whose action leaves it (152 bypassed ticks in 8 pick-place-wall episodes before the clip, 0 after)
+    guard.shield = lambda actions: actions * torch.tensor([1.3, -1.2, 0.5, 1.0], dtype=actions.dtype)
+    guard.shield.set_hand = lambda ee: None
+    np.testing.assert_allclose(guard(a, np.zeros((1, 4))), [[1.0, 0.0, 0.0, -0.7]])
+    np.testing.assert_allclose(guard(np.array([[1.0, 1.0, 1.0, 1.0]]), np.zeros((1, 4))), [[1.0, -1.0, 0.5, 1.0]])
 
     from radp_bench.methods import Method, RunConfig, _build
     from radp_bench.presets import radp_pick
