@@ -30,21 +30,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from radp_bench.envs.mujoco_shapes import in_contact
 from radp_bench.metrics import wilson
 from radp_bench.perception import DepthConfig, DepthSensor, padded
 from radp_bench.task import get_task
 from radp_core import Policy, SamplerConfig, make_sampler
 from radp_core.history import ObservationLimits
 from radp_guide import GuidanceStepConfig, IntegrateDeltas, RepelPoints
-
-
-def wall_contact(model, data, robot: np.ndarray, wall: np.ndarray) -> bool:
-    """True when any robot geom touches any wall geom now (MuJoCo's contact list)."""
-    for i in range(data.ncon):
-        g1, g2 = data.contact[i].geom1, data.contact[i].geom2
-        if (robot[g1] and wall[g2]) or (robot[g2] and wall[g1]):
-            return True
-    return False
 
 
 def episode(task, env, seed: int, method: str, policy, cfg: argparse.Namespace, eta: float) -> dict:
@@ -82,7 +74,7 @@ def episode(task, env, seed: int, method: str, policy, cfg: argparse.Namespace, 
         tick.append((time.perf_counter() - t0) * 1e3)
         obs, _, term_, trunc, info = env.step(action)
         steps = t + 1
-        contacts += int(wall_contact(m, d, sensor.robot_geom, wall))
+        contacts += int(in_contact(d, sensor.robot_geom, wall))
         path += float(np.linalg.norm(obs[:3] - last))
         last = obs[:3].copy()
         if info["success"]:

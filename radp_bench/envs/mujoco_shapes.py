@@ -14,7 +14,7 @@ from scipy.spatial import ConvexHull
 
 from radp_guide.collision import Clearance, RigidShapes, Shape
 
-__all__ = ["BodyShapes", "enclosing_spheres", "fitted_spheres", "surface_points"]
+__all__ = ["BodyShapes", "enclosing_spheres", "fitted_spheres", "surface_points", "in_contact"]
 
 _T = mujoco.mjtGeom
 
@@ -28,6 +28,14 @@ def _subtree(model, root: int) -> list[int]:
         if p == root and b != root:
             out.append(b)
     return out
+
+
+def in_contact(data: mujoco.MjData, a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether MuJoCo's contact list holds a contact now between a geom of mask ``a`` and one of mask ``b`` (each
+    (ngeom,) bool): the physical touch, which a colliding geom held at about zero depth shows where a distance
+    may not."""
+    g1, g2 = data.contact.geom1, data.contact.geom2
+    return bool(np.any((a[g1] & b[g2]) | (a[g2] & b[g1])))
 
 
 def _shape(model, g: int) -> Shape | None:

@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 
 from radp_bench.envs.metaworld_tasks import MAX_EPISODE_STEPS, MetaWorldTask, seeded_metaworld, seeded_reset
-from radp_bench.envs.mujoco_shapes import _subtree
+from radp_bench.envs.mujoco_shapes import _subtree, in_contact
 from radp_bench.envs.obstacle_bodies import KINDS, ObstacleBodies, with_obstacle_slots
 from radp_bench.perception import DepthConfig, PerceptionConfig
 from radp_bench.task import SphereScene, register_task
@@ -93,7 +93,7 @@ class PickObstacleEnv(gym.Env):
             raise ValueError(f"max_episode_steps must be an int in [1, {MAX_EPISODE_STEPS}], got {max_episode_steps!r}")
         cls = _slotted_class(self.metaworld_name)
         self._mw = seeded_metaworld(cls)
-        self._shadow = seeded_metaworld(cls)  # the expert's obstacle-free rollout of each seed, for the placement
+        self._shadow = None  # built at the first placement: the expert's obstacle-free rollout of each seed
         self.kind, self.terminate_on_success, self.max_episode_steps = obstacle, bool(terminate_on_success), \
             max_episode_steps
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (39,), dtype=np.float64)
@@ -107,6 +107,8 @@ class PickObstacleEnv(gym.Env):
         #: the fixed obstacles' collision geoms (contype or conaffinity set: MetaWorld's wall_col, not its picture)
         self._fixed_geoms = [g for g in range(m.ngeom) if fixed[m.geom_bodyid[g]]
                              and (m.geom_contype[g] or m.geom_conaffinity[g])]
+        self._fixed_mask = np.zeros(m.ngeom, dtype=bool)
+        self._fixed_mask[self._fixed_geoms] = True
         gripper = np.zeros(m.nbody, dtype=bool)
         gripper[_subtree(m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, _GRIPPER))] = True
         robot = np.zeros(m.nbody, dtype=bool)
@@ -134,6 +136,8 @@ class PickObstacleEnv(gym.Env):
     # ------------------------------------------------------------------ the scene
     def _expert_path(self, seed: int) -> np.ndarray:
         """The expert's obstacle-free puck positions (T, 3) m for ``seed`` (the shadow environment)."""
+        if self._shadow is None:
+            self._shadow = seeded_metaworld(_slotted_class(self.metaworld_name))
         sh = self._shadow
         obs = seeded_reset(sh, seed)
         with warnings.catch_warnings():
@@ -233,20 +237,12 @@ class PickObstacleEnv(gym.Env):
         for g in geoms:
             for og in obstacle_geoms:
                 best = min(best, mujoco.mj_geomDistance(m, d, int(g), og, _NEAR, self._fromto))
-        if self._fixed_geoms and best >= 0.0 and self._touching(geoms):
-            best = -1e-9  # a physical contact that MuJoCo's solver holds at about zero depth: counted as one
+        if self._fixed_geoms and best >= 0.0:  # a wall collides: MuJoCo's solver holds a pressed geom at ~0 depth
+            ours = np.zeros(m.ngeom, dtype=bool)
+            ours[geoms] = True
+            if in_contact(d, self._fixed_mask, ours):
+                best = -1e-9  # counted as a contact
         return float(best)
-
-    def _touching(self, geoms: np.ndarray) -> bool:
-        """Whether MuJoCo reports a contact now between any of ``geoms`` and a fixed obstacle (a wall collides:
-        its solver keeps a pressed geom at about zero depth, where the distance alone would miss the touch)."""
-        d = self._mw.data
-        fixed, ours = set(self._fixed_geoms), {int(g) for g in geoms}
-        for i in range(d.ncon):
-            g1, g2 = int(d.contact[i].geom1), int(d.contact[i].geom2)
-            if (g1 in fixed and g2 in ours) or (g2 in fixed and g1 in ours):
-                return True
-        return False
 
     def arm_clearance(self) -> Clearance:
         """Exact clearance of the arm's other links (not the gripper, counted in ``info``) from the obstacles."""

@@ -26,7 +26,7 @@ import warnings
 
 import numpy as np
 
-from radp_bench.envs.mujoco_shapes import BodyShapes
+from radp_bench.envs.mujoco_shapes import BodyShapes, in_contact
 from radp_bench.envs.reach_obstacle import ReachObstacleEnv, ReachTask, _arm_shapes
 from radp_bench.task import register_task
 from radp_guide.collision import Clearance
@@ -109,14 +109,12 @@ class ReachWallEnv(ReachObstacleEnv):
 
     def wall_contact(self) -> bool:
         """Whether MuJoCo reports a contact between any robot geom and the wall now (the physical touch)."""
-        m, d = self._mw.model, self._mw.data
-        wall = set(self._wall.geom_ids.tolist())
-        arm = set(_arm_shapes(m).geom_ids.tolist())
-        for i in range(d.ncon):
-            g1, g2 = int(d.contact[i].geom1), int(d.contact[i].geom2)
-            if (g1 in wall and g2 in arm) or (g2 in wall and g1 in arm):
-                return True
-        return False
+        m = self._mw.model
+        if self._arm_shapes is None:
+            self._arm_shapes = _arm_shapes(m)
+        wall, arm = np.zeros(m.ngeom, dtype=bool), np.zeros(m.ngeom, dtype=bool)
+        wall[self._wall.geom_ids], arm[self._arm_shapes.geom_ids] = True, True
+        return in_contact(self._mw.data, wall, arm)
 
 
 @register_task
