@@ -47,11 +47,12 @@ class GraspConfig:
     validation missed the goal in 70-80 % of the episodes with obstacles moving past, against 24 % with ``zone``.
 
     Attributes:
-        zone: metres, or None: while the tcp is within this horizontal distance of the object and the object has
-            not been lifted, the repulsion charges nothing there: the grasp is the policy's. The safety filter still
-            keeps every protected point at its margin.
+        zone: metres, or None: while the tcp is within this horizontal distance of the object and the object is
+            not carried yet (the task's ``in_grasp_zone``: the grasp-and-lift's puck is carried once lifted or held
+            in the closed gripper), the guide charges nothing there (the repulsion and the line of sight): the grasp
+            is the policy's. The safety filter still keeps every protected point at its margin.
         anchor: the repulsion charges each body point only what it costs beyond its cost with the tcp where the
-            task's ``guide_anchor`` says (the grasp of the object until it is lifted, then the goal with the object
+            task's ``guide_anchor`` says (the grasp of the object until it is carried, then the goal with the object
             held): :class:`~radp_guide.shapes.RepelPoints`' ``obstacle_anchor``.
     """
 
@@ -414,9 +415,18 @@ class DeltaPointGuide:
     segment's estimated velocity), which charges the positions a plan reaches from the measured hand
     (:class:`~radp_guide.motion.IntegrateDeltas`), moved by each of ``offsets`` (the body points: the fingers, the
     hand, a held object), with ``spec.avoid.repel.margin``; with ``spec.grasp`` (:class:`GraspConfig`) it leaves
-    the grasp to the policy and charges only beyond the grasp's and the goal's own costs. One line of the DSL::
+    the grasp to the policy and charges only beyond the grasp's and the goal's own costs. With
+    ``spec.avoid.sight`` (:class:`~radp_guide.recipe.SightConfig`) the lines from the planned hand positions to
+    where the hand is headed (the task's ``guide_anchor``: the grasp until the object is carried, then the goal; else
+    the observation's ``"goal"``) clear the same points too (:class:`~radp_guide.obstacles.RepelSwept`, each point
+    a sphere): a wall between the hand and the goal charges the line, whose gradient is perpendicular to it, so the
+    plan is steered over or round the wall instead of straight back. One line of the DSL::
 
-        RepelPoints(cloud, body=offsets, anchor=grasp_or_goal).through(IntegrateDeltas(scale)) * level_weight
+        (RepelPoints(cloud, body=offsets, anchor=grasp_or_goal) + RepelSwept(cloud, anchor=heading))
+            .through(IntegrateDeltas(scale)) * level_weight
+
+    ``spec.avoid``'s other parts (the arm term, lanes, the fan, smoothness) are not used: the body points stand in
+    for the arm.
 
     Args:
         spec: :class:`GuideSpec` with ``perception``; task: its observation part ``"ee"`` (the hand, metres);
@@ -449,7 +459,20 @@ class DeltaPointGuide:
         if self.grasp is not None and not (hasattr(task, "guide_anchor") and hasattr(task, "in_grasp_zone")):
             raise ValueError(f"GuideSpec.grasp needs a task with an object to grasp (guide_anchor, in_grasp_zone); "
                              f"task {task.name!r} has none: leave it None")
-        term = self.repel.through(self.delta)
+        self.sight = None
+        term = self.repel
+        s = spec.avoid.sight
+        if s is not None:  # the perceived points as spheres, the lines drawn to where the hand is headed
+            from radp_guide import RepelSwept
+
+            r = spec.perception.point_radius
+            cloud = Spheres(torch.full((self.B, P, 3), FAR), torch.full((self.B, P), r), torch.zeros(self.B, P, 3),
+                            dt=dt)
+            self.sight = RepelSwept(cloud, margin=s.margin or spec.avoid.repel.margin,
+                                    anchor=torch.zeros(self.B, 3), anchor_speed=s.speed or scale / dt,
+                                    beyond_anchor=s.beyond_goal, reach=s.reach, name="sight")
+            term = term + self.sight
+        term = term.through(self.delta)
         weights = spec.level_weights(level_weight)
         self.term = term if weights is None else term * weights
         self.shield = None
@@ -484,6 +507,12 @@ class DeltaPointGuide:
         self.repel.update(obstacle_points=torch.as_tensor(pts, dtype=f32), obstacle_valid=torch.as_tensor(charged),
                           obstacle_velocities=torch.as_tensor(vel, dtype=f32), **extra)
         self.delta.set_state(torch.as_tensor(self.task.part(obs, "ee"), dtype=f32))
+        if self.sight is not None:
+            heading = self.task.guide_anchor(obs) if hasattr(self.task, "guide_anchor") else self.task.part(obs, "goal")
+            on = np.asarray(charged)[..., None]  # the grasp zone silences the lines too
+            self.sight.update(centers=torch.as_tensor(np.where(on, pts, FAR), dtype=f32),
+                              velocities=torch.as_tensor(np.where(on, vel, 0.0), dtype=f32),
+                              anchor=torch.as_tensor(heading, dtype=f32))
         if self.shield is not None:  # invalid (padding) points far away
             c = np.where(valid[..., None], pts, FAR)
             self._spheres.set(centers=torch.as_tensor(c, dtype=f32), velocities=torch.as_tensor(

@@ -68,9 +68,10 @@ def radp_pick() -> MethodConfig:
     each; docs/notebook.md "The grasp is the policy's"): the gripper's body points (the task's), the grasp left
     to the policy (:class:`~radp_bench.guides.GraspConfig`), a repulsion margin of 2.5 cm and a filter margin of
     0: mean strict 38.5 % -> 80.5 %. No stall cap: MetaWorld's delta actions do not measure motion as tcp targets
-    do (:class:`~radp_core.queue.StallConfig`)."""
+    do (:class:`~radp_core.queue.StallConfig`). No line of sight (``sight=None``): it was chosen when the delta
+    guide had none."""
     base = radp_scene()
-    avoid = replace(base.guide.avoid, repel=replace(base.guide.avoid.repel, margin=0.025),
+    avoid = replace(base.guide.avoid, repel=replace(base.guide.avoid.repel, margin=0.025), sight=None,
                     shield=replace(base.guide.avoid.shield, smoothing=0.0, margin=0.0))
     return replace(base, guide=replace(base.guide, avoid=avoid, grasp=GraspConfig()),
                    sampler=replace(base.sampler, max_action_change=None, stall=None,

@@ -194,6 +194,52 @@ def test_the_grasp_is_left_to_the_policy_and_costs_only_beyond_the_grasp_and_the
         SceneGuide(GuideSpec(grasp=GraspConfig()), get_task("reach-v3"), [], 0.0125, 1.0)
 
 
+def test_a_puck_held_in_the_closed_gripper_is_carried_even_on_the_table():
+    task = get_task("mw-pick-place-obstacles")
+    obs = np.zeros((4, 39))
+    obs[:, 4:7] = [0.0, 0.7, 0.02]  # the puck on the table
+    obs[:, 0:3] = [0.0, 0.7, 0.055]  # the tcp at its grasp
+    obs[:, -3:] = [0.05, 0.88, 0.06]  # a low goal (behind a wall: the policy slides the puck there)
+    obs[:, 3] = [1.0, 0.44, 0.44, 1.0]  # open / closed on it / closed / open
+    obs[2, 0:3] = [0.0, 0.65, 0.055]  # closed, but 5 cm from the puck: not holding it
+    obs[3, 4:7], obs[3, 0:3] = [0.0, 0.7, 0.06], [0.0, 0.7, 0.095]  # lifted (the gripper reads open): carried
+    assert task.carries(obs).tolist() == [False, True, False, True]
+    assert task.in_grasp_zone(obs, 0.08).tolist() == [True, False, True, False]
+    anchor = task.guide_anchor(obs)
+    np.testing.assert_allclose(anchor[0], [0.0, 0.7, 0.055])  # still the grasp ...
+    np.testing.assert_allclose(anchor[1], [0.05, 0.88, 0.095])  # ... the goal once held
+
+
+def test_the_line_of_sight_to_the_goal_steers_a_carried_puck_over_the_wall():
+    import torch
+
+    from radp_bench.guides import GuideSpec
+    from radp_guide.recipe import AvoidConfig, RepelConfig, SightConfig
+
+    task = get_task("pick-place-wall-v3")
+    env = task.make_env("wall")
+    obs, _ = env.reset(seed=0)
+    obs = obs[None].copy()
+    obs[0, 0:3], obs[0, 3] = [0.0, 0.62, 0.055], 0.44  # the puck held on the table, 12 cm before the wall
+    obs[0, 4:7], obs[0, -3:] = [0.0, 0.62, 0.02], [0.0, 0.88, 0.06]  # the goal low behind it (top 0.12 m)
+    costs, grads = {}, {}
+    for name, sight in (("points", None), ("sight", SightConfig())):
+        avoid = AvoidConfig(repel=RepelConfig(margin=0.025), sight=sight, arm=None, shield=None)
+        spec = GuideSpec(level_weight="none", avoid=avoid)
+        guide = task.guide(spec, [env], None)
+        guide.update(None, obs)
+        assert guide.repel.obstacle_valid.sum() > 5  # the wall is seen
+        x = torch.zeros(1, 16, 4, requires_grad=True)  # the hand held where it is
+        cost = guide.term(x)
+        (g,) = torch.autograd.grad(cost.sum(), x)
+        costs[name], grads[name] = float(cost.sum()), g
+    assert costs["points"] == 0  # 12 cm from the wall: nothing within the repulsion's margin of the body points
+    assert costs["sight"] > 0  # the line to the goal crosses the wall
+    # descending the cost lifts the plan (the wall's top is nearer than its ends) and holds the gripper command
+    assert grads["sight"][..., 2].sum() < 0 and grads["sight"][..., 3].abs().max() == 0
+    assert torch.isfinite(grads["sight"]).all()
+
+
 def test_pick_place_wall_is_metaworlds_wall_in_the_grasp_and_lifts_spaces():
     task = get_task("pick-place-wall-v3")
     assert task.checkpoint_task == "mw-pick-place-obstacles"  # evaluated with the wall-free task's policies

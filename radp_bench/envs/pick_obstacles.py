@@ -53,6 +53,8 @@ _NEAR = 0.2  # m: mj_geomDistance's search range (a clearance beyond it reads as
 _PUCK_REST_Z = 0.02  # m: the puck's centre resting on the table
 _LIFTED = 0.01  # m above its resting height: the puck counts as lifted
 _GRASP_TCP = np.array([0.0, 0.0, 0.035])  # m: the tcp from the centre of a grasped puck (measured on the model)
+_CLOSED = 0.6  # the gripper's opening (obs[3]: 1 open, 0.44-0.45 closed on the puck) below which it counts as closed
+_AT_GRASP = 0.02  # m: the tcp within this of its grasp of the puck holds it (with the gripper closed)
 #: the guide's cameras: MetaWorld's close corner4 view and the corner view, 96 x 72 rays each, robot and table
 #: see-through, 1.5 cm voxels, at most 64 points (the obstacles are 2.5-4.5 cm: 10-40 points each tick)
 PICK_PERCEPTION = PerceptionConfig(depth=DepthConfig(cameras=("corner4", "corner"), width=96, height=72,
@@ -335,19 +337,31 @@ class PickObstaclesTask(DeltaGuidedTask):
     mw_name = "pick-place-v3"
     obstacle_kinds = PICK_KINDS
 
+    def carries(self, obs: np.ndarray) -> np.ndarray:
+        """(B,) bool: the puck is being carried. Either it is lifted (1 cm above its rest), or the closed gripper
+        holds it: the opening is below 0.6, and the tcp is within 2 cm of its grasp of the puck. The second case
+        covers a puck still on the table: for a goal low behind a wall, the policy slides the puck along the table
+        towards the goal. obs (B, 39)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        puck = obs[:, 4:7]
+        lifted = puck[:, 2] > _PUCK_REST_Z + _LIFTED
+        gripped = (obs[:, 3] < _CLOSED) & (np.linalg.norm(obs[:, 0:3] - (puck + _GRASP_TCP), axis=1) < _AT_GRASP)
+        return lifted | gripped
+
     def guide_anchor(self, obs: np.ndarray) -> np.ndarray:
         """Where the guide's repulsion is free (``RepelPoints``' ``obstacle_anchor``): the tcp at its grasp of the
-        puck until the puck is lifted, then at the goal with the puck held. obs (B, 39) -> (B, 3) metres."""
+        puck until the puck is carried (:meth:`carries`), then at the goal with the puck held. obs (B, 39) -> (B, 3)
+        metres."""
         obs = np.asarray(obs, dtype=np.float64)
         puck, goal = obs[:, 4:7], obs[:, -3:]
-        held = (puck[:, 2] > _PUCK_REST_Z + _LIFTED)[:, None]
-        return np.where(held, goal, puck) + _GRASP_TCP
+        return np.where(self.carries(obs)[:, None], goal, puck) + _GRASP_TCP
 
     def in_grasp_zone(self, obs: np.ndarray, zone: float) -> np.ndarray:
-        """(B,) bool: the tcp within ``zone`` metres (horizontally) of the puck, the puck not lifted yet (the
-        guide leaves the grasp to the policy there, :class:`~radp_bench.guides.GraspConfig`). obs (B, 39)."""
+        """(B,) bool: the tcp within ``zone`` metres (horizontally) of the puck, the puck not carried yet
+        (:meth:`carries`; the guide leaves the grasp to the policy there, :class:`~radp_bench.guides.GraspConfig`).
+        obs (B, 39)."""
         obs = np.asarray(obs, dtype=np.float64)
-        return (np.linalg.norm(obs[:, 0:2] - obs[:, 4:6], axis=1) < zone) & (obs[:, 6] < _PUCK_REST_Z + _LIFTED)
+        return (np.linalg.norm(obs[:, 0:2] - obs[:, 4:6], axis=1) < zone) & ~self.carries(obs)
 
     def make_env(self, obstacle: str = "static", obstacle_speed: float = 0.0, **kwargs) -> PickObstacleEnv:
         return PickObstacleEnv(self.check_obstacle(obstacle), **kwargs)
