@@ -13,7 +13,7 @@ from radp_bench.guides import GraspConfig, GuideSpec
 from radp_bench.methods import MethodConfig, RealtimeConfig
 from radp_bench.perception import PerceptionConfig
 from radp_core import SamplerConfig, StallConfig
-from radp_guide import GuidanceStepConfig, JointConfig, headline_avoidance
+from radp_guide import GuidanceStepConfig, JointConfig, SightConfig, headline_avoidance
 
 __all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "radp_pick", "guided_dp_pick", "radp_press",
            "guided_dp_press", "perceived", "radp_franka", "guided_dp_franka", "PRESETS"]
@@ -87,9 +87,13 @@ def guided_dp_pick() -> MethodConfig:
 
 def radp_press() -> MethodConfig:
     """RA-DP on a MetaWorld press task with a wall (``button-press-wall-v3``, issue #30): :func:`radp_pick`'s setting
-    without its grasp handling (nothing is grasped), not tuned for the task."""
+    without its grasp handling (nothing is grasped), with the line of sight from the planned hand positions to the
+    goal (:class:`~radp_guide.recipe.SightConfig`, the scenes' default): validation seeds 0-49, 94 % strict against
+    78 % without it (the hand stalled in front of the wall; docs/notebook.md "The line of sight frees the button
+    press")."""
     base = radp_pick()
-    return replace(base, guide=replace(base.guide, grasp=None))
+    avoid = replace(base.guide.avoid, sight=SightConfig())
+    return replace(base, guide=replace(base.guide, grasp=None, avoid=avoid))
 
 
 def guided_dp_press() -> MethodConfig:
@@ -123,7 +127,8 @@ def guided_dp_franka() -> MethodConfig:
 
 #: name -> (task, obstacle kinds, {checkpoint kind: the method setting}) of each published headline; the
 #: ``reach-wall`` ones are the scene settings unchanged, their obstacles perceived (MetaWorld's wall, issue #30);
-#: ``pick-place-wall`` / ``button-press-wall`` are the grasp-and-lift's setting on MetaWorld's walls (untuned)
+#: ``pick-place-wall`` is the grasp-and-lift's setting on MetaWorld's wall; ``button-press-wall`` the same without
+#: the grasp, with the line of sight
 PRESETS = {
     "scene-v2": ("reach-v3", ("scene-v2",), {"radp": radp_scene, "dp": guided_dp_scene}),
     "presets-v2": ("reach-v3", ("none", "static-v2", "dynamic-v2", "oncoming-v2"),

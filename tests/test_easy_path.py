@@ -276,11 +276,15 @@ def test_the_grasp_and_lift_defaults_have_no_slew_limit_on_metaworld_deltas():
 
 
 def test_metaworlds_wall_tasks_run_the_grasp_and_lifts_setting_by_default():
-    """``radp eval --task pick-place-wall-v3`` / ``button-press-wall-v3`` run the grasp-and-lift's setting, untuned;
-    the press task's guide has no grasp handling (nothing is grasped) and is otherwise the same."""
+    """``radp eval --task pick-place-wall-v3`` / ``button-press-wall-v3`` run the grasp-and-lift's setting; the press
+    task's guide has no grasp handling (nothing is grasped) and adds the line of sight (chosen on its validation),
+    and is otherwise the same."""
     pick, press = task_default("pick-place-wall-v3"), task_default("button-press-wall-v3")
     assert pick == preset("pick-place-wall") and pick.obstacles == ("wall",)
     assert pick.radp == preset("pick-place").radp and pick.dp == preset("pick-place").dp
     assert press == preset("button-press-wall") and press.radp.guide.grasp is None and press.dp.guide.grasp is None
-    assert replace(press.radp.guide, grasp=pick.radp.guide.grasp) == pick.radp.guide
+    assert pick.radp.guide.avoid.sight is None and press.radp.guide.avoid.sight is not None
+    assert press.dp.guide == press.radp.guide  # Guided-DP gets the same guide
+    unsighted = replace(press.radp.guide.avoid, sight=None)
+    assert replace(press.radp.guide, grasp=pick.radp.guide.grasp, avoid=unsighted) == pick.radp.guide
     assert press.radp.sampler == pick.radp.sampler and press.dp.sampler == pick.dp.sampler
