@@ -502,19 +502,25 @@ class DeltaPointGuide:
         g, extra, charged = self.grasp, {}, valid
         if g is not None and g.zone is not None:  # the grasp is the policy's: no repulsion there (the filter stays)
             charged = valid & ~self.task.in_grasp_zone(obs, g.zone)[:, None]
+        heading = None  # where the hand is headed: the anchor of the repulsion and of the line of sight
+        if (g is not None and g.anchor) or self.sight is not None:
+            heading = torch.as_tensor(self.task.guide_anchor(obs) if hasattr(self.task, "guide_anchor")
+                                      else self.task.part(obs, "goal"), dtype=f32)
         if g is not None and g.anchor:
-            extra["obstacle_anchor"] = torch.as_tensor(self.task.guide_anchor(obs), dtype=f32)
+            extra["obstacle_anchor"] = heading
         self.repel.update(obstacle_points=torch.as_tensor(pts, dtype=f32), obstacle_valid=torch.as_tensor(charged),
                           obstacle_velocities=torch.as_tensor(vel, dtype=f32), **extra)
         self.delta.set_state(torch.as_tensor(self.task.part(obs, "ee"), dtype=f32))
-        if self.sight is not None:
-            heading = self.task.guide_anchor(obs) if hasattr(self.task, "guide_anchor") else self.task.part(obs, "goal")
-            on = np.asarray(charged)[..., None]  # the grasp zone silences the lines too
-            self.sight.update(centers=torch.as_tensor(np.where(on, pts, FAR), dtype=f32),
-                              velocities=torch.as_tensor(np.where(on, vel, 0.0), dtype=f32),
-                              anchor=torch.as_tensor(heading, dtype=f32))
-        if self.shield is not None:  # invalid (padding) points far away
-            c = np.where(valid[..., None], pts, FAR)
-            self._spheres.set(centers=torch.as_tensor(c, dtype=f32), velocities=torch.as_tensor(
-                np.where(valid[..., None], vel, 0.0), dtype=f32))
+        if self.sight is not None:  # the grasp zone silences the lines too
+            self.sight.update(**_kept(pts, vel, charged), anchor=heading)
+        if self.shield is not None:
+            self._spheres.set(**_kept(pts, vel, valid))
             self.shield.set_hand(self.task.part(obs, "ee"))
+
+
+def _kept(pts: np.ndarray, vel: np.ndarray, keep: np.ndarray) -> dict[str, torch.Tensor]:
+    """Sphere slots of padded points (B, P, 3) m and velocities (B, P, 3) m/s where ``keep`` (B, P): the others
+    moved far away and still, float32 ``centers`` and ``velocities``."""
+    k = np.asarray(keep)[..., None]
+    return {"centers": torch.as_tensor(np.where(k, pts, FAR), dtype=torch.float32),
+            "velocities": torch.as_tensor(np.where(k, vel, 0.0), dtype=torch.float32)}
