@@ -295,6 +295,39 @@ def test_button_press_wall_blocks_the_wall_free_expert_and_the_cameras_see_its_n
         task.guide(preset("pick-place").radp.guide, [env], None)
 
 
+def test_a_passable_wall_still_counts_every_touch_and_the_press_feasibility_verdict():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from press_feasibility import press_clearance
+
+    env = get_task("pick-place-wall-v3").make_env("wall")
+    env.set_wall_collides(False)
+    obs, _ = env.reset(seed=0)  # the reset keeps the setting
+    touches, y = 0, []
+    for t in range(120):  # the same drive as the test above: now through the wall, and every touch counted
+        target = np.array([0.05, obs[1], 0.08]) if t < 40 else np.array([0.05, 0.9, 0.08])
+        obs, _, _, _, info = env.step(np.r_[np.clip(10 * (target - obs[:3]), -1, 1), -1.0])
+        touches += bool(info["collision"])
+        y.append(obs[1])
+    assert max(y) > 0.8 and touches > 5  # it passed, and the passage counts as contact
+    env.set_wall_collides(True)
+    obs, _ = env.reset(seed=0)
+    for t in range(120):
+        target = np.array([0.05, obs[1], 0.08]) if t < 40 else np.array([0.05, 0.9, 0.08])
+        obs, *_ = env.step(np.r_[np.clip(10 * (target - obs[:3]), -1, 1), -1.0])
+    assert obs[1] < 0.76  # held again
+
+    press = get_task("button-press-wall-v3").make_env("wall")
+    press.set_wall_collides(False)
+    ok_behind, c_behind = press_clearance(press, 1, 0.0)  # seed 1: the button at x = 0.045, behind the wall
+    ok_beside, c_beside = press_clearance(press, 0, 0.0)
+    assert press.reset(seed=0)[0][4] < -0.02  # seed 0's button is beside the wall's free end (x = 0)
+    assert ok_behind and c_behind < 0  # pressed only through the wall: the policy's posture does not fit
+    assert ok_beside and c_beside > 0.01
+
+
 def test_the_wall_example_carries_the_puck_over_the_wall_from_the_cameras_alone():
     import sys
     from pathlib import Path

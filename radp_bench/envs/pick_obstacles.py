@@ -387,6 +387,16 @@ class MetaWorldWallEnv(PickObstacleEnv):
     def _draw(self, seed: int) -> list[dict]:
         return []  # MetaWorld's wall only
 
+    def set_wall_collides(self, collides: bool) -> None:
+        """Let the wall stop the robot (MetaWorld's model, the default) or let it pass through (for analyses of
+        which poses would touch it, e.g. ``benchmarks/press_feasibility.py``). Contact is still counted either way:
+        ``info["clearance"]`` and ``info["collision"]`` read MuJoCo's exact distance. Reset keeps the setting."""
+        m = self._mw.model
+        if not hasattr(self, "_wall_collision"):
+            self._wall_collision = {g: (int(m.geom_contype[g]), int(m.geom_conaffinity[g])) for g in self._fixed_geoms}
+        for g, (ct, ca) in self._wall_collision.items():
+            m.geom_contype[g], m.geom_conaffinity[g] = (ct, ca) if collides else (0, 0)
+
 
 class PickPlaceWallEnv(MetaWorldWallEnv):
     """MetaWorld's ``pick-place-wall-v3``: a wall (a box 24 x 2 x 12 cm centred at (0.10, 0.75, 0.06) m, the top at
