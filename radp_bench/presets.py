@@ -15,8 +15,8 @@ from radp_bench.perception import PerceptionConfig
 from radp_core import SamplerConfig, StallConfig
 from radp_guide import GuidanceStepConfig, JointConfig, SightConfig, headline_avoidance
 
-__all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "radp_pick", "guided_dp_pick", "radp_press",
-           "guided_dp_press", "perceived", "radp_franka", "guided_dp_franka", "PRESETS"]
+__all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "radp_pick", "radp_pick_wall", "guided_dp_pick",
+           "radp_press", "guided_dp_press", "perceived", "radp_franka", "guided_dp_franka", "PRESETS"]
 
 
 def radp_scene() -> MethodConfig:
@@ -78,6 +78,16 @@ def radp_pick() -> MethodConfig:
                                    step=replace(base.sampler.step, eta=1.0, max_norm=1.0)))
 
 
+def radp_pick_wall() -> MethodConfig:
+    """RA-DP on MetaWorld's pick-place-wall (``pick-place-wall-v3``): :func:`radp_pick`, and when the world does not
+    wait each call conditioned on the state predicted for the tick its first action executes
+    (``RealtimeConfig(predict_state=True)``, through the delta tasks' ``predict_obs``). Validation seeds 50-149 at
+    d = 2: 100 % against 96 %, where a gripped puck stalled in front of the wall (docs/notebook.md "pick-place-wall's
+    real-time stall"). The real-time config acts only under a latency: with the simulator waiting this is
+    :func:`radp_pick`."""
+    return replace(radp_pick(), realtime=RealtimeConfig(predict_state=True))
+
+
 def guided_dp_pick() -> MethodConfig:
     """Guided-DP on the grasp-and-lift: RA-DP's guide (:func:`radp_pick`: body points, repulsion margin, safety
     filter, grasp handling), so both methods get the same guidance, with Guided-DP's own step from the scenes
@@ -135,7 +145,7 @@ PRESETS = {
                    {"radp": radp_scene, "dp": guided_dp_scene}),
     "scene-v2-realtime": ("reach-v3", ("scene-v2", "moving-v2"), {"radp": radp_scene_realtime, "dp": guided_dp_scene}),
     "pick-place": ("mw-pick-place-obstacles", ("none", "mixed"), {"radp": radp_pick, "dp": guided_dp_pick}),
-    "pick-place-wall": ("pick-place-wall-v3", ("wall",), {"radp": radp_pick, "dp": guided_dp_pick}),
+    "pick-place-wall": ("pick-place-wall-v3", ("wall",), {"radp": radp_pick_wall, "dp": guided_dp_pick}),
     "button-press-wall": ("button-press-wall-v3", ("wall",), {"radp": radp_press, "dp": guided_dp_press}),
     "reach-wall": ("reach-wall-v3", ("wall",), {"radp": lambda: perceived(radp_scene()),
                                                 "dp": lambda: perceived(guided_dp_scene())}),

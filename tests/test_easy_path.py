@@ -276,12 +276,16 @@ def test_the_grasp_and_lift_defaults_have_no_slew_limit_on_metaworld_deltas():
 
 
 def test_metaworlds_wall_tasks_run_the_grasp_and_lifts_setting_by_default():
-    """``radp eval --task pick-place-wall-v3`` / ``button-press-wall-v3`` run the grasp-and-lift's setting; the press
-    task's guide has no grasp handling (nothing is grasped) and adds the line of sight (chosen on its validation),
-    and is otherwise the same."""
+    """``radp eval --task pick-place-wall-v3`` / ``button-press-wall-v3`` run the grasp-and-lift's setting (the wall
+    adds the predicted state under a latency, chosen on its real-time validation); the press task's guide has no
+    grasp handling (nothing is grasped) and adds the line of sight (chosen on its validation), and is otherwise the
+    same."""
     pick, press = task_default("pick-place-wall-v3"), task_default("button-press-wall-v3")
     assert pick == preset("pick-place-wall") and pick.obstacles == ("wall",)
-    assert pick.radp == preset("pick-place").radp and pick.dp == preset("pick-place").dp
+    # the grasp-and-lift's setting, and under a latency each call conditioned on the predicted state
+    assert replace(pick.radp, realtime=preset("pick-place").radp.realtime) == preset("pick-place").radp
+    assert pick.radp.realtime.predict_state and not preset("pick-place").radp.realtime.predict_state
+    assert pick.dp == preset("pick-place").dp
     assert press == preset("button-press-wall") and press.radp.guide.grasp is None and press.dp.guide.grasp is None
     assert pick.radp.guide.avoid.sight is None and press.radp.guide.avoid.sight is not None
     assert press.dp.guide == press.radp.guide  # Guided-DP gets the same guide

@@ -337,3 +337,26 @@ def test_the_wall_example_carries_the_puck_over_the_wall_from_the_cameras_alone(
 
     ok, steps, contact = wall_pick.main(seed=10000)  # the episode of docs/img/wall_pick.gif
     assert ok and contact == 0 and 20 < steps < 500
+
+
+def test_the_delta_tasks_model_of_the_next_observation_tracks_the_simulator():
+    task = get_task("pick-place-wall-v3")
+    env = task.make_env("wall")
+    obs, _ = env.reset(seed=0)
+    a = np.array([0.5, -0.3, 0.8, 1.0])
+    for _ in range(5):  # a steady motion: the hand moves about action_scale * a per tick
+        obs, *_ = env.step(a)
+    nxt, *_ = env.step(a)
+    pred = task.predict_obs(obs[None], a[None])[0]
+    assert np.allclose(pred[18:36], obs[0:18])  # the previous frame is the current one
+    assert np.allclose(pred[3:], np.r_[obs[3:18], obs[0:18], obs[36:]])  # gripper, puck (not carried), goal stay
+    err_model, err_still = np.linalg.norm(pred[:3] - nxt[:3]), np.linalg.norm(obs[:3] - nxt[:3])
+    assert err_model < 0.3 * err_still  # far nearer the simulator's next hand than holding it still
+    held = obs.copy()
+    held[3], held[4:7] = 0.44, held[0:3] + [0.0, 0.0, -0.01]  # closed on a lifted puck: it is carried
+    moved = task.predict_obs(held[None], a[None])[0]
+    assert np.allclose(moved[4:7] - held[4:7], 0.01 * a[:3])
+    press = get_task("button-press-wall-v3")  # nothing is carried there
+    assert np.allclose(press.predict_obs(held[None], a[None])[0][4:7], held[4:7])
+    with pytest.raises(ValueError, match="obs must be"):
+        task.predict_obs(obs[None, :10], a[None])
