@@ -317,14 +317,15 @@ class DeltaGuidedTask(MetaWorldTask):
     #: metres the hand's mocap moves per unit action per tick (MetaWorld's ``SawyerXYZEnv.action_scale``)
     ACTION_SCALE = 0.01
 
-    def carried(self, obs: np.ndarray) -> np.ndarray:
-        """(B,) bool: the object (``obs[4:7]``) moves with the hand. None is carried here; a grasp task says when."""
+    def carries(self, obs: np.ndarray) -> np.ndarray:
+        """(B,) bool: the object (``obs[4:7]``) moves with the hand. Nothing is carried here; a grasp task
+        (:class:`PickObstaclesTask`) says when. obs (B, 39)."""
         return np.zeros(len(obs), dtype=bool)
 
     def predict_obs(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The observation one tick after ``action`` (B, 4) from ``obs`` (B, 39), for a delayed policy that plans
         for the state its first action executes in (``RealtimeConfig(predict_state=True)``): the hand moves by
-        :attr:`ACTION_SCALE` times the clipped delta (metres), a carried object (:meth:`carried`) with it, the
+        :attr:`ACTION_SCALE` times the clipped delta (metres), a carried object (:meth:`carries`) with it, the
         gripper opening and everything else stay, and the previous frame (``obs[18:36]``) becomes the current one's
         copy. A model, not the simulator: the measured hand lags its mocap by about a tick."""
         obs = np.asarray(obs, dtype=np.float64)
@@ -336,7 +337,7 @@ class DeltaGuidedTask(MetaWorldTask):
         out[:, 18:36] = obs[:, 0:18]
         delta = self.ACTION_SCALE * np.clip(a[:, :3], -1.0, 1.0)
         out[:, 0:3] += delta
-        out[:, 4:7] += np.where(self.carried(obs)[:, None], delta, 0.0)
+        out[:, 4:7] += np.where(self.carries(obs)[:, None], delta, 0.0)
         return out
 
     def guide(self, spec, envs, level_weight):
@@ -372,10 +373,6 @@ class PickObstaclesTask(DeltaGuidedTask):
         lifted = puck[:, 2] > _PUCK_REST_Z + _LIFTED
         gripped = (obs[:, 3] < _CLOSED) & (np.linalg.norm(obs[:, 0:3] - (puck + _GRASP_TCP), axis=1) < _AT_GRASP)
         return lifted | gripped
-
-    def carried(self, obs: np.ndarray) -> np.ndarray:
-        """(B,) bool: the puck moves with the hand (:meth:`carries`), for :meth:`predict_obs`."""
-        return self.carries(obs)
 
     def guide_anchor(self, obs: np.ndarray) -> np.ndarray:
         """Where the guide's repulsion is free (``RepelPoints``' ``obstacle_anchor``): the tcp at its grasp of the
