@@ -261,18 +261,24 @@ def test_pick_place_wall_is_metaworlds_wall_in_the_grasp_and_lifts_spaces():
     assert np.all(np.abs(pts - [0.10, 0.75, 0.06]) <= np.array([0.12, 0.01, 0.06]) + 1e-3)
 
 
-def test_the_wall_collides_and_every_touch_is_counted():
-    task = get_task("pick-place-wall-v3")
-    env = task.make_env("wall")
+def _drive_into_the_wall(env) -> tuple[int, int, float]:
+    """Seed 0 of pick-place-wall: the hand down to 8 cm, then straight on through the wall (y = 0.74-0.76, top
+    0.12 m). Returns (steps the gripper touched it, steps the gripper or the arm did, the hand's largest y in m)."""
     obs, _ = env.reset(seed=0)
-    touches, y = 0, []
-    for t in range(120):  # down to 8 cm, then straight on through the wall (y = 0.74-0.76, top 0.12 m)
+    gripper, any_part, y = 0, 0, []
+    for t in range(120):
         target = np.array([0.05, obs[1], 0.08]) if t < 40 else np.array([0.05, 0.9, 0.08])
         obs, _, _, _, info = env.step(np.r_[np.clip(10 * (target - obs[:3]), -1, 1), -1.0])
-        touches += bool(info["collision"] or info["arm_collision"])
+        gripper += bool(info["collision"])
+        any_part += bool(info["collision"] or info["arm_collision"])
         y.append(obs[1])
+    return gripper, any_part, max(y)
+
+
+def test_the_wall_collides_and_every_touch_is_counted():
+    _, touches, y_max = _drive_into_the_wall(get_task("pick-place-wall-v3").make_env("wall"))
     assert touches > 10  # pressed against it, step after step
-    assert max(y) < 0.76  # and it held: the hand did not pass through
+    assert y_max < 0.76  # and it held: the hand did not pass through
 
 
 def test_button_press_wall_blocks_the_wall_free_expert_and_the_cameras_see_its_nested_geoms():
@@ -303,21 +309,11 @@ def test_a_passable_wall_still_counts_every_touch_and_the_press_feasibility_verd
     from press_feasibility import press_clearance
 
     env = get_task("pick-place-wall-v3").make_env("wall")
-    env.set_wall_collides(False)
-    obs, _ = env.reset(seed=0)  # the reset keeps the setting
-    touches, y = 0, []
-    for t in range(120):  # the same drive as the test above: now through the wall, and every touch counted
-        target = np.array([0.05, obs[1], 0.08]) if t < 40 else np.array([0.05, 0.9, 0.08])
-        obs, _, _, _, info = env.step(np.r_[np.clip(10 * (target - obs[:3]), -1, 1), -1.0])
-        touches += bool(info["collision"])
-        y.append(obs[1])
-    assert max(y) > 0.8 and touches > 5  # it passed, and the passage counts as contact
+    env.set_wall_collides(False)  # a reset keeps the setting: the same drive now passes, and every touch counts
+    touches, _, y_max = _drive_into_the_wall(env)
+    assert y_max > 0.8 and touches > 5
     env.set_wall_collides(True)
-    obs, _ = env.reset(seed=0)
-    for t in range(120):
-        target = np.array([0.05, obs[1], 0.08]) if t < 40 else np.array([0.05, 0.9, 0.08])
-        obs, *_ = env.step(np.r_[np.clip(10 * (target - obs[:3]), -1, 1), -1.0])
-    assert obs[1] < 0.76  # held again
+    assert _drive_into_the_wall(env)[2] < 0.76  # held again
 
     press = get_task("button-press-wall-v3").make_env("wall")
     press.set_wall_collides(False)
@@ -342,6 +338,7 @@ def test_the_wall_example_carries_the_puck_over_the_wall_from_the_cameras_alone(
 def test_the_delta_tasks_model_of_the_next_observation_tracks_the_simulator():
     task = get_task("pick-place-wall-v3")
     env = task.make_env("wall")
+    assert task.ACTION_SCALE == env.mujoco_env.action_scale  # MetaWorld's own metres per unit action
     obs, _ = env.reset(seed=0)
     a = np.array([0.5, -0.3, 0.8, 1.0])
     for _ in range(5):  # a steady motion: the hand moves about action_scale * a per tick
