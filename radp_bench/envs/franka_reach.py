@@ -353,6 +353,7 @@ class FrankaReachEnv(SphereEnv):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
     _OPTIONS = ("goal", "scene")
+    _CAMERA = ((0.35, 0.0, 0.4), 1.9, 135.0, -20.0)  # render's look-at point (m), distance (m), azimuth, elevation
 
     def __init__(self, obstacle: str = "none", obstacle_speed: float = 0.3, seed: int | None = None,
                  max_episode_steps: int = MAX_EPISODE_STEPS, render_mode: str | None = None,
@@ -376,7 +377,7 @@ class FrankaReachEnv(SphereEnv):
         self.render_mode, self.render_size = render_mode, render_size
         self.terminate_on_success = bool(terminate_on_success)
         self.scene_config = scene or FRANKA_SCENES.get(obstacle)
-        self.model = franka_model()
+        self.model = self._make_model()
         self.data = mujoco.MjData(self.model)
         self.kin = _Kinematics(self.model)
         self.low, self.high = self.kin.low, self.kin.high
@@ -395,6 +396,10 @@ class FrankaReachEnv(SphereEnv):
         self.scene_draw: SceneDraw | None = None
         self._init_spheres()
         self._arm_radii = None
+
+    def _make_model(self):
+        """The MuJoCo model this environment simulates (:func:`franka_model`; a subclass adds its objects)."""
+        return franka_model()
 
     # ------------------------------------------------------------------ state
     @property
@@ -562,11 +567,15 @@ class FrankaReachEnv(SphereEnv):
             raise ValueError(f"action must be (7,) joint position targets in radians, got shape {a.shape}")
         if not np.isfinite(a).all():
             raise ValueError(f"action contains NaN or inf: {a}")
-        step = FRANKA_VMAX * self.dt
-        self.cmd = np.clip(np.clip(a, self.cmd - step, self.cmd + step), self.low, self.high)
-        self.data.ctrl[:7] = self.cmd
+        self._command_arm(a)
         self._mj.mj_step(self.model, self.data, nstep=SUBSTEPS)
         return self._finish_step(self._obs, self._info)
+
+    def _command_arm(self, targets: np.ndarray) -> None:
+        """The joint targets (7,) rad, limited to Franka's joint speeds from the last command, then to the ranges."""
+        step = FRANKA_VMAX * self.dt
+        self.cmd = np.clip(np.clip(targets, self.cmd - step, self.cmd + step), self.low, self.high)
+        self.data.ctrl[:7] = self.cmd
 
     # ------------------------------------------------------------------ rendering
     def render(self):
@@ -576,8 +585,8 @@ class FrankaReachEnv(SphereEnv):
         if self._renderer is None:
             self._renderer = mj.Renderer(self.model, *self.render_size)
             self._camera = mj.MjvCamera()
-            self._camera.lookat[:] = (0.35, 0.0, 0.4)
-            self._camera.distance, self._camera.azimuth, self._camera.elevation = 1.9, 135.0, -20.0
+            self._camera.lookat[:], (d, az, el) = self._CAMERA[0], self._CAMERA[1:]
+            self._camera.distance, self._camera.azimuth, self._camera.elevation = d, az, el
         r = self._renderer
         r.update_scene(self.data, camera=self._camera)
         for c, rad in zip(self._centers, self._radii, strict=True):

@@ -1,0 +1,150 @@
+"""radp/FrankaPick-v0: the Panda grasping a cube and lifting it, in joint space, with its scripted expert."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import radp_bench  # noqa: F401 - registers the environments
+from radp_bench.envs.franka_pick import (
+    _R_DOWN,
+    CUBE_HALF,
+    FINGER_OPEN,
+    GOAL_TOLERANCE,
+    PICK_OBS_PARTS,
+    FrankaPickEnv,
+    franka_ik_down,
+    franka_pick_expert,
+)
+from radp_bench.task import get_task
+
+
+def _run_expert(env, seed, steps=400, **options):
+    obs, info = env.reset(seed=seed, options=options or None)
+    trace = [obs]
+    for _ in range(steps):
+        obs, _, term, trunc, info = env.step(franka_pick_expert(obs))
+        trace.append(obs)
+        if term or trunc:
+            break
+    return np.stack(trace), info
+
+
+def test_the_expert_grasps_the_cube_and_lifts_it_to_the_goal():
+    env = gym.make("radp/FrankaPick-v0").unwrapped
+    for seed in (0, 1, 2):
+        trace, info = _run_expert(env, seed)
+        assert info["success"] and info["lifted"], (seed, info)
+        cube, goal = trace[-1, 20:23], trace[-1, 17:20]
+        assert np.linalg.norm(cube - goal) <= GOAL_TOLERANCE
+        # the cube rose with the fingers closed on it (opening about its 5 cm edge), not pushed along the floor
+        assert trace[-1, 23] == pytest.approx(2 * CUBE_HALF, abs=0.006)
+        assert trace[-1, 24] == 1.0
+        assert trace[0, 22] == pytest.approx(CUBE_HALF, abs=1e-3) and trace[-1, 22] > 0.15
+
+
+def test_without_closing_the_gripper_the_cube_stays_on_the_floor():
+    env = FrankaPickEnv()
+    obs, _ = env.reset(seed=0)
+    for _ in range(400):
+        a = franka_pick_expert(obs)
+        a[7] = -1.0  # never close: the fingers cannot carry it
+        obs, _, term, trunc, info = env.step(a)
+        if term or trunc:
+            break
+    assert not info["success"]
+    assert obs[22] == pytest.approx(CUBE_HALF, abs=5e-3)
+
+
+def test_reset_is_seeded_and_options_place_the_cube_and_goal():
+    a, b = FrankaPickEnv(), FrankaPickEnv()
+    oa, _ = a.reset(seed=7)
+    ob, _ = b.reset(seed=7)
+    assert np.array_equal(oa, ob)
+    assert not np.array_equal(oa, a.reset(seed=8)[0])
+    o, _ = a.reset(seed=7, options={"cube": [0.55, -0.1], "goal": [0.4, 0.2, 0.3]})
+    assert np.allclose(o[PICK_OBS_PARTS["cube"]], [0.55, -0.1, CUBE_HALF])
+    assert np.allclose(o[PICK_OBS_PARTS["goal"]], [0.4, 0.2, 0.3])
+    assert o[PICK_OBS_PARTS["opening"]][0] == pytest.approx(2 * FINGER_OPEN)
+    assert o.shape == (31,) and a.observation_space.shape == (31,) and a.action_space.shape == (8,)
+    assert np.allclose(o[PICK_OBS_PARTS["to_cube"]], o[PICK_OBS_PARTS["cube"]] - o[PICK_OBS_PARTS["ee"]])
+    assert np.allclose(o[PICK_OBS_PARTS["to_goal"]], o[PICK_OBS_PARTS["goal"]] - o[PICK_OBS_PARTS["cube"]])
+
+
+@pytest.mark.parametrize("options,match", [({"cube": [0.5, 0.0, 0.1]}, "cube"), ({"goal": [400, 0, 300]}, "goal"),
+                                           ({"goal": [0.4, np.nan, 0.3]}, "goal"), ({"box": [0, 0]}, "box")])
+def test_bad_options_are_refused_by_name(options, match):
+    with pytest.raises(ValueError, match=match):
+        FrankaPickEnv().reset(seed=0, options=options)
+
+
+def test_bad_actions_and_arguments_are_refused():
+    env = FrankaPickEnv()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"\(8,\)"):
+        env.step(np.zeros(7))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.full(8, np.nan))
+    with pytest.raises(ValueError, match="obstacle"):
+        FrankaPickEnv(obstacle="static")
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        FrankaPickEnv(max_episode_steps=0)
+
+
+def test_the_gripper_command_is_clipped_and_sets_the_fingers():
+    env = FrankaPickEnv()
+    obs, _ = env.reset(seed=0, options={"cube": [0.6, 0.2]})
+    hold = obs[PICK_OBS_PARTS["command"]]
+    for _ in range(60):  # close on nothing, with a command beyond the range
+        obs, *_ = env.step(np.append(hold, 5.0))
+    assert obs[24] == 1.0 and obs[23] < 0.005
+    for _ in range(60):
+        obs, *_ = env.step(np.append(hold, -1.0))
+    assert obs[23] > 2 * FINGER_OPEN - 0.005
+
+
+def test_top_down_ik_reaches_the_point_pointing_down():
+    env = FrankaPickEnv()
+    for p in ([0.45, 0.15, 0.045], [0.6, -0.2, 0.3]):
+        q, err = franka_ik_down(p)
+        assert err < 1e-3
+        env.kin.set(q)
+        site = env.model.site("end_effector").id
+        assert np.allclose(env.kin.d.site_xpos[site], p, atol=1e-3)
+        assert np.allclose(env.kin.d.site_xmat[site].reshape(3, 3), _R_DOWN, atol=1e-2)
+
+
+def test_only_the_fingers_pads_and_the_floor_touch_the_cube():
+    env = FrankaPickEnv()
+    m = env.model
+    cube = m.geom("cube").id
+    touching = set()
+    for g in range(m.ngeom):
+        if g != cube and ((m.geom_contype[g] & m.geom_conaffinity[cube]) or
+                          (m.geom_contype[cube] & m.geom_conaffinity[g])):
+            touching.add(m.body(m.geom_bodyid[g]).name if m.geom(g).name != "floor" else "floor")
+    assert touching == {"panda0_leftfinger", "panda0_rightfinger", "floor"}
+    # the floor touches nothing of the arm
+    floor = m.geom("floor").id
+    for g in range(m.ngeom):
+        if g not in (cube, floor):
+            assert not ((m.geom_contype[g] & m.geom_conaffinity[floor]) or
+                        (m.geom_contype[floor] & m.geom_conaffinity[g])), m.body(m.geom_bodyid[g]).name
+
+
+def test_the_task_is_registered_without_a_guide():
+    task = get_task("franka-pick")
+    env = task.make_env()
+    obs, _ = env.reset(seed=3)
+    assert task.expert(obs[None]).shape == (1, 8)
+    assert task.part(obs, "cube").shape == (3,)
+    with pytest.raises(ValueError, match="no guide"):
+        task.guide(None, [env], None)
+
+
+def test_render_draws_the_scene_from_its_own_camera():
+    env = FrankaPickEnv(render_mode="rgb_array", render_size=(64, 64))
+    env.reset(seed=0)
+    img = env.render()
+    assert img.shape == (64, 64, 3) and img.std() > 0
+    assert env._camera.distance == pytest.approx(1.6)  # the pick's view, not the reach task's
+    assert FrankaPickEnv().render() is None
