@@ -75,7 +75,8 @@ class GuideSpec:
         joint: the joint-space avoidance (:class:`~radp_guide.recipe.JointConfig`); None on a Cartesian task.
         level_weight: see :class:`LevelWeight`.
         perception: the obstacles from depth cameras, as point spheres (:class:`~radp_bench.perception.
-            PerceptionConfig`), for the terms and the safety filter alike; None: the environment's scene itself
+            PerceptionConfig`), for the terms and the safety filter alike (a joint-space guide: its collision terms,
+            where the task's environments have cameras and obstacle bodies); None: the environment's scene itself
             (the oracle: exact centres, radii and velocities).
         grasp: an object the policy grasps (:class:`GraspConfig`); None: off. Delta-action tasks only.
     """
@@ -100,9 +101,6 @@ class GuideSpec:
         if (self.avoid is None) == (self.joint is None):
             raise ValueError("GuideSpec needs exactly one of avoid (a Cartesian task's AvoidConfig) and joint (a "
                              "joint-space task's JointConfig)")
-        if self.perception is not None and self.avoid is None:
-            raise ValueError("GuideSpec.perception feeds the Cartesian avoidance (GuideSpec.avoid); a joint-space "
-                             "guide takes its scene from the environment")
 
     @property
     def margin(self) -> float:
@@ -242,13 +240,18 @@ class JointSceneGuide:
         link_spheres: ``{frame: (centres (n, 3), radii (n,))}`` metres;
         v_max: (J,) rad/s; dt: seconds per step; low, high: (J,) rad; level_weight: as for
         :class:`SceneGuide`; limit_margin: rad; servo: ``(a, b)`` coefficients of the task's servo model, needed
-        by ``spec.joint.servo`` other than ``"off"``.
+        by ``spec.joint.servo`` other than ``"off"``; perceive: a :class:`~radp_bench.perception.PerceivedScenes`
+        (``spec.perception``): the obstacle spheres are the points the environments' depth cameras see, read at every
+        :meth:`update` (None: ``scenes`` as given); action_dim: A, the plan's action dimension where it exceeds the J
+        joints (a gripper command after them): the terms charge its first J values
+        (:class:`~radp_guide.motion.Leading`; None: A = J).
     """
 
     def __init__(self, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], fk, link_spheres: dict,
                  v_max, dt: float, low, high, level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                 limit_margin: float = 0.05, servo=None):
-        from radp_guide import JointCollision, JointLimits, ServoModel, SpeedLimit
+                 limit_margin: float = 0.05, servo=None, perceive: PerceivedScenes | None = None,
+                 action_dim: int | None = None):
+        from radp_guide import JointCollision, JointLimits, Leading, ServoModel, SpeedLimit
 
         j = spec.joint
         if j is None:
@@ -257,7 +260,11 @@ class JointSceneGuide:
         if j.servo != "off" and servo is None:
             raise ValueError("JointConfig.servo needs the task's servo coefficients (servo=(a, b))")
         self.spec, self.task, self.swept, self.lead = spec, task, j.swept, j.lead * dt
-        self.B, self.M = len(scenes), max(1, max(len(s) for s in scenes))
+        self.perceive = perceive
+        if perceive is not None:
+            scenes = perceive()
+        self.B = len(scenes)
+        self.M = perceive.M if perceive is not None else max(1, max(len(s) for s in scenes))
         f32 = torch.float32
         sph = Spheres(*sphere_slots(scenes, self.M).values(), dt=dt)
         J = len(np.asarray(low).reshape(-1))
@@ -278,12 +285,17 @@ class JointSceneGuide:
                                    current=torch.zeros(self.B, J), name="speed")
                       + JointLimits(torch.as_tensor(np.asarray(low), dtype=f32),
                                     torch.as_tensor(np.asarray(high), dtype=f32), margin=limit_margin))
+        if action_dim is not None and action_dim != J:
+            term = term.through(Leading(J, action_dim))
         weights = spec.level_weights(level_weight)
         self.term = term if weights is None else term * weights
         self.shield = None  # a joint-space guide filters no command
 
-    def update(self, scenes: Sequence[SphereScene], obs: np.ndarray) -> None:
-        """Write the B scenes into the sphere slots and the last commands of obs (B, Do) into ``current``."""
+    def update(self, scenes: Sequence[SphereScene] | None, obs: np.ndarray) -> None:
+        """Write the B scenes (with ``perceive``: what the cameras see now, and ``scenes`` is not read) into the
+        sphere slots and the last commands of obs (B, Do) into ``current``."""
+        if self.perceive is not None:
+            scenes = self.perceive()
         f32 = torch.float32
         q = torch.as_tensor(self.task.part(obs, "q"), dtype=f32)
         if self.servo is not None:  # where the arm is now and was one step ago (at rest on the first tick)

@@ -16,7 +16,8 @@ from radp_core import SamplerConfig, StallConfig
 from radp_guide import GuidanceStepConfig, JointConfig, SightConfig, headline_avoidance
 
 __all__ = ["radp_scene", "radp_scene_realtime", "guided_dp_scene", "radp_pick", "radp_pick_wall", "guided_dp_pick",
-           "radp_press", "guided_dp_press", "perceived", "radp_franka", "guided_dp_franka", "PRESETS"]
+           "radp_press", "guided_dp_press", "perceived", "radp_franka", "guided_dp_franka",
+           "radp_franka_pick", "guided_dp_franka_pick", "PRESETS"]
 
 
 def radp_scene() -> MethodConfig:
@@ -135,6 +136,22 @@ def guided_dp_franka() -> MethodConfig:
     return _franka()
 
 
+def radp_franka_pick() -> MethodConfig:
+    """RA-DP on the Panda's grasp-and-lift (``franka-pick``): :func:`radp_franka`'s joint-space setting unchanged,
+    the obstacles' points as the task's two depth cameras see them
+    (:data:`~radp_bench.envs.franka_pick.FRANKA_PICK_PERCEPTION`) and the held cube guided as a sphere of the
+    hand. Not tuned on this task."""
+    from radp_bench.envs.franka_pick import FRANKA_PICK_PERCEPTION
+
+    base = _franka()
+    return replace(base, guide=replace(base.guide, perception=FRANKA_PICK_PERCEPTION))
+
+
+def guided_dp_franka_pick() -> MethodConfig:
+    """Guided-DP on the Panda's grasp-and-lift: the same setting."""
+    return radp_franka_pick()
+
+
 #: name -> (task, obstacle kinds, {checkpoint kind: the method setting}) of each published headline; the
 #: ``reach-wall`` ones are the scene settings unchanged, their obstacles perceived (MetaWorld's wall, issue #30);
 #: ``pick-place-wall`` is the grasp-and-lift's setting on MetaWorld's wall; ``button-press-wall`` the same without
@@ -152,4 +169,5 @@ PRESETS = {
     "reach-wall-realtime": ("reach-wall-v3", ("wall",), {"radp": lambda: perceived(radp_scene_realtime()),
                                                          "dp": lambda: perceived(guided_dp_scene())}),
     "franka": ("franka-reach", ("static", "moving"), {"radp": radp_franka, "dp": guided_dp_franka}),
+    "franka-pick": ("franka-pick", ("none", "mixed"), {"radp": radp_franka_pick, "dp": guided_dp_franka_pick}),
 }

@@ -225,3 +225,25 @@ class IntegrateDeltas:
             raise ValueError(f"IntegrateDeltas: current is given for {c.shape[0]} environments, the plan for {B}")
         steps = self.scale * actions[..., :3].clamp(-1.0, 1.0)
         return c.reshape(-1, 1, 3) + torch.cumsum(steps, dim=1)
+
+
+class Leading:
+    """The first ``k`` values of every action: a map for :class:`~radp_guide.algebra.Through`, so a joint-space
+    term charges the joint targets of an action that also carries a gripper command
+    (``JointCollision(...).through(Leading(7, 8))`` on a Panda's (B, H, 8) plan of 7 joint targets and a gripper).
+
+    Args:
+        k: values kept (>= 1); in_dim: A, the action dimension (> k).
+    """
+
+    def __init__(self, k: int, in_dim: int):
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ValueError(f"k must be an int >= 1 (action values kept), got {k!r}")
+        if isinstance(in_dim, bool) or not isinstance(in_dim, int) or in_dim <= k:
+            raise ValueError(f"in_dim must be an int > k={k} (the action dimension), got {in_dim!r}")
+        self.k, self.in_dim = k, in_dim
+
+    def __call__(self, actions: torch.Tensor) -> torch.Tensor:
+        if actions.ndim != 3 or actions.shape[-1] != self.in_dim:
+            raise ValueError(f"Leading: actions must be (B, H, {self.in_dim}), got {tuple(actions.shape)}")
+        return actions[..., : self.k]

@@ -9,7 +9,7 @@ whole-arm repulsion in :mod:`radp_guide.arm`, point sets, boxes and capsules in 
 from radp_guide.algebra import Scaled, Sum, Term, Through, Tiled, Weight
 from radp_guide.arm import ArmRepel, LinearizedArm, dls_gains, motion_dof_gains
 from radp_guide.geometry import Spheres
-from radp_guide.motion import AccelLimit, IntegrateDeltas, ServoModel, SpeedLimit
+from radp_guide.motion import AccelLimit, IntegrateDeltas, Leading, ServoModel, SpeedLimit
 from radp_guide.obstacles import Repel, RepelPath, RepelSwept, SphereCost
 from radp_guide.shapes import RepelBoxes, RepelCapsules, RepelPoints
 from radp_guide.targets import JointLimits, MatchPrefix, Waypoint, WorkspaceBox, prefix_weights
@@ -20,4 +20,5 @@ __all__ = [
     "motion_dof_gains", "JointLimits", "MatchPrefix", "prefix_weights", "ServoModel", "RepelPoints", "RepelBoxes",
     "RepelCapsules",
     "IntegrateDeltas",
+    "Leading",
 ]

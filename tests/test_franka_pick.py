@@ -9,12 +9,14 @@ from radp_bench.envs.franka_pick import (
     _R_DOWN,
     CUBE_HALF,
     FINGER_OPEN,
+    FRANKA_PICK_PERCEPTION,
     GOAL_TOLERANCE,
     PICK_OBS_PARTS,
     FrankaPickEnv,
     franka_ik_down,
     franka_pick_expert,
 )
+from radp_bench.envs.pick_obstacles import PICK_KINDS
 from radp_bench.task import get_task
 
 
@@ -85,7 +87,7 @@ def test_bad_actions_and_arguments_are_refused():
     with pytest.raises(ValueError, match="NaN"):
         env.step(np.full(8, np.nan))
     with pytest.raises(ValueError, match="obstacle"):
-        FrankaPickEnv(obstacle="static")
+        FrankaPickEnv(obstacle="scene-v2")
     with pytest.raises(ValueError, match="max_episode_steps"):
         FrankaPickEnv(max_episode_steps=0)
 
@@ -131,14 +133,89 @@ def test_only_the_fingers_pads_and_the_floor_touch_the_cube():
                         (m.geom_contype[floor] & m.geom_conaffinity[g])), m.body(m.geom_bodyid[g]).name
 
 
-def test_the_task_is_registered_without_a_guide():
+def test_the_task_is_registered():
     task = get_task("franka-pick")
     env = task.make_env()
     obs, _ = env.reset(seed=3)
     assert task.expert(obs[None]).shape == (1, 8)
     assert task.part(obs, "cube").shape == (3,)
-    with pytest.raises(ValueError, match="no guide"):
-        task.guide(None, [env], None)
+    assert task.obstacle_kinds == PICK_KINDS
+
+
+def test_obstacles_stand_on_the_experts_carrying_path_and_are_timed_by_kind():
+    env = FrankaPickEnv("static")
+    env.reset(seed=5)
+    path = env._expert_path(5)
+    for o in env._obstacles:
+        assert np.linalg.norm(path - o["center"], axis=1).min() < 0.04  # up to 2 cm off the path per axis
+        assert np.linalg.norm(o["center"] - env.goal) > 0.06 and o["start"] == 0 and o["stop"] == np.inf
+    a, b = FrankaPickEnv("mixed"), FrankaPickEnv("mixed")
+    a.reset(seed=11)
+    b.reset(seed=11)
+    assert [o["shape"] for o in a._obstacles] == [o["shape"] for o in b._obstacles]
+    assert all(np.array_equal(o["center"], p["center"]) for o, p in zip(a._obstacles, b._obstacles, strict=True))
+    appear = FrankaPickEnv("appear")
+    appear.reset(seed=2)
+    first = min(o["start"] for o in appear._obstacles)
+    assert first > 0 and appear.scene().centers.shape[0] == 0  # nothing there before it is put in the way
+    obs = appear._obs()
+    for _ in range(first):
+        obs, *_ = appear.step(franka_pick_expert(obs))
+    assert len(appear.scene().centers) >= 1
+    none = FrankaPickEnv("none")
+    none.reset(seed=2)
+    assert none._obstacles == [] and none.scene().centers.shape[0] == 0
+
+
+def test_contact_with_an_obstacle_is_exact_and_counted_for_the_cube_and_the_arm():
+    env = FrankaPickEnv("static")
+    _, info = env.reset(seed=5)
+    assert not info["collision"] and info["clearance"] > 0
+    o = env._obstacles[0]
+    o["center"] = env.cube.copy()  # an obstacle where the cube is: the cube touches it
+    env._place()
+    info = env._info()
+    assert info["collision"] and info["clearance"] < 0
+    o["center"] = env.data.xpos[env.model.body("panda0_link4").id].copy()  # on the elbow: the arm touches it
+    env._place()
+    info = env._info()
+    assert info["arm_collision"] and not info["collision"]
+
+
+def test_the_cameras_see_the_obstacles_and_nothing_of_the_robot_or_the_cube():
+    from radp_bench.perception import PerceivedScenes
+
+    env = FrankaPickEnv("static")
+    env.reset(seed=5)
+    (scene,) = PerceivedScenes(FRANKA_PICK_PERCEPTION, [env])()
+    assert 5 <= len(scene.centers) <= FRANKA_PICK_PERCEPTION.depth.budget
+    # every point lies on an obstacle's surface: within its bounding sphere (plus the voxel), far from the cube
+    truth = env.scene()
+    gaps = np.linalg.norm(scene.centers[:, None] - truth.centers[None], axis=2) - truth.radii[None]
+    assert (gaps.min(axis=1) < FRANKA_PICK_PERCEPTION.depth.voxel).all()
+    assert np.linalg.norm(scene.centers - env.cube, axis=1).min() > CUBE_HALF
+
+
+def test_the_guide_charges_the_joint_targets_only_and_a_held_cube_near_an_obstacle():
+    import torch
+
+    from radp_bench.presets import radp_franka_pick
+
+    task = get_task("franka-pick")
+    env = task.make_env("static")
+    obs, _ = env.reset(seed=5)
+    guide = task.guide(radp_franka_pick().guide, [env], None)
+    guide.update(None, obs[None])
+    hold = torch.tensor(np.repeat(obs[None, None, 7:15], 16, axis=1), dtype=torch.float32)
+    hold[..., 7] = 1.0
+    plan = hold.clone().requires_grad_(True)
+    guide.term(plan).sum().backward()
+    assert bool((plan.grad[..., 7] == 0).all())  # the gripper command is the policy's
+    # the arm holding the cube where the first obstacle stands costs more than holding it in the clear
+    q_at, _ = franka_ik_down(env._obstacles[0]["center"] + [0.0, 0.0, 0.02])
+    into = hold.clone()
+    into[..., :7] = torch.tensor(q_at, dtype=torch.float32)
+    assert float(guide.term(into)) > float(guide.term(hold)) + 1.0
 
 
 def test_render_draws_the_scene_from_its_own_camera():
@@ -148,3 +225,19 @@ def test_render_draws_the_scene_from_its_own_camera():
     assert img.shape == (64, 64, 3) and img.std() > 0
     assert env._camera.distance == pytest.approx(1.6)  # the pick's view, not the reach task's
     assert FrankaPickEnv().render() is None
+
+
+def test_leading_keeps_the_first_values_of_each_action_with_their_gradient():
+    import torch
+
+    from radp_guide import Leading
+
+    m = Leading(7, 8)
+    x = torch.randn(2, 5, 8, dtype=torch.float64, requires_grad=True)
+    assert torch.equal(m(x), x[..., :7])
+    assert torch.autograd.gradcheck(lambda t: m(t).square().sum(), (x,))
+    for bad in ((0, 8), (8, 8), (7, True)):
+        with pytest.raises(ValueError):
+            Leading(*bad)
+    with pytest.raises(ValueError, match=r"\(B, H, 8\)"):
+        m(torch.zeros(2, 5, 7))

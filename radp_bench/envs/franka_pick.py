@@ -7,8 +7,7 @@ on the Panda of :mod:`radp_bench.envs.franka_reach` (the same chain, position ac
 - **The cube**: a 5 cm box of 50 g on a free joint, resting on the floor (z = 0) at a uniform point of
   :data:`CUBE_LOW` .. :data:`CUBE_HIGH`, its faces aligned with the world axes. The simulator computes contacts
   between the fingers' pads and the cube and between the cube and the floor, and nothing else (the arm's links
-  never touch the floor in the expert's motions; obstacle contact is measured exactly, not simulated, as in
-  :mod:`radp_bench.envs.franka_reach`).
+  never touch the floor in the expert's motions; obstacle contact is measured exactly, not simulated).
 - **Action** (8,): joint position targets (7,) rad for ``robot:panda0_joint1..7``, limited as the reach task
   limits them (Franka's joint velocity limits, then the joint ranges), and a gripper command in [-1, 1]: -1 open
   (each finger's target 4 cm from the centre), +1 closed (0 cm), linear between. Out-of-range gripper commands
@@ -30,14 +29,25 @@ on the Panda of :mod:`radp_bench.envs.franka_reach` (the same chain, position ac
   towards the top-down IK solution (:func:`franka_ik_down`) of a pre-grasp point 12 cm above the cube, descends to
   the grasp point, closes the gripper there until the fingers stop on the cube, and carries the cube to the goal.
 
-Seeding: ``reset(seed=s)`` gives the same start, cube and goal for the same ``s``; ``reset(options={"cube": (x, y),
-"goal": (3,)})`` places them (metres). Obstacles are not part of this environment yet (``obstacle="none"``).
+- **Obstacles** (:data:`~radp_bench.envs.pick_obstacles.PICK_KINDS`, the paper's C1-C4 as on MetaWorld's
+  grasp-and-lift, drawn by the same :func:`~radp_bench.envs.pick_obstacles.draw_carry_obstacles`): 1-3 MuJoCo
+  bodies of mixed shapes (sphere, box, capsule, cylinder; 2.5-4.5 cm) on the expert's own carrying path of the
+  episode (its obstacle-free rollout in a shadow copy, 30-70 % of the way from the lift to the goal), static,
+  moving across the path, put in the way or taken away mid-episode, or one of those per episode (``"mixed"``).
+  They do not collide physically; contact is MuJoCo's exact distance (``mj_geomDistance``) between every obstacle
+  and the cube or the gripper (hand, fingers and pads: ``info["collision"]``, ``info["clearance"]``) or the
+  arm's other collision meshes (:meth:`FrankaPickEnv.arm_clearance`). Two depth cameras (:data:`CAMERAS`) see
+  them; :data:`FRANKA_PICK_PERCEPTION` is the guide's sensor.
+
+Seeding: ``reset(seed=s)`` gives the same start, cube, goal and obstacles for the same ``s``;
+``reset(options={"cube": (x, y), "goal": (3,)})`` places the cube and the goal (metres).
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -54,11 +64,14 @@ from radp_bench.envs.franka_reach import (
     _Kinematics,
     _spec,
 )
+from radp_bench.envs.pick_obstacles import PICK_KINDS, CarriedObstacles, draw_carry_obstacles
+from radp_bench.perception import DepthConfig, PerceptionConfig
 from radp_bench.task import Task, register_task
+from radp_guide.collision import Clearance
 
 __all__ = ["FrankaPickEnv", "FrankaPickTask", "franka_pick_model", "franka_ik_down", "franka_pick_expert", "down_pose",
            "CUBE_HALF", "CUBE_LOW", "CUBE_HIGH", "GOAL_LOW", "GOAL_HIGH", "GOAL_TOLERANCE", "MAX_EPISODE_STEPS",
-           "FINGER_OPEN", "PICK_OBS_PARTS"]
+           "FINGER_OPEN", "PICK_OBS_PARTS", "CAMERAS", "FRANKA_PICK_PERCEPTION", "SLOTS", "HELD_CUBE"]
 
 CUBE_HALF = 0.025  # m: half the cube's edge
 CUBE_MASS = 0.05  # kg
@@ -81,13 +94,52 @@ PICK_OBS_PARTS = {"q": slice(0, 7), "command": slice(7, 14), "ee": slice(14, 17)
                   "to_goal": slice(28, 31)}
 #: the hand's top-down orientation (world axes of the end-effector site: x = world y, y = world x, z down)
 _R_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-_CUBE_SALT, _GOAL_SALT, _START_SALT = 5581, 7177, 3301
+_CUBE_SALT, _GOAL_SALT, _START_SALT, _OBSTACLE_SALT = 5581, 7177, 3301, 0x9C4
+#: obstacle slots per shape kind in the model
+SLOTS = 3
+#: the depth cameras: name -> (eye, target) in metres (in front of the robot, and to its right)
+CAMERAS = {"front": ((1.35, 0.0, 0.65), (0.5, 0.0, 0.2)), "side": ((0.55, -1.0, 0.75), (0.5, 0.0, 0.2))}
+#: the guide's depth sensor: both cameras, 96 x 72 rays each, 1.5 cm voxels, at most 64 points, the obstacle bodies
+#: only (ground-truth segmentation by geom id), the collision meshes (group 3) see-through (the arm's visual meshes
+#: are hit and removed as the robot's)
+FRANKA_PICK_PERCEPTION = PerceptionConfig(depth=DepthConfig(cameras=tuple(CAMERAS), width=96, height=72, voxel=0.015,
+                                                            budget=64, robot_root="panda0_link0", ignore=("world",),
+                                                            skip_groups=(3,)))
+_NEAR = 0.2  # m: mj_geomDistance's search range
+
+
+def _look_at(eye, target) -> list[float]:
+    """A MuJoCo camera's quaternion at ``eye`` looking at ``target`` (m), the world's z up in the image."""
+    import mujoco
+
+    z = np.asarray(eye, float) - np.asarray(target, float)
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z], axis=1)  # the camera's axes as columns; it looks along -z
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, R.reshape(-1))
+    return q.tolist()
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_pick_model():
+    return _build_pick_model()
 
 
 def franka_pick_model():
     """The Panda of :func:`~radp_bench.envs.franka_reach.franka_model` with its fingers in contact with a free cube
-    on a floor (``mujoco.MjModel``; see the module docstring for what collides)."""
+    on a floor, :data:`SLOTS` parked obstacle bodies of each shape kind (no contact) and the two depth cameras of
+    :data:`CAMERAS` (a fresh copy of one compiled ``mujoco.MjModel``; see the module docstring)."""
+    import copy
+
+    return copy.deepcopy(_compiled_pick_model())
+
+
+def _build_pick_model():
     import mujoco
+
+    from radp_bench.envs.obstacle_bodies import KINDS, add_slots
 
     spec = _spec()
     for b in spec.bodies:
@@ -101,6 +153,9 @@ def franka_pick_model():
     cube.add_freejoint(name="cube_free")
     cube.add_geom(name="cube", type=mujoco.mjtGeom.mjGEOM_BOX, size=[CUBE_HALF] * 3, mass=CUBE_MASS,
                   rgba=[0.85, 0.25, 0.2, 1.0], contype=2, conaffinity=5, condim=4, friction=[1.0, 0.005, 0.0001])
+    for name, (eye, target) in CAMERAS.items():
+        spec.worldbody.add_camera(name=name, pos=list(eye), quat=_look_at(eye, target), fovy=60.0)
+    add_slots(spec, {k: SLOTS for k in KINDS})
     with contextlib.chdir(_assets_dir()):
         return spec.compile()
 
@@ -203,11 +258,12 @@ def _point_option(value, name: str, shape: tuple[int, ...]) -> np.ndarray:
     return v.copy()
 
 
-class FrankaPickEnv(FrankaReachEnv):
+class FrankaPickEnv(CarriedObstacles, FrankaReachEnv):
     """The grasp-and-lift of the module docstring.
 
     Args:
-        obstacle: ``"none"`` (the only kind so far); obstacle_speed: unused (the task interface);
+        obstacle: one of :data:`~radp_bench.envs.pick_obstacles.PICK_KINDS` (the module docstring's obstacles);
+        obstacle_speed: unused (the kinds set their speeds; kept for the task interface);
         seed: the first ``reset``'s seed when called without one; max_episode_steps: <= :data:`MAX_EPISODE_STEPS`;
         render_mode: None or ``"rgb_array"``; render_size: (height, width); terminate_on_success: end the episode
         on success (demonstrations: False, the expert holds the cube at the goal).
@@ -219,8 +275,8 @@ class FrankaPickEnv(FrankaReachEnv):
     def __init__(self, obstacle: str = "none", obstacle_speed: float = 0.3, seed: int | None = None,
                  max_episode_steps: int = MAX_EPISODE_STEPS, render_mode: str | None = None,
                  render_size: tuple[int, int] = (480, 480), terminate_on_success: bool = True):
-        if obstacle != "none":
-            raise ValueError(f"obstacle must be 'none' (FrankaPick has no obstacles yet), got {obstacle!r}")
+        if obstacle not in PICK_KINDS:
+            raise ValueError(f"obstacle must be one of {PICK_KINDS}, got {obstacle!r}")
         if not 1 <= max_episode_steps <= MAX_EPISODE_STEPS:
             raise ValueError(f"max_episode_steps must be in [1, {MAX_EPISODE_STEPS}], got {max_episode_steps}")
         super().__init__("none", obstacle_speed, seed, min(max_episode_steps, 300), render_mode, render_size,
@@ -235,11 +291,65 @@ class FrankaPickEnv(FrankaReachEnv):
         high = np.append(self.high, 1.0).astype(np.float32)
         self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (31,), dtype=np.float64)
+        self.kind = obstacle
         self.grip = -1.0
         self.cube_start = np.zeros(3)
+        from radp_bench.envs.obstacle_bodies import ObstacleBodies
+
+        self.obstacle_bodies = ObstacleBodies(m, self.data)
+        self._obstacles: list[dict] = []
+        self._pick_shadow: FrankaPickEnv | None = None
+        # exact contact: the cube and the gripper (hand, fingers and pads) counted as the carried part; the rest of
+        # the arm's collision geoms (group 3) as the arm
+        gripper = {m.body(b).id for b in ("panda0_link7", "panda0_leftfinger", "panda0_rightfinger")}
+        robot = set(range(m.body("panda0_link0").id, m.body("panda0_rightfinger").id + 1))
+        col = [g for g in range(m.ngeom) if m.geom_group[g] == 3 and int(m.geom_bodyid[g]) in robot]
+        self._near_geoms = np.array([m.geom("cube").id] + [g for g in col if int(m.geom_bodyid[g]) in gripper])
+        self._arm_geoms = np.array([g for g in col if int(m.geom_bodyid[g]) not in gripper])
+        self._fromto = np.zeros(6)
 
     def _make_model(self):
         return franka_pick_model()
+
+    @property
+    def mujoco_env(self):
+        """This environment (its ``model`` and ``data``), for the depth sensor."""
+        return self
+
+    # ------------------------------------------------------------------ obstacles
+    def _expert_path(self, seed: int) -> np.ndarray:
+        """The expert's obstacle-free cube positions (T, 3) m for this episode's cube and goal (a shadow copy)."""
+        if self._pick_shadow is None:
+            self._pick_shadow = FrankaPickEnv("none")
+        sh = self._pick_shadow
+        obs, _ = sh.reset(seed=seed, options={"cube": self.cube_start[:2], "goal": self.goal})
+        path = []
+        for _ in range(MAX_EPISODE_STEPS):
+            obs, _, term, trunc, _ = sh.step(franka_pick_expert(obs))
+            path.append(obs[20:23].copy())
+            if term or trunc:
+                break
+        return np.array(path)
+
+    def _has_obstacles(self) -> bool:
+        return bool(self._present())
+
+    def _distance(self, geoms: np.ndarray) -> float:
+        """Metres between ``geoms`` and the obstacles present (negative: penetration; 0.2 when farther; inf: none)."""
+        present = self._present()
+        if not present:
+            return math.inf
+        mj, best = self._mj, _NEAR
+        for og in self._present_geoms():
+            for g in geoms:
+                best = min(best, mj.mj_geomDistance(self.model, self.data, int(g), og, _NEAR, self._fromto))
+        return float(best)
+
+    def arm_clearance(self, cutoff: float = 0.1) -> Clearance:
+        """Exact clearance (MuJoCo's ``mj_geomDistance`` on the collision meshes) of the arm's links other than the
+        gripper (which ``info["collision"]`` counts with the cube) from the obstacles present."""
+        dist = self._distance(self._arm_geoms)
+        return Clearance(max(dist, 0.0), dist < 0.0)
 
     # ------------------------------------------------------------------ state
     @property
@@ -264,7 +374,8 @@ class FrankaPickEnv(FrankaReachEnv):
         info = {"success": d_goal <= GOAL_TOLERANCE, "goal_distance": d_goal, "steps": self._steps,
                 "episode_seed": self.episode_seed, "lifted": bool(cube[2] > CUBE_HALF + 0.02),
                 "limit_violation": bool(((q < self.low - 1e-3) | (q > self.high + 1e-3)).any())}
-        info.update(self._sphere_info(self.hand))
+        dist = self._distance(self._near_geoms)
+        info.update(collision=bool(dist < 0.0), clearance=float(dist))
         info.update(self._arm_info())
         return info
 
@@ -303,6 +414,10 @@ class FrankaPickEnv(FrankaReachEnv):
         self._begin_episode()
         self.scene_draw = None
         self._set_spheres(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
+        self._obstacles = draw_carry_obstacles(np.random.default_rng([s, _OBSTACLE_SALT]), self.kind,
+                                               lambda: self._expert_path(s), self.cube_start, self.goal, self.dt)
+        self._place()
+        mj.mj_forward(self.model, self.data)
         return self._obs(), self._info()
 
     def step(self, action):
@@ -317,19 +432,29 @@ class FrankaPickEnv(FrankaReachEnv):
         self.grip = float(np.clip(a[7], -1.0, 1.0))
         self.data.ctrl[7:9] = FINGER_OPEN * (1.0 - self.grip) / 2.0
         self._mj.mj_step(self.model, self.data, nstep=SUBSTEPS)
+        for o in self._obstacles:
+            o["center"] = o["center"] + o["velocity"] * self.dt
+        self._steps += 1  # the obstacles present at the next step (appearing or vanishing), placed now
+        self._place()
+        self._steps -= 1
         return self._finish_step(self._obs, self._info)
 
-    def expert_rollout(self, seed: int, steps: int = 200):  # pragma: no cover - no scenes to place yet
-        raise NotImplementedError("FrankaPick places no obstacles yet")
+    def expert_rollout(self, seed: int, steps: int = 200):  # pragma: no cover - the base class's scene placement
+        raise NotImplementedError("FrankaPick draws its obstacles on the expert's carrying path (_expert_path)")
+
+
+#: m: the held cube in the hand's frame (``panda0_link7``; measured with the expert's grasp: 0.239-0.240 along its
+#: axis) and the radius of the sphere that bounds it, guided as one more link sphere of the hand
+HELD_CUBE = (np.array([0.0, 0.0, 0.24]), float(np.sqrt(3.0) * CUBE_HALF))
 
 
 @register_task
 class FrankaPickTask(Task):
     """The Panda's grasp-and-lift in joint space (:class:`FrankaPickEnv`) with its scripted expert
-    (:func:`franka_pick_expert`). No obstacles and no guide yet."""
+    (:func:`franka_pick_expert`) and the joint-space guide of :class:`~radp_bench.guides.JointSceneGuide`."""
 
     name = "franka-pick"
-    obstacle_kinds = ("none",)
+    obstacle_kinds = PICK_KINDS
     obs_parts = PICK_OBS_PARTS
     demo_env_kwargs = {"terminate_on_success": False}
 
@@ -340,6 +465,30 @@ class FrankaPickTask(Task):
         return np.stack([franka_pick_expert(o) for o in np.asarray(obs)])
 
     def guide(self, spec, envs, level_weight):
-        raise ValueError("franka-pick has no guide yet (no obstacles): run its methods unguided "
-                         "(--methods radp-unguided dp)")
+        """The joint-space guide of ``spec.joint`` on the first 7 action values (the joint targets; the gripper
+        command is left to the policy): the Panda's link spheres, plus :data:`HELD_CUBE` on the hand, kept clear
+        of the obstacles: their points as the depth cameras see them with ``spec.perception``
+        (:data:`FRANKA_PICK_PERCEPTION`), else the environments' bounding spheres (an oracle)."""
+        from radp_bench.envs.franka_reach import (
+            FRANKA_SERVO_A,
+            FRANKA_SERVO_B,
+            franka_chain,
+            franka_link_spheres,
+            joint_ranges,
+        )
+        from radp_bench.guides import JointSceneGuide
+        from radp_guide import ForwardKinematics
 
+        perceive = None
+        if spec.perception is not None:
+            from radp_bench.perception import PerceivedScenes
+
+            perceive = PerceivedScenes(spec.perception, envs)
+        spheres = dict(franka_link_spheres())
+        c, r = spheres["panda0_link7"]
+        spheres["panda0_link7"] = (np.vstack([c, HELD_CUBE[0]]), np.append(r, HELD_CUBE[1]))
+        low, high = joint_ranges()
+        return JointSceneGuide(spec, self, [env.scene() for env in envs],
+                               ForwardKinematics(franka_chain(), link="panda0_link7"), spheres, FRANKA_VMAX, CONTROL_DT,
+                               low, high, level_weight, servo=(FRANKA_SERVO_A, FRANKA_SERVO_B), perceive=perceive,
+                               action_dim=8)

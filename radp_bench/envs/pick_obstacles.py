@@ -40,8 +40,9 @@ from radp_bench.perception import DepthConfig, PerceptionConfig
 from radp_bench.task import SphereScene, register_task
 from radp_guide.collision import Clearance
 
-__all__ = ["PickObstacleEnv", "DeltaGuidedTask", "PickObstaclesTask", "MetaWorldWallEnv", "PickPlaceWallEnv",
-           "PickPlaceWallTask", "ButtonPressWallEnv", "ButtonPressWallTask", "PICK_KINDS", "PICK_PERCEPTION", "SLOTS"]
+__all__ = ["PickObstacleEnv", "CarriedObstacles", "draw_carry_obstacles", "DeltaGuidedTask", "PickObstaclesTask",
+           "MetaWorldWallEnv", "PickPlaceWallEnv", "PickPlaceWallTask", "ButtonPressWallEnv", "ButtonPressWallTask",
+           "PICK_KINDS", "PICK_PERCEPTION", "SLOTS"]
 
 #: obstacle kinds (the paper's C1-C4, and one of them per episode)
 PICK_KINDS = ("none", "static", "moving", "appear", "vanish", "mixed")
@@ -73,7 +74,41 @@ def _slotted_class(name: str) -> type:
     return _CLASSES[name]
 
 
-class PickObstacleEnv(gym.Env):
+class CarriedObstacles:
+    """What the grasp-and-lift environments share about their obstacles (:func:`draw_carry_obstacles`' dicts in
+    ``self._obstacles``, the episode's step ``self._steps``, the model's ``self.obstacle_bodies``)."""
+
+    def _present(self) -> list[dict]:
+        """The obstacles there at this step (an appearing one from its start, a vanishing one until its stop)."""
+        return [o for o in self._obstacles if o["start"] <= self._steps < o["stop"]]
+
+    def _place(self) -> None:
+        """Put the obstacle bodies where the obstacles present are (the rest of the slots parked)."""
+        by_kind = {k: [] for k in KINDS}
+        for o in self._present():
+            by_kind[o["shape"]].append(o)
+        for k, obs in by_kind.items():
+            self.obstacle_bodies.place(k, [o["center"] for o in obs], [o["size"] for o in obs],
+                                       [o["quat"] for o in obs] if obs else None)
+
+    def _present_geoms(self) -> list[int]:
+        """The geom ids of the obstacles present, in :meth:`_place`'s slot order."""
+        slots, out = dict.fromkeys(KINDS, 0), []
+        for o in self._present():
+            out.append(self.obstacle_bodies.geom(o["shape"], slots[o["shape"]]))
+            slots[o["shape"]] += 1
+        return out
+
+    def scene(self) -> SphereScene:
+        """The obstacles present now as their bounding spheres (for the rollout's bookkeeping; contact is exact)."""
+        obs = self._present()
+        if not obs:
+            return SphereScene.empty()
+        r = [_bounding_radius(o["shape"], o["size"]) for o in obs]
+        return SphereScene(np.array([o["center"] for o in obs]), np.array(r), np.array([o["velocity"] for o in obs]))
+
+
+class PickObstacleEnv(CarriedObstacles, gym.Env):
     """MetaWorld pick-place with unseen obstacles (module docstring).
 
     Args:
@@ -154,71 +189,8 @@ class PickObstacleEnv(gym.Env):
         return np.array(path)
 
     def _draw(self, seed: int) -> list[dict]:
-        kind = self.kind
-        if kind == "none":
-            return []
-        rng = np.random.default_rng([seed, _SALT])
-        if kind == "mixed":
-            kind = ("static", "moving", "appear", "vanish")[int(rng.integers(4))]
-        path = self._expert_path(seed)
-        start, goal = self._mw.obj_init_pos.copy(), self._mw._target_pos.copy()
-        lifted = np.flatnonzero(path[:, 2] > start[2] + 0.05)
-        carry = path[lifted[0]:] if len(lifted) else path
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(carry, axis=0), axis=1))])
-        out = []
-        for _ in range(int(rng.integers(1, 4))):
-            for _try in range(50):
-                shape = list(KINDS)[int(rng.integers(4))]
-                s = rng.uniform(0.025, 0.045)
-                size = {"sphere": [s], "box": rng.uniform(0.025, 0.045, 3), "capsule": [s, rng.uniform(0.03, 0.06)],
-                        "cylinder": [s, rng.uniform(0.03, 0.06)]}[shape]
-                reach = _bounding_radius(shape, np.asarray(size, float))
-                i = int(np.searchsorted(arc, rng.uniform(0.3, 0.7) * arc[-1]))
-                i = min(i, len(carry) - 1)
-                center = carry[i] + rng.uniform(-0.02, 0.02, 3)
-                ok = (np.linalg.norm(center - goal) - reach > 0.06 and np.linalg.norm(center - start) - reach > 0.06
-                      and center[2] - reach > 0.0 and all(np.linalg.norm(center - o["center"]) > 0.08 for o in out))
-                if ok:
-                    break
-            else:
-                continue
-            angle = rng.uniform(0, np.pi)
-            quat = np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])  # about z
-            ob = {"shape": shape, "center": center, "size": np.asarray(size, float), "quat": quat,
-                  "velocity": np.zeros(3), "start": 0, "stop": math.inf}
-            t_cross = (lifted[0] if len(lifted) else 0) + i  # steps until the expert's puck passes there
-            if kind == "moving":
-                direction = carry[min(i + 1, len(carry) - 1)] - carry[max(i - 1, 0)]
-                side = np.cross(direction, [0.0, 0.0, 1.0])
-                side /= max(np.linalg.norm(side), 1e-9)
-                speed = rng.uniform(0.1, 0.25)
-                ob["velocity"] = side * speed * rng.choice([-1.0, 1.0])
-                ob["center"] = center - ob["velocity"] * t_cross * self.dt
-            elif kind == "appear":  # put in the way while the puck is on its way there
-                ob["start"] = int(rng.integers(max(1, t_cross // 3), max(2, t_cross - 5)))
-            elif kind == "vanish":  # taken away before the puck gets there: the direct way opens again
-                ob["stop"] = int(rng.integers(max(1, t_cross // 3), max(2, t_cross - 5)))
-            out.append(ob)
-        return out
-
-    def _present(self) -> list[dict]:
-        return [o for o in self._obstacles if o["start"] <= self._steps < o["stop"]]
-
-    def _place(self) -> None:
-        by_kind = {k: [] for k in KINDS}
-        for o in self._present():
-            by_kind[o["shape"]].append(o)
-        for k, obs in by_kind.items():
-            self.obstacle_bodies.place(k, [o["center"] for o in obs], [o["size"] for o in obs],
-                                       [o["quat"] for o in obs] if obs else None)
-
-    def scene(self) -> SphereScene:
-        """The obstacles present now as their bounding spheres (for the rollout's bookkeeping; contact is exact)."""
-        obs = self._present()
-        if not obs:
-            return SphereScene.empty()
-        r = [_bounding_radius(o["shape"], o["size"]) for o in obs]
-        return SphereScene(np.array([o["center"] for o in obs]), np.array(r), np.array([o["velocity"] for o in obs]))
+        return draw_carry_obstacles(np.random.default_rng([seed, _SALT]), self.kind, lambda: self._expert_path(seed),
+                                    self._mw.obj_init_pos.copy(), self._mw._target_pos.copy(), self.dt)
 
     def arm(self):
         return None
@@ -231,11 +203,7 @@ class PickObstacleEnv(gym.Env):
         present = self._present()
         if not present and not self._fixed_geoms:
             return math.inf
-        slots = {k: 0 for k in KINDS}
-        obstacle_geoms = list(self._fixed_geoms)
-        for o in present:  # the order place() fills the slots in
-            obstacle_geoms.append(self.obstacle_bodies.geom(o["shape"], slots[o["shape"]]))
-            slots[o["shape"]] += 1
+        obstacle_geoms = list(self._fixed_geoms) + self._present_geoms()
         for g in geoms:
             for og in obstacle_geoms:
                 best = min(best, mujoco.mj_geomDistance(m, d, int(g), og, _NEAR, self._fromto))
@@ -289,6 +257,58 @@ class PickObstacleEnv(gym.Env):
         truncated = self._steps >= self.max_episode_steps and not terminated
         self._done = terminated or truncated
         return np.asarray(obs, dtype=np.float64), float(reward), terminated, truncated, out
+
+
+def draw_carry_obstacles(rng: np.random.Generator, kind: str, expert_path, start: np.ndarray, goal: np.ndarray,
+                         dt: float) -> list[dict]:
+    """1-3 obstacles of mixed shapes on an expert's carrying path, for the obstacle ``kind`` (:data:`PICK_KINDS`;
+    ``"mixed"`` draws one of the four from ``rng`` first). ``expert_path()``: the carried object's obstacle-free
+    positions (T, 3) m (called unless ``kind`` is ``"none"``); start, goal: (3,) m, the object's start and goal;
+    dt: seconds per step. Each obstacle: ``{"shape", "center" (3,) m, "size" (k,) m, "quat" (4,), "velocity" (3,)
+    m/s, "start", "stop" (steps)}`` (the module docstring's placement and timing)."""
+    if kind == "none":
+        return []
+    if kind == "mixed":
+        kind = ("static", "moving", "appear", "vanish")[int(rng.integers(4))]
+    path = expert_path()
+    lifted = np.flatnonzero(path[:, 2] > start[2] + 0.05)
+    carry = path[lifted[0]:] if len(lifted) else path
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(carry, axis=0), axis=1))])
+    out = []
+    for _ in range(int(rng.integers(1, 4))):
+        for _try in range(50):
+            shape = list(KINDS)[int(rng.integers(4))]
+            s = rng.uniform(0.025, 0.045)
+            size = {"sphere": [s], "box": rng.uniform(0.025, 0.045, 3), "capsule": [s, rng.uniform(0.03, 0.06)],
+                    "cylinder": [s, rng.uniform(0.03, 0.06)]}[shape]
+            reach = _bounding_radius(shape, np.asarray(size, float))
+            i = int(np.searchsorted(arc, rng.uniform(0.3, 0.7) * arc[-1]))
+            i = min(i, len(carry) - 1)
+            center = carry[i] + rng.uniform(-0.02, 0.02, 3)
+            ok = (np.linalg.norm(center - goal) - reach > 0.06 and np.linalg.norm(center - start) - reach > 0.06
+                  and center[2] - reach > 0.0 and all(np.linalg.norm(center - o["center"]) > 0.08 for o in out))
+            if ok:
+                break
+        else:
+            continue
+        angle = rng.uniform(0, np.pi)
+        quat = np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])  # about z
+        ob = {"shape": shape, "center": center, "size": np.asarray(size, float), "quat": quat,
+              "velocity": np.zeros(3), "start": 0, "stop": math.inf}
+        t_cross = (lifted[0] if len(lifted) else 0) + i  # steps until the expert's object passes there
+        if kind == "moving":
+            direction = carry[min(i + 1, len(carry) - 1)] - carry[max(i - 1, 0)]
+            side = np.cross(direction, [0.0, 0.0, 1.0])
+            side /= max(np.linalg.norm(side), 1e-9)
+            speed = rng.uniform(0.1, 0.25)
+            ob["velocity"] = side * speed * rng.choice([-1.0, 1.0])
+            ob["center"] = center - ob["velocity"] * t_cross * dt
+        elif kind == "appear":  # put in the way while the object is on its way there
+            ob["start"] = int(rng.integers(max(1, t_cross // 3), max(2, t_cross - 5)))
+        elif kind == "vanish":  # taken away before the object gets there: the direct way opens again
+            ob["stop"] = int(rng.integers(max(1, t_cross // 3), max(2, t_cross - 5)))
+        out.append(ob)
+    return out
 
 
 def _bounding_radius(shape: str, size: np.ndarray) -> float:
