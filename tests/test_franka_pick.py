@@ -241,3 +241,14 @@ def test_leading_keeps_the_first_values_of_each_action_with_their_gradient():
             Leading(*bad)
     with pytest.raises(ValueError, match=r"\(B, H, 8\)"):
         m(torch.zeros(2, 5, 7))
+
+
+def test_the_shipped_policy_grasps_and_lifts_in_the_example():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    import franka_pick
+
+    ok, steps = franka_pick.main(seed=30000, out_dir=None)  # the episode of docs/img/franka_pick.gif
+    assert ok and 100 < steps < 400
