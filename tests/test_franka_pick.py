@@ -252,3 +252,15 @@ def test_the_shipped_policy_grasps_and_lifts_in_the_example():
 
     ok, steps = franka_pick.main(seed=30000, out_dir=None)  # the episode of docs/img/franka_pick.gif
     assert ok and 100 < steps < 400
+
+
+def test_the_franka_reach_guide_refuses_perception_it_cannot_have():
+    from radp_bench.guides import GuideSpec
+    from radp_bench.perception import PerceptionConfig
+    from radp_guide import JointConfig
+
+    task = get_task("franka-reach")
+    env = task.make_env("static")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="GuideSpec.perception"):
+        task.guide(GuideSpec(avoid=None, joint=JointConfig(), perception=PerceptionConfig()), [env], None)

@@ -434,10 +434,12 @@ class FrankaPickEnv(CarriedObstacles, FrankaReachEnv):
         self._mj.mj_step(self.model, self.data, nstep=SUBSTEPS)
         for o in self._obstacles:
             o["center"] = o["center"] + o["velocity"] * self.dt
-        self._steps += 1  # the obstacles present at the next step (appearing or vanishing), placed now
+        return self._finish_step(self._obs, self._placed_info)
+
+    def _placed_info(self) -> dict:
+        """``info`` after placing the obstacles present at the step just counted (appearing or vanishing)."""
         self._place()
-        self._steps -= 1
-        return self._finish_step(self._obs, self._info)
+        return self._info()
 
     def expert_rollout(self, seed: int, steps: int = 200):  # pragma: no cover - the base class's scene placement
         raise NotImplementedError("FrankaPick draws its obstacles on the expert's carrying path (_expert_path)")

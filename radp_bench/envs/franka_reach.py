@@ -613,6 +613,10 @@ class FrankaReachTask(Task):
 
     def guide(self, spec, envs, level_weight):
         """The joint-space guide of ``spec.joint`` on ``envs`` (:meth:`joint_guide` of their scenes)."""
+        if spec.perception is not None:
+            raise ValueError("GuideSpec.perception: franka-reach's spheres are not in its MuJoCo model and it has "
+                             "no cameras; its guide reads the scene (perception=None). franka-pick perceives its "
+                             "obstacles")
         return self.joint_guide(spec, [env.scene() for env in envs], level_weight)
 
     def joint_guide(self, spec, scenes, level_weight=None) -> JointSceneGuide:
