@@ -40,7 +40,8 @@ class LevelWeight(StrEnum):
 @dataclass(frozen=True)
 class GraspConfig:
     """How the guide treats an object the policy grasps (a task with ``guide_anchor`` and ``in_grasp_zone``: the
-    grasp-and-lift, issue #30). Only the delta-action guide (:class:`DeltaPointGuide`) takes it.
+    grasp-and-lift, issue #30): the delta-action guide (:class:`DeltaPointGuide`, MetaWorld's) and the joint-space
+    guide (:class:`JointSceneGuide`, the Franka's; ``zone`` only) take it.
 
     The policy learned its grasp from obstacle-free demonstrations, and a guide that pushes the hand a few
     centimetres aside while it descends onto the object makes it close its gripper on nothing: the grasp-and-lift's
@@ -50,19 +51,28 @@ class GraspConfig:
         zone: metres, or None: while the tcp is within this horizontal distance of the object and the object is
             not carried yet (the task's ``in_grasp_zone``: the grasp-and-lift's puck is carried once lifted or held
             in the closed gripper), the guide charges nothing there (the repulsion and the line of sight): the grasp
-            is the policy's. The safety filter still keeps every protected point at its margin.
-        anchor: the repulsion charges each body point only what it costs beyond its cost with the tcp where the
-            task's ``guide_anchor`` says (the grasp of the object until it is carried, then the goal with the object
-            held): :class:`~radp_guide.shapes.RepelPoints`' ``obstacle_anchor``.
+            is the policy's. The safety filter still keeps every protected point at its margin. The joint-space
+            guide: its collision terms charge nothing there (the speed and joint limits stay).
+        anchor: the delta-action guide only (a joint-space guide needs it False): the repulsion charges each body
+            point only what it costs beyond its cost with the tcp where the task's ``guide_anchor`` says (the
+            grasp of the object until it is carried, then the goal with the object held):
+            :class:`~radp_guide.shapes.RepelPoints`' ``obstacle_anchor``.
+        height: metres, or None: the zone ends this high above the object (the tcp's height over the object's
+            centre; None: at any height), so the hand is still guided where it waits above the object before its
+            descent (the Franka's pre-grasp is 12 cm up, beside obstacles on the carrying path).
     """
 
     zone: float | None = 0.08
     anchor: bool = True
+    height: float | None = None
 
     def __post_init__(self) -> None:
         check_fields(self)
         if self.zone is not None and not 0 < self.zone <= 0.5:
             raise ValueError(f"GraspConfig.zone must be None or in (0, 0.5] metres, got {self.zone}")
+        if self.height is not None and not 0 < self.height <= 0.5:
+            raise ValueError(f"GraspConfig.height must be None or in (0, 0.5] metres above the object, got "
+                             f"{self.height}")
 
 
 @dataclass(frozen=True)
@@ -78,7 +88,8 @@ class GuideSpec:
             PerceptionConfig`), for the terms and the safety filter alike (a joint-space guide: its collision terms,
             where the task's environments have cameras and obstacle bodies); None: the environment's scene itself
             (the oracle: exact centres, radii and velocities).
-        grasp: an object the policy grasps (:class:`GraspConfig`); None: off. Delta-action tasks only.
+        grasp: an object the policy grasps (:class:`GraspConfig`); None: off. Tasks with an object to grasp only
+            (``in_grasp_zone``: ``mw-pick-place-obstacles``, ``franka-pick``).
     """
 
     avoid: AvoidConfig | None = AvoidConfig()
@@ -142,8 +153,8 @@ class SceneGuide:
             raise ValueError(f"task {task.name!r} is Cartesian: its guide needs GuideSpec.avoid (an AvoidConfig), "
                              "not GuideSpec.joint")
         if spec.grasp is not None:
-            raise ValueError(f"GuideSpec.grasp is for tasks that grasp an object (DeltaPointGuide: "
-                             f"mw-pick-place-obstacles); task {task.name!r} has none: leave it None")
+            raise ValueError(f"GuideSpec.grasp is for tasks that grasp an object (mw-pick-place-obstacles, "
+                             f"franka-pick); task {task.name!r} has none: leave it None")
         self.spec, self.task = spec, task
         self.arms = arms if spec.avoid.arm is not None else None
         self.perceive = perceive
@@ -225,17 +236,22 @@ class ShieldGuard:
 class JointSceneGuide:
     """The guide of a joint-space task, bound to its scenes: one line of the DSL,
 
-    ``(JointCollision(spheres, fk, link_spheres) + SpeedLimit(v_max, dt, per_axis=True) + JointLimits(low, high))
-    * level_weight``
+    ``(JointCollision(spheres, fk, link_spheres) [+ JointCollision(carried, fk, held)] + SpeedLimit(v_max, dt,
+    per_axis=True) + JointLimits(low, high)) * level_weight``
 
     i.e. every link sphere of the arm (placed by forward kinematics of each planned configuration) kept
     ``spec.joint.margin`` clear of every obstacle sphere (weight ``spec.joint.weight``), per-joint speed limits
     from the last command (slot ``current``, refreshed from the observation's ``"command"`` part), and the joint
-    ranges with ``limit_margin`` to spare.
+    ranges with ``limit_margin`` to spare. With ``held`` (an object the hand carries, e.g. the grasp-and-lift's
+    cube) its spheres are charged too, but only in the environments where the task's ``carries(obs)`` says the
+    object is held: before the grasp there is nothing there. With ``spec.grasp`` (:class:`GraspConfig`; its
+    ``zone``, the task's ``in_grasp_zone``) the collision terms charge nothing while the hand is over the object
+    it is about to grasp: the grasp is the policy's (the speed and joint limits stay).
 
     Args:
         spec: :class:`GuideSpec` with ``joint`` (a :class:`~radp_guide.recipe.JointConfig`) set;
-        task: its observation parts ``"q"`` and ``"command"``; scenes: the B environments' scenes at reset;
+        task: its observation parts ``"q"`` and ``"command"`` (and ``carries`` / ``in_grasp_zone`` with ``held``
+        / ``spec.grasp``); scenes: the B environments' scenes at reset;
         fk: a :class:`~radp_guide.kinematics.ForwardKinematics` of the arm;
         link_spheres: ``{frame: (centres (n, 3), radii (n,))}`` metres;
         v_max: (J,) rad/s; dt: seconds per step; low, high: (J,) rad; level_weight: as for
@@ -244,13 +260,14 @@ class JointSceneGuide:
         (``spec.perception``): the obstacle spheres are the points the environments' depth cameras see, read at every
         :meth:`update` (None: ``scenes`` as given); action_dim: A, the plan's action dimension where it exceeds the J
         joints (a gripper command after them): the terms charge its first J values
-        (:class:`~radp_guide.motion.Leading`; None: A = J).
+        (:class:`~radp_guide.motion.Leading`; None: A = J); held: ``{frame: (centres (n, 3), radii (n,))}`` metres,
+        the carried object's spheres in the link frames (None: no object).
     """
 
     def __init__(self, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], fk, link_spheres: dict,
                  v_max, dt: float, low, high, level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
                  limit_margin: float = 0.05, servo=None, perceive: PerceivedScenes | None = None,
-                 action_dim: int | None = None):
+                 action_dim: int | None = None, held: dict | None = None):
         from radp_guide import JointCollision, JointLimits, Leading, ServoModel, SpeedLimit
 
         j = spec.joint
@@ -259,27 +276,49 @@ class JointSceneGuide:
                              "GuideSpec.avoid (repulsion, line of sight, safety filter, lanes) is for Cartesian tasks")
         if j.servo != "off" and servo is None:
             raise ValueError("JointConfig.servo needs the task's servo coefficients (servo=(a, b))")
+        g = spec.grasp
+        if g is not None:
+            if not hasattr(task, "in_grasp_zone"):
+                raise ValueError(f"GuideSpec.grasp needs a task with an object to grasp (in_grasp_zone); task "
+                                 f"{task.name!r} has none: leave it None")
+            if g.anchor:
+                raise ValueError("GraspConfig.anchor is the delta-action guide's (a tcp position to charge beyond); "
+                                 "a joint-space guide takes GraspConfig(zone=..., anchor=False)")
+        if held is not None and not hasattr(task, "carries"):
+            raise ValueError(f"held spheres need a task that says when the object is carried (carries); task "
+                             f"{task.name!r} has none")
         self.spec, self.task, self.swept, self.lead = spec, task, j.swept, j.lead * dt
+        self.grasp = g
         self.perceive = perceive
         if perceive is not None:
             scenes = perceive()
         self.B = len(scenes)
         self.M = perceive.M if perceive is not None else max(1, max(len(s) for s in scenes))
         f32 = torch.float32
-        sph = Spheres(*sphere_slots(scenes, self.M).values(), dt=dt)
         J = len(np.asarray(low).reshape(-1))
-        collide: Term = JointCollision(sph, fk=fk, link_spheres=link_spheres, margin=j.margin,
-                                       omega=j.weight, swept=j.swept, measured=torch.zeros(self.B, J))
         self.servo, self._last_q = None, None
         if j.servo != "off":
             self.servo = ServoModel(torch.as_tensor(np.asarray(servo[0]), dtype=f32),
                                     torch.as_tensor(np.asarray(servo[1]), dtype=f32), measured=torch.zeros(self.B, J))
+
+        def collision(sph: Spheres, spheres: dict, name: str) -> Term:
+            def one(suffix: str = "") -> Term:
+                swept = {} if suffix else {"swept": j.swept, "measured": torch.zeros(self.B, J)}
+                return JointCollision(sph, fk=fk, link_spheres=spheres, margin=j.margin, omega=j.weight,
+                                      name=name + suffix, **swept)
+
+            if self.servo is None:
+                return one()
             if j.servo == "replace":
-                collide = collide.through(self.servo)
-            else:
-                collide = collide + JointCollision(sph, fk=fk, link_spheres=link_spheres, margin=j.margin,
-                                                   omega=j.weight,
-                                                   name="joint_collision_servo").through(self.servo)
+                return one().through(self.servo)
+            return one() + one("_servo").through(self.servo)
+
+        slots = sphere_slots(scenes, self.M)
+        collide = collision(Spheres(*slots.values(), dt=dt), link_spheres, "joint_collision")
+        self._held = None
+        if held is not None:  # its own sphere set: filled with the obstacles only where the object is carried
+            self._held = Spheres(*slots.values(), dt=dt)
+            collide = collide + collision(self._held, held, "held_collision")
         term: Term = (collide
                       + SpeedLimit(torch.as_tensor(np.asarray(v_max), dtype=f32), dt, dim=J, per_axis=True,
                                    current=torch.zeros(self.B, J), name="speed")
@@ -302,9 +341,24 @@ class JointSceneGuide:
             prev = q if self._last_q is None or self._last_q.shape != q.shape else self._last_q
             self.servo.set_state(q, prev)
             self._last_q = q.clone()
-        self.term.update(**sphere_slots(scenes, self.M, self.lead),
-                         current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32),
+        slots = sphere_slots(scenes, self.M, self.lead)
+        if self.grasp is not None and self.grasp.zone is not None:  # over the object: the grasp is the policy's
+            slots = _far_where(slots, self.task.in_grasp_zone(obs, self.grasp.zone, self.grasp.height))
+        self.term.update(**slots, current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32),
                          **({"measured": q} if self.swept else {}))
+        if self._held is not None:  # the slots above went to every sphere set; the object's only where carried
+            self._held.set(**_far_where(slots, ~np.asarray(self.task.carries(obs), dtype=bool)))
+
+
+def _far_where(slots: dict[str, torch.Tensor], rows) -> dict[str, torch.Tensor]:
+    """Sphere slots (``centers`` (B, M, 3) m, ``radii``, ``velocities``) with the environments where ``rows`` (B,)
+    bool moved far away and still (they charge nothing); new tensors, the inputs unchanged."""
+    rows = torch.as_tensor(np.asarray(rows, dtype=bool))
+    if not bool(rows.any()):
+        return slots
+    m = rows[:, None, None]
+    return {**slots, "centers": torch.where(m, torch.full_like(slots["centers"], FAR), slots["centers"]),
+            "velocities": torch.where(m, torch.zeros_like(slots["velocities"]), slots["velocities"])}
 
 
 class Offset:
@@ -513,7 +567,7 @@ class DeltaPointGuide:
         f32 = torch.float32
         g, extra, charged = self.grasp, {}, valid
         if g is not None and g.zone is not None:  # the grasp is the policy's: no repulsion there (the filter stays)
-            charged = valid & ~self.task.in_grasp_zone(obs, g.zone)[:, None]
+            charged = valid & ~self.task.in_grasp_zone(obs, g.zone, g.height)[:, None]
         heading = None  # where the hand is headed: the anchor of the repulsion and of the line of sight
         if (g is not None and g.anchor) or self.sight is not None:
             heading = torch.as_tensor(self.task.guide_anchor(obs) if hasattr(self.task, "guide_anchor")

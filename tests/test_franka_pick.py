@@ -218,6 +218,51 @@ def test_the_guide_charges_the_joint_targets_only_and_a_held_cube_near_an_obstac
     assert float(guide.term(into)) > float(guide.term(hold)) + 1.0
 
 
+def test_the_held_cube_is_guided_only_while_carried_and_the_grasp_zone_silences_the_collisions():
+    import dataclasses
+
+    import torch
+
+    from radp_bench.guides import GraspConfig
+    from radp_bench.presets import radp_franka_pick
+
+    task = get_task("franka-pick")
+    env = task.make_env("static")
+    obs, _ = env.reset(seed=5)
+    spec = radp_franka_pick().guide
+    # the hand's site 2 cm above the first obstacle's centre: a held cube would sit on it
+    q_at, _ = franka_ik_down(env._obstacles[0]["center"] + [0.0, 0.0, 0.02])
+    plan = torch.tensor(np.repeat(obs[None, None, 7:15], 16, axis=1), dtype=torch.float32)
+    plan[..., :7] = torch.tensor(q_at, dtype=torch.float32)
+
+    def cost(spec, obs, env=env):
+        guide = task.guide(spec, [env], None)
+        guide.update(None, obs[None])
+        return float(guide.term(plan))
+
+    lifted = obs.copy()
+    lifted[22] = 0.2  # the cube off the floor: carried
+    assert task.carries(lifted[None])[0] and not task.carries(obs[None])[0]
+    assert cost(spec, lifted) > cost(spec, obs) + 1.0  # the cube's sphere charges only once it is in the hand
+    # over the cube and not carrying it: the collision terms charge nothing (the limits stay), elsewhere they do
+    clear = task.make_env("none")
+    clear.reset(seed=5)
+    zoned = dataclasses.replace(spec, grasp=GraspConfig(zone=0.08, anchor=False))
+    over = obs.copy()
+    over[14:16] = over[20:22] + 0.03
+    assert task.in_grasp_zone(over[None], 0.08)[0] and not task.in_grasp_zone(lifted[None], 0.08)[0]
+    high = over.copy()
+    high[16] = over[22] + 0.12  # waiting at the pre-grasp: inside a zone of any height, not one 6 cm high
+    assert task.in_grasp_zone(high[None], 0.08)[0] and not task.in_grasp_zone(high[None], 0.08, 0.06)[0]
+    assert task.in_grasp_zone(over[None], 0.08, 0.5)[0]
+    assert cost(zoned, over) == pytest.approx(cost(spec, over, clear), rel=1e-6)
+    away = over.copy()
+    away[14:16] = over[20:22] + 0.2
+    assert cost(zoned, away) > cost(spec, away, clear) + 1.0
+    with pytest.raises(ValueError, match="anchor"):
+        task.guide(dataclasses.replace(spec, grasp=GraspConfig()), [env], None)
+
+
 def test_render_draws_the_scene_from_its_own_camera():
     env = FrankaPickEnv(render_mode="rgb_array", render_size=(64, 64))
     env.reset(seed=0)

@@ -170,6 +170,8 @@ def test_the_grasp_is_left_to_the_policy_and_costs_only_beyond_the_grasp_and_the
     obs[1, 0:3] = [0.12, 0.7, 0.1]  # 12 cm away: outside
     obs[2, 0:3], obs[2, 4:7] = [0.0, 0.7, 0.1], [0.0, 0.7, 0.06]  # the puck lifted: never in the zone
     assert task.in_grasp_zone(obs, 0.08).tolist() == [True, False, False]
+    assert task.in_grasp_zone(obs, 0.08, height=0.05).tolist() == [False, False, False]  # 8 cm above the puck
+    assert task.in_grasp_zone(obs, 0.08, height=0.1).tolist() == [True, False, False]
     anchor = task.guide_anchor(obs)
     np.testing.assert_allclose(anchor[0], [0.0, 0.7, 0.055])  # the tcp at its grasp of the resting puck ...
     np.testing.assert_allclose(anchor[2], [0.1, 0.85, 0.235])  # ... and at the goal, the puck held
@@ -190,6 +192,8 @@ def test_the_grasp_is_left_to_the_policy_and_costs_only_beyond_the_grasp_and_the
     assert guide.shield is None or guide._spheres.centers[0].abs().max() < 10  # the filter still has the points
     with pytest.raises(ValueError, match="GraspConfig.zone must be None or in"):
         GraspConfig(zone=0.0)
+    with pytest.raises(ValueError, match="GraspConfig.height must be None or in"):
+        GraspConfig(height=-0.1)
     with pytest.raises(ValueError, match="GuideSpec.grasp is for tasks that grasp an object"):
         SceneGuide(GuideSpec(grasp=GraspConfig()), get_task("reach-v3"), [], 0.0125, 1.0)
 

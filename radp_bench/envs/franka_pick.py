@@ -64,7 +64,7 @@ from radp_bench.envs.franka_reach import (
     _Kinematics,
     _spec,
 )
-from radp_bench.envs.pick_obstacles import PICK_KINDS, CarriedObstacles, draw_carry_obstacles
+from radp_bench.envs.pick_obstacles import PICK_KINDS, CarriedObstacles, draw_carry_obstacles, grasp_zone
 from radp_bench.perception import DepthConfig, PerceptionConfig
 from radp_bench.task import Task, register_task
 from radp_guide.collision import Clearance
@@ -227,6 +227,15 @@ def _toward(cmd: np.ndarray, target: np.ndarray) -> np.ndarray:
     return cmd + delta * min(EXPERT_GAIN * CONTROL_DT, float(cap.min()), 1.0)
 
 
+def _holds(obs: np.ndarray) -> np.ndarray:
+    """obs (..., 31) -> (...) bool: the gripper closed, the hand within 3 cm of its grasp point on the cube, and
+    the fingers stopped on the cube (open less than its width + 6 mm)."""
+    o = np.asarray(obs, np.float64)
+    hand, cube = o[..., 14:17], o[..., 20:23]
+    near = np.linalg.norm(hand - cube - np.array([0.0, 0.0, GRASP_HEIGHT]), axis=-1) < 0.03
+    return (o[..., 24] > 0.0) & near & (o[..., 23] < 2 * CUBE_HALF + 0.006)
+
+
 def franka_pick_expert(obs: np.ndarray) -> np.ndarray:
     """obs (31,) -> the expert's action (8,): joint targets (7,) rad and the gripper command (-1 open, +1 closed).
 
@@ -235,10 +244,10 @@ def franka_pick_expert(obs: np.ndarray) -> np.ndarray:
     vertical above it) -> 3 cm down that vertical, open; else -> the pre-grasp point 12 cm above it, open."""
     o = np.asarray(obs, np.float64)
     cmd, hand, goal, cube = o[7:14], o[14:17], o[17:20], o[20:23]
-    opening, grip = float(o[23]), float(o[24])
+    grip = float(o[24])
     grasp = cube + np.array([0.0, 0.0, GRASP_HEIGHT])
     held = grip > 0.0 and np.linalg.norm(hand - grasp) < 0.03
-    if held and opening < 2 * CUBE_HALF + 0.006:  # the fingers have stopped on the cube: carry it
+    if _holds(o):  # the fingers have stopped on the cube: carry it
         return np.append(_toward(cmd, franka_ik_down(goal + [0.0, 0.0, GRASP_HEIGHT])[0]), 1.0)
     if held or np.linalg.norm(hand - grasp) < 0.008:  # at the grasp point: close there
         return np.append(_toward(cmd, franka_ik_down(grasp)[0]), 1.0)
@@ -466,11 +475,24 @@ class FrankaPickTask(Task):
     def expert(self, obs: np.ndarray) -> np.ndarray:
         return np.stack([franka_pick_expert(o) for o in np.asarray(obs)])
 
+    def carries(self, obs: np.ndarray) -> np.ndarray:
+        """(B,) bool: the cube is carried: held in the closed gripper (the expert's test) or lifted off the floor
+        (more than 1 cm). obs (B, 31)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        return _holds(obs) | (obs[:, 22] > CUBE_HALF + 0.01)
+
+    def in_grasp_zone(self, obs: np.ndarray, zone: float, height: float | None = None) -> np.ndarray:
+        """(B,) bool: the hand (the end-effector site) within ``zone`` metres of the cube horizontally, and less than
+        ``height`` metres above its centre (None: at any height), the cube not carried yet (:meth:`carries`; the
+        guide leaves the grasp to the policy there, :class:`~radp_bench.guides.GraspConfig`). obs (B, 31)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        return grasp_zone(obs[:, 14:17], obs[:, 20:23], zone, height) & ~self.carries(obs)
+
     def guide(self, spec, envs, level_weight):
         """The joint-space guide of ``spec.joint`` on the first 7 action values (the joint targets; the gripper
-        command is left to the policy): the Panda's link spheres, plus :data:`HELD_CUBE` on the hand, kept clear
-        of the obstacles: their points as the depth cameras see them with ``spec.perception``
-        (:data:`FRANKA_PICK_PERCEPTION`), else the environments' bounding spheres (an oracle)."""
+        command is left to the policy): the Panda's link spheres, plus :data:`HELD_CUBE` on the hand while the cube
+        is carried (:meth:`carries`), kept clear of the obstacles: their points as the depth cameras see them with
+        ``spec.perception`` (:data:`FRANKA_PICK_PERCEPTION`), else the environments' bounding spheres (an oracle)."""
         from radp_bench.envs.franka_reach import (
             FRANKA_SERVO_A,
             FRANKA_SERVO_B,
@@ -486,11 +508,9 @@ class FrankaPickTask(Task):
             from radp_bench.perception import PerceivedScenes
 
             perceive = PerceivedScenes(spec.perception, envs)
-        spheres = dict(franka_link_spheres())
-        c, r = spheres["panda0_link7"]
-        spheres["panda0_link7"] = (np.vstack([c, HELD_CUBE[0]]), np.append(r, HELD_CUBE[1]))
         low, high = joint_ranges()
         return JointSceneGuide(spec, self, [env.scene() for env in envs],
-                               ForwardKinematics(franka_chain(), link="panda0_link7"), spheres, FRANKA_VMAX, CONTROL_DT,
-                               low, high, level_weight, servo=(FRANKA_SERVO_A, FRANKA_SERVO_B), perceive=perceive,
-                               action_dim=8)
+                               ForwardKinematics(franka_chain(), link="panda0_link7"), franka_link_spheres(),
+                               FRANKA_VMAX, CONTROL_DT, low, high, level_weight, servo=(FRANKA_SERVO_A, FRANKA_SERVO_B),
+                               perceive=perceive, action_dim=8,
+                               held={"panda0_link7": (HELD_CUBE[0][None], np.array([HELD_CUBE[1]]))})

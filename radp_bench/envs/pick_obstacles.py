@@ -40,9 +40,9 @@ from radp_bench.perception import DepthConfig, PerceptionConfig
 from radp_bench.task import SphereScene, register_task
 from radp_guide.collision import Clearance
 
-__all__ = ["PickObstacleEnv", "CarriedObstacles", "draw_carry_obstacles", "DeltaGuidedTask", "PickObstaclesTask",
-           "MetaWorldWallEnv", "PickPlaceWallEnv", "PickPlaceWallTask", "ButtonPressWallEnv", "ButtonPressWallTask",
-           "PICK_KINDS", "PICK_PERCEPTION", "SLOTS"]
+__all__ = ["PickObstacleEnv", "CarriedObstacles", "draw_carry_obstacles", "grasp_zone", "DeltaGuidedTask",
+           "PickObstaclesTask", "MetaWorldWallEnv", "PickPlaceWallEnv", "PickPlaceWallTask", "ButtonPressWallEnv",
+           "ButtonPressWallTask", "PICK_KINDS", "PICK_PERCEPTION", "SLOTS"]
 
 #: obstacle kinds (the paper's C1-C4, and one of them per episode)
 PICK_KINDS = ("none", "static", "moving", "appear", "vanish", "mixed")
@@ -311,6 +311,13 @@ def draw_carry_obstacles(rng: np.random.Generator, kind: str, expert_path, start
     return out
 
 
+def grasp_zone(hand: np.ndarray, obj: np.ndarray, zone: float, height: float | None = None) -> np.ndarray:
+    """(B,) bool: ``hand`` (B, 3) m within ``zone`` metres of ``obj`` (B, 3) m horizontally and, with ``height``,
+    less than ``height`` metres above it (the tasks' ``in_grasp_zone``, :class:`~radp_bench.guides.GraspConfig`)."""
+    inside = np.linalg.norm(hand[:, :2] - obj[:, :2], axis=1) < zone
+    return inside if height is None else inside & (hand[:, 2] - obj[:, 2] < height)
+
+
 def _bounding_radius(shape: str, size: np.ndarray) -> float:
     if shape == "sphere":
         return float(size[0])
@@ -402,12 +409,12 @@ class PickObstaclesTask(DeltaGuidedTask):
         puck, goal = obs[:, 4:7], obs[:, -3:]
         return np.where(self.carries(obs)[:, None], goal, puck) + _GRASP_TCP
 
-    def in_grasp_zone(self, obs: np.ndarray, zone: float) -> np.ndarray:
-        """(B,) bool: the tcp within ``zone`` metres (horizontally) of the puck, the puck not carried yet
-        (:meth:`carries`; the guide leaves the grasp to the policy there, :class:`~radp_bench.guides.GraspConfig`).
-        obs (B, 39)."""
+    def in_grasp_zone(self, obs: np.ndarray, zone: float, height: float | None = None) -> np.ndarray:
+        """(B,) bool: the tcp within ``zone`` metres (horizontally) of the puck, and less than ``height`` metres
+        above it (None: at any height), the puck not carried yet (:meth:`carries`; the guide leaves the grasp to
+        the policy there, :class:`~radp_bench.guides.GraspConfig`). obs (B, 39)."""
         obs = np.asarray(obs, dtype=np.float64)
-        return (np.linalg.norm(obs[:, 0:2] - obs[:, 4:6], axis=1) < zone) & ~self.carries(obs)
+        return grasp_zone(obs[:, 0:3], obs[:, 4:7], zone, height) & ~self.carries(obs)
 
     def make_env(self, obstacle: str = "static", obstacle_speed: float = 0.0, **kwargs) -> PickObstacleEnv:
         return PickObstacleEnv(self.check_obstacle(obstacle), **kwargs)
