@@ -41,7 +41,7 @@ class LevelWeight(StrEnum):
 class GraspConfig:
     """How the guide treats an object the policy grasps (a task with ``guide_anchor`` and ``in_grasp_zone``: the
     grasp-and-lift, issue #30): the delta-action guide (:class:`DeltaPointGuide`, MetaWorld's) and the joint-space
-    guide (:class:`JointSceneGuide`, the Franka's; ``zone`` only) take it.
+    guide (:class:`JointSceneGuide`, the Franka's) take it.
 
     The policy learned its grasp from obstacle-free demonstrations, and a guide that pushes the hand a few
     centimetres aside while it descends onto the object makes it close its gripper on nothing: the grasp-and-lift's
@@ -53,10 +53,10 @@ class GraspConfig:
             in the closed gripper), the guide charges nothing there (the repulsion and the line of sight): the grasp
             is the policy's. The safety filter still keeps every protected point at its margin. The joint-space
             guide: its collision terms charge nothing there (the speed and joint limits stay).
-        anchor: the delta-action guide only (a joint-space guide needs it False): the repulsion charges each body
-            point only what it costs beyond its cost with the tcp where the task's ``guide_anchor`` says (the
-            grasp of the object until it is carried, then the goal with the object held):
-            :class:`~radp_guide.shapes.RepelPoints`' ``obstacle_anchor``.
+        anchor: the repulsion charges each body point only what it costs beyond its cost with the tcp where the
+            task's ``guide_anchor`` says (the grasp of the object until it is carried, then the goal with the object
+            held): :class:`~radp_guide.shapes.RepelPoints`' ``obstacle_anchor``. The joint-space guide: each
+            collision pair only beyond its cost at the task's ``joint_anchor`` configuration (the same two).
         height: metres, or None: the zone ends this high above the object (the tcp's height over the object's
             centre; None: at any height), so the hand is still guided where it waits above the object before its
             descent (the Franka's pre-grasp is 12 cm up, beside obstacles on the carrying path).
@@ -246,12 +246,15 @@ class JointSceneGuide:
     cube) its spheres are charged too, but only in the environments where the task's ``carries(obs)`` says the
     object is held: before the grasp there is nothing there. With ``spec.grasp`` (:class:`GraspConfig`; its
     ``zone``, the task's ``in_grasp_zone``) the collision terms charge nothing while the hand is over the object
-    it is about to grasp: the grasp is the policy's (the speed and joint limits stay).
+    it is about to grasp: the grasp is the policy's (the speed and joint limits stay); with its ``anchor``, every
+    collision pair is charged only beyond its cost at the task's ``joint_anchor(obs)`` (the configuration grasping
+    the object until it is carried, then holding it at the goal; :class:`~radp_guide.kinematics.JointCollision`'s
+    ``anchor``).
 
     Args:
         spec: :class:`GuideSpec` with ``joint`` (a :class:`~radp_guide.recipe.JointConfig`) set;
-        task: its observation parts ``"q"`` and ``"command"`` (and ``carries`` / ``in_grasp_zone`` with ``held``
-        / ``spec.grasp``); scenes: the B environments' scenes at reset;
+        task: its observation parts ``"q"`` and ``"command"`` (and ``carries`` / ``in_grasp_zone`` /
+        ``joint_anchor`` with ``held`` / ``spec.grasp``); scenes: the B environments' scenes at reset;
         fk: a :class:`~radp_guide.kinematics.ForwardKinematics` of the arm;
         link_spheres: ``{frame: (centres (n, 3), radii (n,))}`` metres;
         v_max: (J,) rad/s; dt: seconds per step; low, high: (J,) rad; level_weight: as for
@@ -281,9 +284,9 @@ class JointSceneGuide:
             if not hasattr(task, "in_grasp_zone"):
                 raise ValueError(f"GuideSpec.grasp needs a task with an object to grasp (in_grasp_zone); task "
                                  f"{task.name!r} has none: leave it None")
-            if g.anchor:
-                raise ValueError("GraspConfig.anchor is the delta-action guide's (a tcp position to charge beyond); "
-                                 "a joint-space guide takes GraspConfig(zone=..., anchor=False)")
+            if g.anchor and not hasattr(task, "joint_anchor"):
+                raise ValueError(f"GraspConfig.anchor on a joint-space task needs its joint_anchor (the configuration "
+                                 f"whose cost is free); task {task.name!r} has none: anchor=False")
         if held is not None and not hasattr(task, "carries"):
             raise ValueError(f"held spheres need a task that says when the object is carried (carries); task "
                              f"{task.name!r} has none")
@@ -304,8 +307,9 @@ class JointSceneGuide:
         def collision(sph: Spheres, spheres: dict, name: str) -> Term:
             def one(suffix: str = "") -> Term:
                 swept = {} if suffix else {"swept": j.swept, "measured": torch.zeros(self.B, J)}
+                anchor = {"anchor": torch.zeros(self.B, J)} if g is not None and g.anchor else {}
                 return JointCollision(sph, fk=fk, link_spheres=spheres, margin=j.margin, omega=j.weight,
-                                      name=name + suffix, **swept)
+                                      name=name + suffix, **swept, **anchor)
 
             if self.servo is None:
                 return one()
@@ -344,8 +348,10 @@ class JointSceneGuide:
         slots = sphere_slots(scenes, self.M, self.lead)
         if self.grasp is not None and self.grasp.zone is not None:  # over the object: the grasp is the policy's
             slots = _far_where(slots, self.task.in_grasp_zone(obs, self.grasp.zone, self.grasp.height))
-        self.term.update(**slots, current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32),
-                         **({"measured": q} if self.swept else {}))
+        extra = {"measured": q} if self.swept else {}
+        if self.grasp is not None and self.grasp.anchor:  # the grasp's configuration, then the goal's, is free
+            extra["anchor"] = torch.as_tensor(self.task.joint_anchor(obs), dtype=f32)
+        self.term.update(**slots, current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32), **extra)
         if self._held is not None:  # the slots above went to every sphere set; the object's only where carried
             self._held.set(**_far_where(slots, ~np.asarray(self.task.carries(obs), dtype=bool)))
 

@@ -252,11 +252,12 @@ class ArmRepel(Term):
         return {**self.obstacles.fields(), **(self.arm.fields() if hasattr(self.arm, "fields") else {}), **anchor}
 
     def _anchor_hinge(self, traj, c, R, off):
-        """Each pair's hinge with the end-effector at the anchor: (B, 1, K, M), or None without an anchor."""
+        """Each pair's hinge with the arm at the anchor (the end-effector there, or :class:`~radp_guide.kinematics.
+        JointCollision`'s configuration): (B, 1, K, M), or None without an anchor."""
         if self.anchor is None:
             return None
         B = traj.shape[0]
-        a = self.anchor.to(traj).expand(B, 3).unsqueeze(1)  # (B, 1, 3)
+        a = self.anchor.to(traj).expand(B, self.anchor.shape[-1]).unsqueeze(1)  # (B, 1, D): what the arm map takes
         pa, ra = self.arm(a)  # (B, 1, K, 3), (b, 1, K)
         ca = c[:, :1].unsqueeze(2)  # (b, 1, 1, M, 3): the obstacles at the first step
         if off is not None:

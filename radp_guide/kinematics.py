@@ -199,11 +199,17 @@ class JointCollision(ArmRepel):
         (J,) or (B, J) rad) to each of the first ``swept`` planned configurations, at ``swept_samples`` interior
         points each, charged to that step. A position-controlled arm lags its command and cuts the corner
         between where it is and where it is sent; these segments are where it actually passes (0: off).
+        anchor: None (default), or a configuration (J,) or (B, J) radians (slot ``anchor``) whose own cost is free:
+            each pair (arm sphere k, obstacle j) is charged only ``relu(cost_hkj - cost_kj(anchor))``, the swept
+            segments' pairs too (:class:`~radp_guide.arm.ArmRepel`'s ``anchor``, in joint space). An anchor at the
+            configuration that grasps an object, or that holds it at its goal, lets the arm come as close to the
+            obstacles as that configuration itself needs, instead of being pushed off it on every tick.
     """
 
     def __init__(self, obstacles: Spheres, fk: ForwardKinematics | None = None, margin: float = 0.05,
                  omega: float = 1.0, spheres_per_segment: int = 3, segments=SAWYER_SEGMENTS, name: str | None = None,
-                 link_spheres: dict | None = None, swept: int = 0, swept_samples: int = 2, measured=None):
+                 link_spheres: dict | None = None, swept: int = 0, swept_samples: int = 2, measured=None,
+                 anchor=None):
         if not isinstance(obstacles, Spheres):
             raise ValueError(f"JointCollision needs a Spheres obstacle set, got {type(obstacles).__name__}")
         positive(margin, "margin", "metres")
@@ -211,7 +217,7 @@ class JointCollision(ArmRepel):
         n = integer(spheres_per_segment, "spheres_per_segment", low=2)
         fk = fk or ForwardKinematics()
         arm = LinkSpheres(fk, link_spheres) if link_spheres is not None else _FKSpheres(fk, segments, n)
-        super().__init__(obstacles, arm, margin=margin, omega=omega, name=name or "joint_collision")
+        super().__init__(obstacles, arm, margin=margin, omega=omega, name=name or "joint_collision", anchor=anchor)
         self.fk, self.n, self.frames = fk, n, self.arm.frames
         self.link_radii = self.arm.radii if link_spheres is not None else self.arm.link_radii
         self.swept = integer(swept, "swept", low=0)
@@ -221,6 +227,13 @@ class JointCollision(ArmRepel):
             self.slots = (*self.slots, "measured")
             if measured is not None:
                 self._set_many({"measured": measured})
+
+    def _set_anchor(self, value) -> None:
+        q = as_data(value, "anchor")
+        J = self.arm.in_dim
+        if q.ndim not in (1, 2) or q.shape[-1] != J:
+            raise ValueError(f"anchor must be a configuration ({J},) or (B, {J}) in radians, got {tuple(q.shape)}")
+        self.anchor = q
 
     def _set_many(self, values):
         values = dict(values)
@@ -252,7 +265,11 @@ class JointCollision(ArmRepel):
         c, R = self.obstacles.predicted(H, traj)  # (b, H, M, 3): the step's sphere positions
         c = c[:, :L].repeat_interleave(S, dim=1)  # (b, L*S, M, 3)
         gap = dist(p.unsqueeze(3), c.unsqueeze(2)) - r.unsqueeze(-1) - R.unsqueeze(2)
-        extra = self.omega * squared_hinge(self.margin - gap, self.margin).sum((-1, -2))  # (B, L*S)
+        hinge = squared_hinge(self.margin - gap, self.margin)  # (B, L*S, K, M)
+        free = self._anchor_hinge(traj, c, R, None)
+        if free is not None:
+            hinge = torch.relu(hinge - free)
+        extra = self.omega * hinge.sum((-1, -2))  # (B, L*S)
         return torch.cat([cost[:, :L] + extra.view(B, L, S).sum(-1), cost[:, L:]], dim=1)
 
     def arm_spheres(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -249,6 +249,51 @@ def test_joint_collision_swept_charges_the_segment_from_the_measured_configurati
     torch.autograd.gradcheck(lambda t: swept(t), (x,))
 
 
+def test_joint_collision_anchor_charges_only_beyond_the_anchor_configuration():
+    """A sphere at the hand of configuration qa: with anchor qa every pair is charged only what it costs beyond its
+    cost at qa (relu, pair by pair, against a plain term's pairs), the swept segments too; gradcheck in float64."""
+    from radp_guide.geometry import squared_hinge
+
+    fk = ForwardKinematics(franka_chain(torch.float64), link="panda0_link7")
+    ls = franka_link_spheres()
+    qa = torch.tensor(READY, dtype=torch.float64)
+    with torch.no_grad():
+        p_a, r_a = LinkSpheres(fk, ls)(qa.view(1, 1, 7))
+    obs = Spheres(p_a[0, 0, -1].view(1, 3) + torch.tensor([0.0, 0.0, 0.04], dtype=torch.float64),
+                  torch.tensor([0.03], dtype=torch.float64))
+    plain = JointCollision(obs, fk=fk, link_spheres=ls, margin=0.03)
+    anchored = JointCollision(obs, fk=fk, link_spheres=ls, margin=0.03, anchor=qa)
+    at = qa.view(1, 1, 7).repeat(1, 3, 1)
+    assert plain(at).item() > 0 and anchored(at).item() == 0.0  # the anchor's own cost is free
+    q = qa.clone()
+    q[1] += 0.08  # the arm leans on into the sphere: only the extra is charged
+    traj = torch.stack([qa, q]).view(1, 2, 7)
+    with torch.no_grad():
+        p, r = LinkSpheres(fk, ls)(traj)
+        c, R = obs.predicted(2, traj)
+
+        def hinges(p, c):
+            gap = (p.unsqueeze(3) - c.unsqueeze(2)).norm(dim=-1) - r.reshape(1, 1, -1, 1) - R.reshape(1, 1, 1, -1)
+            return squared_hinge(0.03 - gap, 0.03)
+
+        free = hinges(p_a, c[:, :1])
+        want = torch.relu(hinges(p, c) - free).sum((-1, -2))
+    got = anchored.per_step(traj)
+    np.testing.assert_allclose(got.numpy(), want.numpy(), rtol=1e-9, atol=1e-12)
+    assert 0 < got[0, 1] < plain.per_step(traj)[0, 1]
+    swept = JointCollision(obs, fk=fk, link_spheres=ls, margin=0.03, swept=1, measured=qa, anchor=qa)
+    assert swept(at).item() == 0.0  # the segments from the anchor to itself are free as well
+    q2 = qa.clone()
+    q2[1] += 0.04
+    x = torch.stack([q2, q]).view(1, 2, 7).requires_grad_(True)  # off the anchor's kink (relu at exactly 0)
+    assert swept(x).item() > 0
+    torch.autograd.gradcheck(lambda t: swept(t), (x,))
+    anchored.update(anchor=q.view(1, 7))
+    assert anchored.per_step(traj)[0, 1].item() == 0.0
+    with pytest.raises(ValueError, match="anchor must be a configuration"):
+        anchored.update(anchor=torch.zeros(3))
+
+
 def test_strict_success_fails_on_a_joint_limit_violation(monkeypatch):
     """An episode whose env reports a joint outside its range at any step is not a strict success, however it ends."""
     task = get_task("franka-reach")

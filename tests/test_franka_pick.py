@@ -259,8 +259,29 @@ def test_the_held_cube_is_guided_only_while_carried_and_the_grasp_zone_silences_
     away = over.copy()
     away[14:16] = over[20:22] + 0.2
     assert cost(zoned, away) > cost(spec, away, clear) + 1.0
-    with pytest.raises(ValueError, match="anchor"):
-        task.guide(dataclasses.replace(spec, grasp=GraspConfig()), [env], None)
+    # with the anchor, the grasp's own configuration is free: no collision cost holding it, even by an obstacle
+    q_grasp = task.joint_anchor(obs[None])[0]
+    assert np.linalg.norm(q_grasp - franka_ik_down(obs[20:23] + [0.0, 0.0, 0.02])[0]) < 1e-2
+    assert np.allclose(task.joint_anchor(lifted[None])[0], franka_ik_down(np.round(obs[17:20] + [0, 0, 0.02], 3))[0])
+    near = dict(env._obstacles[0], center=obs[20:23] + [0.0, 0.0, 0.1])
+    env._obstacles = [near]  # an obstacle 10 cm above the cube: beside the hand at its grasp
+    env._place()
+    env._mj.mj_forward(env.model, env.data)
+    at = torch.tensor(np.tile(np.append(q_grasp, -1.0), (1, 16, 1)), dtype=torch.float32)
+
+    there = obs.copy()
+    there[0:7] = there[7:14] = q_grasp  # the arm at the grasp (the servo model and the swept segments stay there)
+
+    def collisions(grasp):
+        guide = task.guide(dataclasses.replace(spec, grasp=grasp), [env], None)
+        guide.update(None, there[None])
+        parts = guide.term.breakdown(at)
+        return sum(float(v.sum()) for k, v in parts.items() if "collision" in k)
+
+    assert collisions(None) > 1.0 and collisions(GraspConfig(zone=None, anchor=True)) == 0.0
+    with pytest.raises(ValueError, match="needs a task with an object to grasp"):
+        get_task("franka-reach").guide(dataclasses.replace(spec, perception=None, grasp=GraspConfig()),
+                                       [get_task("franka-reach").make_env("static")], None)
 
 
 def test_render_draws_the_scene_from_its_own_camera():

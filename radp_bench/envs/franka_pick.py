@@ -481,6 +481,15 @@ class FrankaPickTask(Task):
         obs = np.asarray(obs, dtype=np.float64)
         return _holds(obs) | (obs[:, 22] > CUBE_HALF + 0.01)
 
+    def joint_anchor(self, obs: np.ndarray) -> np.ndarray:
+        """(B, 7) rad: the configuration whose collision cost the guide leaves free
+        (:class:`~radp_bench.guides.GraspConfig`'s ``anchor``): the top-down grasp of the cube until it is carried
+        (:meth:`carries`), then the hand holding it at the goal (:func:`franka_ik_down`, cached per point). obs
+        (B, 31)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        target = np.where(self.carries(obs)[:, None], obs[:, 17:20], obs[:, 20:23]) + [0.0, 0.0, GRASP_HEIGHT]
+        return np.stack([franka_ik_down(np.round(t, 3))[0] for t in target])
+
     def in_grasp_zone(self, obs: np.ndarray, zone: float, height: float | None = None) -> np.ndarray:
         """(B,) bool: the hand (the end-effector site) within ``zone`` metres of the cube horizontally, and less than
         ``height`` metres above its centre (None: at any height), the cube not carried yet (:meth:`carries`; the
