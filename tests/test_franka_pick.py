@@ -167,6 +167,42 @@ def test_obstacles_stand_on_the_experts_carrying_path_and_are_timed_by_kind():
     assert none._obstacles == [] and none.scene().centers.shape[0] == 0
 
 
+def test_obstacles_keep_the_top_down_grasp_clear_and_the_goal_aside():
+    """The draw refuses places within GRASP_CLEARANCE of the open hand at the pre-grasp, half-way down and at the
+    grasp (measured here independently, with each obstacle's own shape and orientation, which its bounding sphere
+    contains), and goals above the cube; the first draw (grasp_clearance=None) had both."""
+    from radp_bench.envs.franka_pick import GOAL_ASIDE, GRASP_CLEARANCE, GRASP_HEIGHT, PRE_GRASP
+
+    def gaps(env):
+        probe = FrankaPickEnv("none")
+        grasp = env.cube_start + [0.0, 0.0, GRASP_HEIGHT]
+        out = []
+        for o in env._obstacles:
+            probe._obstacles = [dict(o, start=0, stop=np.inf)]
+            probe._steps = 0
+            probe._place()
+            for p in (grasp + [0.0, 0.0, PRE_GRASP], grasp + [0.0, 0.0, PRE_GRASP / 2], grasp):
+                probe.data.qpos[probe.kin.qadr] = franka_ik_down(p)[0]
+                probe.data.qpos[probe._fingers] = FINGER_OPEN
+                probe._mj.mj_kinematics(probe.model, probe.data)
+                out.append(probe._distance(probe._gripper_geoms))
+        return out
+
+    new, old = FrankaPickEnv("static"), FrankaPickEnv("static", grasp_clearance=None)
+    new_gaps, old_gaps, placed = [], [], 0
+    for seed in range(12):
+        new.reset(seed=seed)
+        old.reset(seed=seed)
+        assert np.linalg.norm(new.goal[:2] - new.cube_start[:2]) >= GOAL_ASIDE
+        placed += len(new._obstacles)
+        new_gaps += gaps(new)
+        old_gaps += gaps(old)
+    assert placed >= 12 and min(new_gaps) >= GRASP_CLEARANCE
+    assert min(old_gaps) < GRASP_CLEARANCE  # the first draw put obstacles into the hand's grasp poses
+    with pytest.raises(ValueError, match="grasp_clearance"):
+        FrankaPickEnv("static", grasp_clearance=1.0)
+
+
 def test_contact_with_an_obstacle_is_exact_and_counted_for_the_cube_and_the_arm():
     env = FrankaPickEnv("static")
     _, info = env.reset(seed=5)

@@ -34,6 +34,9 @@ on the Panda of :mod:`radp_bench.envs.franka_reach` (the same chain, position ac
   bodies of mixed shapes (sphere, box, capsule, cylinder; 2.5-4.5 cm) on the expert's own carrying path of the
   episode (its obstacle-free rollout in a shadow copy, 30-70 % of the way from the lift to the goal), static,
   moving across the path, put in the way or taken away mid-episode, or one of those per episode (``"mixed"``).
+  Each is drawn at least :data:`GRASP_CLEARANCE` from the hand at the pre-grasp, half-way down and at the grasp
+  (the top-down grasp stays feasible), and drawn again where it is not; the goal is at least :data:`GOAL_ASIDE`
+  from the cube horizontally (``FrankaPickEnv(grasp_clearance=None)``: the first draw, without either).
   They do not collide physically; contact is MuJoCo's exact distance (``mj_geomDistance``) between every obstacle
   and the cube or the gripper (hand, fingers and pads: ``info["collision"]``, ``info["clearance"]``) or the
   arm's other collision meshes (:meth:`FrankaPickEnv.arm_clearance`). Two depth cameras (:data:`CAMERAS`) see
@@ -82,6 +85,12 @@ GOAL_HIGH = np.array([0.65, 0.30, 0.45])
 MIN_LIFT = 0.20  # m: the goal's least distance from the cube's start
 GOAL_TOLERANCE = 0.05
 MAX_EPISODE_STEPS = 400
+#: m: the least clearance of an obstacle's bounding sphere from the hand and the fingers, with the hand
+#: top-down at the pre-grasp, half-way down and at the grasp (:class:`FrankaPickEnv`'s ``grasp_clearance``)
+GRASP_CLEARANCE = 0.02
+#: m: with ``grasp_clearance``, the goal's least horizontal distance from the cube (a goal straight above the cube
+#: puts its whole carrying path, where the obstacles stand, in the hand's descent)
+GOAL_ASIDE = 0.15
 FINGER_OPEN = 0.04  # m: each finger joint's range is 0 .. 4 cm
 START_NOISE = 0.05
 START_BASE = 0.3
@@ -106,6 +115,8 @@ FRANKA_PICK_PERCEPTION = PerceptionConfig(depth=DepthConfig(cameras=tuple(CAMERA
                                                             budget=64, robot_root="panda0_link0", ignore=("world",),
                                                             skip_groups=(3,)))
 _NEAR = 0.2  # m: mj_geomDistance's search range
+_SPAN = (0.3, 0.9)  # of the carrying path: where the obstacles are drawn with the grasp kept clear
+_TRIES = 400  # draws of each obstacle's place (most places on the carrying path are in the hand's grasp poses)
 
 
 def _look_at(eye, target) -> list[float]:
@@ -275,7 +286,13 @@ class FrankaPickEnv(CarriedObstacles, FrankaReachEnv):
         obstacle_speed: unused (the kinds set their speeds; kept for the task interface);
         seed: the first ``reset``'s seed when called without one; max_episode_steps: <= :data:`MAX_EPISODE_STEPS`;
         render_mode: None or ``"rgb_array"``; render_size: (height, width); terminate_on_success: end the episode
-        on success (demonstrations: False, the expert holds the cube at the goal).
+        on success (demonstrations: False, the expert holds the cube at the goal);
+        grasp_clearance: metres, or None: every obstacle's bounding sphere is drawn at least this far from the
+        hand and the fingers with the hand top-down at the pre-grasp, half-way down and at the grasp
+        (:data:`GRASP_CLEARANCE`; on 30-90 % of the carrying path, 400 draws), and the goal at least
+        :data:`GOAL_ASIDE` from the cube horizontally, so that the top-down grasp stays feasible whatever the
+        obstacles do. None: the draw before this test (the first two test runs of docs/results.md, where 25 of
+        the 50 ``mixed`` validation episodes put an obstacle within 1 cm of the hand in one of those poses).
     """
 
     _OPTIONS = ("goal", "cube")
@@ -283,9 +300,13 @@ class FrankaPickEnv(CarriedObstacles, FrankaReachEnv):
 
     def __init__(self, obstacle: str = "none", obstacle_speed: float = 0.3, seed: int | None = None,
                  max_episode_steps: int = MAX_EPISODE_STEPS, render_mode: str | None = None,
-                 render_size: tuple[int, int] = (480, 480), terminate_on_success: bool = True):
+                 render_size: tuple[int, int] = (480, 480), terminate_on_success: bool = True,
+                 grasp_clearance: float | None = GRASP_CLEARANCE):
         if obstacle not in PICK_KINDS:
             raise ValueError(f"obstacle must be one of {PICK_KINDS}, got {obstacle!r}")
+        if grasp_clearance is not None and not 0.0 < grasp_clearance <= 0.2:
+            raise ValueError(f"grasp_clearance must be None or in (0, 0.2] metres, got {grasp_clearance}")
+        self.grasp_clearance = grasp_clearance
         if not 1 <= max_episode_steps <= MAX_EPISODE_STEPS:
             raise ValueError(f"max_episode_steps must be in [1, {MAX_EPISODE_STEPS}], got {max_episode_steps}")
         super().__init__("none", obstacle_speed, seed, min(max_episode_steps, 300), render_mode, render_size,
@@ -315,6 +336,7 @@ class FrankaPickEnv(CarriedObstacles, FrankaReachEnv):
         col = [g for g in range(m.ngeom) if m.geom_group[g] == 3 and int(m.geom_bodyid[g]) in robot]
         self._near_geoms = np.array([m.geom("cube").id] + [g for g in col if int(m.geom_bodyid[g]) in gripper])
         self._arm_geoms = np.array([g for g in col if int(m.geom_bodyid[g]) not in gripper])
+        self._gripper_geoms = self._near_geoms[1:]
         self._fromto = np.zeros(6)
 
     def _make_model(self):
@@ -328,9 +350,7 @@ class FrankaPickEnv(CarriedObstacles, FrankaReachEnv):
     # ------------------------------------------------------------------ obstacles
     def _expert_path(self, seed: int) -> np.ndarray:
         """The expert's obstacle-free cube positions (T, 3) m for this episode's cube and goal (a shadow copy)."""
-        if self._pick_shadow is None:
-            self._pick_shadow = FrankaPickEnv("none")
-        sh = self._pick_shadow
+        sh = self._shadow_env()
         obs, _ = sh.reset(seed=seed, options={"cube": self.cube_start[:2], "goal": self.goal})
         path = []
         for _ in range(MAX_EPISODE_STEPS):
@@ -339,6 +359,36 @@ class FrankaPickEnv(CarriedObstacles, FrankaReachEnv):
             if term or trunc:
                 break
         return np.array(path)
+
+    def _keeps_the_grasp_clear(self, center: np.ndarray, reach: float) -> bool:
+        """Whether a sphere of radius ``reach`` at ``center`` (m) stays :attr:`grasp_clearance` from the hand and the
+        fingers (open) with the hand top-down at the pre-grasp, half-way down and at the grasp (the shadow copy's
+        model; the cube's own clearance is the draw's 6 cm)."""
+        sh = self._shadow_env()
+        grasp = self.cube_start + [0.0, 0.0, GRASP_HEIGHT]
+        poses = [grasp + [0.0, 0.0, PRE_GRASP], grasp + [0.0, 0.0, PRE_GRASP / 2], grasp]
+        sh._obstacles = [{"shape": "sphere", "center": np.asarray(center, float), "size": np.array([reach]),
+                          "quat": np.array([1.0, 0.0, 0.0, 0.0]), "velocity": np.zeros(3), "start": 0,
+                          "stop": math.inf}]
+        saved = sh._steps
+        sh._steps = 0
+        try:
+            sh._place()
+            for p in poses:
+                sh.data.qpos[sh.kin.qadr] = franka_ik_down(p)[0]
+                sh.data.qpos[sh._fingers] = FINGER_OPEN
+                self._mj.mj_kinematics(sh.model, sh.data)
+                if sh._distance(sh._gripper_geoms) < self.grasp_clearance:
+                    return False
+            return True
+        finally:
+            sh._obstacles, sh._steps = [], saved
+            sh._place()
+
+    def _shadow_env(self) -> FrankaPickEnv:
+        if self._pick_shadow is None:
+            self._pick_shadow = FrankaPickEnv("none")
+        return self._pick_shadow
 
     def _has_obstacles(self) -> bool:
         return bool(self._present())
@@ -408,7 +458,8 @@ class FrankaPickEnv(CarriedObstacles, FrankaReachEnv):
             grng = np.random.default_rng([s, _GOAL_SALT])
             for _ in range(1000):
                 goal = grng.uniform(GOAL_LOW, GOAL_HIGH)
-                if np.linalg.norm(goal - self.cube_start) >= MIN_LIFT:
+                aside = self.grasp_clearance is None or np.linalg.norm(goal[:2] - cube[:2]) >= GOAL_ASIDE
+                if np.linalg.norm(goal - self.cube_start) >= MIN_LIFT and aside:
                     break
             self.goal = goal
         mj = self._mj
@@ -424,7 +475,9 @@ class FrankaPickEnv(CarriedObstacles, FrankaReachEnv):
         self.scene_draw = None
         self._set_spheres(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
         self._obstacles = draw_carry_obstacles(np.random.default_rng([s, _OBSTACLE_SALT]), self.kind,
-                                               lambda: self._expert_path(s), self.cube_start, self.goal, self.dt)
+                                               lambda: self._expert_path(s), self.cube_start, self.goal, self.dt,
+                                               clear=self._keeps_the_grasp_clear if self.grasp_clearance else None,
+                                               **({"tries": _TRIES, "span": _SPAN} if self.grasp_clearance else {}))
         self._place()
         mj.mj_forward(self.model, self.data)
         return self._obs(), self._info()

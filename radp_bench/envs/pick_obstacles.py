@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 
 import gymnasium as gym
 import mujoco
@@ -260,12 +261,18 @@ class PickObstacleEnv(CarriedObstacles, gym.Env):
 
 
 def draw_carry_obstacles(rng: np.random.Generator, kind: str, expert_path, start: np.ndarray, goal: np.ndarray,
-                         dt: float) -> list[dict]:
+                         dt: float, clear: Callable[[np.ndarray, float], bool] | None = None,
+                         tries: int = 50, span: tuple[float, float] = (0.3, 0.7)) -> list[dict]:
     """1-3 obstacles of mixed shapes on an expert's carrying path, for the obstacle ``kind`` (:data:`PICK_KINDS`;
     ``"mixed"`` draws one of the four from ``rng`` first). ``expert_path()``: the carried object's obstacle-free
     positions (T, 3) m (called unless ``kind`` is ``"none"``); start, goal: (3,) m, the object's start and goal;
-    dt: seconds per step. Each obstacle: ``{"shape", "center" (3,) m, "size" (k,) m, "quat" (4,), "velocity" (3,)
-    m/s, "start", "stop" (steps)}`` (the module docstring's placement and timing)."""
+    dt: seconds per step; clear: None, or ``clear(center (3,) m, bounding radius m) -> bool``, one more test a
+    drawn place must pass (e.g. the robot's grasp stays feasible:
+    :class:`~radp_bench.envs.franka_pick.FrankaPickEnv`); a place it refuses is drawn again, like one too near the
+    start or the goal; tries: draws of each obstacle's place before it is left out (MetaWorld's: 50); span: the
+    fractions of the carrying path's length between which a place is drawn (MetaWorld's: 30-70 %). Each obstacle:
+    ``{"shape", "center" (3,) m, "size" (k,) m, "quat" (4,), "velocity" (3,) m/s, "start", "stop" (steps)}`` (the
+    module docstring's placement and timing)."""
     if kind == "none":
         return []
     if kind == "mixed":
@@ -276,17 +283,18 @@ def draw_carry_obstacles(rng: np.random.Generator, kind: str, expert_path, start
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(carry, axis=0), axis=1))])
     out = []
     for _ in range(int(rng.integers(1, 4))):
-        for _try in range(50):
+        for _try in range(tries):
             shape = list(KINDS)[int(rng.integers(4))]
             s = rng.uniform(0.025, 0.045)
             size = {"sphere": [s], "box": rng.uniform(0.025, 0.045, 3), "capsule": [s, rng.uniform(0.03, 0.06)],
                     "cylinder": [s, rng.uniform(0.03, 0.06)]}[shape]
             reach = _bounding_radius(shape, np.asarray(size, float))
-            i = int(np.searchsorted(arc, rng.uniform(0.3, 0.7) * arc[-1]))
+            i = int(np.searchsorted(arc, rng.uniform(*span) * arc[-1]))
             i = min(i, len(carry) - 1)
             center = carry[i] + rng.uniform(-0.02, 0.02, 3)
             ok = (np.linalg.norm(center - goal) - reach > 0.06 and np.linalg.norm(center - start) - reach > 0.06
-                  and center[2] - reach > 0.0 and all(np.linalg.norm(center - o["center"]) > 0.08 for o in out))
+                  and center[2] - reach > 0.0 and all(np.linalg.norm(center - o["center"]) > 0.08 for o in out)
+                  and (clear is None or bool(clear(center, reach))))
             if ok:
                 break
         else:
