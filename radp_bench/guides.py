@@ -26,8 +26,8 @@ from radp_guide.scene import FAR, sphere_slots
 if TYPE_CHECKING:
     from radp_bench.task import Task
 
-__all__ = ["LevelWeight", "GraspConfig", "GuideSpec", "SceneGuide", "JointSceneGuide", "SitePoint", "ShieldGuard",
-           "DeltaGuard", "DeltaPointGuide", "Offset"]
+__all__ = ["LevelWeight", "GraspConfig", "GuideSpec", "SceneGuide", "JointSceneGuide", "ShieldGuard", "DeltaGuard",
+           "DeltaPointGuide", "Offset"]
 
 
 class LevelWeight(StrEnum):
@@ -60,24 +60,16 @@ class GraspConfig:
         height: metres, or None: the zone ends this high above the object (the tcp's height over the object's
             centre; None: at any height), so the hand is still guided where it waits above the object before its
             descent (the Franka's pre-grasp is 12 cm up, beside obstacles on the carrying path).
-        goal_pull: a weight, or None (off); the joint-space guide only: while the object is carried, one more
-            term pulls the plan's hand (the end-effector site, through forward kinematics) to within 2 cm of where
-            it holds the object at its goal (the task's ``carry_target``), somewhere along the horizon
-            (:class:`~radp_guide.targets.Waypoint`). A plan pushed round an obstacle into configurations the
-            demonstrations never visited can settle holding the object short of its goal; this brings it on.
     """
 
     zone: float | None = 0.08
     anchor: bool = True
     height: float | None = None
-    goal_pull: float | None = None
 
     def __post_init__(self) -> None:
         check_fields(self)
         if self.zone is not None and not 0 < self.zone <= 0.5:
             raise ValueError(f"GraspConfig.zone must be None or in (0, 0.5] metres, got {self.zone}")
-        if self.goal_pull is not None and not 0 < self.goal_pull <= 100:
-            raise ValueError(f"GraspConfig.goal_pull must be None or a weight in (0, 100], got {self.goal_pull}")
         if self.height is not None and not 0 < self.height <= 0.5:
             raise ValueError(f"GraspConfig.height must be None or in (0, 0.5] metres above the object, got "
                              f"{self.height}")
@@ -272,15 +264,14 @@ class JointSceneGuide:
         :meth:`update` (None: ``scenes`` as given); action_dim: A, the plan's action dimension where it exceeds the J
         joints (a gripper command after them): the terms charge its first J values
         (:class:`~radp_guide.motion.Leading`; None: A = J); held: ``{frame: (centres (n, 3), radii (n,))}`` metres,
-        the carried object's spheres in the link frames (None: no object); site: ``(frame, offset (3,) m)``, the
-        hand's point that ``GraspConfig.goal_pull`` brings to the task's ``carry_target`` (:class:`SitePoint`).
+        the carried object's spheres in the link frames (None: no object).
     """
 
     def __init__(self, spec: GuideSpec, task: Task, scenes: Sequence[SphereScene], fk, link_spheres: dict,
                  v_max, dt: float, low, high, level_weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
                  limit_margin: float = 0.05, servo=None, perceive: PerceivedScenes | None = None,
-                 action_dim: int | None = None, held: dict | None = None, site: tuple | None = None):
-        from radp_guide import JointCollision, JointLimits, Leading, ServoModel, SpeedLimit, Waypoint
+                 action_dim: int | None = None, held: dict | None = None):
+        from radp_guide import JointCollision, JointLimits, Leading, ServoModel, SpeedLimit
 
         j = spec.joint
         if j is None:
@@ -296,9 +287,6 @@ class JointSceneGuide:
             if g.anchor and not hasattr(task, "joint_anchor"):
                 raise ValueError(f"GraspConfig.anchor on a joint-space task needs its joint_anchor (the configuration "
                                  f"whose cost is free); task {task.name!r} has none: anchor=False")
-        if g is not None and g.goal_pull is not None and not (hasattr(task, "carry_target") and site is not None):
-            raise ValueError(f"GraspConfig.goal_pull needs the task's carry_target and the hand's site (site=); task "
-                             f"{task.name!r}: leave goal_pull None")
         if held is not None and not hasattr(task, "carries"):
             raise ValueError(f"held spheres need a task that says when the object is carried (carries); task "
                              f"{task.name!r} has none")
@@ -340,11 +328,6 @@ class JointSceneGuide:
                                    current=torch.zeros(self.B, J), name="speed")
                       + JointLimits(torch.as_tensor(np.asarray(low), dtype=f32),
                                     torch.as_tensor(np.asarray(high), dtype=f32), margin=limit_margin))
-        self._pull = None
-        if g is not None and g.goal_pull is not None:  # the carried object brought on to its goal
-            self._pull = Waypoint(torch.zeros(self.B, 1, 3), tol=0.02, name="goal_pull")
-            self._pull.update(active=torch.zeros(self.B, 1, dtype=torch.bool))
-            term = term + g.goal_pull * self._pull.through(SitePoint(fk, *site), in_dim=J)
         if action_dim is not None and action_dim != J:
             term = term.through(Leading(J, action_dim))
         weights = spec.level_weights(level_weight)
@@ -371,9 +354,6 @@ class JointSceneGuide:
         self.term.update(**slots, current=torch.as_tensor(self.task.part(obs, "command"), dtype=f32), **extra)
         if self._held is not None:  # the slots above went to every sphere set; the object's only where carried
             self._held.set(**_far_where(slots, ~np.asarray(self.task.carries(obs), dtype=bool)))
-        if self._pull is not None:
-            self._pull.update(points=torch.as_tensor(self.task.carry_target(obs), dtype=f32).unsqueeze(1),
-                              active=torch.as_tensor(np.asarray(self.task.carries(obs), dtype=bool))[:, None])
 
 
 def _far_where(slots: dict[str, torch.Tensor], rows) -> dict[str, torch.Tensor]:
@@ -385,24 +365,6 @@ def _far_where(slots: dict[str, torch.Tensor], rows) -> dict[str, torch.Tensor]:
     m = rows[:, None, None]
     return {**slots, "centers": torch.where(m, torch.full_like(slots["centers"], FAR), slots["centers"]),
             "velocities": torch.where(m, torch.zeros_like(slots["velocities"]), slots["velocities"])}
-
-
-class SitePoint:
-    """A map for :class:`~radp_guide.algebra.Through`: configurations (B, H, J) rad -> the world position (B, H, 3)
-    m of a point fixed in one link's frame (e.g. the end-effector site between the fingertips), by forward
-    kinematics.
-
-    Args: fk: a :class:`~radp_guide.kinematics.ForwardKinematics`; frame: the link; offset: (3,) metres in its
-    frame."""
-
-    def __init__(self, fk, frame: str, offset):
-        from radp_guide.kinematics import LinkSpheres
-
-        self.in_dim = fk.in_dim
-        self._point = LinkSpheres(fk, {frame: (np.asarray(offset, dtype=np.float64).reshape(1, 3), np.array([0.01]))})
-
-    def __call__(self, q: torch.Tensor) -> torch.Tensor:
-        return self._point(q)[0][:, :, 0]
 
 
 class Offset:
@@ -566,9 +528,6 @@ class DeltaPointGuide:
                                  radius=spec.perception.point_radius, margin=spec.avoid.repel.margin,
                                  velocities=torch.zeros(self.B, P, 3), dt=dt, body=offsets)
         self.grasp = spec.grasp
-        if self.grasp is not None and self.grasp.goal_pull is not None:
-            raise ValueError("GraspConfig.goal_pull is the joint-space guide's (JointSceneGuide); the delta-action "
-                             "guide takes zone, height and anchor: leave goal_pull None")
         if self.grasp is not None and not (hasattr(task, "guide_anchor") and hasattr(task, "in_grasp_zone")):
             raise ValueError(f"GuideSpec.grasp needs a task with an object to grasp (guide_anchor, in_grasp_zone); "
                              f"task {task.name!r} has none: leave it None")

@@ -320,49 +320,6 @@ def test_the_held_cube_is_guided_only_while_carried_and_the_grasp_zone_silences_
                                        [get_task("franka-reach").make_env("static")], None)
 
 
-def test_the_goal_pull_brings_the_carried_cube_on_to_its_goal_and_nothing_else():
-    import dataclasses
-
-    import torch
-
-    from radp_bench.envs.franka_pick import SITE_OFFSET
-    from radp_bench.envs.franka_reach import franka_chain
-    from radp_bench.guides import GraspConfig, SitePoint
-    from radp_bench.presets import radp_franka_pick
-    from radp_guide import ForwardKinematics
-
-    task = get_task("franka-pick")
-    env = task.make_env("none")
-    obs, _ = env.reset(seed=3)
-    # the site map is the model's end-effector site, by forward kinematics (float64)
-    site = SitePoint(ForwardKinematics(franka_chain(torch.float64), link="panda0_link7"), "panda0_link7",
-                     SITE_OFFSET)
-    q = torch.tensor(obs[0:7], dtype=torch.float64).view(1, 1, 7)
-    np.testing.assert_allclose(site(q)[0, 0].numpy(), obs[14:17], atol=2e-4)
-    spec = dataclasses.replace(radp_franka_pick().guide, grasp=GraspConfig(zone=None, anchor=False, goal_pull=1.0))
-    here = torch.tensor(np.tile(np.append(obs[7:14], 1.0), (1, 16, 1)), dtype=torch.float32)
-    there = here.clone()
-    there[..., :7] = torch.tensor(task.joint_anchor(_carried(obs)[None])[0], dtype=torch.float32)
-
-    def pull(o, plan):
-        guide = task.guide(spec, [env], None)
-        guide.update(None, o[None])
-        return float(guide.term.breakdown(plan)["goal_pull"].sum())
-
-    carried = _carried(obs)
-    assert pull(obs, here) == 0.0  # not carried: no pull
-    assert pull(carried, here) > 10.0 and pull(carried, there) < 1e-3  # carried: pulled to where it holds it there
-    with pytest.raises(ValueError, match="goal_pull must be None"):
-        GraspConfig(goal_pull=0.0)
-
-
-def _carried(obs):
-    """The observation with the cube lifted 10 cm (so carried) and the hand as it was."""
-    o = obs.copy()
-    o[22] += 0.1
-    return o
-
-
 def test_render_draws_the_scene_from_its_own_camera():
     env = FrankaPickEnv(render_mode="rgb_array", render_size=(64, 64))
     env.reset(seed=0)

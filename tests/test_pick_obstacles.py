@@ -194,8 +194,6 @@ def test_the_grasp_is_left_to_the_policy_and_costs_only_beyond_the_grasp_and_the
         GraspConfig(zone=0.0)
     with pytest.raises(ValueError, match="GraspConfig.height must be None or in"):
         GraspConfig(height=-0.1)
-    with pytest.raises(ValueError, match="goal_pull is the joint-space guide's"):
-        task.guide(GuideSpec(level_weight="none", grasp=GraspConfig(goal_pull=1.0)), envs, None)
     with pytest.raises(ValueError, match="GuideSpec.grasp is for tasks that grasp an object"):
         SceneGuide(GuideSpec(grasp=GraspConfig()), get_task("reach-v3"), [], 0.0125, 1.0)
 

@@ -74,7 +74,7 @@ from radp_guide.collision import Clearance
 
 __all__ = ["FrankaPickEnv", "FrankaPickTask", "franka_pick_model", "franka_ik_down", "franka_pick_expert", "down_pose",
            "CUBE_HALF", "CUBE_LOW", "CUBE_HIGH", "GOAL_LOW", "GOAL_HIGH", "GOAL_TOLERANCE", "MAX_EPISODE_STEPS",
-           "FINGER_OPEN", "PICK_OBS_PARTS", "CAMERAS", "FRANKA_PICK_PERCEPTION", "SLOTS", "HELD_CUBE", "SITE_OFFSET"]
+           "FINGER_OPEN", "PICK_OBS_PARTS", "CAMERAS", "FRANKA_PICK_PERCEPTION", "SLOTS", "HELD_CUBE"]
 
 CUBE_HALF = 0.025  # m: half the cube's edge
 CUBE_MASS = 0.05  # kg
@@ -510,8 +510,6 @@ class FrankaPickEnv(CarriedObstacles, FrankaReachEnv):
 #: m: the held cube in the hand's frame (``panda0_link7``; measured with the expert's grasp: 0.239-0.240 along its
 #: axis) and the radius of the sphere that bounds it, guided as one more link sphere of the hand
 HELD_CUBE = (np.array([0.0, 0.0, 0.24]), float(np.sqrt(3.0) * CUBE_HALF))
-#: m: the end-effector site (between the fingertips) in the hand's frame (``panda0_link7``; the model's)
-SITE_OFFSET = np.array([0.0, 0.0, 0.21])
 
 
 @register_task
@@ -535,11 +533,6 @@ class FrankaPickTask(Task):
         (more than 1 cm). obs (B, 31)."""
         obs = np.asarray(obs, dtype=np.float64)
         return _holds(obs) | (obs[:, 22] > CUBE_HALF + 0.01)
-
-    def carry_target(self, obs: np.ndarray) -> np.ndarray:
-        """(B, 3) m: where the hand's site holds the cube at the goal (:class:`~radp_bench.guides.GraspConfig`'s
-        ``goal_pull``). obs (B, 31)."""
-        return np.asarray(obs, dtype=np.float64)[:, 17:20] + [0.0, 0.0, GRASP_HEIGHT]
 
     def joint_anchor(self, obs: np.ndarray) -> np.ndarray:
         """(B, 7) rad: the configuration whose collision cost the guide leaves free
@@ -582,5 +575,4 @@ class FrankaPickTask(Task):
                                ForwardKinematics(franka_chain(), link="panda0_link7"), franka_link_spheres(),
                                FRANKA_VMAX, CONTROL_DT, low, high, level_weight, servo=(FRANKA_SERVO_A, FRANKA_SERVO_B),
                                perceive=perceive, action_dim=8,
-                               held={"panda0_link7": (HELD_CUBE[0][None], np.array([HELD_CUBE[1]]))},
-                               site=("panda0_link7", SITE_OFFSET))
+                               held={"panda0_link7": (HELD_CUBE[0][None], np.array([HELD_CUBE[1]]))})
