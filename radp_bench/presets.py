@@ -136,20 +136,30 @@ def guided_dp_franka() -> MethodConfig:
     return _franka()
 
 
-def radp_franka_pick() -> MethodConfig:
-    """RA-DP on the Panda's grasp-and-lift (``franka-pick``): :func:`radp_franka`'s joint-space setting unchanged,
-    the obstacles' points as the task's two depth cameras see them
-    (:data:`~radp_bench.envs.franka_pick.FRANKA_PICK_PERCEPTION`) and the held cube guided as a sphere of the
-    hand. Not tuned on this task."""
+def _franka_pick(eta: float) -> MethodConfig:
     from radp_bench.envs.franka_pick import FRANKA_PICK_PERCEPTION
 
     base = _franka()
-    return replace(base, guide=replace(base.guide, perception=FRANKA_PICK_PERCEPTION))
+    return replace(base, guide=replace(base.guide, perception=FRANKA_PICK_PERCEPTION,
+                                       grasp=GraspConfig(zone=None, anchor=True)),
+                   sampler=replace(base.sampler, step=replace(base.sampler.step, eta=eta)))
+
+
+def radp_franka_pick() -> MethodConfig:
+    """RA-DP on the Panda's grasp-and-lift (``franka-pick``): :func:`radp_franka`'s joint-space setting on the
+    obstacles' points as the task's two depth cameras see them
+    (:data:`~radp_bench.envs.franka_pick.FRANKA_PICK_PERCEPTION`), the held cube guided as a sphere of the hand
+    while it is carried, each collision pair charged only beyond its cost at the grasp's (then the goal's)
+    configuration (``GraspConfig(zone=None, anchor=True)``), eta 2.5. Validation seeds 0-49 of the grasp-feasible
+    draw: 60 % strict with ``mixed`` obstacles (48 % with the setting untuned; docs/notebook.md, "The Franka's
+    grasp-and-lift, guided")."""
+    return _franka_pick(2.5)
 
 
 def guided_dp_franka_pick() -> MethodConfig:
-    """Guided-DP on the Panda's grasp-and-lift: the same setting."""
-    return radp_franka_pick()
+    """Guided-DP on the Panda's grasp-and-lift: the same guide, eta 5 (validation seeds 0-49: 78 % strict with
+    ``mixed`` obstacles)."""
+    return _franka_pick(5.0)
 
 
 #: name -> (task, obstacle kinds, {checkpoint kind: the method setting}) of each published headline; the
