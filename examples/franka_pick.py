@@ -2,7 +2,8 @@
 
 The policy was trained on 1,000 scripted demonstrations of ``radp/FrankaPick-v0`` (7 joint targets and a gripper
 command at 50 Hz; docs/results.md has the commands). It runs here as RA-DP's queue sampler: one denoising step and
-one executed action per control tick, no guide (the task has no obstacles yet).
+one executed action per control tick, unguided and without obstacles (docs/results.md, "The Franka's grasp-and-lift",
+has the guided runs among obstacles seen by depth).
 
 Run: ``python examples/franka_pick.py [--seed 30000] [--out-dir runs/franka_pick]``. Prints the outcome and writes
 ``franka_pick.gif`` (every third frame) and ``franka_pick.png`` (the cube's height, its distance to the goal and
