@@ -474,10 +474,11 @@ class FrankaPickEnv(CarriedObstacles, FrankaReachEnv):
         self._begin_episode()
         self.scene_draw = None
         self._set_spheres(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
+        feasible = ({"clear": self._keeps_the_grasp_clear, "tries": _TRIES, "span": _SPAN}
+                    if self.grasp_clearance is not None else {})  # None: the first draw, MetaWorld's defaults
         self._obstacles = draw_carry_obstacles(np.random.default_rng([s, _OBSTACLE_SALT]), self.kind,
                                                lambda: self._expert_path(s), self.cube_start, self.goal, self.dt,
-                                               clear=self._keeps_the_grasp_clear if self.grasp_clearance else None,
-                                               **({"tries": _TRIES, "span": _SPAN} if self.grasp_clearance else {}))
+                                               **feasible)
         self._place()
         mj.mj_forward(self.model, self.data)
         return self._obs(), self._info()
